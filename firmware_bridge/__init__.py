@@ -1,0 +1,1 @@
+"""CAN bridge to the HASTA robot (built in a later issue)."""

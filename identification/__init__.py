@@ -1,0 +1,1 @@
+"""Ground-emulator calibration and system identification for HASTA."""
