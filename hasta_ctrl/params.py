@@ -13,6 +13,8 @@ from dataclasses import dataclass, field, fields
 from functools import cache
 from pathlib import Path
 
+import numpy as np
+
 __all__ = [
     "ParameterError",
     "RobotParams",
@@ -22,6 +24,8 @@ __all__ = [
     "data_dir",
     "table1",
     "load_toml",
+    "ParamBatch",
+    "RUN_FIELDS",
 ]
 
 
@@ -152,8 +156,7 @@ class HopParams:
                 raise ParameterError(
                     f"HopParams.{name} must be a {cls.__name__}, got {getattr(self, name)!r}"
                 )
-        _check_positive(self, "E_in")
-        _check_nonnegative(self, "h0")
+        _check_positive(self, "E_in", "h0")
         p = self.precompression_m
         if p >= self.robot.l:
             raise ParameterError(
@@ -196,3 +199,103 @@ class HopParams:
             out.update({f.name: getattr(part, f.name) for f in fields(part)})
         out.update(E_in=self.E_in, h0=self.h0)
         return out
+
+
+#: Flat field names of a run, in the order of :data:`hasta_ctrl.model.PARAM_NAMES` plus ``h0``.
+RUN_FIELDS = ("m_b", "m_t", "l", "g", "k_l", "d_l", "k_g", "d_g", "E_in", "h0")
+_POSITIVE = ("m_b", "m_t", "l", "g", "k_l", "k_g", "E_in", "h0")
+_NONNEGATIVE = ("d_l", "d_g")
+
+
+@dataclass(frozen=True)
+class ParamBatch:
+    """Many runs at once: one float64 array of length ``N`` per field of :data:`RUN_FIELDS`.
+
+    Built with :meth:`from_arrays` (vectorised validation, the same rules and messages as
+    :class:`HopParams`, plus the index of the first offending run) or :meth:`from_params`.
+    """
+
+    values: dict
+
+    def __len__(self) -> int:
+        return len(self.values["k_l"])
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.values[name]
+
+    @property
+    def theta(self) -> np.ndarray:
+        """``(N, 9)`` parameter matrix in :data:`hasta_ctrl.model.PARAM_NAMES` order."""
+        return np.column_stack([self.values[k] for k in RUN_FIELDS[:-1]])
+
+    @property
+    def precompression_m(self) -> np.ndarray:
+        return np.sqrt(2.0 * self.values["E_in"] / self.values["k_l"])
+
+    @classmethod
+    def from_params(cls, params) -> ParamBatch:
+        """From one :class:`HopParams` or a sequence of them."""
+        if isinstance(params, HopParams):
+            params = [params]
+        params = list(params)
+        for i, hp in enumerate(params):
+            if not isinstance(hp, HopParams):
+                raise ParameterError(f"run {i}: expected HopParams, got {type(hp).__name__}")
+        flat = [hp.flat() for hp in params]
+        return cls.from_arrays(**{k: [f[k] for f in flat] for k in RUN_FIELDS})
+
+    @classmethod
+    def from_arrays(cls, **arrays) -> ParamBatch:
+        """Validated batch from arrays (or scalars, broadcast); missing fields take Table I
+        defaults. Unknown names raise :class:`ParameterError`."""
+        unknown = sorted(set(arrays) - set(RUN_FIELDS))
+        if unknown:
+            raise ParameterError(
+                f"unknown parameter(s) {', '.join(unknown)}; known: {', '.join(RUN_FIELDS)}"
+            )
+        defaults = {**table1()["robot"], **table1()["defaults"]}
+        raw = {}
+        for k in RUN_FIELDS:
+            v = arrays.get(k, defaults[k])
+            try:
+                raw[k] = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                raise ParameterError(f"{k} must be numeric, got {v!r}") from None
+            if raw[k].ndim > 1:
+                raise ParameterError(f"{k} must be a scalar or a 1-D array")
+        try:
+            shape = np.broadcast_shapes(*(a.shape for a in raw.values()))
+        except ValueError:
+            sizes = {k: a.size for k, a in raw.items() if a.ndim}
+            raise ParameterError(f"parameter arrays have different lengths: {sizes}") from None
+        n = int(np.prod(shape)) if shape else 1
+        vals = {k: np.broadcast_to(a, (n,)).astype(float) for k, a in raw.items()}
+
+        def fail(name, mask, rule):
+            i = int(np.flatnonzero(mask)[0])
+            raise ParameterError(f"{name} must be {rule}, got {vals[name][i]!r} (run {i})")
+
+        for k in RUN_FIELDS:
+            bad = ~np.isfinite(vals[k])
+            if bad.any():
+                fail(k, bad, "finite")
+        for k in _POSITIVE:
+            if (vals[k] <= 0).any():
+                fail(k, vals[k] <= 0, "positive")
+        for k in _NONNEGATIVE:
+            if (vals[k] < 0).any():
+                fail(k, vals[k] < 0, "non-negative")
+        p = np.sqrt(2.0 * vals["E_in"] / vals["k_l"])
+        bad = p >= vals["l"]
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ParameterError(
+                f"pre-compression p = sqrt(2 E_in / k_l) = {p[i]:.6g} m must be smaller than the "
+                f"leg rest length l = {vals['l'][i]:.6g} m (E_in = {vals['E_in'][i]!r}, "
+                f"k_l = {vals['k_l'][i]!r}, run {i})"
+            )
+        return cls(values=vals)
+
+    def run(self, i: int) -> HopParams:
+        """Run ``i`` as a :class:`HopParams`."""
+        return HopParams.from_values(**{k: float(self.values[k][i]) for k in RUN_FIELDS})

@@ -1,0 +1,170 @@
+"""Closed-form solution of the hopper's affine modes, batched over runs.
+
+Each mode is ``z' = A z + b`` with ``A, b`` from :mod:`hasta_ctrl.model`. Within one phase that
+starts at ``z0`` the exact solution is written as a polynomial part plus a sum of modes::
+
+    z(s) = P0 + P1 s + P2 s^2 + sum_i C_i exp(lam_i s)        (s = time since phase start)
+
+* Stance: ``A`` is invertible; ``P0 = z_eq = -A^{-1} b``, ``P1 = P2 = 0``, and
+  ``C_i = V_i (V^{-1} (z0 - z_eq))_i`` from the eigendecomposition ``A = V diag(lam) V^{-1}``.
+* Flight: ``A`` has a double zero eigenvalue (the free centre of mass), so it is split with the
+  change of variables ``y = T z = [x_cm, v_cm, q, q']`` (centre of mass; leg length
+  ``q = x_b - x_t``).
+  The model's ``T A T^{-1}`` is checked to be block diagonal: the centre of mass is a parabola
+  with acceleration ``a_cm`` and the leg a damped oscillator about ``q_eq`` (two modes).
+
+The modal sum is real (conjugate pairs); every quantity below takes its real part. A linear
+functional ``g = w . z + w0`` of the state inherits the same form (:class:`Functional`), which is
+what the event search (:mod:`hasta_ctrl.events`) and the dissipation integrals work on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Functional", "Phase", "StanceBasis", "FlightBasis"]
+
+#: Largest eigenvector condition number accepted (a near-defective mode is reported, not used).
+MAX_CONDITION = 1e10
+
+
+@dataclass
+class Functional:
+    """``g(s) = c0 + c1 s + c2 s^2 + Re sum_i a_i exp(lam_i s)`` for a batch of ``n`` runs.
+
+    ``c`` is ``(n, 3)`` real, ``a`` and ``lam`` are ``(n, m)`` complex.
+    """
+
+    c: np.ndarray
+    a: np.ndarray
+    lam: np.ndarray
+
+    def value(self, s: np.ndarray) -> np.ndarray:
+        """``g(s)`` for one time per run (``s`` shape ``(n,)``)."""
+        c = self.c
+        modal = (self.a * np.exp(self.lam * s[:, None])).real.sum(axis=1)
+        return c[:, 0] + s * (c[:, 1] + s * c[:, 2]) + modal
+
+    def integral_of_square(self, duration: np.ndarray) -> np.ndarray:
+        """``int_0^T (modal part of g)^2 ds`` in closed form:
+        ``sum_ij a_i a_j (exp((lam_i + lam_j) T) - 1) / (lam_i + lam_j)``.
+
+        Used for damper rates, whose polynomial part is zero (checked by the caller).
+        """
+        mu = self.lam[:, :, None] + self.lam[:, None, :]
+        t = duration[:, None, None]
+        x = mu * t
+        small = np.abs(x) < 1e-8
+        safe_mu = np.where(small, 1.0, mu)
+        phi = np.where(small, t * (1.0 + 0.5 * x), np.expm1(np.where(small, 0.0, x)) / safe_mu)
+        return (self.a[:, :, None] * self.a[:, None, :] * phi).real.sum(axis=(1, 2))
+
+
+@dataclass
+class Phase:
+    """The exact solution of one phase for a batch of runs (see the module docstring)."""
+
+    P: np.ndarray  # (n, 4, 3) real: polynomial coefficients per state
+    C: np.ndarray  # (n, 4, m) complex: modal coefficients per state
+    lam: np.ndarray  # (n, m) complex: eigenvalues
+
+    def state(self, s: np.ndarray) -> np.ndarray:
+        """State ``(n, 4)`` at one time ``s`` ``(n,)`` per run."""
+        e = np.exp(self.lam * s[:, None])
+        P = self.P
+        poly = P[:, :, 0] + s[:, None] * (P[:, :, 1] + s[:, None] * P[:, :, 2])
+        return poly + np.einsum("nkm,nm->nk", self.C, e).real
+
+    def states(self, s: np.ndarray) -> np.ndarray:
+        """States ``(n, k, 4)`` at ``k`` times ``s`` ``(n, k)`` per run."""
+        e = np.exp(self.lam[:, None, :] * s[:, :, None])
+        P = self.P
+        sk = s[:, :, None]
+        poly = P[:, None, :, 0] + sk * (P[:, None, :, 1] + sk * P[:, None, :, 2])
+        return poly + np.einsum("nim,ntm->nti", self.C, e).real
+
+    def functional(self, w: np.ndarray, offset: np.ndarray | float = 0.0) -> Functional:
+        """The functional ``w . z(s) + offset``; ``w`` is ``(4,)`` or ``(n, 4)``."""
+        w = np.broadcast_to(np.asarray(w, dtype=float), (self.P.shape[0], 4))
+        c = np.einsum("nk,nkj->nj", w, self.P)
+        c[:, 0] += offset
+        a = np.einsum("nk,nkm->nm", w, self.C)
+        return Functional(c=c, a=a, lam=self.lam)
+
+    def subset(self, mask: np.ndarray) -> Phase:
+        return Phase(P=self.P[mask], C=self.C[mask], lam=self.lam[mask])
+
+
+def _eig(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Batched eigendecomposition with inverse and condition number."""
+    lam, V = np.linalg.eig(A)
+    cond = np.linalg.cond(V)
+    ok = np.isfinite(cond) & (cond < MAX_CONDITION)
+    V_safe = np.where(ok[:, None, None], V, np.eye(A.shape[-1]))
+    return lam.astype(complex), V_safe.astype(complex), np.linalg.inv(V_safe.astype(complex)), ok
+
+
+class StanceBasis:
+    """Per-run decomposition of the stance mode: equilibrium and eigenvectors."""
+
+    def __init__(self, A: np.ndarray, b: np.ndarray):
+        self.z_eq = np.linalg.solve(A, -b[:, :, None])[:, :, 0]
+        self.lam, self.V, self.Vinv, self.ok = _eig(A)
+        if np.any(self.lam.real[self.ok] > 1e-9):
+            raise ValueError("stance mode is unstable (an eigenvalue has a positive real part)")
+
+    def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
+        z_eq = self.z_eq[idx]
+        gamma = np.einsum("nmk,nk->nm", self.Vinv[idx], z0 - z_eq)
+        C = self.V[idx] * gamma[:, None, :]
+        P = np.zeros((len(idx), 4, 3))
+        P[:, :, 0] = z_eq
+        return Phase(P=P, C=C, lam=self.lam[idx])
+
+
+class FlightBasis:
+    """Per-run decomposition of the flight mode into a centre-of-mass parabola and a damped leg
+    oscillator, derived from the model's ``A, b`` and checked for block structure."""
+
+    def __init__(self, A: np.ndarray, b: np.ndarray, m_b: np.ndarray, m_t: np.ndarray):
+        n = A.shape[0]
+        M = m_b + m_t
+        T = np.zeros((n, 4, 4))
+        T[:, 0, 0], T[:, 0, 2] = m_b / M, m_t / M
+        T[:, 1, 1], T[:, 1, 3] = m_b / M, m_t / M
+        T[:, 2, 0], T[:, 2, 2] = 1.0, -1.0
+        T[:, 3, 1], T[:, 3, 3] = 1.0, -1.0
+        Tinv = np.linalg.inv(T)
+        Ay = T @ A @ Tinv
+        by = np.einsum("nij,nj->ni", T, b)
+        scale = np.abs(Ay).max(axis=(1, 2))
+        off = np.abs(np.concatenate([Ay[:, :2, 2:], Ay[:, 2:, :2]], axis=1)).max(axis=(1, 2))
+        cm_ok = np.allclose(Ay[:, :2, :2], [[0.0, 1.0], [0.0, 0.0]], atol=1e-12 * scale.max())
+        if np.any(off > 1e-12 * scale) or not cm_ok or np.any(np.abs(by[:, 0]) > 0):
+            raise ValueError("flight mode does not split into centre of mass and leg oscillator")
+        self.T, self.Tinv = T, Tinv
+        self.a_cm = by[:, 1]
+        A_rel = Ay[:, 2:, 2:]
+        self.q_eq = np.linalg.solve(A_rel, -by[:, 2:, None])[:, :, 0]
+        self.lam, V_rel, Vinv_rel, self.ok = _eig(A_rel)
+        if np.any(self.lam.real[self.ok] > 1e-9):
+            raise ValueError("flight leg oscillator is unstable")
+        self.W = np.einsum("nij,njm->nim", Tinv[:, :, 2:].astype(complex), V_rel)
+        self.Vinv_rel = Vinv_rel
+
+    def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
+        y0 = np.einsum("nij,nj->ni", self.T[idx], z0)
+        q_eq = self.q_eq[idx]
+        gamma = np.einsum("nmk,nk->nm", self.Vinv_rel[idx], y0[:, 2:] - q_eq)
+        C = self.W[idx] * gamma[:, None, :]
+        a_cm = self.a_cm[idx]
+        n = len(idx)
+        Y = np.zeros((n, 4, 3))
+        Y[:, 0, 0], Y[:, 1, 0] = y0[:, 0], y0[:, 1]
+        Y[:, 2:, 0] = q_eq
+        Y[:, 0, 1], Y[:, 1, 1] = y0[:, 1], a_cm
+        Y[:, 0, 2] = 0.5 * a_cm
+        P = np.einsum("nij,njk->nik", self.Tinv[idx], Y)
+        return Phase(P=P, C=C, lam=self.lam[idx])

@@ -1,0 +1,351 @@
+"""Exact, batched hybrid simulation of the hopper (definitions: ``shared/notes/model.md``).
+
+Every run of a batch advances phase by phase together with the others: each phase is solved in
+closed form (:mod:`hasta_ctrl.modal`, matrices from the CasADi model), guard crossings are found by
+the certified search of :mod:`hasta_ctrl.events` (none can be missed, times to ~1e-14 s), and the
+apex of each flight is the maximum of ``x_b`` over the flight (endpoints and every downward zero
+of ``v_b``) minus ``l``.
+
+A hop is one flight followed by one stance; the release flight (from rest, toe at ``h0``, leg at
+``l - p``) and its stance form hop 0, which is recorded but not counted. Statuses per run:
+
+* ``ok``: the last ``n_converge`` (10) apex heights agree within ``apex_tol_m`` (1e-9 m);
+  ``apex_m`` is their mean and ``apex_std_m`` their standard deviation.
+* ``period_k``: at the hop limit, the apexes repeat every ``k`` hops (each residue class mod ``k``
+  agrees within the tolerance over its last 10 members); ``apex_m`` is NaN.
+* ``not_converged``: neither, at the hop limit; ``apex_m`` is NaN.
+* ``no_liftoff``: a stance lasted ``stance_limit_s`` (1 s) without the leg returning to ``l``.
+* ``numerical``: an event search could not decide (tangency to rounding) or a mode is
+  near-defective; never seen on the paper's grid, reported rather than guessed.
+
+Energy account per hop (J): ``E_injected_touchdown_J`` and ``E_injected_liftoff_J`` (the spring
+energy jumps at the rest-length switches), ``E_leg_damper_J = int d_l (v_b - v_t)^2 dt``,
+``E_ground_damper_J = int d_g v_t^2 dt`` (closed-form integrals of the modal solution) and
+``E_ground_spring_left_J = k_g x_t^2 / 2`` at lift-off (stored in the massless ground, lost to the
+robot). The change of mechanical energy over a hop equals injected minus the other three.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from hasta_ctrl.events import first_crossing, maximum_on_interval
+from hasta_ctrl.modal import FlightBasis, Phase, StanceBasis
+from hasta_ctrl.model import batch_terms
+from hasta_ctrl.params import ParamBatch
+
+__all__ = ["SimOptions", "BatchResult", "simulate", "HOP_FIELDS", "STATUSES"]
+
+STATUSES = ("ok", "no_liftoff", "not_converged", "numerical")  # plus "period_<k>"
+
+#: Per-hop records (arrays ``(N, max_hops + 1)``; column 0 is the uncounted release hop).
+HOP_FIELDS = (
+    "t_flight_start_s",
+    "t_touchdown_s",
+    "t_liftoff_s",
+    "apex_m",
+    "toe_clearance_m",
+    "flight_duration_s",
+    "stance_duration_s",
+    "E_mech_start_J",
+    "E_injected_touchdown_J",
+    "E_injected_liftoff_J",
+    "E_leg_damper_J",
+    "E_ground_damper_J",
+    "E_ground_spring_left_J",
+)
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """Simulation settings (SI units).
+
+    ``robot_guards=True`` uses the hardware's guards: touchdown from the toe touch sensor (toe at
+    the ground, the same as the simulation guard) and lift-off ``liftoff_delay_s`` after touchdown.
+    ``fixed_hops=N`` runs exactly ``N`` counted hops (no convergence stop; status ``ok`` unless the
+    run fails). ``toe_clearance=False`` skips the toe-clearance search (NaN) for speed.
+    """
+
+    apex_tol_m: float = 1e-9
+    n_converge: int = 10
+    max_hops: int = 300
+    max_period: int = 8
+    stance_limit_s: float = 1.0
+    flight_limit_s: float = 10.0
+    robot_guards: bool = False
+    liftoff_delay_s: float = 0.150
+    fixed_hops: int | None = None
+    toe_clearance: bool = True
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("robot_guards", "toe_clearance"):
+                if not isinstance(v, bool):
+                    raise ValueError(f"SimOptions.{f.name} must be True or False, got {v!r}")
+                continue
+            if v is None:
+                continue
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not np.isfinite(v)
+                or v <= 0
+            ):
+                raise ValueError(f"SimOptions.{f.name} must be a positive number, got {v!r}")
+        for name in ("n_converge", "max_hops", "max_period"):
+            if int(getattr(self, name)) != getattr(self, name):
+                raise ValueError(
+                    f"SimOptions.{name} must be an integer, got {getattr(self, name)!r}"
+                )
+        if self.fixed_hops is None and self.max_hops < self.n_converge:
+            raise ValueError(
+                f"SimOptions.max_hops ({self.max_hops}) must be at least n_converge "
+                f"({self.n_converge})"
+            )
+
+    @property
+    def hop_limit(self) -> int:
+        return int(self.fixed_hops if self.fixed_hops is not None else self.max_hops)
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Results of a batch: per-run arrays (length ``N``) and per-hop arrays ``(N, H + 1)``."""
+
+    params: ParamBatch
+    options: SimOptions
+    status: np.ndarray  # (N,) str
+    apex_m: np.ndarray
+    apex_std_m: np.ndarray
+    hops: np.ndarray  # counted hops completed
+    period: np.ndarray  # k of a period-k orbit (1 for ok), 0 otherwise
+    hop: dict  # name -> (N, H + 1) array, see HOP_FIELDS
+
+    def __len__(self) -> int:
+        return len(self.status)
+
+    def cycle_apexes(self, i: int) -> np.ndarray:
+        """The ``k`` apex heights [m] of run ``i``'s orbit (``ok``: one value; ``period_k``: k)."""
+        k = int(self.period[i])
+        if k == 0:
+            return np.array([])
+        n = int(self.hops[i])
+        return self.hop["apex_m"][i, n - k + 1 : n + 1].copy()
+
+    def to_frame(self):
+        """One row per run: ``k_l, d_l, E_in, k_g, d_g, apex_m, apex_std_m, hops, status`` first,
+        then the robot parameters, ``h0`` and the last hop's stance, clearance and energies."""
+        import pandas as pd
+
+        p = self.params
+        data = {k: p[k] for k in ("k_l", "d_l", "E_in", "k_g", "d_g")}
+        data.update(apex_m=self.apex_m, apex_std_m=self.apex_std_m, hops=self.hops)
+        data["status"] = self.status
+        for k in ("m_b", "m_t", "l", "g", "h0"):
+            data[k] = p[k]
+        last = np.clip(self.hops, 0, None)
+        rows = np.arange(len(self))
+        has = self.hops > 0
+        for name in (
+            "toe_clearance_m",
+            "stance_duration_s",
+            "flight_duration_s",
+            "E_injected_touchdown_J",
+            "E_injected_liftoff_J",
+            "E_leg_damper_J",
+            "E_ground_damper_J",
+            "E_ground_spring_left_J",
+        ):
+            data["last_" + name] = np.where(has, self.hop[name][rows, last], np.nan)
+        data["cycle_apexes_m"] = [
+            ";".join(f"{a:.12g}" for a in self.cycle_apexes(i)) for i in range(len(self))
+        ]
+        return pd.DataFrame(data)
+
+    def hop_frame(self):
+        """One row per recorded hop (``hop`` 0 is the release hop) of every run."""
+        import pandas as pd
+
+        n, h = self.hop["apex_m"].shape
+        run = np.repeat(np.arange(n), h)
+        hop = np.tile(np.arange(h), n)
+        keep = np.isfinite(self.hop["t_flight_start_s"].ravel())
+        data = {"run": run[keep], "hop": hop[keep]}
+        for name in HOP_FIELDS:
+            data[name] = self.hop[name].ravel()[keep]
+        return pd.DataFrame(data)
+
+
+def _quad(terms, key, idx, z):
+    """Evaluate the model's quadratic ``z.H.z/2 + h.z + e0`` for runs ``idx``."""
+    H, h, e0 = terms[key + "_H"][idx], terms[key + "_h"][idx], terms[key + "_e0"][idx]
+    return 0.5 * np.einsum("ni,nij,nj->n", z, H, z) + np.einsum("ni,ni->n", h, z) + e0
+
+
+class _Batch:
+    """Per-batch constants: the model's numeric terms and the two mode bases."""
+
+    def __init__(self, params: ParamBatch):
+        self.terms = batch_terms(params.theta)
+        t = self.terms
+        self.flight = FlightBasis(t["A_flight"], t["b_flight"], params["m_b"], params["m_t"])
+        self.stance = StanceBasis(t["A_stance"], t["b_stance"])
+        self.ok = self.flight.ok & self.stance.ok
+
+    def functional(self, phase: Phase, key: str, idx: np.ndarray):
+        return phase.functional(self.terms[key + "_w"][idx], self.terms[key + "_w0"][idx])
+
+    def rate_integral(self, phase: Phase, key: str, idx: np.ndarray, duration: np.ndarray):
+        """``damping * int_0^T rate^2 ds`` for the damper ``key`` (``leg`` or ``ground``)."""
+        fn = self.functional(phase, key + "_rate", idx)
+        return self.terms[key + "_damping"][idx] * fn.integral_of_square(duration)
+
+
+def release_state(params: ParamBatch) -> np.ndarray:
+    """Start state per run: at rest, toe at ``h0``, leg at its flight rest length ``l - p``."""
+    z = np.zeros((len(params), 4))
+    z[:, 2] = params["h0"]
+    z[:, 0] = params["h0"] + params["l"] - params.precompression_m
+    return z
+
+
+def simulate(params, options: SimOptions | None = None) -> BatchResult:
+    """Simulate every run of ``params`` (a :class:`ParamBatch`, a ``HopParams`` or a sequence of
+    them) to steady state or failure. A batch never fails because one run did."""
+    options = options or SimOptions()
+    if not isinstance(params, ParamBatch):
+        params = ParamBatch.from_params(params)
+    n = len(params)
+    H = options.hop_limit
+    batch = _Batch(params)
+    hop = {name: np.full((n, H + 1), np.nan) for name in HOP_FIELDS}
+    status = np.full(n, "", dtype=object)
+    status[~batch.ok] = "numerical"
+    hops = np.zeros(n, dtype=int)
+    period = np.zeros(n, dtype=int)
+    apex = np.full(n, np.nan)
+    apex_std = np.full(n, np.nan)
+    l = params["l"]  # noqa: E741
+    z = release_state(params)
+    t = np.zeros(n)
+    active = np.flatnonzero(batch.ok)
+
+    for k in range(H + 1):
+        if active.size == 0:
+            break
+        idx = active
+        zi = z[idx]
+        rec = {name: hop[name] for name in HOP_FIELDS}
+        rec["t_flight_start_s"][idx, k] = t[idx]
+        rec["E_mech_start_J"][idx, k] = _quad(batch.terms, "energy_flight", idx, zi)
+
+        # Flight: touchdown, apex, toe clearance, leg damping.
+        fl = batch.flight.start(idx, zi)
+        td = batch.functional(fl, "touchdown", idx)
+        T_f, found, stuck = first_crossing(
+            td, np.zeros(idx.size), np.full(idx.size, options.flight_limit_s), -1
+        )
+        bad = ~found
+        x_b = fl.functional(np.array([1.0, 0, 0, 0]))
+        v_b = fl.functional(np.array([0, 1.0, 0, 0]))
+        T_safe = np.where(found, T_f, 0.0)
+        best_b, stuck_b = maximum_on_interval(x_b, v_b, T_safe)
+        rec["apex_m"][idx, k] = best_b - l[idx]
+        if options.toe_clearance:
+            x_t = fl.functional(np.array([0, 0, 1.0, 0]))
+            v_t = fl.functional(np.array([0, 0, 0, 1.0]))
+            best_t, stuck_t = maximum_on_interval(x_t, v_t, T_safe)
+            rec["toe_clearance_m"][idx, k] = best_t
+            stuck_b |= stuck_t
+        rec["flight_duration_s"][idx, k] = T_f
+        e_leg = batch.rate_integral(fl, "leg", idx, T_safe)
+        z_td = fl.state(T_safe)
+        t[idx] += T_safe
+        rec["t_touchdown_s"][idx, k] = np.where(found, t[idx], np.nan)
+        inj_td = _quad(batch.terms, "spring_stance", idx, z_td) - _quad(
+            batch.terms, "spring_flight", idx, z_td
+        )
+        rec["E_injected_touchdown_J"][idx, k] = inj_td
+        status[idx[bad | stuck | stuck_b]] = "numerical"
+
+        # Stance: lift-off by the leg-length guard (or the robot's timer).
+        st = batch.stance.start(idx, z_td)
+        if options.robot_guards:
+            T_s = np.full(idx.size, options.liftoff_delay_s)
+            lifted = np.ones(idx.size, dtype=bool)
+        else:
+            lo = batch.functional(st, "liftoff", idx)
+            T_s, lifted, stuck = first_crossing(
+                lo, np.zeros(idx.size), np.full(idx.size, options.stance_limit_s), +1
+            )
+            status[idx[stuck]] = "numerical"
+        T_end = np.where(lifted, T_s, options.stance_limit_s)
+        e_leg += batch.rate_integral(st, "leg", idx, T_end)
+        e_ground = batch.rate_integral(st, "ground", idx, T_end)
+        z_lo = st.state(T_end)
+        rec["stance_duration_s"][idx, k] = np.where(lifted, T_s, np.nan)
+        rec["E_leg_damper_J"][idx, k] = e_leg
+        rec["E_ground_damper_J"][idx, k] = e_ground
+        t[idx] += T_end
+        rec["t_liftoff_s"][idx, k] = np.where(lifted, t[idx], np.nan)
+        lifted_ok = lifted & (status[idx] == "")
+        rec["E_ground_spring_left_J"][idx, k] = np.where(
+            lifted, _quad(batch.terms, "ground_spring", idx, z_lo), np.nan
+        )
+        rec["E_injected_liftoff_J"][idx, k] = np.where(
+            lifted,
+            _quad(batch.terms, "spring_flight", idx, z_lo)
+            - _quad(batch.terms, "spring_stance", idx, z_lo),
+            np.nan,
+        )
+        failed = idx[~lifted & (status[idx] == "")]
+        status[failed] = "no_liftoff"
+        z[idx] = z_lo
+        done_idx = idx[lifted_ok]
+        if k >= 1:
+            hops[done_idx] = k
+        # Steady state: the last n_converge apexes agree within the tolerance.
+        nc = options.n_converge
+        if options.fixed_hops is None and k >= nc:
+            window = hop["apex_m"][done_idx, k - nc + 1 : k + 1]
+            conv = np.ptp(window, axis=1) <= options.apex_tol_m
+            ci = done_idx[conv]
+            status[ci] = "ok"
+            period[ci] = 1
+            apex[ci] = window[conv].mean(axis=1)
+            apex_std[ci] = window[conv].std(axis=1)
+        active = idx[status[idx] == ""]
+
+    # Hop limit reached: fixed-hop runs are ok; the rest are checked for period-k orbits.
+    if options.fixed_hops is not None:
+        status[active] = "ok"
+    else:
+        _classify_unconverged(active, hop["apex_m"], H, options, status, period)
+    return BatchResult(
+        params=params,
+        options=options,
+        status=status.astype(str),
+        apex_m=apex,
+        apex_std_m=apex_std,
+        hops=hops,
+        period=period,
+        hop=hop,
+    )
+
+
+def _classify_unconverged(active, apexes, H, options, status, period):
+    """Mark runs at the hop limit as ``period_k`` (smallest ``k``) or ``not_converged``."""
+    nc = options.n_converge
+    remaining = active
+    for k in range(2, int(options.max_period) + 1):
+        if remaining.size == 0 or nc * k > H:
+            break
+        window = apexes[remaining, H - nc * k + 1 : H + 1].reshape(remaining.size, nc, k)
+        periodic = (np.ptp(window, axis=1) <= options.apex_tol_m).all(axis=1)
+        status[remaining[periodic]] = f"period_{k}"
+        period[remaining[periodic]] = k
+        remaining = remaining[~periodic]
+    status[remaining] = "not_converged"
