@@ -4,13 +4,17 @@ No crossing can be missed, however short: for ``s >= s_k`` every mode decays
 (``Re lam_i <= 0``), so ``|g''(s)| <= M_k = |2 c2| + sum_i |a_i| |lam_i|^2 e^{Re lam_i s_k}``, and
 Taylor's theorem gives the lower bound (for ``g(s_k) > 0``; mirror it for ``g < 0``)::
 
-    g(s_k + h) >= g(s_k) + g'(s_k) h - M_k h^2 / 2.
+    g(s_k + h) >= g(s_k) + g'(s_k) h - M_k h^2 / 2,
 
-The first positive root ``h*`` of that quadratic is a step over which ``g`` provably keeps its
-sign; the march ``s_{k+1} = s_k + h*`` therefore never steps over a root. Near a simple root the
+and, with ``B_k = sum_i |a_i| e^{Re lam_i s_k}`` bounding the modal part, a second one that is
+better far from a root: ``g(s) >= c0 + c1 s + c2 s^2 - B_k``. The first positive root ``h*`` of
+either quadratic is a step over which ``g`` provably keeps its sign; the march
+``s_{k+1} = s_k + max(h*)`` therefore never steps over a root (and the second bound proves
+quickly that a decaying stance never reaches the lift-off length). Near a simple root the
 step is a Newton step from the safe side and converges quadratically; a root is accepted when the
 bound's own error ``M h*^2 / (2 |g'|)`` is below ``time_tol`` (default 1e-14 s). Crossings in the
-wrong direction are stepped over and the march goes on.
+wrong direction are stepped over and the march goes on. A sign change between iterates (a tight
+step carried just past the root by rounding) is taken as the root, Newton-corrected.
 """
 
 from __future__ import annotations
@@ -40,33 +44,58 @@ def first_crossing(
     Returns ``(s_root, found, stuck)``: ``s_root`` is NaN where not found; ``stuck`` flags runs
     whose search hit ``max_iter`` (a tangency to within rounding), which the caller must report.
     """
-    n = fn.c.shape[0]
+    n, m = fn.a.shape
     root = np.full(n, np.nan)
     found = np.zeros(n, dtype=bool)
     stuck = np.zeros(n, dtype=bool)
+    # Per-run constants packed in two arrays so that dropping finished runs is two gathers:
+    # R = [c0, c1, c2, s_max, |c2|, Re lam (m), |lam|^2 (m), |a| (m)], K = [a (m), lam (m)].
+    R = np.column_stack(
+        [
+            fn.c,
+            np.broadcast_to(np.asarray(s_max, dtype=float), (n,)),
+            2.0 * np.abs(fn.c[:, 2]),
+            fn.lam.real,
+            np.abs(fn.lam) ** 2,
+            np.abs(fn.a),
+        ]
+    )
+    K = np.concatenate([fn.a, fn.lam], axis=1)
+    # Per-run march state: [s, s_prev, sign of g at s_prev (0: none or just nudged)].
+    S = np.zeros((n, 3))
+    S[:, 0] = S[:, 1] = np.broadcast_to(np.asarray(s0, dtype=float), (n,))
     work = np.arange(n)
-    c, a, lam = fn.c, fn.a, fn.lam
-    s = np.broadcast_to(np.asarray(s0, dtype=float), (n,)).copy()
-    smax = np.broadcast_to(np.asarray(s_max, dtype=float), (n,)).copy()
-    prev_sgn = np.zeros(n)  # sign of g at the previous iterate (0: none, or just nudged)
-    s_prev = s.copy()
-    lam_abs2 = np.abs(lam) ** 2
-    lam_re = lam.real
-    a_abs = np.abs(a)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for _ in range(max_iter):
             if work.size == 0:
                 break
-            e = np.exp(lam * s[:, None])
-            ae = a * e
-            G = c[:, 0] + s * (c[:, 1] + s * c[:, 2]) + ae.real.sum(axis=1)
-            G1 = c[:, 1] + 2.0 * c[:, 2] * s + (ae * lam).real.sum(axis=1)
-            M = 2.0 * np.abs(c[:, 2]) + (a_abs * np.exp(lam_re * s[:, None]) * lam_abs2).sum(axis=1)
+            s, s_prev, prev_sgn = S[:, 0], S[:, 1], S[:, 2]
+            c0, c1, c2, smax, two_abs_c2 = R[:, 0], R[:, 1], R[:, 2], R[:, 3], R[:, 4]
+            lam_re, lam_abs2, a_abs = R[:, 5 : 5 + m], R[:, 5 + m : 5 + 2 * m], R[:, 5 + 2 * m :]
+            a, lam = K[:, :m], K[:, m:]
+            ae = a * np.exp(lam * s[:, None])
+            poly1 = c1 + 2.0 * c2 * s
+            poly0 = c0 + s * (c1 + s * c2)
+            G = poly0 + ae.real.sum(axis=1)
+            G1 = poly1 + (ae * lam).real.sum(axis=1)
+            decay = a_abs * np.exp(lam_re * s[:, None])  # |a_i e^{lam_i s}|
+            M = two_abs_c2 + (decay * lam_abs2).sum(axis=1)
             sgn = np.sign(G)
             Gn, G1n = sgn * G, sgn * G1
             sq = np.sqrt(G1n * G1n + 2.0 * M * Gn)
             step = np.where(G1n > 0, (G1n + sq) / M, 2.0 * Gn / (sq - G1n))
-            step = np.where(np.isnan(step), np.inf, step)
+            step[np.isnan(step)] = np.inf
+            # Second certificate: polynomial part minus the bound B on the modal part.
+            alpha, beta = sgn * c2, sgn * poly1
+            q0 = sgn * poly0 - decay.sum(axis=1)
+            disc = beta * beta - 4.0 * alpha * q0
+            sqd = np.sqrt(np.maximum(disc, 0.0))
+            h0 = np.where(
+                beta < 0,
+                np.where(disc >= 0, 2.0 * q0 / (sqd - beta), np.inf),
+                np.where(alpha < 0, (beta + sqd) / (-2.0 * alpha), np.inf),
+            )
+            step = np.maximum(step, np.where(q0 > 0, h0, 0.0))
             exact_zero = G == 0.0
             # A sign change since the last iterate: rounding carried a (tight) step just past
             # the root; it lies in [s_prev, s], to within a Newton correction.
@@ -75,31 +104,18 @@ def first_crossing(
             at_root = exact_zero | converged | crossed
             r = np.where(exact_zero, s, s + step)
             r = np.where(crossed, np.clip(s - G / G1, s_prev, s), r)
-            crossing_dir = np.where(exact_zero, np.sign(G1), -sgn)
-            crossing_dir = np.where(crossed, -prev_sgn, crossing_dir)
+            crossing_dir = np.where(crossed, -prev_sgn, np.where(exact_zero, np.sign(G1), -sgn))
             hit = at_root & (crossing_dir == direction) & (r <= smax)
             wrong = at_root & ~hit
             s_next = np.where(wrong, r + _NUDGE_S, s + step)
-            prev_sgn = np.where(wrong, 0.0, sgn)
-            s_prev = s
-            beyond = ~hit & (s_next > smax)
-            finished = hit | beyond
+            finished = hit | (~hit & (s_next > smax))
+            S = np.column_stack([s_next, s, np.where(wrong, 0.0, sgn)])
             if finished.any():
                 idx_hit = work[hit]
                 root[idx_hit] = r[hit]
                 found[idx_hit] = True
                 keep = ~finished
-                work, s = work[keep], s_next[keep]
-                prev_sgn, s_prev = prev_sgn[keep], s_prev[keep]
-                c, a, lam = c[keep], a[keep], lam[keep]
-                lam_abs2, lam_re, a_abs, smax = (
-                    lam_abs2[keep],
-                    lam_re[keep],
-                    a_abs[keep],
-                    smax[keep],
-                )
-            else:
-                s = s_next
+                work, S, R, K = work[keep], S[keep], R[keep], K[keep]
         else:
             stuck[work] = True
     return root, found, stuck

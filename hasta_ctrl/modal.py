@@ -48,18 +48,27 @@ class Functional:
         return c[:, 0] + s * (c[:, 1] + s * c[:, 2]) + modal
 
     def integral_of_square(self, duration: np.ndarray) -> np.ndarray:
-        """``int_0^T (modal part of g)^2 ds`` in closed form:
-        ``sum_ij a_i a_j (exp((lam_i + lam_j) T) - 1) / (lam_i + lam_j)``.
+        """``int_0^T (Re sum_i a_i e^{lam_i s})^2 ds`` in closed form, using
+        ``(Re x)^2 = (Re x^2 + |x|^2) / 2`` and ``int_0^T e^{mu s} ds = (e^{mu T} - 1) / mu``.
 
-        Used for damper rates, whose polynomial part is zero (checked by the caller).
+        Used for damper rates, whose polynomial part is zero.
         """
-        mu = self.lam[:, :, None] + self.lam[:, None, :]
+        a, lam = self.a, self.lam
         t = duration[:, None, None]
-        x = mu * t
-        small = np.abs(x) < 1e-8
-        safe_mu = np.where(small, 1.0, mu)
-        phi = np.where(small, t * (1.0 + 0.5 * x), np.expm1(np.where(small, 0.0, x)) / safe_mu)
-        return (self.a[:, :, None] * self.a[:, None, :] * phi).real.sum(axis=(1, 2))
+
+        def phi(mu):  # (e^{mu T} - 1) / mu, with its series where mu T is tiny
+            x = mu * t
+            small = np.abs(x) < 1e-5
+            out = (np.exp(x) - 1.0) / np.where(small, 1.0, mu)
+            if small.any():
+                xs = x[small]
+                ts = np.broadcast_to(t, x.shape)[small]
+                out[small] = ts * (1.0 + xs / 2.0 + xs * xs / 6.0 + xs * xs * xs / 24.0)
+            return out
+
+        same = a[:, :, None] * a[:, None, :] * phi(lam[:, :, None] + lam[:, None, :])
+        cross = a[:, :, None] * a.conj()[:, None, :] * phi(lam[:, :, None] + lam.conj()[:, None, :])
+        return 0.5 * (same.real + cross.real).sum(axis=(1, 2))
 
 
 @dataclass
@@ -98,12 +107,32 @@ class Phase:
 
 
 def _eig(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Batched eigendecomposition with inverse and condition number."""
+    """Batched eigendecomposition folded to one term per conjugate pair.
+
+    Returns ``(lam, V, Vinv, ok)`` with ``lam`` ``(n, m)``, ``V`` ``(n, k, m)`` and ``Vinv``
+    ``(n, m, k)``: for a conjugate pair only the member with positive imaginary part is kept and
+    its eigenvector doubled, so ``z = Re(V diag(e^{lam s}) Vinv z0)`` (the dropped member is the
+    complex conjugate of the kept one). Real eigenvalues are kept as they are; ``m`` is the
+    largest number of kept terms over the batch (unused slots have zero coefficients).
+    """
+    n, k = A.shape[0], A.shape[-1]
     lam, V = np.linalg.eig(A)
     cond = np.linalg.cond(V)
     ok = np.isfinite(cond) & (cond < MAX_CONDITION)
-    V_safe = np.where(ok[:, None, None], V, np.eye(A.shape[-1]))
-    return lam.astype(complex), V_safe.astype(complex), np.linalg.inv(V_safe.astype(complex)), ok
+    V = np.where(ok[:, None, None], V, np.eye(k)).astype(complex)
+    lam = np.where(ok[:, None], lam, -1.0).astype(complex)
+    Vinv = np.linalg.inv(V)
+    # LAPACK lists a conjugate pair consecutively, positive imaginary part first.
+    weight = np.where(lam.imag > 0, 2.0, np.where(lam.imag < 0, 0.0, 1.0))
+    order = np.argsort(weight == 0, axis=1, kind="stable")
+    m = int((weight > 0).sum(axis=1).max())
+    order = order[:, :m]
+    rows = np.arange(n)[:, None]
+    w = weight[rows, order]
+    lam = lam[rows, order]
+    V = V[rows[:, :, None], np.arange(k)[None, :, None], order[:, None, :]] * w[:, None, :]
+    Vinv = Vinv[rows, order]
+    return lam, V, Vinv, ok
 
 
 class StanceBasis:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from hasta_ctrl.events import first_crossing, maximum_on_interval
-from hasta_ctrl.modal import FlightBasis, Phase, StanceBasis
+from hasta_ctrl.modal import FlightBasis, Functional, Phase, StanceBasis
 from hasta_ctrl.model import batch_terms
 from hasta_ctrl.params import ParamBatch
 
@@ -212,6 +212,26 @@ def release_state(params: ParamBatch) -> np.ndarray:
     return z
 
 
+class _HopStore:
+    """Per-hop records ``(N, columns)``, grown by doubling as hops are added."""
+
+    def __init__(self, n: int, limit: int):
+        self.limit = limit
+        self.cols = min(limit, 63) + 1
+        self.data = {name: np.full((n, self.cols), np.nan) for name in HOP_FIELDS}
+
+    def put(self, name: str, idx: np.ndarray, k: int, values) -> None:
+        if k >= self.cols:
+            grow = min(self.limit + 1, 2 * self.cols) - self.cols
+            for key, arr in self.data.items():
+                self.data[key] = np.pad(arr, ((0, 0), (0, grow)), constant_values=np.nan)
+            self.cols += grow
+        self.data[name][idx, k] = values
+
+    def trimmed(self, last: int) -> dict:
+        return {name: arr[:, : last + 1].copy() for name, arr in self.data.items()}
+
+
 def simulate(params, options: SimOptions | None = None) -> BatchResult:
     """Simulate every run of ``params`` (a :class:`ParamBatch`, a ``HopParams`` or a sequence of
     them) to steady state or failure. A batch never fails because one run did."""
@@ -221,96 +241,30 @@ def simulate(params, options: SimOptions | None = None) -> BatchResult:
     n = len(params)
     H = options.hop_limit
     batch = _Batch(params)
-    hop = {name: np.full((n, H + 1), np.nan) for name in HOP_FIELDS}
+    store = _HopStore(n, H)
     status = np.full(n, "", dtype=object)
     status[~batch.ok] = "numerical"
     hops = np.zeros(n, dtype=int)
     period = np.zeros(n, dtype=int)
     apex = np.full(n, np.nan)
     apex_std = np.full(n, np.nan)
-    l = params["l"]  # noqa: E741
     z = release_state(params)
     t = np.zeros(n)
     active = np.flatnonzero(batch.ok)
-
+    last_k = 0
     for k in range(H + 1):
         if active.size == 0:
             break
+        last_k = k
         idx = active
-        zi = z[idx]
-        rec = {name: hop[name] for name in HOP_FIELDS}
-        rec["t_flight_start_s"][idx, k] = t[idx]
-        rec["E_mech_start_J"][idx, k] = _quad(batch.terms, "energy_flight", idx, zi)
-
-        # Flight: touchdown, apex, toe clearance, leg damping.
-        fl = batch.flight.start(idx, zi)
-        td = batch.functional(fl, "touchdown", idx)
-        T_f, found, stuck = first_crossing(
-            td, np.zeros(idx.size), np.full(idx.size, options.flight_limit_s), -1
-        )
-        bad = ~found
-        x_b = fl.functional(np.array([1.0, 0, 0, 0]))
-        v_b = fl.functional(np.array([0, 1.0, 0, 0]))
-        T_safe = np.where(found, T_f, 0.0)
-        best_b, stuck_b = maximum_on_interval(x_b, v_b, T_safe)
-        rec["apex_m"][idx, k] = best_b - l[idx]
-        if options.toe_clearance:
-            x_t = fl.functional(np.array([0, 0, 1.0, 0]))
-            v_t = fl.functional(np.array([0, 0, 0, 1.0]))
-            best_t, stuck_t = maximum_on_interval(x_t, v_t, T_safe)
-            rec["toe_clearance_m"][idx, k] = best_t
-            stuck_b |= stuck_t
-        rec["flight_duration_s"][idx, k] = T_f
-        e_leg = batch.rate_integral(fl, "leg", idx, T_safe)
-        z_td = fl.state(T_safe)
-        t[idx] += T_safe
-        rec["t_touchdown_s"][idx, k] = np.where(found, t[idx], np.nan)
-        inj_td = _quad(batch.terms, "spring_stance", idx, z_td) - _quad(
-            batch.terms, "spring_flight", idx, z_td
-        )
-        rec["E_injected_touchdown_J"][idx, k] = inj_td
-        status[idx[bad | stuck | stuck_b]] = "numerical"
-
-        # Stance: lift-off by the leg-length guard (or the robot's timer).
-        st = batch.stance.start(idx, z_td)
-        if options.robot_guards:
-            T_s = np.full(idx.size, options.liftoff_delay_s)
-            lifted = np.ones(idx.size, dtype=bool)
-        else:
-            lo = batch.functional(st, "liftoff", idx)
-            T_s, lifted, stuck = first_crossing(
-                lo, np.zeros(idx.size), np.full(idx.size, options.stance_limit_s), +1
-            )
-            status[idx[stuck]] = "numerical"
-        T_end = np.where(lifted, T_s, options.stance_limit_s)
-        e_leg += batch.rate_integral(st, "leg", idx, T_end)
-        e_ground = batch.rate_integral(st, "ground", idx, T_end)
-        z_lo = st.state(T_end)
-        rec["stance_duration_s"][idx, k] = np.where(lifted, T_s, np.nan)
-        rec["E_leg_damper_J"][idx, k] = e_leg
-        rec["E_ground_damper_J"][idx, k] = e_ground
-        t[idx] += T_end
-        rec["t_liftoff_s"][idx, k] = np.where(lifted, t[idx], np.nan)
-        lifted_ok = lifted & (status[idx] == "")
-        rec["E_ground_spring_left_J"][idx, k] = np.where(
-            lifted, _quad(batch.terms, "ground_spring", idx, z_lo), np.nan
-        )
-        rec["E_injected_liftoff_J"][idx, k] = np.where(
-            lifted,
-            _quad(batch.terms, "spring_flight", idx, z_lo)
-            - _quad(batch.terms, "spring_stance", idx, z_lo),
-            np.nan,
-        )
-        failed = idx[~lifted & (status[idx] == "")]
-        status[failed] = "no_liftoff"
-        z[idx] = z_lo
-        done_idx = idx[lifted_ok]
+        z[idx], t[idx], lifted = _hop(batch, params, options, idx, k, z[idx], t[idx], store, status)
+        done_idx = idx[lifted & (status[idx] == "")]
         if k >= 1:
             hops[done_idx] = k
         # Steady state: the last n_converge apexes agree within the tolerance.
         nc = options.n_converge
         if options.fixed_hops is None and k >= nc:
-            window = hop["apex_m"][done_idx, k - nc + 1 : k + 1]
+            window = store.data["apex_m"][done_idx, k - nc + 1 : k + 1]
             conv = np.ptp(window, axis=1) <= options.apex_tol_m
             ci = done_idx[conv]
             status[ci] = "ok"
@@ -319,6 +273,7 @@ def simulate(params, options: SimOptions | None = None) -> BatchResult:
             apex_std[ci] = window[conv].std(axis=1)
         active = idx[status[idx] == ""]
 
+    hop = store.trimmed(last_k)
     # Hop limit reached: fixed-hop runs are ok; the rest are checked for period-k orbits.
     if options.fixed_hops is not None:
         status[active] = "ok"
@@ -333,6 +288,88 @@ def simulate(params, options: SimOptions | None = None) -> BatchResult:
         hops=hops,
         period=period,
         hop=hop,
+    )
+
+
+_UNIT = np.eye(4)
+
+
+def _hop(batch, params, options, idx, k, z0, t0, store, status):
+    """Hop ``k`` (flight then stance) of runs ``idx`` from lift-off state ``z0`` at time ``t0``.
+
+    Records everything in ``store``, marks failures in ``status`` and returns the lift-off state,
+    its time and whether each run lifted off.
+    """
+    terms = batch.terms
+    put = store.put
+    put("t_flight_start_s", idx, k, t0)
+    put("E_mech_start_J", idx, k, _quad(terms, "energy_flight", idx, z0))
+    n = idx.size
+    zeros = np.zeros(n)
+
+    # Flight: touchdown, then the maxima of x_b (apex) and x_t (toe clearance) before it.
+    fl = batch.flight.start(idx, z0)
+    T_f, found, stuck = first_crossing(
+        batch.functional(fl, "touchdown", idx), zeros, np.full(n, options.flight_limit_s), -1
+    )
+    T = np.where(found, T_f, 0.0)
+    rows = [0, 2] if options.toe_clearance else [0]
+    pos = _stack([fl.functional(_UNIT[r]) for r in rows])
+    vel = _stack([fl.functional(_UNIT[r + 1]) for r in rows])
+    best, stuck_max = maximum_on_interval(pos, vel, np.tile(T, len(rows)))
+    put("apex_m", idx, k, best[:n] - params["l"][idx])
+    if options.toe_clearance:
+        put("toe_clearance_m", idx, k, best[n:])
+    put("flight_duration_s", idx, k, np.where(found, T_f, np.nan))
+    e_leg = batch.rate_integral(fl, "leg", idx, T)
+    z_td = fl.state(T)
+    t = t0 + T
+    put("t_touchdown_s", idx, k, np.where(found, t, np.nan))
+    put(
+        "E_injected_touchdown_J",
+        idx,
+        k,
+        _quad(terms, "spring_stance", idx, z_td) - _quad(terms, "spring_flight", idx, z_td),
+    )
+    status[idx[~found | stuck | stuck_max.reshape(len(rows), n).any(axis=0)]] = "numerical"
+
+    # Stance: lift-off by the leg-length guard (or the robot's timer).
+    st = batch.stance.start(idx, z_td)
+    if options.robot_guards:
+        T_s = np.full(n, options.liftoff_delay_s)
+        lifted = np.ones(n, dtype=bool)
+    else:
+        T_s, lifted, stuck = first_crossing(
+            batch.functional(st, "liftoff", idx), zeros, np.full(n, options.stance_limit_s), +1
+        )
+        status[idx[stuck]] = "numerical"
+    T_end = np.where(lifted, T_s, options.stance_limit_s)
+    z_lo = st.state(T_end)
+    t = t + T_end
+    put("stance_duration_s", idx, k, np.where(lifted, T_s, np.nan))
+    put("E_leg_damper_J", idx, k, e_leg + batch.rate_integral(st, "leg", idx, T_end))
+    put("E_ground_damper_J", idx, k, batch.rate_integral(st, "ground", idx, T_end))
+    put("t_liftoff_s", idx, k, np.where(lifted, t, np.nan))
+    put(
+        "E_ground_spring_left_J",
+        idx,
+        k,
+        np.where(lifted, _quad(terms, "ground_spring", idx, z_lo), np.nan),
+    )
+    jump = _quad(terms, "spring_flight", idx, z_lo) - _quad(terms, "spring_stance", idx, z_lo)
+    put("E_injected_liftoff_J", idx, k, np.where(lifted, jump, np.nan))
+    status[idx[~lifted & (status[idx] == "")]] = "no_liftoff"
+    return z_lo, t, lifted
+
+
+def _stack(fns):
+    """Concatenate functionals of the same runs along the batch axis."""
+    if len(fns) == 1:
+        return fns[0]
+    return Functional(
+        c=np.concatenate([f.c for f in fns]),
+        a=np.concatenate([f.a for f in fns]),
+        lam=np.concatenate([f.lam for f in fns]),
     )
 
 
