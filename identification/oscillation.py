@@ -18,7 +18,8 @@ default axes). Every result (``A``, ``offset``, ``noise``) is in metres and SI u
 
 Segmentation: the release is found as the bottom of the push (the end of the pushed-down hold,
 where the free motion starts); the fit ends where the fitted envelope ``|A| exp(-beta t)``
-has decayed to ``end_factor`` times the noise (estimated from the fit's own residuals).
+has decayed to ``end_factor`` times the noise (estimated from the fit's own residuals), but not
+before 1.5 damped periods (or the end of the track).
 Dropped frames (NaN) are left out of the residuals, never interpolated.
 
 Errors: :class:`OscillationFitError` (a ``ValueError``) names the trial and the reason.
@@ -200,7 +201,7 @@ def _find_release(t: np.ndarray, y: np.ndarray, trial: str, sigma0: float, c0: f
         k -= 1
     # start where the free motion has clearly left the hold (a hand trembling during the hold
     # would otherwise pull the start back into it); the few samples skipped carry little
-    h = min(3 * sigma0, 0.2 * depth)
+    h = min(max(3 * sigma0, 0.05 * depth), 0.2 * depth)
     return k + int(np.argmax(ys[k : k_rise + 1] > ys[k] + h))
 
 
@@ -269,10 +270,13 @@ def fit_oscillation(
     tau_all = t[s:] - t[s]
     y_all = y[s:]
 
-    def window_end(A, beta, sigma):
+    def window_end(A, omega, beta, sigma):
         if beta <= 0:
             return y_all.size
         tau_e = math.log(max(abs(A) / (end_factor * sigma), 1.0)) / beta
+        # at least 1.5 periods: a heavily damped swing decays below the envelope's threshold
+        # before its first overshoot has settled
+        tau_e = max(tau_e, 3 * math.pi / abs(omega))
         return int(np.searchsorted(tau_all, tau_e, side="right"))
 
     known = r0 is not None
@@ -307,7 +311,7 @@ def fit_oscillation(
         return res, jac
 
     p = [A0, w0, b0, p0] if known else [A0, w0, b0, p0, c0]
-    n_end = max(window_end(A0, b0, sigma0), min_samples)
+    n_end = max(window_end(A0, w0, b0, sigma0), min_samples)
     sol = None
     for _ in range(3):
         tau, yy = tau_all[:n_end], y_all[:n_end]
@@ -319,7 +323,7 @@ def fit_oscillation(
         p = sol.x
         A, w, b, _, _ = unpack(p)
         sigma = math.sqrt(2 * sol.cost / max(tau.size - len(p), 1))
-        new_end = max(window_end(A, abs(b), max(sigma, sigma0 * 0.5)), min_samples)
+        new_end = max(window_end(A, w, abs(b), max(sigma, sigma0 * 0.5)), min_samples)
         if abs(new_end - n_end) <= max(2, 0.02 * n_end):
             break
         n_end = new_end
@@ -335,7 +339,7 @@ def fit_oscillation(
     n = tau.size
     if not np.all(np.isfinite(p)) or b_signed <= 0:
         raise _fail(trial, f"the fit did not find a decaying oscillation (beta = {b_signed:.3g})")
-    if b / math.sqrt(alpha) >= 0.98 or w * tau[-1] < math.pi:
+    if b / math.sqrt(alpha) >= 0.98 or w * tau[-1] < math.pi / 2:
         raise _fail(
             trial,
             f"overdamped or no oscillation: damping ratio {b / math.sqrt(alpha):.3g}, "

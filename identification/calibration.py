@@ -1,0 +1,719 @@
+"""Ground-emulator calibration: from a manifest of Tracker files to the gain mappings.
+
+A calibration run (paper Sec. III-B; notes/model.md) fits every trial's free oscillation
+(:mod:`identification.oscillation`), then fits the two linear maps
+
+    k_g = a_k K_p + b_k,    d_g = a_d K_d + b_d
+
+by least squares with 95 % intervals from the t distribution and R^2, checks cross-coupling
+(``k_g ~ 1 + K_p + K_d`` and ``d_g ~ 1 + K_d + K_p``: is the other gain's coefficient
+significant? tested with heteroscedasticity-robust HC3 standard errors) and inverts the maps
+(the gains to program for a wanted ground ``(k_g, d_g)``).
+
+Trials are never dropped silently. Each row of the result has a ``status``:
+
+- ``ok``: fitted and used in both maps;
+- ``outlier``: fitted but left out of one or both maps, because its R^2 is below ``r2_min``
+  (default 0.9; left out of both) or its externally studentized residual in a map exceeds
+  ``outlier_threshold`` (default 3; one pass, left out of that map only); ``reason`` says which;
+- ``failed``: no fit (unreadable file, missing track or column, no oscillation, overdamped,
+  too few samples); ``reason`` says why.
+
+The manifest is a CSV with columns ``file, m_w, K_p, K_d, repeat`` and optionally ``track``
+(default: the file's first track), ``column`` (default ``y``), ``y0`` (unloaded plate position in
+track units) and ``length_scale`` (metres per track unit, default 1); file paths are relative to
+the manifest. Other columns are carried through to ``fits.csv``. ``m_w`` is in kg; the gains are
+in whatever units the controller is programmed in.
+
+``mapping.json`` (schema ``hasta-ground-mapping/1``)::
+
+    {"schema": ..., "k_g": {"vs": "K_p", "slope", "intercept", "slope_ci95", "intercept_ci95",
+     "r2", "n", "slope_se", "intercept_se", "cov", "residual_std", "x_range"},
+     "d_g": {"vs": "K_d", ...}, "units": {...}, "coupling": {...}, "data": {...},
+     "excluded": [{"file", "status", "reason"}, ...]}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "LinearMap",
+    "GroundMapping",
+    "CalibrationResult",
+    "TrialRecord",
+    "fit_line",
+    "read_manifest",
+    "run_calibration",
+    "compare_to_truth",
+    "load_mapping",
+    "ground_from_gains",
+    "gains_for",
+    "SCHEMA",
+]
+
+SCHEMA = "hasta-ground-mapping/1"
+RELEVANT_COUPLING = 0.02
+"""Cross-coupling that changes the mean k_g (d_g) by more than this fraction over the other
+gain's calibrated range is reported as relevant (with many trials a tiny effect is significant)."""
+REQUIRED = ("file", "m_w", "K_p", "K_d", "repeat")
+UNITS = {
+    "k_g": "N/m",
+    "d_g": "N s/m",
+    "K_p": "as programmed",
+    "K_d": "as programmed",
+    "m_w": "kg",
+}
+
+
+def _t975(dof: int) -> float:
+    from scipy.special import stdtrit
+
+    return float(stdtrit(max(int(dof), 1), 0.975))
+
+
+@dataclass(frozen=True)
+class LinearMap:
+    """``y = slope x + intercept`` with its least-squares statistics (``vs`` names x)."""
+
+    vs: str
+    slope: float
+    intercept: float
+    slope_ci95: tuple[float, float]
+    intercept_ci95: tuple[float, float]
+    r2: float
+    n: int
+    slope_se: float = float("nan")
+    intercept_se: float = float("nan")
+    cov: tuple[tuple[float, float], tuple[float, float]] | None = None
+    residual_std: float = float("nan")
+    x_range: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.slope) and math.isfinite(self.intercept)):
+            raise ValueError(f"map vs {self.vs}: slope and intercept must be finite")
+
+    def __call__(self, x):
+        """The mapped value at ``x``."""
+        return self.slope * np.asarray(x, float) + self.intercept if np.ndim(x) else (
+            self.slope * float(x) + self.intercept
+        )
+
+    def inverse(self, y: float) -> float:
+        """The ``x`` that maps to ``y``."""
+        if self.slope == 0:
+            raise ValueError(f"map vs {self.vs} has zero slope and cannot be inverted")
+        return (float(y) - self.intercept) / self.slope
+
+    def band(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """The 95 % confidence band of the fitted line at ``x`` (needs ``cov``)."""
+        x = np.asarray(x, float)
+        if self.cov is None:
+            raise ValueError(f"map vs {self.vs} has no covariance to draw a band from")
+        c = np.asarray(self.cov, float)
+        var = c[0, 0] * x**2 + 2 * c[0, 1] * x + c[1, 1]
+        half = _t975(self.n - 2) * np.sqrt(np.clip(var, 0, None))
+        mid = self.slope * x + self.intercept
+        return mid - half, mid + half
+
+    def to_dict(self) -> dict:
+        return {
+            "vs": self.vs,
+            "slope": self.slope,
+            "intercept": self.intercept,
+            "slope_ci95": list(self.slope_ci95),
+            "intercept_ci95": list(self.intercept_ci95),
+            "r2": self.r2,
+            "n": self.n,
+            "slope_se": self.slope_se,
+            "intercept_se": self.intercept_se,
+            "cov": None if self.cov is None else [list(r) for r in self.cov],
+            "residual_std": self.residual_std,
+            "x_range": None if self.x_range is None else list(self.x_range),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "mapping") -> LinearMap:
+        for key in ("vs", "slope", "intercept", "slope_ci95", "intercept_ci95", "r2"):
+            if key not in d:
+                raise ValueError(f"{where}: missing key {key!r}")
+        cov = d.get("cov")
+        xr = d.get("x_range")
+        try:
+            return cls(
+                vs=str(d["vs"]),
+                slope=float(d["slope"]),
+                intercept=float(d["intercept"]),
+                slope_ci95=tuple(float(v) for v in d["slope_ci95"]),
+                intercept_ci95=tuple(float(v) for v in d["intercept_ci95"]),
+                r2=float(d["r2"]),
+                n=int(d.get("n", 0)),
+                slope_se=float(d.get("slope_se", float("nan"))),
+                intercept_se=float(d.get("intercept_se", float("nan"))),
+                cov=None if cov is None else tuple(tuple(float(v) for v in r) for r in cov),
+                residual_std=float(d.get("residual_std", float("nan"))),
+                x_range=None if xr is None else (float(xr[0]), float(xr[1])),
+            )
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: malformed entry ({exc})") from None
+
+
+def _ols(X: np.ndarray, y: np.ndarray):
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    r = y - X @ coef
+    dof = X.shape[0] - X.shape[1]
+    s2 = float(r @ r) / dof
+    XtX_inv = np.linalg.inv(X.T @ X)
+    return coef, s2 * XtX_inv, r, dof, XtX_inv
+
+
+def fit_line(x, y, vs: str) -> LinearMap:
+    """Ordinary least squares ``y = slope x + intercept`` with t-distribution 95 % intervals."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if x.size < 3:
+        raise ValueError(f"fit vs {vs}: need at least 3 trials, have {x.size}")
+    if np.ptp(x) == 0:
+        raise ValueError(f"fit vs {vs}: all trials have the same {vs} = {x[0]:g}")
+    X = np.column_stack([x, np.ones_like(x)])
+    coef, cov, r, dof, _ = _ols(X, y)
+    q = _t975(dof)
+    se = np.sqrt(np.diag(cov))
+    sst = float(np.sum((y - y.mean()) ** 2))
+    r2 = 1 - float(r @ r) / sst if sst > 0 else float("nan")
+    return LinearMap(
+        vs=vs,
+        slope=float(coef[0]),
+        intercept=float(coef[1]),
+        slope_ci95=(float(coef[0] - q * se[0]), float(coef[0] + q * se[0])),
+        intercept_ci95=(float(coef[1] - q * se[1]), float(coef[1] + q * se[1])),
+        r2=float(r2),
+        n=int(x.size),
+        slope_se=float(se[0]),
+        intercept_se=float(se[1]),
+        cov=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))),
+        residual_std=float(math.sqrt(float(r @ r) / dof)),
+        x_range=(float(x.min()), float(x.max())),
+    )
+
+
+def _studentized(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Externally studentized residuals of the straight-line fit."""
+    X = np.column_stack([x, np.ones_like(x)])
+    coef, _, r, dof, XtX_inv = _ols(X, y)
+    h = np.einsum("ij,jk,ik->i", X, XtX_inv, X)
+    ssr = float(r @ r)
+    s2_i = (ssr - r**2 / (1 - h)) / (dof - 1)
+    return r / np.sqrt(np.clip(s2_i, 1e-300, None) * (1 - h))
+
+
+def _coupling(y: np.ndarray, own: np.ndarray, other: np.ndarray, own_name: str, other_name: str,
+              what: str) -> dict:
+    """Regress ``y ~ 1 + own + other``; is ``other``'s coefficient significant?"""
+    from scipy.special import stdtr
+
+    if y.size < 4 or np.ptp(other) == 0:
+        return {"quantity": what, "vs": [own_name, other_name], "coefficient": None,
+                "ci95": None, "p_value": None, "significant": None,
+                "note": f"{other_name} does not vary; coupling not testable"}
+    X = np.column_stack([own, other, np.ones_like(own)])
+    coef, _, r, dof, XtX_inv = _ols(X, y)
+    # heteroscedasticity-robust (HC3) covariance: the fits' errors grow with the damping,
+    # i.e. with K_d, which would make the plain OLS test report coupling that is not there
+    h = np.einsum("ij,jk,ik->i", X, XtX_inv, X)
+    meat = (X * (r / (1 - h))[:, None] ** 2).T @ X
+    cov = XtX_inv @ meat @ XtX_inv
+    se = math.sqrt(cov[1, 1])
+    q = _t975(dof)
+    tstat = coef[1] / se if se > 0 else float("inf")
+    p = float(2 * stdtr(dof, -abs(tstat)))
+    lo, hi = coef[1] - q * se, coef[1] + q * se
+    effect = float(coef[1] * np.ptp(other) / abs(np.mean(y)))
+    return {
+        "quantity": what,
+        "vs": [own_name, other_name],
+        "coefficient": float(coef[1]),
+        "coefficient_of": other_name,
+        "se": float(se),
+        "ci95": [float(lo), float(hi)],
+        "p_value": p,
+        "significant": bool(lo > 0 or hi < 0),
+        "relative_effect_over_range": effect,
+        "relevant": bool(abs(effect) > RELEVANT_COUPLING),
+    }
+
+
+@dataclass(frozen=True)
+class GroundMapping:
+    """The two calibrated maps and the inverse: gains <-> ground profile ``(k_g, d_g)``."""
+
+    k_g: LinearMap
+    d_g: LinearMap
+    units: dict = field(default_factory=lambda: dict(UNITS))
+    coupling: dict | None = None
+    data: dict | None = None
+    excluded: list | None = None
+
+    def ground_from_gains(self, K_p: float, K_d: float) -> tuple[float, float]:
+        """The ground profile ``(k_g, d_g)`` [N/m, N s/m] the emulator gives for these gains."""
+        return float(self.k_g(K_p)), float(self.d_g(K_d))
+
+    def gains_for(self, k_g: float, d_g: float) -> tuple[float, float]:
+        """The gains ``(K_p, K_d)`` to program for a wanted ``(k_g, d_g)``."""
+        for name, v in (("k_g", k_g), ("d_g", d_g)):
+            if not math.isfinite(v):
+                raise ValueError(f"{name} must be finite, got {v!r}")
+        return self.k_g.inverse(k_g), self.d_g.inverse(d_g)
+
+    def extrapolation(self, K_p: float, K_d: float) -> list[str]:
+        """Warnings for gains outside the calibrated ranges (empty when inside)."""
+        out = []
+        for name, v, m in (("K_p", K_p, self.k_g), ("K_d", K_d, self.d_g)):
+            if m.x_range is not None and not (m.x_range[0] <= v <= m.x_range[1]):
+                out.append(f"{name} = {v:.6g} is outside the calibrated range "
+                           f"[{m.x_range[0]:.6g}, {m.x_range[1]:.6g}]")
+        return out
+
+    def to_dict(self) -> dict:
+        return {
+            "schema": SCHEMA,
+            "k_g": self.k_g.to_dict(),
+            "d_g": self.d_g.to_dict(),
+            "units": dict(self.units),
+            "coupling": self.coupling,
+            "data": self.data,
+            "excluded": self.excluded,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "mapping") -> GroundMapping:
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}: not a JSON object")
+        for key in ("k_g", "d_g"):
+            if key not in d or not isinstance(d[key], dict):
+                raise ValueError(f"{where}: missing key {key!r}")
+        k_g = LinearMap.from_dict(d["k_g"], f"{where} k_g")
+        d_g = LinearMap.from_dict(d["d_g"], f"{where} d_g")
+        return cls(k_g=k_g, d_g=d_g, units=d.get("units") or dict(UNITS),
+                   coupling=d.get("coupling"), data=d.get("data"), excluded=d.get("excluded"))
+
+    def save(self, path) -> None:
+        """Write ``mapping.json`` (atomically: a temporary file moved into place)."""
+        path = Path(path)
+        text = json.dumps(self.to_dict(), indent=2, allow_nan=False, default=_json_default)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(text + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path) -> GroundMapping:
+        """Read a ``mapping.json``; malformed files raise one-line ``ValueError``."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"mapping {path}: not valid JSON ({exc.msg}, line {exc.lineno})") \
+                from None
+        return cls.from_dict(d, f"mapping {path}")
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+def load_mapping(path) -> GroundMapping:
+    """Read ``mapping.json`` (see :meth:`GroundMapping.load`)."""
+    return GroundMapping.load(path)
+
+
+def ground_from_gains(K_p: float, K_d: float, mapping) -> tuple[float, float]:
+    """``(k_g, d_g)`` for the gains; ``mapping`` is a :class:`GroundMapping` or a path."""
+    m = mapping if isinstance(mapping, GroundMapping) else load_mapping(mapping)
+    return m.ground_from_gains(K_p, K_d)
+
+
+def gains_for(k_g: float, d_g: float, mapping) -> tuple[float, float]:
+    """``(K_p, K_d)`` to program for ``(k_g, d_g)``; ``mapping`` as in :func:`ground_from_gains`."""
+    m = mapping if isinstance(mapping, GroundMapping) else load_mapping(mapping)
+    return m.gains_for(k_g, d_g)
+
+
+# --------------------------------------------------------------------------- the manifest
+def read_manifest(path):
+    """Read and validate a calibration manifest; returns a DataFrame with resolved ``path``s.
+
+    Raises ``ValueError`` (bad columns or values) or ``FileNotFoundError`` (a listed file is
+    missing) with one line naming the manifest, row and column.
+    """
+    import pandas as pd
+
+    path = Path(path)
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"manifest {path} not found") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise ValueError(f"manifest {path}: not a readable CSV ({str(exc).strip()})") from None
+    df.columns = [str(c).strip().lstrip("\ufeff") for c in df.columns]
+    missing = [c for c in REQUIRED if c not in df.columns]
+    if missing:
+        raise ValueError(
+            f"manifest {path}: missing column(s) {', '.join(missing)} "
+            f"(need {', '.join(REQUIRED)}; have {', '.join(df.columns)})"
+        )
+    if len(df) == 0:
+        raise ValueError(f"manifest {path}: no trials listed")
+    df = df.map(lambda v: v.strip() if isinstance(v, str) else v)
+    for col in ("m_w", "K_p", "K_d", "length_scale", "y0"):
+        if col not in df.columns:
+            continue
+        raw = df[col]
+        num = pd.to_numeric(raw.replace("", np.nan), errors="coerce")
+        optional = col in ("length_scale", "y0")
+        for i, (r, v) in enumerate(zip(raw, num, strict=True)):
+            if optional and r == "":
+                continue
+            if not np.isfinite(v):
+                what = "missing" if r == "" else f"not a finite number ({r!r})"
+                raise ValueError(f"manifest {path}, row {i + 2} ({df['file'].iat[i]}): "
+                                 f"{col} is {what}")
+            if col in ("m_w", "length_scale") and v <= 0:
+                raise ValueError(f"manifest {path}, row {i + 2} ({df['file'].iat[i]}): "
+                                 f"{col} must be positive, got {r}")
+        df[col] = num
+    for i, f in enumerate(df["file"]):
+        if f == "":
+            raise ValueError(f"manifest {path}, row {i + 2}: file is empty")
+    base = path.resolve().parent
+    df["path"] = [str(base / f) for f in df["file"]]
+    absent = [f for f, p in zip(df["file"], df["path"], strict=True) if not Path(p).is_file()]
+    if absent:
+        more = f" and {len(absent) - 1} more" if len(absent) > 1 else ""
+        raise FileNotFoundError(f"manifest {path}: trial file not found: {absent[0]}{more}")
+    for col, default in (("track", ""), ("column", "y")):
+        if col not in df.columns:
+            df[col] = default
+        df[col] = [v if v != "" else default for v in df[col]]
+    return df
+
+
+# --------------------------------------------------------------------------- the run
+@dataclass
+class TrialRecord:
+    """One trial: its manifest row, its data (t [s], y [m]) and its fit (None if failed)."""
+
+    row: dict
+    t: np.ndarray | None
+    y: np.ndarray | None
+    fit: object | None
+    status: str
+    reason: str = ""
+
+
+@dataclass
+class CalibrationResult:
+    """Everything a calibration run found; ``fits`` is the table written as ``fits.csv``."""
+
+    manifest: Path
+    fits: object  # pandas.DataFrame
+    mapping: GroundMapping
+    trials: list
+    seconds: float
+
+    @property
+    def failed(self):
+        return self.fits[self.fits["status"] == "failed"]
+
+    @property
+    def outliers(self):
+        return self.fits[self.fits["status"] == "outlier"]
+
+    def summary(self) -> str:
+        """A few lines for the terminal."""
+        m = self.mapping
+        n = len(self.fits)
+        lines = [
+            f"{n} trials: {int((self.fits['status'] == 'ok').sum())} ok, "
+            f"{len(self.outliers)} outliers, {len(self.failed)} failed ({self.seconds:.2f} s)",
+        ]
+        for name, lm, unit in (("k_g", m.k_g, "N/m"), ("d_g", m.d_g, "N s/m")):
+            lines.append(
+                f"{name} = {lm.slope:.6g} {lm.vs} + {lm.intercept:.6g} {unit}  "
+                f"(slope 95% [{lm.slope_ci95[0]:.6g}, {lm.slope_ci95[1]:.6g}], "
+                f"intercept 95% [{lm.intercept_ci95[0]:.6g}, {lm.intercept_ci95[1]:.6g}], "
+                f"R^2 {lm.r2:.4f}, n {lm.n})"
+            )
+        for c in (m.coupling or {}).values():
+            if c.get("coefficient") is None:
+                continue
+            verdict = "not significant"
+            if c["significant"]:
+                verdict = "significant and relevant" if c["relevant"] else (
+                    f"significant but below {RELEVANT_COUPLING:.0%} over the range")
+            lines.append(
+                f"cross-coupling: {c['quantity']} vs {c['coefficient_of']}: "
+                f"{c['coefficient']:.4g} (95% [{c['ci95'][0]:.4g}, {c['ci95'][1]:.4g}], "
+                f"p {c['p_value']:.3g}, {c['relative_effect_over_range']:+.2%} over the range) "
+                f"{verdict}"
+            )
+        for _, r in self.fits[self.fits["status"] != "ok"].iterrows():
+            lines.append(f"  {r['status']}: {r['file']}: {r['reason']}")
+        return "\n".join(lines)
+
+    def write(self, out_dir, figures: bool = True) -> None:
+        """Write ``fits.csv``, ``mapping.json`` (and the figures) into ``out_dir``, atomically."""
+        with _Staging(out_dir) as stage:
+            self._write_into(stage.tmp, figures)
+            stage.commit()
+
+    def _write_into(self, d: Path, figures: bool) -> None:
+        if figures:
+            from identification import calibration_figures
+
+            calibration_figures.plot_all(self, d)
+        self.fits.to_csv(d / "fits.csv", index=False, float_format="%.10g")
+        self.mapping.save(d / "mapping.json")
+
+
+class _Staging:
+    """A temporary folder beside ``out`` whose files move into ``out`` only on commit."""
+
+    def __init__(self, out) -> None:
+        self.out = Path(out)
+        if self.out.exists() and not self.out.is_dir():
+            raise NotADirectoryError(f"--out {self.out} exists and is not a directory")
+        try:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.tmp-",
+                                             dir=self.out.parent))
+        except OSError as exc:
+            raise OSError(f"cannot write to --out {self.out}: {exc.strerror or exc}") from None
+        self.done = False
+
+    def __enter__(self) -> _Staging:
+        return self
+
+    def commit(self) -> None:
+        if not self.out.exists():
+            os.replace(self.tmp, self.out)
+        else:
+            names = sorted(p.name for p in self.tmp.iterdir())
+            # mapping.json last: a reader that sees it sees the rest
+            names.sort(key=lambda n: n == "mapping.json")
+            for name in names:
+                os.replace(self.tmp / name, self.out / name)
+        self.done = True
+
+    def __exit__(self, *exc) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def _fit_one(row: dict):
+    from identification.oscillation import OscillationFitError, fit_tracker_trial
+    from identification.tracker import TrackerFormatError, read_tracker
+
+    name = row["file"]
+    try:
+        frame = read_tracker(row["path"])
+    except (TrackerFormatError, ValueError, OSError) as exc:
+        return TrialRecord(row, None, None, None, "failed", f"unreadable Tracker file: {exc}")
+    scale = row.get("length_scale")
+    scale = 1.0 if scale is None or not np.isfinite(scale) else float(scale)
+    y0 = row.get("y0")
+    y0 = None if y0 is None or not np.isfinite(y0) else float(y0)
+    track = row["track"] or None
+    try:
+        fit = fit_tracker_trial(frame, float(row["m_w"]), track=track, column=row["column"],
+                                trial=name, y0=y0, length_scale=scale)
+    except OscillationFitError as exc:
+        reason = str(exc)
+        prefix = f"trial {name}: "
+        reason = reason[len(prefix):] if reason.startswith(prefix) else reason
+        return TrialRecord(row, None, None, None, "failed", reason)
+    cols = frame.columns
+    sub = frame[track or list(dict.fromkeys(cols.get_level_values(0)))[0]] \
+        if getattr(cols, "nlevels", 1) == 2 else frame
+    t = np.asarray(frame.index, float)
+    y = np.asarray(sub[row["column"]], float) * scale
+    return TrialRecord(row, t, y, fit, "ok")
+
+
+_FIT_COLUMNS = (
+    "k_g", "d_g", "r2", "k_g_se", "k_g_ci95_lo", "k_g_ci95_hi", "d_g_se", "d_g_ci95_lo",
+    "d_g_ci95_hi", "A", "alpha", "beta", "phi", "offset", "zeta", "noise", "n_samples",
+    "t_release", "t_start", "t_end", "offset_fitted",
+)
+
+
+def run_calibration(
+    manifest_path,
+    out_dir=None,
+    progress: bool = True,
+    *,
+    figures: bool = False,
+    r2_min: float = 0.9,
+    outlier_threshold: float = 3.0,
+) -> CalibrationResult:
+    """Fit every trial of a manifest and the two gain maps; write outputs if ``out_dir``.
+
+    Outputs (``fits.csv``, ``mapping.json`` and with ``figures`` the PNGs) are written only
+    after every fit is done, into a temporary folder moved into place, so an interrupted or
+    failed run never leaves a partial result. ``progress`` shows a bar on a terminal.
+    Raises ``ValueError``/``OSError`` for a bad manifest, missing files or an unwritable
+    ``out_dir``, and ``ValueError`` if fewer than 3 trials survive for a map.
+    """
+    import pandas as pd
+
+    from hasta_ctrl.progress import Progress
+
+    start = time.perf_counter()
+    manifest_path = Path(manifest_path)
+    df = read_manifest(manifest_path)
+    stage = _Staging(out_dir) if out_dir is not None else None
+    try:
+        records = []
+        with Progress(len(df), "calibrate-emulator", enabled=None if progress else False) as bar:
+            for row in df.to_dict("records"):
+                records.append(_fit_one(row))
+                bar.update()
+        result = _assemble(manifest_path, df, records, r2_min, outlier_threshold, pd)
+        result.seconds = time.perf_counter() - start
+        if stage is not None:
+            result._write_into(stage.tmp, figures)
+            stage.commit()
+    finally:
+        if stage is not None:
+            stage.__exit__()
+    return result
+
+
+def _assemble(manifest_path, df, records, r2_min, threshold, pd) -> CalibrationResult:
+    rows = []
+    for rec in records:
+        r = {k: v for k, v in rec.row.items() if k != "path"}
+        fitd = rec.fit.to_dict() if rec.fit is not None else {}
+        for c in _FIT_COLUMNS:
+            r[c] = fitd.get(c, np.nan)
+        r["status"], r["reason"] = rec.status, rec.reason
+        rows.append(r)
+    fits = pd.DataFrame(rows)
+    ok = (fits["status"] == "ok").to_numpy()
+    low = ok & ~(fits["r2"].to_numpy(float) >= r2_min)
+    reasons = {i: [] for i in range(len(fits))}
+    for i in np.flatnonzero(low):
+        reasons[i].append(f"R^2 {fits['r2'].iat[i]:.3g} below {r2_min:g} (left out of both maps)")
+    usable = ok & ~low
+    used = {}
+    for q, x in (("k_g", "K_p"), ("d_g", "K_d")):
+        idx = np.flatnonzero(usable)
+        use = usable.copy()
+        if idx.size >= 4:
+            ts = _studentized(fits[x].to_numpy(float)[idx], fits[q].to_numpy(float)[idx])
+            for i, tv in zip(idx, ts, strict=True):
+                if abs(tv) > threshold:
+                    use[i] = False
+                    reasons[i].append(f"{q} studentized residual {tv:+.2f} vs {x} exceeds "
+                                      f"{threshold:g} (left out of the {q} map)")
+        used[q] = use
+    status = fits["status"].to_numpy(object).copy()
+    reason = fits["reason"].to_numpy(object).copy()
+    for i, rs in reasons.items():
+        if rs:
+            status[i] = "outlier"
+            reason[i] = "; ".join(rs)
+    fits["status"], fits["reason"] = status, reason
+    fits["used_k_g"], fits["used_d_g"] = used["k_g"], used["d_g"]
+    for q in ("k_g", "d_g"):
+        if used[q].sum() < 3:
+            n_failed = int((fits["status"] == "failed").sum())
+            first = fits.loc[fits["status"] != "ok", "reason"]
+            hint = f"; first problem: {first.iat[0]}" if len(first) else ""
+            raise ValueError(
+                f"manifest {manifest_path}: only {int(used[q].sum())} usable trials for the "
+                f"{q} map ({n_failed} of {len(fits)} failed){hint}"
+            )
+    K_p, K_d = fits["K_p"].to_numpy(float), fits["K_d"].to_numpy(float)
+    kg, dg = fits["k_g"].to_numpy(float), fits["d_g"].to_numpy(float)
+    uk, ud = used["k_g"], used["d_g"]
+    map_k = fit_line(K_p[uk], kg[uk], "K_p")
+    map_d = fit_line(K_d[ud], dg[ud], "K_d")
+    coupling = {
+        "k_g_vs_K_d": _coupling(kg[uk], K_p[uk], K_d[uk], "K_p", "K_d", "k_g"),
+        "d_g_vs_K_p": _coupling(dg[ud], K_d[ud], K_p[ud], "K_d", "K_p", "d_g"),
+    }
+    data = {
+        "file": fits["file"].tolist(),
+        "m_w": fits["m_w"].astype(float).tolist(),
+        "K_p": K_p.tolist(),
+        "K_d": K_d.tolist(),
+        "k_g": [None if not np.isfinite(v) else float(v) for v in kg],
+        "d_g": [None if not np.isfinite(v) else float(v) for v in dg],
+        "used_k_g": uk.tolist(),
+        "used_d_g": ud.tolist(),
+    }
+    excluded = [
+        {"file": r["file"], "status": r["status"], "reason": r["reason"]}
+        for _, r in fits[fits["status"] != "ok"].iterrows()
+    ]
+    mapping = GroundMapping(k_g=map_k, d_g=map_d, units=dict(UNITS), coupling=coupling,
+                            data=data, excluded=excluded)
+    return CalibrationResult(manifest=manifest_path, fits=fits, mapping=mapping,
+                             trials=records, seconds=0.0)
+
+
+def compare_to_truth(result: CalibrationResult, truth_json_path) -> dict:
+    """Recovered vs true mapping and per-trial errors, for a synthetic set with ``truth.json``.
+
+    ``truth.json`` holds ``{"k_g": {"slope", "intercept"}, "d_g": {...}, "trials": [{"file",
+    "k_g", "d_g", "format"}, ...]}``. Returns true and recovered slopes and intercepts with
+    their relative errors, and the median relative per-trial errors of k_g and d_g over the
+    fitted trials with ``format == "full"`` and over all fitted trials.
+    """
+    truth = json.loads(Path(truth_json_path).read_text(encoding="utf-8"))
+    out: dict = {}
+    for q in ("k_g", "d_g"):
+        lm = getattr(result.mapping, q)
+        t = truth[q]
+        out[q] = {
+            "vs": lm.vs,
+            "true_slope": float(t["slope"]),
+            "slope": lm.slope,
+            "slope_rel_error": lm.slope / float(t["slope"]) - 1,
+            "true_intercept": float(t["intercept"]),
+            "intercept": lm.intercept,
+            "intercept_rel_error": (lm.intercept / float(t["intercept"]) - 1)
+            if float(t["intercept"]) != 0 else float("nan"),
+            "slope_ci95": list(lm.slope_ci95),
+            "true_slope_in_ci95": bool(lm.slope_ci95[0] <= float(t["slope"]) <= lm.slope_ci95[1]),
+        }
+    per = {tr["file"]: tr for tr in truth.get("trials", [])}
+    fits = result.fits
+    rel = {"k_g": {"full": [], "all": []}, "d_g": {"full": [], "all": []}}
+    for _, r in fits.iterrows():
+        tr = per.get(r["file"])
+        if tr is None or not np.isfinite(r["k_g"]):
+            continue
+        for q in ("k_g", "d_g"):
+            e = abs(float(r[q]) / float(tr[q]) - 1)
+            rel[q]["all"].append(e)
+            if tr.get("format", "full") == "full":
+                rel[q]["full"].append(e)
+    for q in ("k_g", "d_g"):
+        for kind in ("full", "all"):
+            v = rel[q][kind]
+            out[q][f"median_rel_error_{kind}"] = float(np.median(v)) if v else float("nan")
+            out[q][f"n_{kind}"] = len(v)
+    return out
