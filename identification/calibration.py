@@ -394,6 +394,11 @@ def read_manifest(path):
                 raise ValueError(f"manifest {path}, row {i + 2} ({df['file'].iat[i]}): "
                                  f"{col} must be positive, got {r}")
         df[col] = num
+    try:  # repeats are usually 1, 2, 3; keep them as labels otherwise
+        rep = pd.to_numeric(df["repeat"])
+        df["repeat"] = rep.astype(int) if np.all(rep == np.round(rep)) else rep
+    except (ValueError, TypeError):
+        pass
     for i, f in enumerate(df["file"]):
         if f == "":
             raise ValueError(f"manifest {path}, row {i + 2}: file is empty")
