@@ -1,5 +1,116 @@
-"""``hasta sweep`` and ``hasta reproduce`` (simulation study)."""
+"""``hasta sweep`` and ``hasta reproduce``: parse, call the library, print."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+_AXES = (
+    ("k_l", "--k-l"),
+    ("d_l", "--d-l"),
+    ("E_in", "--E-in"),
+    ("k_g", "--k-g"),
+    ("d_g", "--d-g"),
+    ("h0", "--h0"),
+    ("m_b", "--m-b"),
+    ("m_t", "--m-t"),
+    ("l", "--l"),
+)
 
 
 def register(subparsers) -> None:
     """Add the simulation subcommands to the ``hasta`` parser."""
+    sweep = subparsers.add_parser(
+        "sweep",
+        help="steady-state apex for every run of a parameter grid",
+        description="Simulate a grid (default: the paper's 5616 runs, Table I) and write one "
+        "row per run. Axis values: 'a,b,c' or 'start:step:stop' (stop included).",
+    )
+    sweep.add_argument("--grid", metavar="TOML", help="grid file (keys at top level or [grid])")
+    for key, flag in _AXES:
+        sweep.add_argument(flag, dest=key, metavar="VALUES", help=f"values of {key} (SI)")
+    sweep.add_argument("--out", metavar="FILE", help="write the table (.csv or .parquet)")
+    sweep.add_argument("--best-out", metavar="FILE", help="write the best-leg table")
+    sweep.add_argument(
+        "--robot-guards",
+        action="store_true",
+        help="the robot's guards: touch sensor and a 150 ms lift-off timer",
+    )
+    sweep.add_argument(
+        "--apex-tol",
+        type=float,
+        default=1e-9,
+        metavar="M",
+        help="steady-state tolerance on 10 apexes [m] (default 1e-9)",
+    )
+    sweep.add_argument("--max-hops", type=int, default=300, help="hop limit (default 300)")
+    sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sweep.set_defaults(func=cmd_sweep)
+
+    rep = subparsers.add_parser(
+        "reproduce",
+        help="the paper's whole study: sweep, best legs, figures, report, emulator calibration",
+    )
+    rep.add_argument("--out", metavar="DIR", default="out", help="output folder (default out/)")
+    rep.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rep.set_defaults(func=cmd_reproduce)
+
+
+def _grid_from_args(args):
+    from hasta_ctrl.sweep import default_grid, load_grid, parse_values
+
+    grid = load_grid(args.grid) if args.grid else default_grid()
+    for key, _flag in _AXES:
+        value = getattr(args, key)
+        if value is not None:
+            grid[key] = parse_values(key, value)
+    return grid
+
+
+def cmd_sweep(args) -> int:
+    from hasta_ctrl.progress import Progress
+    from hasta_ctrl.simulate import SimOptions
+    from hasta_ctrl.sweep import best_leg_table, check_writable, grid_batch, write_table
+
+    for path in (args.out, args.best_out):
+        if path:
+            check_writable(path)
+    options = SimOptions(
+        apex_tol_m=args.apex_tol, max_hops=args.max_hops, robot_guards=args.robot_guards
+    )
+    batch = grid_batch(_grid_from_args(args))
+    from hasta_ctrl.simulate import simulate
+
+    start = time.perf_counter()
+    with Progress(len(batch), "sweep", enabled=False if args.no_progress else None) as bar:
+        result = simulate(batch, options, progress=bar.set)
+    frame = result.to_frame()
+    elapsed = time.perf_counter() - start
+    counts = frame["status"].value_counts()
+    summary = ", ".join(f"{name} {count}" for name, count in counts.items())
+    print(f"{len(frame)} runs in {elapsed:.2f} s: {summary}")
+    if args.out:
+        print(f"wrote {write_table(frame, args.out)}")
+    if args.best_out:
+        print(f"wrote {write_table(best_leg_table(frame), args.best_out)}")
+    if not args.out and not args.best_out:
+        ok = frame[frame["status"] == "ok"]
+        if len(ok):
+            print(
+                ok.loc[:, ["k_l", "d_l", "E_in", "k_g", "d_g", "apex_m", "hops"]]
+                .head(20)
+                .to_string(index=False)
+            )
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from hasta_ctrl.reproduce import reproduce
+
+    report = reproduce(args.out, progress=not args.no_progress)
+    print(report.summary())
+    return 0 if report.ok else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("use the `hasta` command")

@@ -273,7 +273,7 @@ class ParamBatch:
 
         def fail(name, mask, rule):
             i = int(np.flatnonzero(mask)[0])
-            raise ParameterError(f"{name} must be {rule}, got {vals[name][i]!r} (run {i})")
+            raise ParameterError(f"{name} must be {rule}, got {float(vals[name][i])!r} (run {i})")
 
         for k in RUN_FIELDS:
             bad = ~np.isfinite(vals[k])
@@ -291,8 +291,8 @@ class ParamBatch:
             i = int(np.flatnonzero(bad)[0])
             raise ParameterError(
                 f"pre-compression p = sqrt(2 E_in / k_l) = {p[i]:.6g} m must be smaller than the "
-                f"leg rest length l = {vals['l'][i]:.6g} m (E_in = {vals['E_in'][i]!r}, "
-                f"k_l = {vals['k_l'][i]!r}, run {i})"
+                f"leg rest length l = {vals['l'][i]:.6g} m (E_in = {float(vals['E_in'][i])!r}, "
+                f"k_l = {float(vals['k_l'][i])!r}, run {i})"
             )
         return cls(values=vals)
 

@@ -232,9 +232,17 @@ class _HopStore:
         return {name: arr[:, : last + 1].copy() for name, arr in self.data.items()}
 
 
-def simulate(params, options: SimOptions | None = None) -> BatchResult:
+def simulate(
+    params, options: SimOptions | None = None, *, progress=None, on_phase=None
+) -> BatchResult:
     """Simulate every run of ``params`` (a :class:`ParamBatch`, a ``HopParams`` or a sequence of
-    them) to steady state or failure. A batch never fails because one run did."""
+    them) to steady state or failure. A batch never fails because one run did.
+
+    ``progress(finished_runs)`` is called after every hop round. ``on_phase(idx, mode, t0, phase,
+    duration)`` is called for every phase solved (``mode`` 0 flight, 1 stance; ``phase`` the exact
+    :class:`~hasta_ctrl.modal.Phase` of runs ``idx`` starting at absolute times ``t0``), which is
+    how :mod:`hasta_ctrl.trajectory` samples trajectories without re-deriving anything.
+    """
     options = options or SimOptions()
     if not isinstance(params, ParamBatch):
         params = ParamBatch.from_params(params)
@@ -257,7 +265,9 @@ def simulate(params, options: SimOptions | None = None) -> BatchResult:
             break
         last_k = k
         idx = active
-        z[idx], t[idx], lifted = _hop(batch, params, options, idx, k, z[idx], t[idx], store, status)
+        z[idx], t[idx], lifted = _hop(
+            batch, params, options, idx, k, z[idx], t[idx], store, status, on_phase
+        )
         done_idx = idx[lifted & (status[idx] == "")]
         if k >= 1:
             hops[done_idx] = k
@@ -272,6 +282,8 @@ def simulate(params, options: SimOptions | None = None) -> BatchResult:
             apex[ci] = window[conv].mean(axis=1)
             apex_std[ci] = window[conv].std(axis=1)
         active = idx[status[idx] == ""]
+        if progress is not None:
+            progress(n - active.size)
 
     hop = store.trimmed(last_k)
     # Hop limit reached: fixed-hop runs are ok; the rest are checked for period-k orbits.
@@ -294,7 +306,7 @@ def simulate(params, options: SimOptions | None = None) -> BatchResult:
 _UNIT = np.eye(4)
 
 
-def _hop(batch, params, options, idx, k, z0, t0, store, status):
+def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
     """Hop ``k`` (flight then stance) of runs ``idx`` from lift-off state ``z0`` at time ``t0``.
 
     Records everything in ``store``, marks failures in ``status`` and returns the lift-off state,
@@ -332,6 +344,8 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status):
         _quad(terms, "spring_stance", idx, z_td) - _quad(terms, "spring_flight", idx, z_td),
     )
     status[idx[~found | stuck | stuck_max.reshape(len(rows), n).any(axis=0)]] = "numerical"
+    if on_phase is not None:
+        on_phase(idx, 0, t0, fl, T)
 
     # Stance: lift-off by the leg-length guard (or the robot's timer).
     st = batch.stance.start(idx, z_td)
@@ -345,6 +359,8 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status):
         status[idx[stuck]] = "numerical"
     T_end = np.where(lifted, T_s, options.stance_limit_s)
     z_lo = st.state(T_end)
+    if on_phase is not None:
+        on_phase(idx, 1, t, st, T_end)
     t = t + T_end
     put("stance_duration_s", idx, k, np.where(lifted, T_s, np.nan))
     put("E_leg_damper_J", idx, k, e_leg + batch.rate_integral(st, "leg", idx, T_end))
