@@ -146,11 +146,21 @@ def _initial_state(params: HopParams) -> np.ndarray:
 class _Phases:
     """Chains the phases; each step integrates one phase with solve_ivp."""
 
-    def __init__(self, params, method, rtol, atol, max_step, stance_limit_s, robot_guards,
-                 liftoff_delay_s, dense=False, t_eval=None):
+    def __init__(
+        self,
+        params,
+        method,
+        rtol,
+        atol,
+        max_step,
+        stance_limit_s,
+        robot_guards,
+        liftoff_delay_s,
+        dense=False,
+        t_eval=None,
+    ):
         self.params = params
-        self.kw = dict(method=method, rtol=rtol, atol=atol, max_step=max_step,
-                       dense_output=dense)
+        self.kw = dict(method=method, rtol=rtol, atol=atol, max_step=max_step, dense_output=dense)
         self.t_eval = None if t_eval is None else np.asarray(t_eval, dtype=float)
         self.stance_limit_s = stance_limit_s
         self.robot_guards = robot_guards
@@ -168,8 +178,14 @@ class _Phases:
     def flight(self, t0, z0, t_stop=None):
         """Integrate a flight. Returns (sol, t_end, z_end, apex_x_b, toe_max, landed)."""
         t1 = t0 + _MAX_FLIGHT_S if t_stop is None else t_stop
-        sol = solve_ivp(self.rhs[FLIGHT], (t0, t1), z0, events=self.flight_events,
-                        t_eval=self._teval(t0, t1), **self.kw)
+        sol = solve_ivp(
+            self.rhs[FLIGHT],
+            (t0, t1),
+            z0,
+            events=self.flight_events,
+            t_eval=self._teval(t0, t1),
+            **self.kw,
+        )
         if sol.status == -1:
             raise RuntimeError(f"solve_ivp failed in flight: {sol.message}")
         landed = sol.status == 1
@@ -179,10 +195,12 @@ class _Phases:
             if t_stop is None:
                 raise RuntimeError("no touchdown within the flight time bound")
             t_end, z_end = float(sol.t[-1]), np.array(sol.y[:, -1])
-        xb = [z0[0], z_end[0], *sol.y_events[1][:, 0]] if len(sol.y_events[1]) else [
-            z0[0], z_end[0]]
-        xt = [z0[2], z_end[2], *sol.y_events[2][:, 2]] if len(sol.y_events[2]) else [
-            z0[2], z_end[2]]
+        xb = (
+            [z0[0], z_end[0], *sol.y_events[1][:, 0]] if len(sol.y_events[1]) else [z0[0], z_end[0]]
+        )
+        xt = (
+            [z0[2], z_end[2], *sol.y_events[2][:, 2]] if len(sol.y_events[2]) else [z0[2], z_end[2]]
+        )
         return sol, t_end, z_end, max(xb), max(xt), landed
 
     def stance(self, t0, z0, t_stop=None):
@@ -196,8 +214,9 @@ class _Phases:
         timer_end = t1
         if t_stop is not None:
             t1 = min(t1, t_stop)
-        sol = solve_ivp(self.rhs[STANCE], (t0, t1), z0, events=events,
-                        t_eval=self._teval(t0, t1), **self.kw)
+        sol = solve_ivp(
+            self.rhs[STANCE], (t0, t1), z0, events=events, t_eval=self._teval(t0, t1), **self.kw
+        )
         if sol.status == -1:
             raise RuntimeError(f"solve_ivp failed in stance: {sol.message}")
         if sol.status == 1:
@@ -212,7 +231,7 @@ def _periodic_status(apexes: list[float], n_converge: int, tol: float) -> str:
     for k in range(2, 9):
         if a.size < n_converge * k:
             break
-        tail = a[-n_converge * k:]
+        tail = a[-n_converge * k :]
         if all(np.ptp(tail[r::k]) <= tol for r in range(k)):
             return f"period_{k}"
     return "not_converged"
@@ -239,8 +258,9 @@ def reference_run(
     convergence stopping; status is ``"ok"`` (or ``"no_liftoff"``) and ``apex_m`` NaN: use the
     per-hop arrays.
     """
-    ph = _Phases(params, method, rtol, atol, max_step, stance_limit_s, robot_guards,
-                 liftoff_delay_s)
+    ph = _Phases(
+        params, method, rtol, atol, max_step, stance_limit_s, robot_guards, liftoff_delay_s
+    )
     l = params.robot.l  # noqa: E741
     apexes: list[float] = []
     toes: list[float] = []
@@ -249,8 +269,17 @@ def reference_run(
     nan = math.nan
 
     def result(status, apex=nan, std=nan):
-        return ReferenceResult(status, apex, std, len(apexes), np.array(apexes), np.array(toes),
-                               np.array(tds), np.array(los), release_apex)
+        return ReferenceResult(
+            status,
+            apex,
+            std,
+            len(apexes),
+            np.array(apexes),
+            np.array(toes),
+            np.array(tds),
+            np.array(los),
+            release_apex,
+        )
 
     # Release flight (not a hop).
     _, t, z, xb_max, _, _ = ph.flight(0.0, _initial_state(params))
@@ -296,8 +325,17 @@ def reference_trajectory(
     solve_ivp's own steps (each phase's start and end included, so switch times appear twice,
     once per mode), or the given ``t_eval`` times. Stops early at a ``no_liftoff`` failure.
     """
-    ph = _Phases(params, method, rtol, atol, max_step, stance_limit_s, robot_guards,
-                 liftoff_delay_s, t_eval=t_eval)
+    ph = _Phases(
+        params,
+        method,
+        rtol,
+        atol,
+        max_step,
+        stance_limit_s,
+        robot_guards,
+        liftoff_delay_s,
+        t_eval=t_eval,
+    )
     ts, zs, modes = [], [], []
     t, z, mode = 0.0, _initial_state(params), FLIGHT
     while t < t_end:
@@ -319,5 +357,11 @@ def reference_trajectory(
         mode = STANCE if mode == FLIGHT else FLIGHT
     t_all = np.concatenate(ts) if ts else np.empty(0)
     z_all = np.concatenate(zs, axis=1) if zs else np.empty((4, 0))
-    return {"t": t_all, "x_b": z_all[0], "v_b": z_all[1], "x_t": z_all[2], "v_t": z_all[3],
-            "mode": np.concatenate(modes) if modes else np.empty(0, dtype=int)}
+    return {
+        "t": t_all,
+        "x_b": z_all[0],
+        "v_b": z_all[1],
+        "x_t": z_all[2],
+        "v_t": z_all[3],
+        "mode": np.concatenate(modes) if modes else np.empty(0, dtype=int),
+    }
