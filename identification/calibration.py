@@ -55,6 +55,7 @@ __all__ = [
     "read_manifest",
     "run_calibration",
     "compare_to_truth",
+    "format_comparison",
     "load_mapping",
     "ground_from_gains",
     "gains_for",
@@ -518,6 +519,9 @@ class _Staging:
             names = sorted(p.name for p in self.tmp.iterdir())
             # mapping.json last: a reader that sees it sees the rest
             names.sort(key=lambda n: n == "mapping.json")
+            for stale in self.out.glob("trials_*.png"):  # pages of an earlier, larger run
+                if stale.name not in names:
+                    stale.unlink()
             for name in names:
                 os.replace(self.tmp / name, self.out / name)
         self.done = True
@@ -722,3 +726,18 @@ def compare_to_truth(result: CalibrationResult, truth_json_path) -> dict:
             out[q][f"median_rel_error_{kind}"] = float(np.median(v)) if v else float("nan")
             out[q][f"n_{kind}"] = len(v)
     return out
+
+
+def format_comparison(cmp: dict) -> str:
+    """Lines of recovered vs true maps from :func:`compare_to_truth` (for ``hasta reproduce``)."""
+    lines = []
+    for q in ("k_g", "d_g"):
+        c = cmp[q]
+        lines.append(
+            f"{q} vs {c['vs']}: slope {c['slope']:.5g} (true {c['true_slope']:.5g}, "
+            f"{c['slope_rel_error']:+.2%}), intercept {c['intercept']:.5g} "
+            f"(true {c['true_intercept']:.5g}); median per-trial |error| "
+            f"{c['median_rel_error_full']:.2%} on {c['n_full']} full-precision trials "
+            f"({c['median_rel_error_all']:.2%} on all {c['n_all']})"
+        )
+    return "\n".join(lines)

@@ -258,3 +258,24 @@ def test_failed_run_keeps_previous_outputs(tmp_path):
     assert main(["calibrate-emulator", str(bad), "--out", str(out), "--no-progress"]) == 2
     assert (out / "mapping.json").read_text() == before
     assert not list(tmp_path.glob(".cal.tmp-*"))
+
+
+def test_shipped_synthetic_set_meets_the_targets():
+    from pathlib import Path
+
+    from identification.calibration import format_comparison
+
+    folder = Path(__file__).resolve().parent.parent / "data" / "emulator"
+    res = run_calibration(folder / "manifest.csv", progress=False)
+    assert len(res.fits) == 225
+    cmp = compare_to_truth(res, folder / "truth.json")
+    assert cmp["k_g"]["median_rel_error_full"] < 0.01
+    assert cmp["d_g"]["median_rel_error_full"] < 0.03
+    assert abs(cmp["k_g"]["slope_rel_error"]) < 0.01
+    assert abs(cmp["d_g"]["slope_rel_error"]) < 0.01
+    # the two deliberate defects are found and named
+    f = res.fits.set_index("file")
+    assert f.loc["trials/m2.5_Kp2750_Kd32_r2.txt", "status"] == "failed"
+    assert "too few samples" in f.loc["trials/m2.5_Kp2750_Kd32_r2.txt", "reason"]
+    assert f.loc["trials/m4.0_Kp3375_Kd44_r3.txt", "status"] == "outlier"
+    assert "true 1.2" in format_comparison(cmp)
