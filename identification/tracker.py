@@ -80,6 +80,7 @@ class _Fail(Exception):
         super().__init__(what)
         self.line = line
         self.what = what
+        self.progress = line
 
 
 # --------------------------------------------------------------------------------------- reading
@@ -110,12 +111,12 @@ def read_tracker(path: str | os.PathLike) -> pd.DataFrame:
     has_tab = any("\t" in line for line in lines)
     best: _Fail | None = None
     for delim, decimal in _CANDIDATES:
-        if delim in (" ", _WS) and has_tab:
+        if (delim in (" ", _WS) and has_tab) or (delim is _WS and not _aligned(lines, start)):
             continue
         try:
             return _parse(lines, start, delim, decimal, path.stem)
         except _Fail as fail:
-            if best is None or fail.line > best.line:
+            if best is None or fail.progress > best.progress:
                 best = fail
     assert best is not None
     raise TrackerFormatError(f"{path}: line {best.line}: {best.what}")
@@ -143,6 +144,19 @@ def _decode(raw: bytes, path: Path) -> list[str]:
                 f"{path}: line {i + 1}: control character U+{ord(m.group()):04X}, not a text export"
             )
     return lines
+
+
+def _aligned(lines: list[str], start: int) -> bool:
+    """Whether runs of spaces may be read as one delimiter (names aligned with spaces).
+
+    Only if the column-name row shows alignment (a run of spaces between names, or leading
+    spaces), or there is no column-name row at all; a single-spaced header means one space is
+    one delimiter and two spaces hold an empty cell.
+    """
+    for line in lines[start : start + 2]:
+        if line.split()[:1] == ["t"]:
+            return line.startswith(" ") or re.search(r"\S {2,}\S", line) is not None
+    return True
 
 
 def _split(line: str, delim: str | None) -> list[str]:
@@ -224,7 +238,28 @@ def _parse(lines: list[str], start: int, delim: str | None, decimal: str, stem: 
     if names is None:
         ncols = max(len(r) for r in rows)
         names = ["t"] + [f"c{j}" for j in range(1, ncols)]
+    if delim == " " and names_at is None and len({len(r) for r in rows} - {1}) > 1:
+        # headerless and single spaces: ragged rows mean the columns are aligned, not empty
+        raise _Fail(data_at + 1, "rows have different numbers of space-delimited cells")
+    if delim is _WS:
+        # runs of spaces cannot show which cell is empty: only full or time-only rows are sure
+        for k, r in enumerate(rows):
+            if len(r) not in (1, ncols):
+                raise _Fail(
+                    data_at + k + 1,
+                    f"{len(r)} cells in space-aligned columns, expected {ncols} or only the time",
+                )
     hdr_line = (names_at if names_at is not None else data_at) + 1
+    try:
+        return _assemble(rows, names, track_cells, delim, stem, start, data_at, hdr_line)
+    except _Fail as fail:
+        fail.progress = len(lines) + 1  # every row was read: this candidate got furthest
+        raise
+
+
+def _assemble(rows, names, track_cells, delim, stem, start, data_at, hdr_line):
+    """Columns, tracks and times from parsed rows (any problem raises _Fail)."""
+    ncols = len(names)
     if ncols < 2:
         raise _Fail(hdr_line, "no data columns besides 't'")
     data = np.full((len(rows), ncols), np.nan)
@@ -383,6 +418,11 @@ def write_tracker(
         raise ValueError(f"newline must be LF, CRLF or CR, not {newline!r}")
 
     tracks, variables, values = _check_frame(frame)
+    t = np.asarray(frame.index, dtype=np.float64)
+    if number_format == "full" and len(t) > 1:
+        rounded = np.array([float(f"{v:.6E}") for v in t.tolist()])
+        if (np.diff(rounded) <= 0).any():
+            raise ValueError("times too close for number_format 'full' (7 digits); use 'repr'")
     if len(tracks) != 1 and layout != "new":
         raise ValueError(f"layout {layout!r} holds one track, the frame has {len(tracks)}")
     if layout in ("old", "table"):
@@ -398,7 +438,6 @@ def write_tracker(
         if delimiter in name:
             raise ValueError(f"name {name!r} contains the delimiter {delimiter!r}")
 
-    t = np.asarray(frame.index, dtype=np.float64)
     d = delimiter
     header: list[str] = []
     ncols = [len(vs) for vs in variables]

@@ -450,3 +450,24 @@ def test_formatted_numbers_look_like_tracker(tmp_path):
     frame = _frame({"m": {"x": list(t)}}, list(t))
     write_tracker(tmp_path / "g.txt", frame, number_format="formatted")
     assert read_tracker(tmp_path / "g.txt").index.is_unique
+
+
+def test_space_delimiter_single_spaces_hold_empty_cells(tmp_path):
+    # a single-spaced header: one space is one delimiter, two spaces an empty cell
+    df = read_tracker(_write(tmp_path, "t x y\n0 1 2\n1  3\n2 4 \n", "s.txt"))
+    assert df.loc[1.0].isna().tolist() == [True, False]
+    assert df.loc[1.0, ("s", "y")] == 3.0
+    assert df.loc[2.0].isna().tolist() == [False, True]
+
+
+def test_headerless_aligned_with_spaces(tmp_path):
+    text = "0.000   0.1021  -0.2017\n0.004   0.1030   0.2000\n0.008  -0.1040   0.2010\n"
+    df = read_tracker(_write(tmp_path, text, "al.txt"))
+    assert list(df.columns) == [("al", "c1"), ("al", "c2")]
+    assert df.loc[0.008].tolist() == [-0.1040, 0.2010]
+
+
+def test_aligned_row_with_a_gap_is_an_error(tmp_path):
+    # with aligned columns a short row cannot say which cell is empty
+    text = "t      x      y\n0.0    1.0    2.0\n0.1           3.0\n"
+    _raises(_write(tmp_path, text, "gap.txt"), 3, "space-aligned")
