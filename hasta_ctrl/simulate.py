@@ -15,6 +15,8 @@ A hop is one flight followed by one stance; the release flight (from rest, toe a
   agrees within the tolerance over its last 10 members); ``apex_m`` is NaN.
 * ``not_converged``: neither, at the hop limit; ``apex_m`` is NaN.
 * ``no_liftoff``: a stance lasted ``stance_limit_s`` (1 s) without the leg returning to ``l``.
+* ``no_touchdown``: a flight lasted ``flight_limit_s`` (10 s) without the toe crossing the ground
+  downward (possible only without damping: the toe left the stance below the ground, falling).
 * ``numerical``: an event search could not decide (tangency to rounding) or a mode is
   near-defective; never seen on the paper's grid, reported rather than guessed.
 
@@ -38,7 +40,7 @@ from hasta_ctrl.params import ParamBatch
 
 __all__ = ["SimOptions", "BatchResult", "simulate", "HOP_FIELDS", "STATUSES"]
 
-STATUSES = ("ok", "no_liftoff", "not_converged", "numerical")  # plus "period_<k>"
+STATUSES = ("ok", "no_liftoff", "no_touchdown", "not_converged", "numerical")  # plus "period_<k>"
 
 #: Per-hop records (arrays ``(N, max_hops + 1)``; column 0 is the uncounted release hop).
 HOP_FIELDS = (
@@ -343,7 +345,8 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
         k,
         _quad(terms, "spring_stance", idx, z_td) - _quad(terms, "spring_flight", idx, z_td),
     )
-    status[idx[~found | stuck | stuck_max.reshape(len(rows), n).any(axis=0)]] = "numerical"
+    status[idx[~found]] = "no_touchdown"
+    status[idx[stuck | stuck_max.reshape(len(rows), n).any(axis=0)]] = "numerical"
     if on_phase is not None:
         on_phase(idx, 0, t0, fl, T)
 

@@ -54,17 +54,16 @@ def parse_values(name: str, spec) -> np.ndarray:
     if isinstance(spec, str):
         text = spec.strip()
         try:
-            if ":" in text:
-                parts = [float(p) for p in text.split(":")]
-                if len(parts) != 3:
-                    raise ValueError
-                return _range(name, parts[0], parts[1], parts[2])
-            values = [float(p) for p in text.split(",") if p.strip()]
+            numbers = [float(p) for p in text.split(":" if ":" in text else ",") if p.strip()]
         except ValueError:
+            numbers = None
+        if numbers is None or (":" in text and len(numbers) != 3):
             raise ParameterError(
                 f"grid key {name!r}: cannot read {spec!r} (use 'a,b,c' or 'start:step:stop')"
-            ) from None
-        spec = values
+            )
+        if ":" in text:
+            return _range(name, *numbers)
+        spec = numbers
     if isinstance(spec, bool):
         raise ParameterError(f"grid key {name!r}: expected numbers, got {spec!r}")
     values = np.atleast_1d(np.asarray(spec, dtype=object))
