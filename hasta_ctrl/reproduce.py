@@ -1,0 +1,356 @@
+"""``hasta reproduce``: the paper's whole simulation study, its claims and the emulator calibration.
+
+:func:`reproduce` writes into one folder::
+
+    sweep.csv          one row per run (columns hasta_ctrl.sweep.SWEEP_COLUMNS first)
+    best_leg.csv       best leg per ground profile (hasta_ctrl.sweep.best_leg_table)
+    phase_portrait.csv the six release heights' steady-state runs
+    figures/*.png      Fig. 5 (hasta_ctrl.figures)
+    calibration/       fits.csv, mapping.json and figures of the emulator calibration
+    report.md          numbers, the six claims' verdicts with evidence, calibration vs truth
+
+The emulator calibration runs on the shipped data set ``data/emulator``, which is synthetic.
+A claim that does not hold is a finding, not an error: :attr:`ReproduceReport.ok` is False only
+if a step could not run.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["ReproduceReport", "reproduce", "check_out_dir"]
+
+
+@dataclass
+class ReproduceReport:
+    """What :func:`reproduce` did; ``ok`` is False only if a step failed (see ``errors``)."""
+
+    out_dir: Path
+    files: dict = field(default_factory=dict)  # name -> Path
+    figures: list = field(default_factory=list)
+    n_runs: int = 0
+    status_counts: dict = field(default_factory=dict)
+    sweep_seconds: float = float("nan")
+    total_seconds: float = float("nan")
+    claims: list = field(default_factory=list)
+    calibration: dict | None = None  # compare_to_truth(...) output
+    calibration_summary: str = ""
+    calibration_seconds: float = float("nan")
+    errors: list = field(default_factory=list)  # (step, message)
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+    def summary(self) -> str:
+        """A few lines for the terminal."""
+        counts = ", ".join(f"{k} {v}" for k, v in self.status_counts.items())
+        lines = [
+            f"hasta reproduce: {self.n_runs} runs in {self.sweep_seconds:.2f} s ({counts}); "
+            f"total {self.total_seconds:.1f} s",
+            f"report:   {self.files.get('report', self.out_dir / 'report.md')}",
+        ]
+        for key in ("sweep", "best_leg"):
+            if key in self.files:
+                lines.append(f"{key + ':':10}{self.files[key]}")
+        if self.figures:
+            lines.append(f"figures:  {len(self.figures)} PNGs in {self.out_dir / 'figures'}")
+        for c in self.claims:
+            lines.append(f"claim {c.number}: {c.verdict.upper():13} {c.text}")
+        if self.calibration:
+            from identification.calibration import format_comparison
+
+            lines.append("emulator calibration (SYNTHETIC data set):")
+            lines += ["  " + s for s in format_comparison(self.calibration).splitlines()]
+        for step, msg in self.errors:
+            lines.append(f"ERROR in {step}: {msg}")
+        lines.append("all steps ran" if self.ok else f"{len(self.errors)} step(s) FAILED")
+        return "\n".join(lines)
+
+
+def check_out_dir(out_dir) -> Path:
+    """Create ``out_dir`` (and ``figures/`` in it) or raise ``ValueError`` saying why not."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"cannot use {out} as the output folder: it exists and is not a folder")
+    for sub in ("figures", "calibration"):
+        if (out / sub).exists() and not (out / sub).is_dir():
+            raise ValueError(f"cannot use {out}: {out / sub} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot create the output folder {out}: {exc.strerror or exc}") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot write into the output folder {out}: permission denied")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ValueError(
+            f"cannot write into the output folder {out}: {exc.strerror or exc}"
+        ) from None
+    return out
+
+
+def _write_text(path: Path, text: str) -> Path:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def reproduce(
+    out_dir="out",
+    *,
+    progress: bool = True,
+    grid: dict | None = None,
+    calibration: bool = True,
+    calibration_figures: bool = True,
+    options=None,
+) -> ReproduceReport:
+    """Run the study into ``out_dir`` (see the module doc) and return the report.
+
+    ``grid`` replaces Table I's sweep grid (for tests); ``calibration=False`` skips the emulator
+    calibration; ``calibration_figures=False`` skips its per-trial figures (about 10 s).
+    Raises ``ValueError`` before any work if ``out_dir`` cannot be created or written.
+    """
+    from hasta_ctrl import claims as claims_mod
+    from hasta_ctrl.progress import Progress
+    from hasta_ctrl.simulate import simulate
+    from hasta_ctrl.sweep import best_leg_table, default_grid, grid_batch, write_table
+
+    t_start = time.perf_counter()
+    out = check_out_dir(out_dir)
+    report = ReproduceReport(out_dir=out)
+    grid = default_grid() if grid is None else grid
+    batch = grid_batch(grid)  # invalid grids raise here, before any output
+
+    t0 = time.perf_counter()
+    with Progress(len(batch), "sweep", enabled=None if progress else False) as bar:
+        result = simulate(batch, options, progress=bar.set)
+    frame = result.to_frame()
+    report.sweep_seconds = time.perf_counter() - t0
+    report.n_runs = len(frame)
+    report.status_counts = {str(k): int(v) for k, v in frame["status"].value_counts().items()}
+    best = best_leg_table(frame)
+    report.files["sweep"] = write_table(frame, out / "sweep.csv")
+    report.files["best_leg"] = write_table(best, out / "best_leg.csv")
+
+    portrait = traj = None
+    try:
+        portrait, traj = claims_mod.phase_portrait_runs(options=options)
+        report.files["phase_portrait"] = write_table(portrait, out / "phase_portrait.csv")
+    except Exception as exc:  # noqa: BLE001 - reported, the rest still runs
+        report.errors.append(("phase portrait", _err(exc)))
+
+    try:
+        if portrait is None:
+            raise RuntimeError("no phase-portrait runs")
+        report.claims = claims_mod.evaluate_claims(frame, best, portrait)
+    except Exception as exc:  # noqa: BLE001
+        report.errors.append(("claims", _err(exc)))
+        try:  # the sweep claims do not need the portrait
+            report.claims = claims_mod.evaluate_claims(frame, best, _empty_portrait())[:5]
+        except Exception:  # noqa: BLE001
+            pass
+
+    try:
+        from hasta_ctrl import figures
+
+        report.figures = figures.make_all(frame, best, portrait, traj, out / "figures")
+    except Exception as exc:  # noqa: BLE001
+        report.errors.append(("figures", _err(exc)))
+
+    if calibration:
+        t0 = time.perf_counter()
+        try:
+            from hasta_ctrl.params import data_dir
+            from identification.calibration import compare_to_truth, run_calibration
+
+            emu = data_dir() / "emulator"
+            cal = run_calibration(
+                emu / "manifest.csv",
+                out_dir=out / "calibration",
+                progress=progress,
+                figures=calibration_figures,
+            )
+            report.calibration = compare_to_truth(cal, emu / "truth.json")
+            report.calibration_summary = cal.summary()
+            report.files["calibration"] = out / "calibration"
+        except Exception as exc:  # noqa: BLE001
+            report.errors.append(("emulator calibration", _err(exc)))
+        report.calibration_seconds = time.perf_counter() - t0
+
+    report.total_seconds = time.perf_counter() - t_start
+    report.files["report"] = _write_text(
+        out / "report.md", _markdown(report, frame, best, grid, portrait, calibration)
+    )
+    return report
+
+
+def _err(exc: BaseException) -> str:
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" ({Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+def _empty_portrait():
+    import pandas as pd
+
+    return pd.DataFrame(columns=["h0", "apex_m", "status", "hops"])
+
+
+def _fmt_axis(values) -> str:
+    v = np.asarray(values, float)
+    if v.size > 4:
+        steps = np.diff(v)
+        if np.allclose(steps, steps[0]):
+            return f"{v[0]:g}:{steps[0]:g}:{v[-1]:g} ({v.size} values)"
+    return ", ".join(f"{x:g}" for x in v)
+
+
+def _markdown(report: ReproduceReport, frame, best, grid, portrait, calibration) -> str:
+    out = report.out_dir
+    units = {"k_l": "N/m", "d_l": "N s/m", "E_in": "J", "k_g": "N/m", "d_g": "N s/m"}
+    L = ["# HASTA simulation study: reproduction report", ""]
+    L.append(
+        f"Generated by `hasta reproduce` on {time.strftime('%Y-%m-%d %H:%M:%S')}. "
+        "Definitions: `shared/notes/model.md`; claim tests: `hasta_ctrl/claims.py`."
+    )
+    L += ["", "## Sweep", ""]
+    L.append("| axis | values |")
+    L.append("|---|---|")
+    for k, v in grid.items():
+        L.append(f"| `{k}` [{units.get(k, 'SI')}] | {_fmt_axis(v)} |")
+    counts = ", ".join(f"{k}: {v}" for k, v in report.status_counts.items())
+    L += [
+        "",
+        f"- **{report.n_runs} runs** in {report.sweep_seconds:.2f} s; statuses: {counts}.",
+        f"- {len(best)} ground-profile groups (`d_l`, `E_in`, `k_g`, `d_g`) in `best_leg.csv`; "
+        f"{int((best['n_ok'] == 0).sum())} where every leg fails, "
+        f"{int((best['tied_k_l'].astype(str).str.count(';') > 0).sum())} with a tie "
+        "(legs within 1 mm of the best).",
+        "- Files: [`sweep.csv`](sweep.csv), [`best_leg.csv`](best_leg.csv)"
+        + (", [`phase_portrait.csv`](phase_portrait.csv)" if portrait is not None else "")
+        + ".",
+        "",
+        "Successful runs (`status == ok`) per leg and input energy:",
+        "",
+    ]
+    Es = np.sort(np.unique(frame["E_in"]))
+    L.append("| `k_l` [N/m] | " + " | ".join(f"E_in = {e:g} J" for e in Es) + " | failed |")
+    L.append("|---" * (len(Es) + 2) + "|")
+    for k in np.sort(np.unique(frame["k_l"])):
+        sub = frame[frame["k_l"] == k]
+        cells = [
+            f"{int(((sub['E_in'] == e) & (sub['status'] == 'ok')).sum())}/"
+            f"{int((sub['E_in'] == e).sum())}"
+            for e in Es
+        ]
+        L.append(f"| {k:g} | " + " | ".join(cells) + f" | {int((sub['status'] != 'ok').sum())} |")
+    if portrait is not None and len(portrait):
+        r = portrait.iloc[0]
+        L += [
+            "",
+            f"Phase portrait (`k_l` = {r['k_l']:g}, `d_l` = {r['d_l']:g}, `k_g` = {r['k_g']:g}, "
+            f"`d_g` = {r['d_g']:g}, `E_in` = {r['E_in']:g}): steady apex "
+            + ", ".join(f"{1e3 * a:.6f}" for a in portrait["apex_m"])
+            + " mm for h0 = "
+            + ", ".join(f"{1e3 * h:g}" for h in portrait["h0"])
+            + " mm (model.md's reference: 11.6149 mm).",
+        ]
+
+    L += ["", "## The paper's claims", ""]
+    if report.claims:
+        n_hold = sum(c.holds for c in report.claims)
+        L.append(
+            f"{n_hold} of {len(report.claims)} claims hold under the definitions fixed in "
+            "`hasta_ctrl/claims.py`; a claim that fails is reported as such, the definitions were "
+            "not adjusted to make it pass."
+        )
+        L.append("")
+        L.append("| # | claim | verdict | figure |")
+        L.append("|---|---|---|---|")
+        for c in report.claims:
+            L.append(
+                f"| {c.number} | {c.text} | **{c.verdict}** | [{Path(c.figure).name}]({c.figure}) |"
+            )
+        for c in report.claims:
+            L += [
+                "",
+                f"### Claim {c.number}: {c.verdict}",
+                "",
+                f"> {c.text}",
+                "",
+                f"{c.evidence}",
+                "",
+                f"Figure: [{c.figure}]({c.figure})",
+            ]
+    else:
+        L.append("The claims could not be evaluated (see Errors).")
+
+    L += ["", "## Figures", ""]
+    for p in report.figures:
+        rel = Path(p).relative_to(out) if Path(p).is_relative_to(out) else Path(p)
+        L.append(f"- [`{rel}`]({rel.as_posix()})")
+    if not report.figures:
+        L.append("No figures were written (see Errors).")
+
+    L += ["", "## Ground-emulator calibration (SYNTHETIC data)", ""]
+    if not calibration:
+        L.append("Skipped (`calibration=False`).")
+    elif report.calibration is None:
+        L.append("The calibration did not run (see Errors).")
+    else:
+        L.append(
+            "**The emulator data set shipped in `data/emulator` is synthetic**: simulated trials "
+            "with known ground parameters (`truth.json`), not measurements of the real "
+            "emulator. The numbers below test the calibration pipeline, not the hardware."
+        )
+        L += [
+            "",
+            "| map | true slope | recovered slope (95 % CI) | slope error | true intercept | "
+            "recovered intercept | median per-trial error (full / all) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for q in ("k_g", "d_g"):
+            c = report.calibration[q]
+            ci = c.get("slope_ci95", [np.nan, np.nan])
+            inside = "" if c.get("true_slope_in_ci95", True) else " (true slope outside CI)"
+            L.append(
+                f"| `{q}` vs `{c['vs']}` | {c['true_slope']:.5g} | {c['slope']:.5g} "
+                f"[{ci[0]:.5g}, {ci[1]:.5g}]{inside} | {c['slope_rel_error']:+.2%} | "
+                f"{c['true_intercept']:.5g} | {c['intercept']:.5g} | "
+                f"{c['median_rel_error_full']:.2%} (n {c['n_full']}) / "
+                f"{c['median_rel_error_all']:.2%} (n {c['n_all']}) |"
+            )
+        L += ["", "Calibration run summary:", "", "```", report.calibration_summary, "```"]
+        L.append("")
+        L.append(
+            f"Files: [`calibration/`](calibration/) (fits.csv, mapping.json, figures); "
+            f"{report.calibration_seconds:.1f} s."
+        )
+
+    L += ["", "## Run", ""]
+    L.append(f"Total time {report.total_seconds:.1f} s.")
+    if report.errors:
+        L += ["", "## Errors", ""]
+        for step, msg in report.errors:
+            L.append(f"- **{step}**: {msg}")
+    else:
+        L.append("Every step ran.")
+    return "\n".join(L) + "\n"
