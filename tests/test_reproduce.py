@@ -1,0 +1,140 @@
+"""``hasta reproduce`` on a tiny grid: files, tables, figures, report, bad output folders."""
+
+import csv
+import os
+import struct
+
+import numpy as np
+import pytest
+
+from hasta_ctrl.reproduce import ReproduceReport, reproduce
+from hasta_ctrl.sweep import SWEEP_COLUMNS
+
+TINY = {
+    "k_l": np.array([3000.0, 5000.0]),
+    "d_l": np.array([30.0, 40.0]),
+    "E_in": np.array([1.0, 2.25]),
+    "k_g": np.array([2400.0, 3900.0, 5400.0]),
+    "d_g": np.array([15.0, 45.0, 75.0]),
+}
+FIGURES = {
+    "apex_dl30.png",
+    "apex_dl40.png",
+    "best_leg_dl30.png",
+    "best_leg_dl40.png",
+    "hopping_region_by_energy.png",
+    "hopping_region_legs.png",
+    "phase_portrait.png",
+}
+
+
+def png_size(path):
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    width, height = struct.unpack(">II", data[16:24])
+    return width, height, len(data)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("repro") / "out"
+    report = reproduce(out, progress=False, grid=TINY, calibration=False)
+    return out, report
+
+
+def test_tiny_run_writes_every_file(tiny):
+    out, report = tiny
+    assert isinstance(report, ReproduceReport)
+    assert report.ok, report.errors
+    assert report.n_runs == 72
+    assert sum(report.status_counts.values()) == 72
+    for name in ("sweep.csv", "best_leg.csv", "phase_portrait.csv", "report.md"):
+        assert (out / name).is_file(), name
+    assert {p.name for p in (out / "figures").iterdir()} == FIGURES
+    assert not (out / "calibration").exists()
+    assert not [p for p in out.rglob(".*")], "temporary files left behind"
+
+
+def test_sweep_csv_columns_and_rows(tiny):
+    out, _ = tiny
+    with open(out / "sweep.csv", newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert tuple(rows[0][:9]) == SWEEP_COLUMNS
+    assert len(rows) == 73
+    statuses = {r[8] for r in rows[1:]}
+    assert statuses <= {"ok", "no_liftoff", "not_converged", "numerical"} | {
+        s for s in statuses if s.startswith("period_")
+    }
+    assert "ok" in statuses
+    with open(out / "best_leg.csv", newline="") as fh:
+        header = next(csv.reader(fh))
+    assert header[:4] == ["d_l", "E_in", "k_g", "d_g"] and "tied_k_l" in header
+
+
+def test_figures_are_real_images(tiny):
+    out, report = tiny
+    assert len(report.figures) == len(FIGURES)
+    for p in (out / "figures").iterdir():
+        w, h, n = png_size(p)
+        assert w > 600 and h > 300 and n > 20_000, (p.name, w, h, n)
+
+
+def test_report_mentions_every_claim_and_links_figures(tiny):
+    out, report = tiny
+    text = (out / "report.md").read_text(encoding="utf-8")
+    assert "72 runs" in text
+    for n in range(1, 7):
+        assert f"### Claim {n}: " in text
+    assert [c.number for c in report.claims] == [1, 2, 3, 4, 5, 6]
+    for c in report.claims:
+        assert (out / c.figure).is_file(), c.figure
+        assert f"({c.figure})" in text
+    assert "Skipped (`calibration=False`)" in text
+    summary = report.summary()
+    assert "claim 6:" in summary and str(out) in summary and "all steps ran" in summary
+
+
+def test_bad_out_dir_is_a_file(tmp_path):
+    target = tmp_path / "out"
+    target.write_text("not a folder")
+    with pytest.raises(ValueError, match="exists and is not a folder"):
+        reproduce(target, progress=False, grid=TINY, calibration=False)
+    assert target.read_text() == "not a folder"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_bad_out_dir_below_a_file(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="cannot create the output folder"):
+        reproduce(tmp_path / "file" / "out", progress=False, grid=TINY, calibration=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def test_bad_out_dir_not_writable(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        with pytest.raises(ValueError, match="cannot"):
+            reproduce(locked / "out", progress=False, grid=TINY, calibration=False)
+        with pytest.raises(ValueError, match="cannot write into the output folder"):
+            reproduce(locked, progress=False, grid=TINY, calibration=False)
+    finally:
+        locked.chmod(0o700)
+    assert list(locked.iterdir()) == []
+
+
+def test_calibration_step_on_the_shipped_synthetic_set(tmp_path):
+    grid = {k: v[:1] if k != "k_g" else v for k, v in TINY.items()}
+    report = reproduce(
+        tmp_path / "out", progress=False, grid=grid, calibration=True, calibration_figures=False
+    )
+    assert report.ok, report.errors
+    assert (tmp_path / "out" / "calibration" / "mapping.json").is_file()
+    cal = report.calibration
+    assert abs(cal["k_g"]["slope_rel_error"]) < 0.05
+    assert abs(cal["d_g"]["slope_rel_error"]) < 0.05
+    text = (tmp_path / "out" / "report.md").read_text(encoding="utf-8")
+    assert "synthetic" in text.lower() and "recovered slope" in text
+    assert "SYNTHETIC" in report.summary()
