@@ -95,7 +95,12 @@ def _label_axes(ax, left=True, bottom=True):
 
 
 def _leg_colour(legs, k) -> str:
-    return LEG_COLOURS[list(legs).index(k) % len(LEG_COLOURS)]
+    """Softest blue, stiffest red, a middle leg green (more legs: further colours)."""
+    legs = list(legs)
+    i = legs.index(k)
+    if len(legs) == 2 and i == 1:
+        return LEG_COLOURS[2]
+    return LEG_COLOURS[i % len(LEG_COLOURS)]
 
 
 def _save(fig, path: Path) -> Path:
