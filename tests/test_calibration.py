@@ -24,10 +24,12 @@ SLOPE_K, ICPT_K, SLOPE_D, ICPT_D = 1.2, 600.0, 1.25, 5.0
 
 
 def _write_trial(path, t, y, layout="new", **kw):
-    cols = pd.MultiIndex.from_tuples([("mass A", "x"), ("mass A", "y")],
-                                     names=["track", "variable"])
-    frame = pd.DataFrame(np.column_stack([np.zeros_like(y), y]), index=pd.Index(t, name="t"),
-                         columns=cols)
+    cols = pd.MultiIndex.from_tuples(
+        [("mass A", "x"), ("mass A", "y")], names=["track", "variable"]
+    )
+    frame = pd.DataFrame(
+        np.column_stack([np.zeros_like(y), y]), index=pd.Index(t, name="t"), columns=cols
+    )
     write_tracker(path, frame, layout=layout, **kw)
 
 
@@ -43,8 +45,15 @@ def make_set(folder, *, noise=0.0, couple=0.0, seed=0, extra=()):
             for K_d in (10.0, 30.0, 50.0):
                 k_g = SLOPE_K * K_p + ICPT_K + couple * K_d
                 d_g = SLOPE_D * K_d + ICPT_D
-                t, y, _ = simulate_release(k_g, d_g, m_w, noise=noise, y_unloaded=0.3,
-                                           drop_rate=0.02 if noise else 0.0, rng=rng)
+                t, y, _ = simulate_release(
+                    k_g,
+                    d_g,
+                    m_w,
+                    noise=noise,
+                    y_unloaded=0.3,
+                    drop_rate=0.02 if noise else 0.0,
+                    rng=rng,
+                )
                 name = f"trials/t{i:02d}.txt"
                 lay, delim, dec = layouts[i % 3]
                 _write_trial(folder / name, t, y, layout=lay, delimiter=delim, decimal=dec)
@@ -59,8 +68,11 @@ def make_set(folder, *, noise=0.0, couple=0.0, seed=0, extra=()):
         w = csv.DictWriter(fh, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
-    tj = {"k_g": {"vs": "K_p", "slope": SLOPE_K, "intercept": ICPT_K},
-          "d_g": {"vs": "K_d", "slope": SLOPE_D, "intercept": ICPT_D}, "trials": truth}
+    tj = {
+        "k_g": {"vs": "K_p", "slope": SLOPE_K, "intercept": ICPT_K},
+        "d_g": {"vs": "K_d", "slope": SLOPE_D, "intercept": ICPT_D},
+        "trials": truth,
+    }
     (folder / "truth.json").write_text(json.dumps(tj))
     return manifest, tj
 
@@ -104,15 +116,22 @@ def test_cross_coupling_is_detected(tmp_path):
 def test_failed_and_outlier_trials_are_listed_not_dropped(tmp_path):
     (tmp_path / "trials").mkdir()
     t = np.arange(0, 2, 1 / 240)
-    _write_trial(tmp_path / "trials/still.txt", t,
-                 0.3 + np.random.default_rng(0).normal(0, 3e-4, t.size))
+    _write_trial(
+        tmp_path / "trials/still.txt", t, 0.3 + np.random.default_rng(0).normal(0, 3e-4, t.size)
+    )
     extra = [
         {"file": "trials/still.txt", "m_w": 2.0, "K_p": 2750, "K_d": 30, "repeat": 2},
         # a wrong weight in the manifest: k_g and d_g come out too low by 1/3
         {"file": "trials/t04.txt", "m_w": 2.0 * 2 / 3, "K_p": 2750, "K_d": 30, "repeat": 2},
         # a track that is not in the file
-        {"file": "trials/t05.txt", "m_w": 2.0, "K_p": 2750, "K_d": 50, "repeat": 2,
-         "track": "weight"},
+        {
+            "file": "trials/t05.txt",
+            "m_w": 2.0,
+            "K_p": 2750,
+            "K_d": 50,
+            "repeat": 2,
+            "track": "weight",
+        },
     ]
     manifest, _ = make_set(tmp_path, noise=2e-4, extra=extra)
     res = run_calibration(manifest, progress=False)
@@ -210,8 +229,12 @@ def test_cli_end_to_end(tmp_path, capsys):
     names = {p.name for p in out.iterdir()}
     assert {"fits.csv", "mapping.json", "mapping.png", "trials_01.png", "trials_02.png"} <= names
     assert "k_g = " in capsys.readouterr().out
-    assert main(["ground-gains", "--mapping", str(out / "mapping.json"), "--k-g", "4400",
-                 "--d-g", "35"]) == 0
+    assert (
+        main(
+            ["ground-gains", "--mapping", str(out / "mapping.json"), "--k-g", "4400", "--d-g", "35"]
+        )
+        == 0
+    )
     lines = capsys.readouterr().out.splitlines()
     K_p = float(lines[0].split("=")[1])
     K_d = float(lines[1].split("=")[1])
@@ -234,27 +257,66 @@ def test_cli_bad_input_returns_2_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    assert main(["calibrate-emulator", str(manifest), "--out", str(blocker / "sub"),
-                 "--no-progress"]) == 2
+    assert (
+        main(["calibrate-emulator", str(manifest), "--out", str(blocker / "sub"), "--no-progress"])
+        == 2
+    )
     assert "cannot write to --out" in capsys.readouterr().err
-    assert main(["ground-gains", "--mapping", str(tmp_path / "none.json"), "--k-g", "4400",
-                 "--d-g", "35"]) == 2
-    assert main(["ground-gains", "--mapping", str(tmp_path / "none.json"), "--k-g", "nan",
-                 "--d-g", "35"]) == 2
+    assert (
+        main(
+            [
+                "ground-gains",
+                "--mapping",
+                str(tmp_path / "none.json"),
+                "--k-g",
+                "4400",
+                "--d-g",
+                "35",
+            ]
+        )
+        == 2
+    )
+    assert (
+        main(
+            [
+                "ground-gains",
+                "--mapping",
+                str(tmp_path / "none.json"),
+                "--k-g",
+                "nan",
+                "--d-g",
+                "35",
+            ]
+        )
+        == 2
+    )
     assert "--k-g must be a positive number" in capsys.readouterr().err
 
 
 def test_failed_run_keeps_previous_outputs(tmp_path):
     manifest, _ = make_set(tmp_path)
     out = tmp_path / "cal"
-    assert main(["calibrate-emulator", str(manifest), "--out", str(out), "--no-progress",
-                 "--no-figures"]) == 0
+    assert (
+        main(
+            [
+                "calibrate-emulator",
+                str(manifest),
+                "--out",
+                str(out),
+                "--no-progress",
+                "--no-figures",
+            ]
+        )
+        == 0
+    )
     before = (out / "mapping.json").read_text()
     # every trial fails: the run must stop without touching the previous result
     t = np.arange(0, 1, 1 / 240)
     _write_trial(tmp_path / "flat.txt", t, np.full(t.size, 0.2))
-    bad = _manifest(tmp_path, "file,m_w,K_p,K_d,repeat\n" + "".join(
-        f"flat.txt,2,{1000 + i},10,1\n" for i in range(4)))
+    bad = _manifest(
+        tmp_path,
+        "file,m_w,K_p,K_d,repeat\n" + "".join(f"flat.txt,2,{1000 + i},10,1\n" for i in range(4)),
+    )
     assert main(["calibrate-emulator", str(bad), "--out", str(out), "--no-progress"]) == 2
     assert (out / "mapping.json").read_text() == before
     assert not list(tmp_path.glob(".cal.tmp-*"))

@@ -33,7 +33,7 @@ def test_jacobian_vs_finite_differences(bar):
 
 def test_jacobian_vs_casadi(bar):
     x = ca.SX.sym("th")
-    r = -bar.l1 * ca.cos(x) + ca.sqrt(-bar.l1**2 / 2 + bar.l2**2 + bar.l1**2 / 2 * ca.cos(2 * x))
+    r = -bar.l1 * ca.cos(x) + ca.sqrt(-(bar.l1**2) / 2 + bar.l2**2 + bar.l1**2 / 2 * ca.cos(2 * x))
     f = ca.Function("j", [x], [ca.jacobian(r, x)])
     for th in (-1.0, 0.3, 2.0):
         assert bar.dr_dtheta(th) == pytest.approx(float(f(th)), rel=1e-12)

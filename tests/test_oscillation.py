@@ -56,8 +56,15 @@ def test_noisy_fits_are_accurate_and_intervals_honest():
     for _ in range(40):
         k, d, m = rng.uniform(2400, 5400), rng.uniform(15, 75), rng.choice([1.5, 2.5, 4.0])
         t, y, _ = simulate_release(
-            k, d, m, depth=0.02, noise=3e-4, drop_rate=0.02, tremor=2e-4,
-            y_unloaded=rng.uniform(-0.5, 0.5), rng=rng,
+            k,
+            d,
+            m,
+            depth=0.02,
+            noise=3e-4,
+            drop_rate=0.02,
+            tremor=2e-4,
+            y_unloaded=rng.uniform(-0.5, 0.5),
+            rng=rng,
         )
         fit = fit_oscillation(t, y, m)
         assert fit.r2 > 0.99

@@ -47,8 +47,9 @@ def test_model_md_number(model_md_run):
     # every counted hop has its lift-off and the touchdown ending its flight
     assert r.touchdown_times_s.size == r.hops + 1
     assert r.liftoff_times_s.size == r.hops
-    assert np.all(np.diff(np.ravel(np.column_stack(
-        [r.touchdown_times_s[:-1], r.liftoff_times_s]))) > 0)
+    assert np.all(
+        np.diff(np.ravel(np.column_stack([r.touchdown_times_s[:-1], r.liftoff_times_s]))) > 0
+    )
     assert np.all(r.toe_clearance_m > 0)
 
 
@@ -58,7 +59,8 @@ def test_release_flight(model_md_run):
     assert model_md_run.release_apex_m == pytest.approx(p.h0 - p.precompression_m, abs=1e-12)
     # free fall of h0
     assert model_md_run.touchdown_times_s[0] == pytest.approx(
-        math.sqrt(2 * p.h0 / p.robot.g), abs=1e-9)
+        math.sqrt(2 * p.h0 / p.robot.g), abs=1e-9
+    )
 
 
 def test_energy_conserved_without_damping():
@@ -105,8 +107,9 @@ def test_fixed_hops_matches_converging_run(model_md_run):
     assert r.status == "ok" and r.hops == 5 and math.isnan(r.apex_m)
     assert r.touchdown_times_s.size == 6 and r.liftoff_times_s.size == 6
     np.testing.assert_allclose(r.apexes_m, model_md_run.apexes_m[:5], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(r.touchdown_times_s, model_md_run.touchdown_times_s[:6],
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        r.touchdown_times_s, model_md_run.touchdown_times_s[:6], rtol=0, atol=1e-12
+    )
 
 
 def test_hop_limit_not_converged():
