@@ -21,12 +21,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from hasta_ctrl._compiled import kernels, pointer
 from hasta_ctrl.modal import Functional
 
-__all__ = ["first_crossing", "maximum_on_interval"]
+__all__ = ["first_crossing", "maximum_on_interval", "compiled_available"]
 
 #: Step taken past a crossing in the unwanted direction [s].
 _NUDGE_S = 1e-10
+
+
+def compiled_available() -> bool:
+    """Whether the compiled event search is in use."""
+    return kernels() is not None
 
 
 def first_crossing(
@@ -37,13 +43,56 @@ def first_crossing(
     *,
     time_tol: float = 1e-14,
     max_iter: int = 2000,
+    backend: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """First time ``s`` in ``(s0, s_max]`` where ``g`` crosses zero in ``direction``
     (``-1`` downward, ``+1`` upward), per run.
 
     Returns ``(s_root, found, stuck)``: ``s_root`` is NaN where not found; ``stuck`` flags runs
     whose search hit ``max_iter`` (a tangency to within rounding), which the caller must report.
+    ``backend``: ``"auto"`` (compiled if built, else NumPy), ``"numpy"`` or ``"compiled"``.
     """
+    kernel = kernels()
+    if backend == "compiled" and kernel is None:
+        raise RuntimeError("the compiled event search is not built (hasta_ctrl/_march.c)")
+    if backend not in ("auto", "numpy", "compiled"):
+        raise ValueError(f"unknown backend {backend!r}")
+    if kernel is not None and backend != "numpy" and fn.a.shape[1] <= 16:
+        return _first_crossing_compiled(
+            kernel.first_crossing, fn, s0, s_max, direction, time_tol, max_iter
+        )
+    return _first_crossing_numpy(fn, s0, s_max, direction, time_tol, max_iter)
+
+
+def _first_crossing_compiled(kernel, fn, s0, s_max, direction, time_tol, max_iter):
+    n, m = fn.a.shape
+    c = np.ascontiguousarray(fn.c, dtype=np.float64)
+    a = np.ascontiguousarray(fn.a, dtype=np.complex128)
+    lam = np.ascontiguousarray(fn.lam, dtype=np.complex128)
+    s0 = np.ascontiguousarray(np.broadcast_to(np.asarray(s0, dtype=float), (n,)))
+    smax = np.ascontiguousarray(np.broadcast_to(np.asarray(s_max, dtype=float), (n,)))
+    root = np.empty(n)
+    found = np.empty(n, dtype=np.uint8)
+    stuck = np.empty(n, dtype=np.uint8)
+    kernel(
+        n,
+        m,
+        pointer(c),
+        pointer(a),
+        pointer(lam),
+        pointer(s0),
+        pointer(smax),
+        int(direction),
+        float(time_tol),
+        int(max_iter),
+        pointer(root),
+        pointer(found),
+        pointer(stuck),
+    )
+    return root, found.astype(bool), stuck.astype(bool)
+
+
+def _first_crossing_numpy(fn, s0, s_max, direction, time_tol, max_iter):
     n, m = fn.a.shape
     root = np.full(n, np.nan)
     found = np.zeros(n, dtype=bool)

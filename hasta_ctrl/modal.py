@@ -24,7 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hasta_ctrl._compiled import kernels, pointer
+
 __all__ = ["Functional", "Phase", "StanceBasis", "FlightBasis"]
+
+
+def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Batched matrix-vector product ``A[n] @ x[n]``."""
+    return (A @ x[:, :, None])[:, :, 0]
+
 
 #: Largest eigenvector condition number accepted (a near-defective mode is reported, not used).
 MAX_CONDITION = 1e10
@@ -53,21 +61,36 @@ class Functional:
 
         Used for damper rates, whose polynomial part is zero.
         """
+        compiled = kernels()
+        if compiled is not None and self.a.shape[1] <= 64:
+            n, m = self.a.shape
+            a = np.ascontiguousarray(self.a, dtype=np.complex128)
+            lam = np.ascontiguousarray(self.lam, dtype=np.complex128)
+            T = np.ascontiguousarray(duration, dtype=np.float64)
+            out = np.empty(n)
+            compiled.square_integral(n, m, pointer(a), pointer(lam), pointer(T), pointer(out))
+            return out
         a, lam = self.a, self.lam
         t = duration[:, None, None]
+        e = np.exp(lam * duration[:, None])  # one exponential per mode
 
-        def phi(mu):  # (e^{mu T} - 1) / mu, with its series where mu T is tiny
+        def phi(mu, growth):  # (e^{mu T} - 1) / mu, with its series where mu T is tiny
             x = mu * t
             small = np.abs(x) < 1e-5
-            out = (np.exp(x) - 1.0) / np.where(small, 1.0, mu)
+            out = (growth - 1.0) / np.where(small, 1.0, mu)
             if small.any():
                 xs = x[small]
                 ts = np.broadcast_to(t, x.shape)[small]
                 out[small] = ts * (1.0 + xs / 2.0 + xs * xs / 6.0 + xs * xs * xs / 24.0)
             return out
 
-        same = a[:, :, None] * a[:, None, :] * phi(lam[:, :, None] + lam[:, None, :])
-        cross = a[:, :, None] * a.conj()[:, None, :] * phi(lam[:, :, None] + lam.conj()[:, None, :])
+        ei, ej = e[:, :, None], e[:, None, :]
+        same = a[:, :, None] * a[:, None, :] * phi(lam[:, :, None] + lam[:, None, :], ei * ej)
+        cross = (
+            a[:, :, None]
+            * a.conj()[:, None, :]
+            * phi(lam[:, :, None] + lam.conj()[:, None, :], ei * ej.conj())
+        )
         return 0.5 * (same.real + cross.real).sum(axis=(1, 2))
 
 
@@ -84,7 +107,7 @@ class Phase:
         e = np.exp(self.lam * s[:, None])
         P = self.P
         poly = P[:, :, 0] + s[:, None] * (P[:, :, 1] + s[:, None] * P[:, :, 2])
-        return poly + np.einsum("nkm,nm->nk", self.C, e).real
+        return poly + _mv(self.C, e).real
 
     def states(self, s: np.ndarray) -> np.ndarray:
         """States ``(n, k, 4)`` at ``k`` times ``s`` ``(n, k)`` per run."""
@@ -92,14 +115,18 @@ class Phase:
         P = self.P
         sk = s[:, :, None]
         poly = P[:, None, :, 0] + sk * (P[:, None, :, 1] + sk * P[:, None, :, 2])
-        return poly + np.einsum("nim,ntm->nti", self.C, e).real
+        return poly + (e @ self.C.transpose(0, 2, 1)).real
 
     def functional(self, w: np.ndarray, offset: np.ndarray | float = 0.0) -> Functional:
         """The functional ``w . z(s) + offset``; ``w`` is ``(4,)`` or ``(n, 4)``."""
-        w = np.broadcast_to(np.asarray(w, dtype=float), (self.P.shape[0], 4))
-        c = np.einsum("nk,nkj->nj", w, self.P)
+        w = np.asarray(w, dtype=float)
+        if w.ndim == 1:  # one functional for every run
+            c = np.tensordot(self.P, w, axes=([1], [0]))
+            a = np.tensordot(self.C, w, axes=([1], [0]))
+        else:
+            c = (w[:, None, :] @ self.P)[:, 0, :]
+            a = (w[:, None, :] @ self.C)[:, 0, :]
         c[:, 0] += offset
-        a = np.einsum("nk,nkm->nm", w, self.C)
         return Functional(c=c, a=a, lam=self.lam)
 
     def subset(self, mask: np.ndarray) -> Phase:
@@ -146,7 +173,7 @@ class StanceBasis:
 
     def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
         z_eq = self.z_eq[idx]
-        gamma = np.einsum("nmk,nk->nm", self.Vinv[idx], z0 - z_eq)
+        gamma = _mv(self.Vinv[idx], z0 - z_eq)
         C = self.V[idx] * gamma[:, None, :]
         P = np.zeros((len(idx), 4, 3))
         P[:, :, 0] = z_eq
@@ -184,9 +211,9 @@ class FlightBasis:
         self.Vinv_rel = Vinv_rel
 
     def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
-        y0 = np.einsum("nij,nj->ni", self.T[idx], z0)
+        y0 = _mv(self.T[idx], z0)
         q_eq = self.q_eq[idx]
-        gamma = np.einsum("nmk,nk->nm", self.Vinv_rel[idx], y0[:, 2:] - q_eq)
+        gamma = _mv(self.Vinv_rel[idx], y0[:, 2:] - q_eq)
         C = self.W[idx] * gamma[:, None, :]
         a_cm = self.a_cm[idx]
         n = len(idx)
@@ -195,5 +222,5 @@ class FlightBasis:
         Y[:, 2:, 0] = q_eq
         Y[:, 0, 1], Y[:, 1, 1] = y0[:, 1], a_cm
         Y[:, 0, 2] = 0.5 * a_cm
-        P = np.einsum("nij,njk->nik", self.Tinv[idx], Y)
+        P = self.Tinv[idx] @ Y
         return Phase(P=P, C=C, lam=self.lam[idx])

@@ -151,8 +151,8 @@ class BatchResult:
         last = np.clip(self.hops, 0, None)
         rows = np.arange(len(self))
         has = self.hops > 0
-        for name in (
-            "toe_clearance_m",
+        names = ["toe_clearance_m"] if self.options.toe_clearance else []
+        for name in names + [
             "stance_duration_s",
             "flight_duration_s",
             "E_injected_touchdown_J",
@@ -160,7 +160,7 @@ class BatchResult:
             "E_leg_damper_J",
             "E_ground_damper_J",
             "E_ground_spring_left_J",
-        ):
+        ]:
             data["last_" + name] = np.where(has, self.hop[name][rows, last], np.nan)
         data["cycle_apexes_m"] = [
             ";".join(f"{a:.12g}" for a in self.cycle_apexes(i)) for i in range(len(self))
@@ -168,7 +168,8 @@ class BatchResult:
         return pd.DataFrame(data)
 
     def hop_frame(self):
-        """One row per recorded hop (``hop`` 0 is the release hop) of every run."""
+        """One row per recorded hop (``hop`` 0 is the release hop) of every run (without
+        ``toe_clearance_m`` when it was not computed)."""
         import pandas as pd
 
         n, h = self.hop["apex_m"].shape
@@ -177,14 +178,15 @@ class BatchResult:
         keep = np.isfinite(self.hop["t_flight_start_s"].ravel())
         data = {"run": run[keep], "hop": hop[keep]}
         for name in HOP_FIELDS:
-            data[name] = self.hop[name].ravel()[keep]
+            if name != "toe_clearance_m" or self.options.toe_clearance:
+                data[name] = self.hop[name].ravel()[keep]
         return pd.DataFrame(data)
 
 
 def _quad(terms, key, idx, z):
     """Evaluate the model's quadratic ``z.H.z/2 + h.z + e0`` for runs ``idx``."""
     H, h, e0 = terms[key + "_H"][idx], terms[key + "_h"][idx], terms[key + "_e0"][idx]
-    return 0.5 * np.einsum("ni,nij,nj->n", z, H, z) + np.einsum("ni,ni->n", h, z) + e0
+    return ((0.5 * (z[:, None, :] @ H)[:, 0, :] + h) * z).sum(axis=1) + e0
 
 
 class _Batch:
@@ -193,17 +195,33 @@ class _Batch:
     def __init__(self, params: ParamBatch):
         self.terms = batch_terms(params.theta)
         t = self.terms
+        # Spring energy gained when the rest length switches from l - p to l (touchdown);
+        # lift-off gains its negative.
+        for part in ("_H", "_h", "_e0"):
+            t["rest_length_switch" + part] = t["spring_stance" + part] - t["spring_flight" + part]
         self.flight = FlightBasis(t["A_flight"], t["b_flight"], params["m_b"], params["m_t"])
         self.stance = StanceBasis(t["A_stance"], t["b_stance"])
         self.ok = self.flight.ok & self.stance.ok
 
-    def functional(self, phase: Phase, key: str, idx: np.ndarray):
-        return phase.functional(self.terms[key + "_w"][idx], self.terms[key + "_w0"][idx])
+        # A guard or rate that is the same linear form for every run is kept as one vector.
+        self.uniform = {}
+        for key in ("touchdown", "liftoff", "leg_rate", "ground_rate"):
+            w = t[key + "_w"]
+            if len(w) and np.all(w == w[0]):
+                self.uniform[key] = w[0].copy()
 
-    def rate_integral(self, phase: Phase, key: str, idx: np.ndarray, duration: np.ndarray):
-        """``damping * int_0^T rate^2 ds`` for the damper ``key`` (``leg`` or ``ground``)."""
-        fn = self.functional(phase, key + "_rate", idx)
-        return self.terms[key + "_damping"][idx] * fn.integral_of_square(duration)
+    def functional(self, phase: Phase, key: str, idx: np.ndarray):
+        w = self.uniform.get(key)
+        w = self.terms[key + "_w"][idx] if w is None else w
+        return phase.functional(w, self.terms[key + "_w0"][idx])
+
+    def rate_integrals(self, phase: Phase, keys, idx: np.ndarray, duration: np.ndarray):
+        """``damping * int_0^T rate^2 ds`` for each damper in ``keys`` (``leg``, ``ground``)."""
+        return [
+            self.terms[key + "_damping"][idx]
+            * self.functional(phase, key + "_rate", idx).integral_of_square(duration)
+            for key in keys
+        ]
 
 
 def release_state(params: ParamBatch) -> np.ndarray:
@@ -335,7 +353,7 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
     if options.toe_clearance:
         put("toe_clearance_m", idx, k, best[n:])
     put("flight_duration_s", idx, k, np.where(found, T_f, np.nan))
-    e_leg = batch.rate_integral(fl, "leg", idx, T)
+    (e_leg,) = batch.rate_integrals(fl, ["leg"], idx, T)
     z_td = fl.state(T)
     t = t0 + T
     put("t_touchdown_s", idx, k, np.where(found, t, np.nan))
@@ -343,7 +361,7 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
         "E_injected_touchdown_J",
         idx,
         k,
-        _quad(terms, "spring_stance", idx, z_td) - _quad(terms, "spring_flight", idx, z_td),
+        _quad(terms, "rest_length_switch", idx, z_td),
     )
     status[idx[~found]] = "no_touchdown"
     status[idx[stuck | stuck_max.reshape(len(rows), n).any(axis=0)]] = "numerical"
@@ -366,8 +384,9 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
         on_phase(idx, 1, t, st, T_end)
     t = t + T_end
     put("stance_duration_s", idx, k, np.where(lifted, T_s, np.nan))
-    put("E_leg_damper_J", idx, k, e_leg + batch.rate_integral(st, "leg", idx, T_end))
-    put("E_ground_damper_J", idx, k, batch.rate_integral(st, "ground", idx, T_end))
+    e_leg_stance, e_ground = batch.rate_integrals(st, ["leg", "ground"], idx, T_end)
+    put("E_leg_damper_J", idx, k, e_leg + e_leg_stance)
+    put("E_ground_damper_J", idx, k, e_ground)
     put("t_liftoff_s", idx, k, np.where(lifted, t, np.nan))
     put(
         "E_ground_spring_left_J",
@@ -375,7 +394,7 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
         k,
         np.where(lifted, _quad(terms, "ground_spring", idx, z_lo), np.nan),
     )
-    jump = _quad(terms, "spring_flight", idx, z_lo) - _quad(terms, "spring_stance", idx, z_lo)
+    jump = -_quad(terms, "rest_length_switch", idx, z_lo)
     put("E_injected_liftoff_J", idx, k, np.where(lifted, jump, np.nan))
     status[idx[~lifted & (status[idx] == "")]] = "no_liftoff"
     return z_lo, t, lifted

@@ -1,0 +1,64 @@
+"""Loader of the optional compiled kernels (``hasta_ctrl/_march.c``, built at install).
+
+``kernels()`` returns the ctypes functions, or None when the extension was not built (no C
+compiler at install) or is disabled with the environment variable ``HASTA_NUMPY_KERNELS=1``;
+callers then use their NumPy implementation of the same computation.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import os
+from dataclasses import dataclass
+from functools import cache
+
+__all__ = ["Kernels", "kernels", "pointer"]
+
+_DBL, _PTR, _LONG = ctypes.c_double, ctypes.c_void_p, ctypes.c_long
+
+
+@dataclass(frozen=True)
+class Kernels:
+    first_crossing: ctypes._CFuncPtr
+    square_integral: ctypes._CFuncPtr
+
+
+@cache
+def kernels() -> Kernels | None:
+    if os.environ.get("HASTA_NUMPY_KERNELS"):
+        return None
+    spec = importlib.util.find_spec("hasta_ctrl._march")
+    if spec is None or not spec.origin:
+        return None
+    try:
+        lib = ctypes.CDLL(spec.origin)
+        fc, si = lib.hasta_first_crossing, lib.hasta_square_integral
+    except (OSError, AttributeError):
+        return None
+    fc.argtypes = [
+        _LONG,
+        _LONG,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        _PTR,
+        ctypes.c_int,
+        _DBL,
+        _LONG,
+        _PTR,
+        _PTR,
+        _PTR,
+    ]
+    fc.restype = None
+    si.argtypes = [_LONG, _LONG, _PTR, _PTR, _PTR, _PTR]
+    si.restype = None
+    return Kernels(first_crossing=fc, square_integral=si)
+
+
+def pointer(array) -> int:
+    """Address of a C-contiguous NumPy array's data."""
+    if not array.flags.c_contiguous:
+        raise ValueError("array must be C-contiguous")
+    return array.ctypes.data

@@ -1,0 +1,35 @@
+"""Build the optional compiled event search (hasta_ctrl/_march.c).
+
+Everything else is configured in pyproject.toml. Without a C compiler the build of this one
+extension is skipped with a warning and hasta-ctrl uses the NumPy implementation of the same
+algorithm (hasta_ctrl.events), which gives the same results, only slower.
+"""
+
+from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
+
+
+class OptionalBuildExt(build_ext):
+    def run(self):
+        try:
+            super().run()
+        except Exception as exc:  # noqa: BLE001 - any compiler failure
+            print(f"WARNING: compiled event search not built ({exc}); using the NumPy version")
+
+    def build_extension(self, ext):
+        try:
+            super().build_extension(ext)
+        except Exception as exc:  # noqa: BLE001
+            print(f"WARNING: {ext.name} not built ({exc}); using the NumPy version")
+
+
+setup(
+    ext_modules=[
+        Extension(
+            "hasta_ctrl._march",
+            ["hasta_ctrl/_march.c"],
+            extra_compile_args=["-O3", "-std=c99", "-fno-fast-math", "-fcx-fortran-rules", "-fno-math-errno"],
+        )
+    ],
+    cmdclass={"build_ext": OptionalBuildExt},
+)
