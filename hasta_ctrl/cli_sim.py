@@ -44,6 +44,11 @@ def register(subparsers) -> None:
         help="steady-state tolerance on 10 apexes [m] (default 1e-9)",
     )
     sweep.add_argument("--max-hops", type=int, default=300, help="hop limit (default 300)")
+    sweep.add_argument(
+        "--toe-clearance",
+        action="store_true",
+        help="also report the last hop's toe clearance (slower)",
+    )
     sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
     sweep.set_defaults(func=cmd_sweep)
 

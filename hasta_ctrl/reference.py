@@ -106,9 +106,11 @@ def _event(fun, terminal: bool, direction: float):
     return fun
 
 
-def _flight_events():
+def _flight_events(toe_clearance: bool = True):
     touchdown = _event(lambda t, z: z[2], True, -1.0)
     body_max = _event(lambda t, z: z[1], False, -1.0)
+    if not toe_clearance:
+        return [touchdown, body_max]
     toe_max = _event(lambda t, z: z[3], False, -1.0)
     return [touchdown, body_max, toe_max]
 
@@ -158,6 +160,7 @@ class _Phases:
         liftoff_delay_s,
         dense=False,
         t_eval=None,
+        toe_clearance=True,
     ):
         self.params = params
         self.kw = dict(method=method, rtol=rtol, atol=atol, max_step=max_step, dense_output=dense)
@@ -166,7 +169,7 @@ class _Phases:
         self.robot_guards = robot_guards
         self.liftoff_delay_s = liftoff_delay_s
         self.rhs = {FLIGHT: _make_rhs(params, FLIGHT), STANCE: _make_rhs(params, STANCE)}
-        self.flight_events = _flight_events()
+        self.flight_events = _flight_events(toe_clearance)
         self.liftoff = _liftoff_event(params.robot.l)
 
     def _teval(self, t0, t1):
@@ -198,6 +201,8 @@ class _Phases:
         xb = (
             [z0[0], z_end[0], *sol.y_events[1][:, 0]] if len(sol.y_events[1]) else [z0[0], z_end[0]]
         )
+        if len(sol.y_events) < 3:  # toe clearance not asked for
+            return sol, t_end, z_end, max(xb), math.nan, landed
         xt = (
             [z0[2], z_end[2], *sol.y_events[2][:, 2]] if len(sol.y_events[2]) else [z0[2], z_end[2]]
         )
@@ -251,15 +256,26 @@ def reference_run(
     robot_guards: bool = False,
     liftoff_delay_s: float = 0.150,
     fixed_hops: int | None = None,
+    toe_clearance: bool = True,
 ) -> ReferenceResult:
     """Hop from release until steady state, failure or the hop limit (see module docstring).
+
+    ``toe_clearance=False`` leaves out the toe-maximum event (``toe_clearance_m`` is NaN).
 
     With ``fixed_hops=N`` exactly ``N`` hops (each flight and its stance) are simulated with no
     convergence stopping; status is ``"ok"`` (or ``"no_liftoff"``) and ``apex_m`` NaN: use the
     per-hop arrays.
     """
     ph = _Phases(
-        params, method, rtol, atol, max_step, stance_limit_s, robot_guards, liftoff_delay_s
+        params,
+        method,
+        rtol,
+        atol,
+        max_step,
+        stance_limit_s,
+        robot_guards,
+        liftoff_delay_s,
+        toe_clearance=toe_clearance,
     )
     l = params.robot.l  # noqa: E741
     apexes: list[float] = []

@@ -19,6 +19,7 @@ from hasta_ctrl.simulate import SimOptions, simulate
 
 __all__ = [
     "SWEEP_COLUMNS",
+    "SWEEP_OPTIONS",
     "TIE_M",
     "default_grid",
     "parse_values",
@@ -34,6 +35,8 @@ __all__ = [
 SWEEP_COLUMNS = ("k_l", "d_l", "E_in", "k_g", "d_g", "apex_m", "apex_std_m", "hops", "status")
 #: The paper's tie rule: legs whose apex is within 1 mm of the best are ties.
 TIE_M = 1e-3
+#: Sweeps report steady-state apexes; the per-hop toe clearance is not part of their table.
+SWEEP_OPTIONS = SimOptions(toe_clearance=False)
 _ORDER = ("k_l", "d_l", "E_in", "k_g", "d_g")
 
 
@@ -117,10 +120,11 @@ def grid_batch(grid: dict[str, np.ndarray]) -> ParamBatch:
 
 
 def run_sweep(grid: dict | None = None, options: SimOptions | None = None, progress=None):
-    """Simulate every run of ``grid`` (default: Table I's) and return the per-run table
-    (columns :data:`SWEEP_COLUMNS` first; see :meth:`BatchResult.to_frame`)."""
+    """Simulate every run of ``grid`` (default: Table I's) with ``options`` (default
+    :data:`SWEEP_OPTIONS`) and return the per-run table (columns :data:`SWEEP_COLUMNS` first;
+    see :meth:`BatchResult.to_frame`)."""
     batch = grid_batch(default_grid() if grid is None else grid)
-    return simulate(batch, options, progress=progress).to_frame()
+    return simulate(batch, options or SWEEP_OPTIONS, progress=progress).to_frame()
 
 
 def best_leg_table(frame, tie_m: float = TIE_M):
@@ -150,7 +154,8 @@ def best_leg_table(frame, tie_m: float = TIE_M):
 
     def joined(sub):
         text = sub.groupby(keys)["k_l"].agg(lambda v: ";".join(f"{x:g}" for x in v))
-        return text.reindex(out.index).fillna("").astype(str)
+        text = text.reindex(out.index).astype(object)
+        return text.where(text.notna(), "").astype(str)
 
     out["tied_k_l"] = joined(ok[ok["apex_m"] >= by_ok["apex_m"].transform("max") - tie_m])
     out["failed_k_l"] = joined(frame[frame["status"] != "ok"])
