@@ -28,7 +28,13 @@ setup(
         Extension(
             "hasta_ctrl._march",
             ["hasta_ctrl/_march.c"],
-            extra_compile_args=["-O3", "-std=c99", "-fno-fast-math", "-fcx-fortran-rules", "-fno-math-errno"],
+            extra_compile_args=[
+                "-O3",
+                "-std=c99",
+                "-fno-fast-math",
+                "-fcx-fortran-rules",
+                "-fno-math-errno",
+            ],
         )
     ],
     cmdclass={"build_ext": OptionalBuildExt},
