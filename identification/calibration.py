@@ -105,8 +105,10 @@ class LinearMap:
 
     def __call__(self, x):
         """The mapped value at ``x``."""
-        return self.slope * np.asarray(x, float) + self.intercept if np.ndim(x) else (
-            self.slope * float(x) + self.intercept
+        return (
+            self.slope * np.asarray(x, float) + self.intercept
+            if np.ndim(x)
+            else (self.slope * float(x) + self.intercept)
         )
 
     def inverse(self, y: float) -> float:
@@ -217,15 +219,22 @@ def _studentized(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return r / np.sqrt(np.clip(s2_i, 1e-300, None) * (1 - h))
 
 
-def _coupling(y: np.ndarray, own: np.ndarray, other: np.ndarray, own_name: str, other_name: str,
-              what: str) -> dict:
+def _coupling(
+    y: np.ndarray, own: np.ndarray, other: np.ndarray, own_name: str, other_name: str, what: str
+) -> dict:
     """Regress ``y ~ 1 + own + other``; is ``other``'s coefficient significant?"""
     from scipy.special import stdtr
 
     if y.size < 4 or np.ptp(other) == 0:
-        return {"quantity": what, "vs": [own_name, other_name], "coefficient": None,
-                "ci95": None, "p_value": None, "significant": None,
-                "note": f"{other_name} does not vary; coupling not testable"}
+        return {
+            "quantity": what,
+            "vs": [own_name, other_name],
+            "coefficient": None,
+            "ci95": None,
+            "p_value": None,
+            "significant": None,
+            "note": f"{other_name} does not vary; coupling not testable",
+        }
     X = np.column_stack([own, other, np.ones_like(own)])
     coef, _, r, dof, XtX_inv = _ols(X, y)
     # heteroscedasticity-robust (HC3) covariance: the fits' errors grow with the damping,
@@ -280,8 +289,10 @@ class GroundMapping:
         out = []
         for name, v, m in (("K_p", K_p, self.k_g), ("K_d", K_d, self.d_g)):
             if m.x_range is not None and not (m.x_range[0] <= v <= m.x_range[1]):
-                out.append(f"{name} = {v:.6g} is outside the calibrated range "
-                           f"[{m.x_range[0]:.6g}, {m.x_range[1]:.6g}]")
+                out.append(
+                    f"{name} = {v:.6g} is outside the calibrated range "
+                    f"[{m.x_range[0]:.6g}, {m.x_range[1]:.6g}]"
+                )
         return out
 
     def to_dict(self) -> dict:
@@ -304,8 +315,14 @@ class GroundMapping:
                 raise ValueError(f"{where}: missing key {key!r}")
         k_g = LinearMap.from_dict(d["k_g"], f"{where} k_g")
         d_g = LinearMap.from_dict(d["d_g"], f"{where} d_g")
-        return cls(k_g=k_g, d_g=d_g, units=d.get("units") or dict(UNITS),
-                   coupling=d.get("coupling"), data=d.get("data"), excluded=d.get("excluded"))
+        return cls(
+            k_g=k_g,
+            d_g=d_g,
+            units=d.get("units") or dict(UNITS),
+            coupling=d.get("coupling"),
+            data=d.get("data"),
+            excluded=d.get("excluded"),
+        )
 
     def save(self, path) -> None:
         """Write ``mapping.json`` (atomically: a temporary file moved into place)."""
@@ -322,8 +339,9 @@ class GroundMapping:
         try:
             d = json.loads(path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
-            raise ValueError(f"mapping {path}: not valid JSON ({exc.msg}, line {exc.lineno})") \
-                from None
+            raise ValueError(
+                f"mapping {path}: not valid JSON ({exc.msg}, line {exc.lineno})"
+            ) from None
         return cls.from_dict(d, f"mapping {path}")
 
 
@@ -389,11 +407,14 @@ def read_manifest(path):
                 continue
             if not np.isfinite(v):
                 what = "missing" if r == "" else f"not a finite number ({r!r})"
-                raise ValueError(f"manifest {path}, row {i + 2} ({df['file'].iat[i]}): "
-                                 f"{col} is {what}")
+                raise ValueError(
+                    f"manifest {path}, row {i + 2} ({df['file'].iat[i]}): {col} is {what}"
+                )
             if col in ("m_w", "length_scale") and v <= 0:
-                raise ValueError(f"manifest {path}, row {i + 2} ({df['file'].iat[i]}): "
-                                 f"{col} must be positive, got {r}")
+                raise ValueError(
+                    f"manifest {path}, row {i + 2} ({df['file'].iat[i]}): "
+                    f"{col} must be positive, got {r}"
+                )
         df[col] = num
     try:  # repeats are usually 1, 2, 3; keep them as labels otherwise
         rep = pd.to_numeric(df["repeat"])
@@ -467,8 +488,11 @@ class CalibrationResult:
                 continue
             verdict = "not significant"
             if c["significant"]:
-                verdict = "significant and relevant" if c["relevant"] else (
-                    f"significant but below {RELEVANT_COUPLING:.0%} over the range")
+                verdict = (
+                    "significant and relevant"
+                    if c["relevant"]
+                    else (f"significant but below {RELEVANT_COUPLING:.0%} over the range")
+                )
             lines.append(
                 f"cross-coupling: {c['quantity']} vs {c['coefficient_of']}: "
                 f"{c['coefficient']:.4g} (95% [{c['ci95'][0]:.4g}, {c['ci95'][1]:.4g}], "
@@ -503,8 +527,7 @@ class _Staging:
             raise NotADirectoryError(f"--out {self.out} exists and is not a directory")
         try:
             self.out.parent.mkdir(parents=True, exist_ok=True)
-            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.tmp-",
-                                             dir=self.out.parent))
+            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.tmp-", dir=self.out.parent))
         except OSError as exc:
             raise OSError(f"cannot write to --out {self.out}: {exc.strerror or exc}") from None
         self.done = False
@@ -545,25 +568,53 @@ def _fit_one(row: dict):
     y0 = None if y0 is None or not np.isfinite(y0) else float(y0)
     track = row["track"] or None
     try:
-        fit = fit_tracker_trial(frame, float(row["m_w"]), track=track, column=row["column"],
-                                trial=name, y0=y0, length_scale=scale)
+        fit = fit_tracker_trial(
+            frame,
+            float(row["m_w"]),
+            track=track,
+            column=row["column"],
+            trial=name,
+            y0=y0,
+            length_scale=scale,
+        )
     except OscillationFitError as exc:
         reason = str(exc)
         prefix = f"trial {name}: "
-        reason = reason[len(prefix):] if reason.startswith(prefix) else reason
+        reason = reason[len(prefix) :] if reason.startswith(prefix) else reason
         return TrialRecord(row, None, None, None, "failed", reason)
     cols = frame.columns
-    sub = frame[track or list(dict.fromkeys(cols.get_level_values(0)))[0]] \
-        if getattr(cols, "nlevels", 1) == 2 else frame
+    sub = (
+        frame[track or list(dict.fromkeys(cols.get_level_values(0)))[0]]
+        if getattr(cols, "nlevels", 1) == 2
+        else frame
+    )
     t = np.asarray(frame.index, float)
     y = np.asarray(sub[row["column"]], float) * scale
     return TrialRecord(row, t, y, fit, "ok")
 
 
 _FIT_COLUMNS = (
-    "k_g", "d_g", "r2", "k_g_se", "k_g_ci95_lo", "k_g_ci95_hi", "d_g_se", "d_g_ci95_lo",
-    "d_g_ci95_hi", "A", "alpha", "beta", "phi", "offset", "zeta", "noise", "n_samples",
-    "t_release", "t_start", "t_end", "offset_fitted",
+    "k_g",
+    "d_g",
+    "r2",
+    "k_g_se",
+    "k_g_ci95_lo",
+    "k_g_ci95_hi",
+    "d_g_se",
+    "d_g_ci95_lo",
+    "d_g_ci95_hi",
+    "A",
+    "alpha",
+    "beta",
+    "phi",
+    "offset",
+    "zeta",
+    "noise",
+    "n_samples",
+    "t_release",
+    "t_start",
+    "t_end",
+    "offset_fitted",
 )
 
 
@@ -634,8 +685,10 @@ def _assemble(manifest_path, df, records, r2_min, threshold, pd) -> CalibrationR
             for i, tv in zip(idx, ts, strict=True):
                 if abs(tv) > threshold:
                     use[i] = False
-                    reasons[i].append(f"{q} studentized residual {tv:+.2f} vs {x} exceeds "
-                                      f"{threshold:g} (left out of the {q} map)")
+                    reasons[i].append(
+                        f"{q} studentized residual {tv:+.2f} vs {x} exceeds "
+                        f"{threshold:g} (left out of the {q} map)"
+                    )
         used[q] = use
     status = fits["status"].to_numpy(object).copy()
     reason = fits["reason"].to_numpy(object).copy()
@@ -677,10 +730,12 @@ def _assemble(manifest_path, df, records, r2_min, threshold, pd) -> CalibrationR
         {"file": r["file"], "status": r["status"], "reason": r["reason"]}
         for _, r in fits[fits["status"] != "ok"].iterrows()
     ]
-    mapping = GroundMapping(k_g=map_k, d_g=map_d, units=dict(UNITS), coupling=coupling,
-                            data=data, excluded=excluded)
-    return CalibrationResult(manifest=manifest_path, fits=fits, mapping=mapping,
-                             trials=records, seconds=0.0)
+    mapping = GroundMapping(
+        k_g=map_k, d_g=map_d, units=dict(UNITS), coupling=coupling, data=data, excluded=excluded
+    )
+    return CalibrationResult(
+        manifest=manifest_path, fits=fits, mapping=mapping, trials=records, seconds=0.0
+    )
 
 
 def compare_to_truth(result: CalibrationResult, truth_json_path) -> dict:
@@ -704,7 +759,8 @@ def compare_to_truth(result: CalibrationResult, truth_json_path) -> dict:
             "true_intercept": float(t["intercept"]),
             "intercept": lm.intercept,
             "intercept_rel_error": (lm.intercept / float(t["intercept"]) - 1)
-            if float(t["intercept"]) != 0 else float("nan"),
+            if float(t["intercept"]) != 0
+            else float("nan"),
             "slope_ci95": list(lm.slope_ci95),
             "true_slope_in_ci95": bool(lm.slope_ci95[0] <= float(t["slope"]) <= lm.slope_ci95[1]),
         }

@@ -24,9 +24,16 @@ def plot_all(result, out_dir) -> list[Path]:
 
 def _order(result):
     f = result.fits
-    return sorted(range(len(f)), key=lambda i: (
-        float(f["m_w"].iat[i]), float(f["K_p"].iat[i]), float(f["K_d"].iat[i]),
-        str(f["repeat"].iat[i]), str(f["file"].iat[i])))
+    return sorted(
+        range(len(f)),
+        key=lambda i: (
+            float(f["m_w"].iat[i]),
+            float(f["K_p"].iat[i]),
+            float(f["K_d"].iat[i]),
+            str(f["repeat"].iat[i]),
+            str(f["file"].iat[i]),
+        ),
+    )
 
 
 def plot_trials(result, out_dir) -> list[Path]:
@@ -43,18 +50,27 @@ def plot_trials(result, out_dir) -> list[Path]:
     for page, start in enumerate(range(0, len(order), per), start=1):
         idx = order[start : start + per]
         fig, axes = plt.subplots(*PANELS, figsize=(11, 12), squeeze=False)
-        for ax in axes.flat[len(idx):]:
+        for ax in axes.flat[len(idx) :]:
             ax.set_visible(False)
         for ax, i in zip(axes.flat, idx, strict=False):
             rec = result.trials[i]
             row = result.fits.iloc[i]
-            title = (f"m_w {row['m_w']:g} kg, K_p {row['K_p']:g}, K_d {row['K_d']:g}, "
-                     f"#{row['repeat']}")
+            title = (
+                f"m_w {row['m_w']:g} kg, K_p {row['K_p']:g}, K_d {row['K_d']:g}, #{row['repeat']}"
+            )
             ax.set_title(title, fontsize=7)
             ax.tick_params(labelsize=6)
             if rec.fit is None:
-                ax.text(0.5, 0.5, f"{row['status']}:\n{_wrap(row['reason'])}", fontsize=6,
-                        ha="center", va="center", transform=ax.transAxes, color="firebrick")
+                ax.text(
+                    0.5,
+                    0.5,
+                    f"{row['status']}:\n{_wrap(row['reason'])}",
+                    fontsize=6,
+                    ha="center",
+                    va="center",
+                    transform=ax.transAxes,
+                    color="firebrick",
+                )
                 ax.set_xticks([])
                 ax.set_yticks([])
                 continue
@@ -68,15 +84,24 @@ def plot_trials(result, out_dir) -> list[Path]:
             color = "tab:blue" if row["status"] == "ok" else "tab:orange"
             ax.plot(tt, (fit.predict(tt) - fit.offset) * 1e3, "-", lw=0.9, color=color)
             ax.axvline(fit.t_release, color="0.7", lw=0.6, ls=":")
-            ax.text(0.98, 0.04, f"k_g {fit.k_g:.0f} N/m\nd_g {fit.d_g:.1f} N s/m\n"
-                    f"R² {fit.r2:.3f}", fontsize=6, ha="right", va="bottom",
-                    transform=ax.transAxes)
+            ax.text(
+                0.98,
+                0.04,
+                f"k_g {fit.k_g:.0f} N/m\nd_g {fit.d_g:.1f} N s/m\nR² {fit.r2:.3f}",
+                fontsize=6,
+                ha="right",
+                va="bottom",
+                transform=ax.transAxes,
+            )
         for ax in axes[-1]:
             ax.set_xlabel("t [s]", fontsize=7)
         for ax in axes[:, 0]:
             ax.set_ylabel("y - offset [mm]", fontsize=7)
-        fig.suptitle(f"{result.manifest.name}: trials {start + 1}-{start + len(idx)} "
-                     "(dots: marker; line: fit; dotted: release)", fontsize=9)
+        fig.suptitle(
+            f"{result.manifest.name}: trials {start + 1}-{start + len(idx)} "
+            "(dots: marker; line: fit; dotted: release)",
+            fontsize=9,
+        )
         fig.tight_layout(rect=(0, 0, 1, 0.97))
         path = out_dir / f"trials_{page:02d}.png"
         fig.savefig(path, dpi=90)
@@ -109,21 +134,41 @@ def plot_mapping(result, out_dir) -> Path:
         used = f[f"used_{q}"].to_numpy(bool)
         for j, w in enumerate(weights):
             s = used & (f["m_w"].to_numpy(float) == w)
-            ax.plot(x_all[s], y_all[s], markers[j % len(markers)], ms=4, mfc="none",
-                    label=f"m_w = {w:g} kg")
+            ax.plot(
+                x_all[s],
+                y_all[s],
+                markers[j % len(markers)],
+                ms=4,
+                mfc="none",
+                label=f"m_w = {w:g} kg",
+            )
         out = ~used & np.isfinite(y_all)
         if out.any():
-            ax.plot(x_all[out], y_all[out], "x", color="firebrick", ms=6,
-                    label=f"left out ({int(out.sum())})")
+            ax.plot(
+                x_all[out],
+                y_all[out],
+                "x",
+                color="firebrick",
+                ms=6,
+                label=f"left out ({int(out.sum())})",
+            )
         xs = np.linspace(*lm.x_range, 200)
         lo, hi = lm.band(xs)
         ax.fill_between(xs, lo, hi, color="tab:blue", alpha=0.25, label="95 % band of the line")
-        ax.plot(xs, lm(xs), "-", color="tab:blue",
-                label=f"{q} = {lm.slope:.4g} {lm.vs} + {lm.intercept:.4g}  (R² {lm.r2:.4f})")
+        ax.plot(
+            xs,
+            lm(xs),
+            "-",
+            color="tab:blue",
+            label=f"{q} = {lm.slope:.4g} {lm.vs} + {lm.intercept:.4g}  (R² {lm.r2:.4f})",
+        )
         ax.set_xlabel(f"{lm.vs} [{m.units.get(lm.vs, 'as programmed')}]")
         ax.set_ylabel(f"{q} [{unit}]")
-        ax.set_title(f"{q} = f({lm.vs}): slope {lm.slope:.4g} "
-                     f"[{lm.slope_ci95[0]:.4g}, {lm.slope_ci95[1]:.4g}] (95 %)", fontsize=9)
+        ax.set_title(
+            f"{q} = f({lm.vs}): slope {lm.slope:.4g} "
+            f"[{lm.slope_ci95[0]:.4g}, {lm.slope_ci95[1]:.4g}] (95 %)",
+            fontsize=9,
+        )
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()

@@ -22,10 +22,18 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--r2-min", type=float, default=0.9,
-                   help="fits with a lower R^2 are left out of the maps (default 0.9)")
-    p.add_argument("--outlier-threshold", type=float, default=3.0,
-                   help="studentized-residual limit for outliers (default 3)")
+    p.add_argument(
+        "--r2-min",
+        type=float,
+        default=0.9,
+        help="fits with a lower R^2 are left out of the maps (default 0.9)",
+    )
+    p.add_argument(
+        "--outlier-threshold",
+        type=float,
+        default=3.0,
+        help="studentized-residual limit for outliers (default 3)",
+    )
     p.set_defaults(func=_calibrate)
 
     g = subparsers.add_parser(
@@ -51,8 +59,10 @@ def _calibrate(args) -> int:
         outlier_threshold=args.outlier_threshold,
     )
     print(result.summary())
-    print(f"wrote {args.out}/fits.csv and {args.out}/mapping.json"
-          + ("" if args.no_figures else " and figures"))
+    print(
+        f"wrote {args.out}/fits.csv and {args.out}/mapping.json"
+        + ("" if args.no_figures else " and figures")
+    )
     return 0
 
 

@@ -40,12 +40,13 @@ class FiveBar:
         for name in ("l1", "l2"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"FiveBar: link length {name} must be positive and finite, "
-                                 f"got {value!r}")
+                raise ValueError(
+                    f"FiveBar: link length {name} must be positive and finite, got {value!r}"
+                )
 
     def _root(self, theta) -> np.ndarray:
         th = np.asarray(theta, dtype=float)
-        arg = -self.l1**2 / 2 + self.l2**2 + (self.l1**2 / 2) * np.cos(2 * th)
+        arg = -(self.l1**2) / 2 + self.l2**2 + (self.l1**2 / 2) * np.cos(2 * th)
         bad = ~(arg > 0)
         if np.any(bad):
             first = float(np.ravel(th)[np.flatnonzero(np.ravel(bad))[0]])

@@ -94,7 +94,11 @@ class OscillationFit:
     def predict(self, t) -> np.ndarray:
         """The fitted model's position [m] at times ``t`` [s]."""
         return oscillation_model(
-            np.asarray(t, float) - self.t_start, self.A, self.omega_d, self.beta, self.phi,
+            np.asarray(t, float) - self.t_start,
+            self.A,
+            self.omega_d,
+            self.beta,
+            self.phi,
             self.offset,
         )
 
@@ -162,7 +166,7 @@ def _initial_guess(t, y, s, trial, sigma0, c0):
         for c in tc[1:]:
             if c - keep[-1] > 0.5 * math.pi / omega:
                 keep.append(c)
-        keep = np.asarray(keep[: 12])
+        keep = np.asarray(keep[:12])
         if keep.size >= 3:
             half = np.median(np.diff(keep))
             if 0.5 < (math.pi / half) / omega < 2.0:
@@ -316,8 +320,10 @@ def fit_oscillation(
     for _ in range(3):
         tau, yy = tau_all[:n_end], y_all[:n_end]
         if tau.size < min_samples:
-            raise _fail(trial, f"too few samples: {tau.size} in the free oscillation, need at "
-                               f"least {min_samples}")
+            raise _fail(
+                trial,
+                f"too few samples: {tau.size} in the free oscillation, need at least {min_samples}",
+            )
         res, jac = make_fun(tau, yy)
         sol = least_squares(res, p, jac=jac, method="lm", x_scale="jac")
         p = sol.x
@@ -377,8 +383,7 @@ def fit_oscillation(
     q = float(stdtrit(max(dof, 1), 0.975))
     stderr = {k: float(v) for k, v in zip(names, se, strict=True)}
     ci95 = {
-        k: (float(v - q * e), float(v + q * e))
-        for k, v, e in zip(names, values, se, strict=True)
+        k: (float(v - q * e), float(v + q * e)) for k, v, e in zip(names, values, se, strict=True)
     }
     # the release: the model's velocity zero nearest to the first fitted sample
     k = round((ph + math.atan(b / w)) / math.pi)
@@ -434,8 +439,8 @@ def fit_tracker_trial(
     if column not in sub.columns:
         where = f" of track {name!r}" if name else ""
         raise _fail(
-            trial, f"column {column!r} not found{where} (columns: "
-                   f"{', '.join(map(str, sub.columns))})"
+            trial,
+            f"column {column!r} not found{where} (columns: {', '.join(map(str, sub.columns))})",
         )
     t = np.asarray(frame.index, dtype=float)
     y = np.asarray(sub[column], dtype=float)
@@ -490,8 +495,9 @@ def simulate_release(
     free = t >= t_rel
     tau = t[free] - t_rel
     x0, v0 = -depth, tremor * 2 * math.pi * f_tr
-    y[free] = eq + np.exp(-beta * tau) * (x0 * np.cos(w * tau) + (v0 + beta * x0) / w * np.sin(
-        w * tau))
+    y[free] = eq + np.exp(-beta * tau) * (
+        x0 * np.cos(w * tau) + (v0 + beta * x0) / w * np.sin(w * tau)
+    )
     if noise > 0:
         y = y + rng.normal(0.0, noise, n)
     if drop_rate > 0:

@@ -82,18 +82,30 @@ def generate(folder: Path) -> dict:
                 for rep in range(1, REPEATS + 1):
                     name = f"m{m_w:.1f}_Kp{K_p:.0f}_Kd{K_d:.0f}_r{rep}.txt"
                     k_g = (TRUE_K["slope"] * K_p + TRUE_K["intercept"]) * (
-                        1 + SCATTER_K * rng.standard_normal())
+                        1 + SCATTER_K * rng.standard_normal()
+                    )
                     d_g = (TRUE_D["slope"] * K_d + TRUE_D["intercept"]) * (
-                        1 + SCATTER_D * rng.standard_normal())
+                        1 + SCATTER_D * rng.standard_normal()
+                    )
                     depth = rng.uniform(0.015, 0.025)
                     beta = d_g / (2 * m_w)
                     t_free = math.log(depth / NOISE_M) / beta + rng.uniform(0.3, 0.6)
                     y_unloaded = rng.uniform(0.08, 0.6)
                     t, y, t_rel = simulate_release(
-                        k_g, d_g, m_w, depth=depth, rate=RATE_HZ,
-                        t_rest=rng.uniform(0.3, 0.6), t_push=rng.uniform(0.15, 0.3),
-                        t_hold=rng.uniform(0.3, 0.6), t_free=t_free, noise=NOISE_M,
-                        drop_rate=DROP_RATE, tremor=TREMOR_M, y_unloaded=y_unloaded, rng=rng,
+                        k_g,
+                        d_g,
+                        m_w,
+                        depth=depth,
+                        rate=RATE_HZ,
+                        t_rest=rng.uniform(0.3, 0.6),
+                        t_push=rng.uniform(0.15, 0.3),
+                        t_hold=rng.uniform(0.3, 0.6),
+                        t_free=t_free,
+                        noise=NOISE_M,
+                        drop_rate=DROP_RATE,
+                        tremor=TREMOR_M,
+                        y_unloaded=y_unloaded,
+                        rng=rng,
                     )
                     t = t + rng.integers(0, 200) / RATE_HZ  # clip start frame
                     t_rel = t_rel + (t[0] - 0.0)
@@ -105,26 +117,57 @@ def generate(folder: Path) -> dict:
                     fmt = FORMATS[i % len(FORMATS)]
                     layout, delim, dec, number_format, minus, bom, nl, two = fmt
                     frame = _frame(t, y, x, two, rng)
-                    write_tracker(trials_dir / name, frame, layout=layout, delimiter=delim,
-                                  decimal=dec, number_format=number_format, minus=minus,
-                                  bom=bom, newline=nl)
+                    write_tracker(
+                        trials_dir / name,
+                        frame,
+                        layout=layout,
+                        delimiter=delim,
+                        decimal=dec,
+                        number_format=number_format,
+                        minus=minus,
+                        bom=bom,
+                        newline=nl,
+                    )
                     m_manifest = 2.5 if name == WRONG_WEIGHT else m_w
-                    manifest.append({
-                        "file": f"trials/{name}", "m_w": m_manifest, "K_p": K_p, "K_d": K_d,
-                        "repeat": rep, "track": "weight" if two else "", "column": "y",
-                        "format": number_format,
-                    })
-                    truth_trials.append({
-                        "file": f"trials/{name}", "m_w": m_w, "K_p": K_p, "K_d": K_d,
-                        "repeat": rep, "k_g": k_g, "d_g": d_g,
-                        "zeta": d_g / (2 * math.sqrt(k_g * m_w)), "format": number_format,
-                        "layout": layout, "delimiter": delim, "decimal": dec,
-                        "t_release": t_rel, "depth_m": depth,
-                        "y_unloaded_m": y_unloaded, "static_sag_m": G * m_w / k_g,
-                        "defect": ("tracking lost 30 ms after the release" if name == LOST_TRACK
-                                   else "manifest m_w 2.5 kg, true 4.0 kg"
-                                   if name == WRONG_WEIGHT else None),
-                    })
+                    manifest.append(
+                        {
+                            "file": f"trials/{name}",
+                            "m_w": m_manifest,
+                            "K_p": K_p,
+                            "K_d": K_d,
+                            "repeat": rep,
+                            "track": "weight" if two else "",
+                            "column": "y",
+                            "format": number_format,
+                        }
+                    )
+                    truth_trials.append(
+                        {
+                            "file": f"trials/{name}",
+                            "m_w": m_w,
+                            "K_p": K_p,
+                            "K_d": K_d,
+                            "repeat": rep,
+                            "k_g": k_g,
+                            "d_g": d_g,
+                            "zeta": d_g / (2 * math.sqrt(k_g * m_w)),
+                            "format": number_format,
+                            "layout": layout,
+                            "delimiter": delim,
+                            "decimal": dec,
+                            "t_release": t_rel,
+                            "depth_m": depth,
+                            "y_unloaded_m": y_unloaded,
+                            "static_sag_m": G * m_w / k_g,
+                            "defect": (
+                                "tracking lost 30 ms after the release"
+                                if name == LOST_TRACK
+                                else "manifest m_w 2.5 kg, true 4.0 kg"
+                                if name == WRONG_WEIGHT
+                                else None
+                            ),
+                        }
+                    )
                     i += 1
     with open(folder / "manifest.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, fieldnames=list(manifest[0]))
