@@ -55,13 +55,16 @@ class Functional:
         modal = (self.a * np.exp(self.lam * s[:, None])).real.sum(axis=1)
         return c[:, 0] + s * (c[:, 1] + s * c[:, 2]) + modal
 
-    def integral_of_square(self, duration: np.ndarray) -> np.ndarray:
+    def integral_of_square(self, duration: np.ndarray, backend: str = "auto") -> np.ndarray:
         """``int_0^T (Re sum_i a_i e^{lam_i s})^2 ds`` in closed form, using
         ``(Re x)^2 = (Re x^2 + |x|^2) / 2`` and ``int_0^T e^{mu s} ds = (e^{mu T} - 1) / mu``.
 
-        Used for damper rates, whose polynomial part is zero.
+        Used for damper rates, whose polynomial part is zero. ``backend``: ``"auto"`` (the
+        compiled kernel when built), ``"numpy"`` or ``"compiled"``.
         """
-        compiled = kernels()
+        compiled = kernels() if backend != "numpy" else None
+        if backend == "compiled" and compiled is None:
+            raise RuntimeError("the compiled kernels are not built (hasta_ctrl/_march.c)")
         if compiled is not None and self.a.shape[1] <= 64:
             n, m = self.a.shape
             a = np.ascontiguousarray(self.a, dtype=np.complex128)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from hasta_ctrl.events import first_crossing, maximum_on_interval
+from hasta_ctrl.events import compiled_available, first_crossing, maximum_on_interval
 from hasta_ctrl.modal import Functional
 
 
@@ -87,3 +87,50 @@ def test_maximum_includes_every_local_maximum():
     assert not stuck[0]
     assert best[0] >= dense.max() - 1e-15
     assert best[0] - dense.max() < 1e-12
+
+
+@pytest.mark.skipif(not compiled_available(), reason="C compiler absent at install")
+@pytest.mark.parametrize("direction", [-1, +1])
+def test_compiled_and_numpy_searches_agree(direction):
+    rng = np.random.default_rng(5)
+    n = 2000
+    fn = _random_functionals(rng, n)
+    fast = first_crossing(fn, np.zeros(n), np.full(n, 0.3), direction, backend="compiled")
+    slow = first_crossing(fn, np.zeros(n), np.full(n, 0.3), direction, backend="numpy")
+    np.testing.assert_array_equal(fast[1], slow[1])
+    np.testing.assert_array_equal(fast[2], slow[2])
+    found = fast[1]
+    assert found.sum() > n // 4
+    np.testing.assert_allclose(fast[0][found], slow[0][found], rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif(not compiled_available(), reason="C compiler absent at install")
+def test_compiled_and_numpy_square_integrals_agree():
+    rng = np.random.default_rng(6)
+    fn = _random_functionals(rng, 500)
+    T = rng.uniform(0.0, 0.3, 500)
+    fast = fn.integral_of_square(T, backend="compiled")
+    slow = fn.integral_of_square(T, backend="numpy")
+    np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-18)
+    # and both equal a quadrature of the modal part
+    from scipy.integrate import quad
+
+    for i in range(5):
+        a, lam = fn.a[i], fn.lam[i]
+        val, _ = quad(
+            lambda s, a=a, lam=lam: (a * np.exp(lam * s)).real.sum() ** 2,
+            0,
+            T[i],
+            epsabs=1e-16,
+            epsrel=1e-12,
+            limit=200,
+        )
+        assert fast[i] == pytest.approx(val, rel=1e-9, abs=1e-16)
+
+
+def test_compiled_backend_can_be_required_or_refused():
+    fn = poly(1.0, -1.0, 0.0)
+    with pytest.raises(ValueError, match="unknown backend"):
+        first_crossing(fn, np.zeros(1), np.ones(1), -1, backend="gpu")
+    root, found, _ = first_crossing(fn, np.zeros(1), np.full(1, 2.0), -1, backend="numpy")
+    assert found[0] and root[0] == pytest.approx(1.0, abs=1e-14)

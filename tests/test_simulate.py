@@ -198,3 +198,24 @@ def test_paper_grid_has_no_numerical_failures():
         assert ref.status == r.status[i]
         if ref.status == "ok":
             assert abs(ref.apex_m - r.apex_m[i]) < 1e-8
+
+
+def test_simulator_same_with_numpy_kernels(monkeypatch):
+    """The whole simulation with the compiled kernels and with the NumPy fallback."""
+    import hasta_ctrl._compiled as compiled
+
+    runs = random_params(21, 12)
+    fast = simulate(runs)
+    monkeypatch.setenv("HASTA_NUMPY_KERNELS", "1")
+    compiled.kernels.cache_clear()
+    try:
+        assert compiled.kernels() is None
+        slow = simulate(runs)
+    finally:
+        monkeypatch.delenv("HASTA_NUMPY_KERNELS")
+        compiled.kernels.cache_clear()
+    np.testing.assert_array_equal(fast.status, slow.status)
+    np.testing.assert_array_equal(fast.hops, slow.hops)
+    np.testing.assert_allclose(fast.apex_m, slow.apex_m, rtol=0, atol=1e-12)
+    for name in ("t_touchdown_s", "t_liftoff_s", "E_leg_damper_J", "E_ground_damper_J"):
+        np.testing.assert_allclose(fast.hop[name], slow.hop[name], rtol=0, atol=1e-11)
