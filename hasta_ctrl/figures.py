@@ -51,6 +51,19 @@ def _plt():
     return plt
 
 
+def _panel_grid(plt, nrows: int, ncols: int, figsize):
+    """A grid of map panels sharing their (k_g, d_g) axes."""
+    return plt.subplots(
+        nrows,
+        ncols,
+        figsize=figsize,
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+        constrained_layout=True,
+    )
+
+
 def _edges(values) -> np.ndarray:
     v = np.asarray(values, float)
     if v.size == 1:
@@ -133,14 +146,8 @@ def apex_maps(frame, best, out_dir) -> list[Path]:
     ke, de = _edges(kgs), _edges(dgs)
     paths = []
     for d_l in dls:
-        fig, axes = plt.subplots(
-            len(Es),
-            len(legs),
-            figsize=(3.6 * len(legs) + 1.2, 3.2 * len(Es) + 0.8),
-            squeeze=False,
-            sharex=True,
-            sharey=True,
-            constrained_layout=True,
+        fig, axes = _panel_grid(
+            plt, len(Es), len(legs), (3.6 * len(legs) + 1.2, 3.2 * len(Es) + 0.8)
         )
         for i, E in enumerate(Es):
             row = frame[(frame["d_l"] == d_l) & (frame["E_in"] == E)]
@@ -197,15 +204,7 @@ def best_leg_maps(frame, best, out_dir) -> list[Path]:
     margin_max = 1e3 * np.nanmax(best["margin_m"]) if best["margin_m"].notna().any() else 1.0
     paths = []
     for d_l in dls:
-        fig, axes = plt.subplots(
-            2,
-            len(Es),
-            figsize=(4.0 * len(Es) + 1.0, 8.0),
-            squeeze=False,
-            sharex=True,
-            sharey=True,
-            constrained_layout=True,
-        )
+        fig, axes = _panel_grid(plt, 2, len(Es), (4.0 * len(Es) + 1.0, 8.0))
         mesh = None
         for j, E in enumerate(Es):
             b = best[(best["d_l"] == d_l) & (best["E_in"] == E)]
@@ -295,15 +294,7 @@ def hopping_region_by_energy(frame, out_dir) -> Path:
     ke, de = _edges(kgs), _edges(dgs)
     cmap = ListedColormap(plt.get_cmap("YlGnBu_r")(np.linspace(0.1, 0.8, len(Es))))
     norm = BoundaryNorm(np.arange(len(Es) + 1) - 0.5, len(Es))
-    fig, axes = plt.subplots(
-        len(dls),
-        len(legs),
-        figsize=(3.6 * len(legs) + 1.2, 3.2 * len(dls) + 0.6),
-        squeeze=False,
-        sharex=True,
-        sharey=True,
-        constrained_layout=True,
-    )
+    fig, axes = _panel_grid(plt, len(dls), len(legs), (3.6 * len(legs) + 1.2, 3.2 * len(dls) + 0.6))
     mesh = None
     for i, d_l in enumerate(dls):
         for j, k in enumerate(legs):
@@ -364,15 +355,7 @@ def hopping_region_by_legs(frame, out_dir) -> Path:
     colours = [_FAIL] + list(plt.get_cmap("YlOrBr")(np.linspace(0.08, 0.45, n)))
     cmap = ListedColormap(colours)
     norm = BoundaryNorm(np.arange(n + 2) - 0.5, n + 1)
-    fig, axes = plt.subplots(
-        len(dls),
-        len(Es),
-        figsize=(3.6 * len(Es) + 1.2, 3.2 * len(dls) + 0.6),
-        squeeze=False,
-        sharex=True,
-        sharey=True,
-        constrained_layout=True,
-    )
+    fig, axes = _panel_grid(plt, len(dls), len(Es), (3.6 * len(Es) + 1.2, 3.2 * len(dls) + 0.6))
     mesh = None
     for i, d_l in enumerate(dls):
         for j, E in enumerate(Es):
