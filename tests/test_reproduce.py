@@ -3,6 +3,7 @@
 import csv
 import os
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,19 +111,29 @@ def test_bad_out_dir_below_a_file(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
+def _unwritable_folder(tmp_path):
+    """A folder this process cannot write into: a read-only one, or /proc when running as root
+    (root ignores permission bits, but nothing can create files in procfs)."""
+    if os.geteuid() != 0:
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        locked.chmod(0o500)
+        return locked
+    return Path("/proc/self")
+
+
 def test_bad_out_dir_not_writable(tmp_path):
-    locked = tmp_path / "locked"
-    locked.mkdir()
-    locked.chmod(0o500)
+    locked = _unwritable_folder(tmp_path)
+    before = sorted(p.name for p in locked.iterdir())
     try:
-        with pytest.raises(ValueError, match="cannot"):
+        with pytest.raises(ValueError, match="cannot create the output folder"):
             reproduce(locked / "out", progress=False, grid=TINY, calibration=False)
         with pytest.raises(ValueError, match="cannot write into the output folder"):
             reproduce(locked, progress=False, grid=TINY, calibration=False)
     finally:
-        locked.chmod(0o700)
-    assert list(locked.iterdir()) == []
+        if locked.is_relative_to(tmp_path):
+            locked.chmod(0o700)
+    assert sorted(p.name for p in locked.iterdir()) == before
 
 
 def test_calibration_step_on_the_shipped_synthetic_set(tmp_path):
