@@ -537,6 +537,9 @@ class _Staging:
 
     def commit(self) -> None:
         if not self.out.exists():
+            umask = os.umask(0)
+            os.umask(umask)
+            self.tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private; a folder made here is not
             os.replace(self.tmp, self.out)
         else:
             names = sorted(p.name for p in self.tmp.iterdir())
