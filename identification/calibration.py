@@ -5,9 +5,11 @@ A calibration run (paper Sec. III-B; notes/model.md) fits every trial's free osc
 
     k_g = a_k K_p + b_k,    d_g = a_d K_d + b_d
 
-by least squares with 95 % intervals from the t distribution and R^2, checks cross-coupling
-(``k_g ~ 1 + K_p + K_d`` and ``d_g ~ 1 + K_d + K_p``: is the other gain's coefficient
-significant? tested with heteroscedasticity-robust HC3 standard errors) and inverts the maps
+by weighted least squares (each trial weighted by ``1 / (se_i^2 + tau^2)``: its own fit's
+standard error and the scatter ``tau`` between trials, see :func:`fit_line`) with 95 % intervals
+from the t distribution and R^2, checks cross-coupling (``k_g ~ 1 + K_p + K_d`` and
+``d_g ~ 1 + K_d + K_p``, weighted alike: is the other gain's coefficient significant? tested
+with heteroscedasticity-robust HC3 standard errors) and inverts the maps
 (the gains to program for a wanted ground ``(k_g, d_g)``).
 
 Trials are never dropped silently. Each row of the result has a ``status``:
@@ -28,7 +30,8 @@ in whatever units the controller is programmed in.
 ``mapping.json`` (schema ``hasta-ground-mapping/1``)::
 
     {"schema": ..., "k_g": {"vs": "K_p", "slope", "intercept", "slope_ci95", "intercept_ci95",
-     "r2", "n", "slope_se", "intercept_se", "cov", "residual_std", "x_range"},
+     "r2", "n", "slope_se", "intercept_se", "cov", "residual_std", "x_range", "method",
+     "between_trial_sd"},
      "d_g": {"vs": "K_d", ...}, "units": {...}, "coupling": {...}, "data": {...},
      "excluded": [{"file", "status", "reason"}, ...]}
 """
@@ -98,6 +101,8 @@ class LinearMap:
     cov: tuple[tuple[float, float], tuple[float, float]] | None = None
     residual_std: float = float("nan")
     x_range: tuple[float, float] | None = None
+    method: str = "ols"
+    between_trial_sd: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.slope) and math.isfinite(self.intercept)):
@@ -142,6 +147,8 @@ class LinearMap:
             "cov": None if self.cov is None else [list(r) for r in self.cov],
             "residual_std": self.residual_std,
             "x_range": None if self.x_range is None else list(self.x_range),
+            "method": self.method,
+            "between_trial_sd": self.between_trial_sd,
         }
 
     @classmethod
@@ -165,6 +172,10 @@ class LinearMap:
                 cov=None if cov is None else tuple(tuple(float(v) for v in r) for r in cov),
                 residual_std=float(d.get("residual_std", float("nan"))),
                 x_range=None if xr is None else (float(xr[0]), float(xr[1])),
+                method=str(d.get("method", "ols")),
+                between_trial_sd=(
+                    None if d.get("between_trial_sd") is None else float(d["between_trial_sd"])
+                ),
             )
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{where}: malformed entry ({exc})") from None
@@ -179,8 +190,17 @@ def _ols(X: np.ndarray, y: np.ndarray):
     return coef, s2 * XtX_inv, r, dof, XtX_inv
 
 
-def fit_line(x, y, vs: str) -> LinearMap:
-    """Ordinary least squares ``y = slope x + intercept`` with t-distribution 95 % intervals."""
+def fit_line(x, y, vs: str, se=None) -> LinearMap:
+    """``y = slope x + intercept`` with t-distribution 95 % intervals.
+
+    Without ``se``: ordinary least squares. With ``se`` (each trial's own standard error of
+    ``y``, from its fit): weighted least squares with weights ``1 / (se_i^2 + tau^2)``, where
+    ``tau`` is the scatter between trials beyond their fit uncertainty, chosen (Paule-Mandel) so
+    that the weighted residuals match their degrees of freedom,
+    ``sum r_i^2 / (se_i^2 + tau^2) = n - 2`` (``tau = 0`` if the fit errors alone explain the
+    scatter). Trials whose fits are poorly determined (e.g. heavily damped, under one period)
+    then count less, and the intervals account for both kinds of scatter.
+    """
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     if x.size < 3:
@@ -188,25 +208,68 @@ def fit_line(x, y, vs: str) -> LinearMap:
     if np.ptp(x) == 0:
         raise ValueError(f"fit vs {vs}: all trials have the same {vs} = {x[0]:g}")
     X = np.column_stack([x, np.ones_like(x)])
-    coef, cov, r, dof, _ = _ols(X, y)
+    method, tau = "ols", None
+    if se is None:
+        coef, cov, r, dof, _ = _ols(X, y)
+    else:
+        se = np.asarray(se, float)
+        if se.shape != y.shape or not np.all(np.isfinite(se) & (se > 0)):
+            raise ValueError(f"fit vs {vs}: standard errors must be finite and positive")
+        tau = _between_trial_sd(X, y, se)
+        w = 1.0 / (se**2 + tau**2)
+        coef, cov, r, dof, _ = _ols(X * np.sqrt(w)[:, None], y * np.sqrt(w))
+        cov = np.linalg.inv((X * w[:, None]).T @ X)
+        r = y - X @ coef
+        method = "random-effects WLS"
     q = _t975(dof)
-    se = np.sqrt(np.diag(cov))
+    se_coef = np.sqrt(np.diag(cov))
     sst = float(np.sum((y - y.mean()) ** 2))
     r2 = 1 - float(r @ r) / sst if sst > 0 else float("nan")
     return LinearMap(
         vs=vs,
         slope=float(coef[0]),
         intercept=float(coef[1]),
-        slope_ci95=(float(coef[0] - q * se[0]), float(coef[0] + q * se[0])),
-        intercept_ci95=(float(coef[1] - q * se[1]), float(coef[1] + q * se[1])),
+        slope_ci95=(float(coef[0] - q * se_coef[0]), float(coef[0] + q * se_coef[0])),
+        intercept_ci95=(float(coef[1] - q * se_coef[1]), float(coef[1] + q * se_coef[1])),
         r2=float(r2),
         n=int(x.size),
-        slope_se=float(se[0]),
-        intercept_se=float(se[1]),
+        slope_se=float(se_coef[0]),
+        intercept_se=float(se_coef[1]),
         cov=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))),
         residual_std=float(math.sqrt(float(r @ r) / dof)),
         x_range=(float(x.min()), float(x.max())),
+        method=method,
+        between_trial_sd=None if tau is None else float(tau),
     )
+
+
+def _between_trial_sd(X: np.ndarray, y: np.ndarray, se: np.ndarray) -> float:
+    """Paule-Mandel ``tau``: the root of ``Q(tau^2) = sum w r^2 - (n - 2)``, ``w = 1/(se^2 +
+    tau^2)``, with ``r`` the weighted fit's residuals (``Q`` decreases in ``tau^2``)."""
+    dof = X.shape[0] - X.shape[1]
+
+    def excess(tau2: float) -> float:
+        w = 1.0 / (se**2 + tau2)
+        sw = np.sqrt(w)
+        coef, *_ = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)
+        r = y - X @ coef
+        return float(np.sum(w * r**2)) - dof
+
+    if excess(0.0) <= 0:
+        return 0.0
+    hi = float(np.var(y)) + float(np.max(se)) ** 2
+    while excess(hi) > 0:
+        hi *= 4.0
+    lo = 0.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if excess(mid) > 0:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-12 * hi:
+            break
+    return math.sqrt(0.5 * (lo + hi))
 
 
 def _studentized(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -220,9 +283,17 @@ def _studentized(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def _coupling(
-    y: np.ndarray, own: np.ndarray, other: np.ndarray, own_name: str, other_name: str, what: str
+    y: np.ndarray,
+    own: np.ndarray,
+    other: np.ndarray,
+    own_name: str,
+    other_name: str,
+    what: str,
+    se: np.ndarray | None = None,
 ) -> dict:
-    """Regress ``y ~ 1 + own + other``; is ``other``'s coefficient significant?"""
+    """Regress ``y ~ 1 + own + other``; is ``other``'s coefficient significant?
+
+    With ``se`` the regression is weighted as the maps are (:func:`fit_line`)."""
     from scipy.special import stdtr
 
     if y.size < 4 or np.ptp(other) == 0:
@@ -236,7 +307,12 @@ def _coupling(
             "note": f"{other_name} does not vary; coupling not testable",
         }
     X = np.column_stack([own, other, np.ones_like(own)])
-    coef, _, r, dof, XtX_inv = _ols(X, y)
+    if se is not None:
+        sw = 1.0 / np.sqrt(se**2 + _between_trial_sd(X, y, se) ** 2)
+        X, y_fit = X * sw[:, None], y * sw
+    else:
+        y_fit = y
+    coef, _, r, dof, XtX_inv = _ols(X, y_fit)
     # heteroscedasticity-robust (HC3) covariance: the fits' errors grow with the damping,
     # i.e. with K_d, which would make the plain OLS test report coupling that is not there
     h = np.einsum("ij,jk,ik->i", X, XtX_inv, X)
@@ -713,11 +789,12 @@ def _assemble(manifest_path, df, records, r2_min, threshold, pd) -> CalibrationR
     K_p, K_d = fits["K_p"].to_numpy(float), fits["K_d"].to_numpy(float)
     kg, dg = fits["k_g"].to_numpy(float), fits["d_g"].to_numpy(float)
     uk, ud = used["k_g"], used["d_g"]
-    map_k = fit_line(K_p[uk], kg[uk], "K_p")
-    map_d = fit_line(K_d[ud], dg[ud], "K_d")
+    kg_se, dg_se = fits["k_g_se"].to_numpy(float), fits["d_g_se"].to_numpy(float)
+    map_k = fit_line(K_p[uk], kg[uk], "K_p", se=kg_se[uk])
+    map_d = fit_line(K_d[ud], dg[ud], "K_d", se=dg_se[ud])
     coupling = {
-        "k_g_vs_K_d": _coupling(kg[uk], K_p[uk], K_d[uk], "K_p", "K_d", "k_g"),
-        "d_g_vs_K_p": _coupling(dg[ud], K_d[ud], K_p[ud], "K_d", "K_p", "d_g"),
+        "k_g_vs_K_d": _coupling(kg[uk], K_p[uk], K_d[uk], "K_p", "K_d", "k_g", kg_se[uk]),
+        "d_g_vs_K_p": _coupling(dg[ud], K_d[ud], K_p[ud], "K_d", "K_p", "d_g", dg_se[ud]),
     }
     data = {
         "file": fits["file"].tolist(),

@@ -341,3 +341,29 @@ def test_shipped_synthetic_set_meets_the_targets():
     assert "too few samples" in f.loc["trials/m2.5_Kp2750_Kd32_r2.txt", "reason"]
     assert f.loc["trials/m4.0_Kp3375_Kd44_r3.txt", "status"] == "outlier"
     assert "true 1.2" in format_comparison(cmp)
+
+
+def test_weighted_map_discounts_poorly_determined_trials():
+    """Trials with large fit errors (and a skew, as heavy damping gives) must not drag the map;
+    the between-trial scatter tau is recovered and the intervals cover the truth."""
+    rng = np.random.default_rng(3)
+    x = np.repeat(np.linspace(1500, 4000, 5), 40)
+    truth = 1.2 * x + 600
+    tau = 0.004 * truth  # real scatter between trials
+    se = np.where(rng.random(x.size) < 0.2, 0.03, 0.002) * truth  # 20 % poorly determined
+    se = np.where(x == 1500, se * 1.5, se)
+    y = (
+        truth
+        + rng.normal(0, tau)
+        + rng.normal(0, se)
+        + np.where(se > 0.01 * truth, 0.02, 0) * truth
+    )
+    ols = fit_line(x, y, "K_p")
+    wls = fit_line(x, y, "K_p", se=se)
+    assert wls.method == "random-effects WLS" and ols.method == "ols"
+    assert abs(wls.slope - 1.2) < abs(ols.slope - 1.2)
+    assert wls.intercept_ci95[0] < 600 < wls.intercept_ci95[1]
+    assert wls.slope_ci95[0] < 1.2 < wls.slope_ci95[1]
+    assert wls.between_trial_sd == pytest.approx(np.mean(tau), rel=0.35)
+    with pytest.raises(ValueError, match="standard errors must be finite and positive"):
+        fit_line(x, y, "K_p", se=np.zeros_like(se))
