@@ -34,12 +34,12 @@ def trajectory(
     base = options or SimOptions()
     opts = SimOptions(**{**base.__dict__, "fixed_hops": max(n_hops, 1)})
     chunks = []
-    counter = {"phase": {}}
+    phases_seen: dict[tuple[int, int], int] = {}  # (run, mode) -> phases of that mode so far
 
     def on_phase(idx, mode, t0, phase, duration):
         for j, run in enumerate(idx):
-            k = counter["phase"].get((run, mode), 0)
-            counter["phase"][(run, mode)] = k + 1
+            k = phases_seen.get((run, mode), 0)
+            phases_seen[(run, mode)] = k + 1
             if k > n_hops:
                 continue
             start, stop = t0[j], t0[j] + duration[j]
