@@ -219,3 +219,22 @@ def test_simulator_same_with_numpy_kernels(monkeypatch):
     np.testing.assert_allclose(fast.apex_m, slow.apex_m, rtol=0, atol=1e-12)
     for name in ("t_touchdown_s", "t_liftoff_s", "E_leg_damper_J", "E_ground_damper_J"):
         np.testing.assert_allclose(fast.hop[name], slow.hop[name], rtol=0, atol=1e-11)
+
+
+def test_a_real_period_two_orbit_matches_the_reference():
+    """A stiff leg on damped ground settles into an orbit that alternates two apexes (found by a
+    random search); both simulators call it period_2 with the same apexes."""
+    hp = HopParams.from_values(
+        k_l=7058.975333, d_l=18.047263, E_in=1.441407, k_g=3968.719021, d_g=53.065798
+    )
+    r = simulate(hp)
+    ref = reference_run(hp)
+    assert r.status[0] == ref.status == "period_2"
+    assert np.isnan(r.apex_m[0]) and r.hops[0] == 300
+    cycle = r.cycle_apexes(0)
+    assert len(cycle) == 2 and abs(cycle[0] - cycle[1]) > 1e-4
+    np.testing.assert_allclose(cycle, ref.apexes_m[-2:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r.hop["apex_m"][0, 1:301], ref.apexes_m, rtol=0, atol=1e-12)
+    frame = r.to_frame()
+    assert frame["status"][0] == "period_2" and np.isnan(frame["apex_m"][0])
+    assert frame["cycle_apexes_m"][0].count(";") == 1
