@@ -16,7 +16,9 @@ A hop is one flight followed by one stance; the release flight (from rest, toe a
 * ``not_converged``: neither, at the hop limit; ``apex_m`` is NaN.
 * ``no_liftoff``: a stance lasted ``stance_limit_s`` (1 s) without the leg returning to ``l``.
 * ``no_touchdown``: a flight lasted ``flight_limit_s`` (10 s) without the toe crossing the ground
-  downward (possible only without damping: the toe left the stance below the ground, falling).
+  downward. This happens (with little damping, a stiff leg on soft ground, or none at all) when
+  the leg reaches ``l`` while the robot is still sinking into the ground: the lift-off guard
+  fires with the toe below the surface and falling, and model.md's guards never fire again.
 * ``numerical``: an event search could not decide (tangency to rounding) or a mode is
   near-defective; never seen on the paper's grid, reported rather than guessed.
 
