@@ -262,34 +262,10 @@ def test_cli_bad_input_returns_2_and_writes_nothing(tmp_path, capsys):
         == 2
     )
     assert "cannot write to --out" in capsys.readouterr().err
-    assert (
-        main(
-            [
-                "ground-gains",
-                "--mapping",
-                str(tmp_path / "none.json"),
-                "--k-g",
-                "4400",
-                "--d-g",
-                "35",
-            ]
-        )
-        == 2
-    )
-    assert (
-        main(
-            [
-                "ground-gains",
-                "--mapping",
-                str(tmp_path / "none.json"),
-                "--k-g",
-                "nan",
-                "--d-g",
-                "35",
-            ]
-        )
-        == 2
-    )
+    missing_mapping = str(tmp_path / "none.json")
+    for k_g in ("4400", "nan"):
+        args = ["ground-gains", "--mapping", missing_mapping, "--k-g", k_g, "--d-g", "35"]
+        assert main(args) == 2
     assert "--k-g must be a positive number" in capsys.readouterr().err
 
 

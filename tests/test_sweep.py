@@ -85,54 +85,34 @@ def test_load_grid_from_toml(tmp_path):
         load_grid(tmp_path / "missing.toml")
 
 
+def _row(k_l, k_g, d_g, apex, status):
+    return dict(
+        k_l=k_l,
+        d_l=35.0,
+        E_in=1.0,
+        k_g=k_g,
+        d_g=d_g,
+        apex_m=apex,
+        apex_std_m=0.0 if status == "ok" else np.nan,
+        hops=20 if status == "ok" else 0,
+        status=status,
+    )
+
+
 def test_best_leg_tie_rule():
-    rows = []
-    for kl, apex, status in [(3000, 0.0100, "ok"), (4000, 0.0105, "ok"), (5000, 0.0094, "ok")]:
-        rows.append(
-            dict(
-                k_l=kl,
-                d_l=35.0,
-                E_in=1.0,
-                k_g=4000.0,
-                d_g=20.0,
-                apex_m=apex,
-                apex_std_m=0,
-                hops=20,
-                status=status,
-            )
-        )
-    for kl, apex, status in [
-        (3000, 0.004, "ok"),
-        (4000, np.nan, "no_liftoff"),
-        (5000, 0.008, "ok"),
-    ]:
-        rows.append(
-            dict(
-                k_l=kl,
-                d_l=35.0,
-                E_in=1.0,
-                k_g=5000.0,
-                d_g=20.0,
-                apex_m=apex,
-                apex_std_m=0,
-                hops=20,
-                status=status,
-            )
-        )
-    for kl in (3000, 4000, 5000):
-        rows.append(
-            dict(
-                k_l=kl,
-                d_l=35.0,
-                E_in=1.0,
-                k_g=2400.0,
-                d_g=75.0,
-                apex_m=np.nan,
-                apex_std_m=np.nan,
-                hops=0,
-                status="no_liftoff",
-            )
-        )
+    rows = [
+        _row(kl, 4000.0, 20.0, apex, "ok")
+        for kl, apex in [(3000, 0.0100), (4000, 0.0105), (5000, 0.0094)]
+    ]
+    rows += [
+        _row(kl, 5000.0, 20.0, apex, status)
+        for kl, apex, status in [
+            (3000, 0.004, "ok"),
+            (4000, np.nan, "no_liftoff"),
+            (5000, 0.008, "ok"),
+        ]
+    ]
+    rows += [_row(kl, 2400.0, 75.0, np.nan, "no_liftoff") for kl in (3000, 4000, 5000)]
     table = best_leg_table(pd.DataFrame(rows)).set_index(["k_g", "d_g"])
     a = table.loc[(4000.0, 20.0)]
     assert a.best_k_l == 4000 and a.tied_k_l == "4000;3000"  # 3000 within 1 mm, 5000 not
