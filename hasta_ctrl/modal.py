@@ -147,11 +147,18 @@ def _eig(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     """
     n, k = A.shape[0], A.shape[-1]
     lam, V = np.linalg.eig(A)
-    cond = np.linalg.cond(V)
+    V = V.astype(complex)
+    try:  # condition number in the 1-norm (an upper bound on the 2-norm one, up to k)
+        Vinv = np.linalg.inv(V)
+        cond = np.abs(V).sum(axis=1).max(axis=1) * np.abs(Vinv).sum(axis=1).max(axis=1)
+    except np.linalg.LinAlgError:  # an exactly singular V somewhere in the batch
+        cond = np.linalg.cond(V)
+        Vinv = None
     ok = np.isfinite(cond) & (cond < MAX_CONDITION)
-    V = np.where(ok[:, None, None], V, np.eye(k)).astype(complex)
+    if Vinv is None or not ok.all():
+        V = np.where(ok[:, None, None], V, np.eye(k))
+        Vinv = np.linalg.inv(V)
     lam = np.where(ok[:, None], lam, -1.0).astype(complex)
-    Vinv = np.linalg.inv(V)
     # LAPACK lists a conjugate pair consecutively, positive imaginary part first.
     weight = np.where(lam.imag > 0, 2.0, np.where(lam.imag < 0, 0.0, 1.0))
     order = np.argsort(weight == 0, axis=1, kind="stable")

@@ -82,6 +82,7 @@ class HopperModel:
     ground_damper_rate: ca.Function
     precompression: ca.Function
     terms: ca.Function
+    terms_stacked: ca.Function
     touchdown_direction: int = -1
     liftoff_direction: int = +1
 
@@ -156,6 +157,10 @@ def hopper_model() -> HopperModel:
     ):
         term_exprs[key + "_H"], term_exprs[key + "_h"], term_exprs[key + "_e0"] = quadratic(expr)
     terms = ca.Function("terms", [theta], list(term_exprs.values()), ["theta"], list(term_exprs))
+    # The same, stacked into one column (one conversion to NumPy per batch instead of 29).
+    terms_stacked = ca.Function(
+        "terms_stacked", [theta], [ca.densify(ca.vertcat(*term_exprs.values()))]
+    )
 
     return HopperModel(
         z=z,
@@ -183,6 +188,7 @@ def hopper_model() -> HopperModel:
         ground_damper_rate=fn("ground_damper_rate", v_t),
         precompression=ca.Function("precompression", [theta], [p], ["theta"], ["p"]),
         terms=terms,
+        terms_stacked=terms_stacked,
     )
 
 
@@ -238,11 +244,23 @@ def batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     """
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     n = theta.shape[0]
-    f = hopper_model().terms
-    out = f.map(n)(theta.T)
+    model = hopper_model()
+    f = model.terms
+    sizes = [f.size1_out(i) for i in range(f.n_out())]
+    mapped = model.terms_stacked.map(n)
+    # Evaluate straight into a NumPy array (CasADi's buffer API; column-major (rows, N) data is a
+    # C-contiguous (N, rows) array), avoiding the slow DM -> NumPy conversion.
+    table = np.empty((n, sum(sizes)))
+    theta_c = np.ascontiguousarray(theta)
+    buf, evaluate_now = mapped.buffer()
+    buf.set_arg(0, memoryview(theta_c))
+    buf.set_res(0, memoryview(table))
+    evaluate_now()
     result = {}
-    for name, value in zip(f.name_out(), out, strict=True):
-        arr = np.asarray(value).T  # (N, rows)
+    start = 0
+    for name, size in zip(f.name_out(), sizes, strict=True):
+        arr = table[:, start : start + size]
+        start += size
         if arr.shape[1] == 16:
             arr = arr.reshape(n, 4, 4).transpose(0, 2, 1)  # column-major vec -> (N, 4, 4)
         elif arr.shape[1] == 1:
