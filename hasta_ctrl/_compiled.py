@@ -22,6 +22,7 @@ _DBL, _PTR, _LONG = ctypes.c_double, ctypes.c_void_p, ctypes.c_long
 class Kernels:
     first_crossing: ctypes._CFuncPtr
     square_integral: ctypes._CFuncPtr
+    maximum: ctypes._CFuncPtr
 
 
 @cache
@@ -33,7 +34,7 @@ def kernels() -> Kernels | None:
         return None
     try:
         lib = ctypes.CDLL(spec.origin)
-        fc, si = lib.hasta_first_crossing, lib.hasta_square_integral
+        fc, si, mx = lib.hasta_first_crossing, lib.hasta_square_integral, lib.hasta_maximum
     except (OSError, AttributeError):
         return None
     fc.argtypes = [
@@ -54,7 +55,9 @@ def kernels() -> Kernels | None:
     fc.restype = None
     si.argtypes = [_LONG, _LONG, _PTR, _PTR, _PTR, _PTR]
     si.restype = None
-    return Kernels(first_crossing=fc, square_integral=si)
+    mx.argtypes = [_LONG, _LONG, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _DBL, _LONG, _PTR, _PTR]
+    mx.restype = None
+    return Kernels(first_crossing=fc, square_integral=si, maximum=mx)
 
 
 def pointer(array) -> int:

@@ -171,11 +171,49 @@ def _first_crossing_numpy(fn, s0, s_max, direction, time_tol, max_iter):
 
 
 def maximum_on_interval(
-    position: Functional, velocity: Functional, duration: np.ndarray
+    position: Functional,
+    velocity: Functional,
+    duration: np.ndarray,
+    *,
+    time_tol: float = 1e-14,
+    max_iter: int = 2000,
+    backend: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Maximum of ``position`` over ``[0, duration]`` per run, from the endpoints and every
-    downward zero of ``velocity`` (its derivative) in between. Returns ``(max, stuck)``."""
+    downward zero of ``velocity`` (its derivative, with the same modes) in between.
+    Returns ``(max, stuck)``; ``backend`` as for :func:`first_crossing`."""
+    if backend not in ("auto", "numpy", "compiled"):
+        raise ValueError(f"unknown backend {backend!r}")
+    kernel = kernels() if backend != "numpy" else None
+    if backend == "compiled" and kernel is None:
+        raise RuntimeError("the compiled event search is not built (hasta_ctrl/_march.c)")
     n = duration.shape[0]
+    if kernel is not None and position.a.shape[1] <= 16:
+        if not np.array_equal(position.lam, velocity.lam):
+            raise ValueError("position and velocity must share their modes")
+        arrays = [
+            np.ascontiguousarray(x, dtype=dt)
+            for x, dt in (
+                (position.c, np.float64),
+                (position.a, np.complex128),
+                (velocity.c, np.float64),
+                (velocity.a, np.complex128),
+                (position.lam, np.complex128),
+                (duration, np.float64),
+            )
+        ]
+        best = np.empty(n)
+        stuck = np.empty(n, dtype=np.uint8)
+        kernel.maximum(
+            n,
+            position.a.shape[1],
+            *(pointer(x) for x in arrays),
+            float(time_tol),
+            int(max_iter),
+            pointer(best),
+            pointer(stuck),
+        )
+        return best, stuck.astype(bool)
     zeros = np.zeros(n)
     best = np.maximum(position.value(zeros), position.value(duration))
     stuck = np.zeros(n, dtype=bool)
@@ -183,7 +221,15 @@ def maximum_on_interval(
     start = zeros
     sub_v = velocity
     while idx.size:
-        r, found, st = first_crossing(sub_v, start, duration[idx], -1)
+        r, found, st = first_crossing(
+            sub_v,
+            start,
+            duration[idx],
+            -1,
+            time_tol=time_tol,
+            max_iter=max_iter,
+            backend="numpy",
+        )
         stuck[idx[st]] = True
         if not found.any():
             break

@@ -134,3 +134,23 @@ def test_compiled_backend_can_be_required_or_refused():
         first_crossing(fn, np.zeros(1), np.ones(1), -1, backend="gpu")
     root, found, _ = first_crossing(fn, np.zeros(1), np.full(1, 2.0), -1, backend="numpy")
     assert found[0] and root[0] == pytest.approx(1.0, abs=1e-14)
+
+
+@pytest.mark.skipif(not compiled_available(), reason="C compiler absent at install")
+def test_compiled_and_numpy_maxima_agree():
+    rng = np.random.default_rng(8)
+    n = 1000
+    x = _random_functionals(rng, n)
+    v = Functional(
+        c=np.column_stack([x.c[:, 1], 2 * x.c[:, 2], np.zeros(n)]), a=x.a * x.lam, lam=x.lam
+    )
+    T = rng.uniform(0.01, 0.3, n)
+    fast, fast_stuck = maximum_on_interval(x, v, T, backend="compiled")
+    slow, slow_stuck = maximum_on_interval(x, v, T, backend="numpy")
+    assert not fast_stuck.any() and not slow_stuck.any()
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-13)
+    s = np.linspace(0, 1, 20001)[None, :] * T[:, None]
+    dense = x.c[:, :1] + s * (x.c[:, 1:2] + s * x.c[:, 2:3])
+    dense = dense + (x.a[:, None, :] * np.exp(x.lam[:, None, :] * s[:, :, None])).real.sum(2)
+    assert (fast >= dense.max(axis=1) - 1e-12).all()
+    assert (fast - dense.max(axis=1) < 1e-6).all()
