@@ -158,8 +158,9 @@ void hasta_maximum(long n, long m, const double *pc, const double complex *pa, c
  * int_0^T e^{mu s} ds = (e^{mu T} - 1) / mu (series where |mu T| < 1e-5), as modal.py. */
 static double complex phi(double complex mu, double complex growth, double T) {
     double complex x = mu * T;
-    if (cabs(x) < 1e-5) return T * (1.0 + x / 2.0 + x * x / 6.0 + x * x * x / 24.0);
-    return (growth - 1.0) / mu;
+    double x2 = creal(x) * creal(x) + cimag(x) * cimag(x);
+    if (x2 < 1e-10) return T * (1.0 + x / 2.0 + x * x / 6.0 + x * x * x / 24.0);
+    return (growth - 1.0) * conj(mu) / (creal(mu) * creal(mu) + cimag(mu) * cimag(mu));
 }
 
 void hasta_square_integral(long n, long m, const double complex *a, const double complex *lam,
@@ -169,12 +170,13 @@ void hasta_square_integral(long n, long m, const double complex *a, const double
         const double complex *ak = a + k * m, *lk = lam + k * m;
         double t = T[k], total = 0.0;
         for (long i = 0; i < m && i < 64; ++i) e[i] = cexp(lk[i] * t);
+        /* both terms are symmetric in (i, j) in their real parts: sum i <= j, doubling i < j */
         for (long i = 0; i < m; ++i) {
-            for (long j = 0; j < m; ++j) {
+            for (long j = i; j < m; ++j) {
                 double complex same = ak[i] * ak[j] * phi(lk[i] + lk[j], e[i] * e[j], t);
                 double complex cross =
                     ak[i] * conj(ak[j]) * phi(lk[i] + conj(lk[j]), e[i] * conj(e[j]), t);
-                total += creal(same) + creal(cross);
+                total += (i == j ? 1.0 : 2.0) * (creal(same) + creal(cross));
             }
         }
         out[k] = 0.5 * total;
