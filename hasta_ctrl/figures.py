@@ -446,8 +446,14 @@ def phase_portrait(traj, steady, out_dir, *, hop_frame=None) -> Path:
     return _save(fig, Path(out_dir) / "phase_portrait.png")
 
 
+#: File names this module writes (an earlier run's extra files of these kinds are removed).
+_OWN_FIGURES = ("apex_dl*.png", "best_leg_dl*.png", "hopping_region_*.png", "phase_portrait.png")
+
+
 def make_all(frame, best, portrait_steady, portrait_traj, out_dir) -> list[Path]:
-    """Every figure into ``out_dir``; returns their paths."""
+    """Every figure into ``out_dir``; returns their paths. Figures of these kinds left in
+    ``out_dir`` by an earlier run (e.g. another grid's ``d_l`` values) are removed, so the folder
+    shows this run only; other files are not touched."""
     out = Path(out_dir)
     paths = apex_maps(frame, best, out)
     paths += best_leg_maps(frame, best, out)
@@ -455,4 +461,9 @@ def make_all(frame, best, portrait_steady, portrait_traj, out_dir) -> list[Path]
     paths.append(hopping_region_by_legs(frame, out))
     if portrait_traj is not None and len(portrait_traj):
         paths.append(phase_portrait(portrait_traj, portrait_steady, out))
+    written = {p.resolve() for p in paths}
+    for pattern in _OWN_FIGURES:
+        for stale in out.glob(pattern):
+            if stale.resolve() not in written:
+                stale.unlink()
     return paths

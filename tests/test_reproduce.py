@@ -149,3 +149,15 @@ def test_calibration_step_on_the_shipped_synthetic_set(tmp_path):
     text = (tmp_path / "out" / "report.md").read_text(encoding="utf-8")
     assert "synthetic" in text.lower() and "recovered slope" in text
     assert "SYNTHETIC" in report.summary()
+
+
+def test_rerun_removes_stale_figures_only(tmp_path):
+    out = tmp_path / "out"
+    (out / "figures").mkdir(parents=True)
+    stale = out / "figures" / "apex_dl99.png"
+    stale.write_bytes(b"old")
+    mine = out / "figures" / "my_notes.png"
+    mine.write_bytes(b"user file")
+    report = reproduce(out, progress=False, grid=TINY, calibration=False)
+    assert not stale.exists() and mine.exists()
+    assert all(p.exists() for p in report.figures)
