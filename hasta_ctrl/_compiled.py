@@ -13,7 +13,10 @@ import os
 from dataclasses import dataclass
 from functools import cache
 
-__all__ = ["Kernels", "kernels", "pointer"]
+__all__ = ["Kernels", "kernels", "select", "pointer", "MAX_MODES"]
+
+#: Most modes per functional the kernels take (``MAXM`` in _march.c; the hopper has 1 or 2).
+MAX_MODES = 16
 
 _DBL, _PTR, _LONG = ctypes.c_double, ctypes.c_void_p, ctypes.c_long
 
@@ -58,6 +61,22 @@ def kernels() -> Kernels | None:
     mx.argtypes = [_LONG, _LONG, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _DBL, _LONG, _PTR, _PTR]
     mx.restype = None
     return Kernels(first_crossing=fc, square_integral=si, maximum=mx)
+
+
+def select(backend: str, modes: int) -> Kernels | None:
+    """The kernels to use for ``backend`` (``"auto"``, ``"numpy"`` or ``"compiled"``) and a
+    functional with ``modes`` modes, or None for the NumPy implementation."""
+    if backend not in ("auto", "numpy", "compiled"):
+        raise ValueError(f"unknown backend {backend!r}")
+    if backend == "numpy":
+        return None
+    found = kernels()
+    if backend == "compiled":
+        if found is None:
+            raise RuntimeError("the compiled kernels are not built (hasta_ctrl/_march.c)")
+        if modes > MAX_MODES:
+            raise ValueError(f"the compiled kernels take at most {MAX_MODES} modes, not {modes}")
+    return found if modes <= MAX_MODES else None
 
 
 def pointer(array) -> int:

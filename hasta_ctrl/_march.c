@@ -17,7 +17,7 @@
 #include <math.h>
 
 #define NUDGE_S 1e-10
-#define MAXM 16 /* most modes per functional (the hopper has 1 or 2) */
+#define MAXM 16 /* most modes per functional (MAX_MODES in _compiled.py; the hopper has 1 or 2) */
 
 static double first_positive_root(double alpha, double beta, double q0) {
     /* first h > 0 with alpha h^2 + beta h + q0 = 0 given q0 > 0 (inf if none) */
@@ -165,11 +165,11 @@ static double complex phi(double complex mu, double complex growth, double T) {
 
 void hasta_square_integral(long n, long m, const double complex *a, const double complex *lam,
                            const double *T, double *out) {
-    double complex e[64];
+    double complex e[MAXM];
     for (long k = 0; k < n; ++k) {
         const double complex *ak = a + k * m, *lk = lam + k * m;
         double t = T[k], total = 0.0;
-        for (long i = 0; i < m && i < 64; ++i) e[i] = cexp(lk[i] * t);
+        for (long i = 0; i < m && i < MAXM; ++i) e[i] = cexp(lk[i] * t);
         /* both terms are symmetric in (i, j) in their real parts: sum i <= j, doubling i < j */
         for (long i = 0; i < m; ++i) {
             for (long j = i; j < m; ++j) {

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hasta_ctrl._compiled import kernels, pointer
+from hasta_ctrl._compiled import kernels, pointer, select
 from hasta_ctrl.modal import Functional
 
 __all__ = ["first_crossing", "maximum_on_interval", "compiled_available"]
@@ -52,12 +52,8 @@ def first_crossing(
     whose search hit ``max_iter`` (a tangency to within rounding), which the caller must report.
     ``backend``: ``"auto"`` (compiled if built, else NumPy), ``"numpy"`` or ``"compiled"``.
     """
-    kernel = kernels()
-    if backend == "compiled" and kernel is None:
-        raise RuntimeError("the compiled event search is not built (hasta_ctrl/_march.c)")
-    if backend not in ("auto", "numpy", "compiled"):
-        raise ValueError(f"unknown backend {backend!r}")
-    if kernel is not None and backend != "numpy" and fn.a.shape[1] <= 16:
+    kernel = select(backend, fn.a.shape[1])
+    if kernel is not None:
         return _first_crossing_compiled(
             kernel.first_crossing, fn, s0, s_max, direction, time_tol, max_iter
         )
@@ -182,13 +178,9 @@ def maximum_on_interval(
     """Maximum of ``position`` over ``[0, duration]`` per run, from the endpoints and every
     downward zero of ``velocity`` (its derivative, with the same modes) in between.
     Returns ``(max, stuck)``; ``backend`` as for :func:`first_crossing`."""
-    if backend not in ("auto", "numpy", "compiled"):
-        raise ValueError(f"unknown backend {backend!r}")
-    kernel = kernels() if backend != "numpy" else None
-    if backend == "compiled" and kernel is None:
-        raise RuntimeError("the compiled event search is not built (hasta_ctrl/_march.c)")
+    kernel = select(backend, position.a.shape[1])
     n = duration.shape[0]
-    if kernel is not None and position.a.shape[1] <= 16:
+    if kernel is not None:
         if not np.array_equal(position.lam, velocity.lam):
             raise ValueError("position and velocity must share their modes")
         arrays = [

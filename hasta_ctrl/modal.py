@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hasta_ctrl._compiled import kernels, pointer
+from hasta_ctrl._compiled import pointer, select
 
 __all__ = ["Functional", "Phase", "StanceBasis", "FlightBasis"]
 
@@ -62,10 +62,8 @@ class Functional:
         Used for damper rates, whose polynomial part is zero. ``backend``: ``"auto"`` (the
         compiled kernel when built), ``"numpy"`` or ``"compiled"``.
         """
-        compiled = kernels() if backend != "numpy" else None
-        if backend == "compiled" and compiled is None:
-            raise RuntimeError("the compiled kernels are not built (hasta_ctrl/_march.c)")
-        if compiled is not None and self.a.shape[1] <= 64:
+        compiled = select(backend, self.a.shape[1])
+        if compiled is not None:
             n, m = self.a.shape
             a = np.ascontiguousarray(self.a, dtype=np.complex128)
             lam = np.ascontiguousarray(self.lam, dtype=np.complex128)
