@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hasta_ctrl.atomic import atomic_path
+
 __all__ = ["ReproduceReport", "reproduce", "check_out_dir"]
 
 
@@ -101,15 +103,8 @@ def check_out_dir(out_dir) -> Path:
 
 
 def _write_text(path: Path, text: str) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
     return path
 
 

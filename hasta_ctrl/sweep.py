@@ -9,11 +9,11 @@ a MATLAB-style range string ``"start:step:stop"`` (stop included, as in Table I)
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from hasta_ctrl.atomic import atomic_path
 from hasta_ctrl.params import RUN_FIELDS, ParamBatch, ParameterError, load_toml, table1
 from hasta_ctrl.simulate import SimOptions, simulate
 
@@ -191,12 +191,7 @@ def write_table(frame, path: str | os.PathLike) -> Path:
     folder is renamed into place only once complete."""
     path = check_writable(path)
     fmt = _FORMATS[path.suffix.lower()]
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    try:
+    with atomic_path(path) as tmp:
         if fmt == "csv":
             frame.to_csv(tmp, index=False)
         else:
@@ -204,8 +199,4 @@ def write_table(frame, path: str | os.PathLike) -> Path:
                 frame.to_parquet(tmp, index=False)
             except ImportError as exc:
                 raise ValueError(f"cannot write {path}: Parquet needs pyarrow ({exc})") from None
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

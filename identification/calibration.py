@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hasta_ctrl.atomic import default_mode
+
 __all__ = [
     "LinearMap",
     "GroundMapping",
@@ -613,9 +615,7 @@ class _Staging:
 
     def commit(self) -> None:
         if not self.out.exists():
-            umask = os.umask(0)
-            os.umask(umask)
-            self.tmp.chmod(0o777 & ~umask)  # mkdtemp makes it private; a folder made here is not
+            self.tmp.chmod(default_mode(0o777))  # mkdtemp makes it private; out/ should not be
             os.replace(self.tmp, self.out)
         else:
             names = sorted(p.name for p in self.tmp.iterdir())
