@@ -1,8 +1,8 @@
-"""Build the optional compiled event search (hasta_ctrl/_march.c).
+"""Build the optional compiled event search (hasta_ctrl/sim/_march.c).
 
 Everything else is configured in pyproject.toml. Without a C compiler the build of this one
 extension is skipped with a warning and hasta-ctrl uses the NumPy implementation of the same
-algorithm (hasta_ctrl.events), which gives the same results, only slower.
+algorithm (hasta_ctrl.sim.events), which gives the same results, only slower.
 """
 
 from setuptools import Extension, setup
@@ -26,8 +26,8 @@ class OptionalBuildExt(build_ext):
 setup(
     ext_modules=[
         Extension(
-            "hasta_ctrl._march",
-            ["hasta_ctrl/_march.c"],
+            "hasta_ctrl.sim._march",
+            ["hasta_ctrl/sim/_march.c"],
             extra_compile_args=[
                 "-O3",
                 "-std=c99",

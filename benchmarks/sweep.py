@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hasta_ctrl.events import compiled_available
-from hasta_ctrl.reference import reference_run
-from hasta_ctrl.simulate import simulate
-from hasta_ctrl.sweep import SWEEP_OPTIONS, default_grid, grid_batch
+from hasta_ctrl.sim.events import compiled_available
+from hasta_ctrl.sim.reference import reference_run
+from hasta_ctrl.sim.simulate import simulate
+from hasta_ctrl.study.sweep import SWEEP_OPTIONS, default_grid, grid_batch
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Ground-emulator calibration: from a manifest of Tracker files to the gain mappings.
 
-A calibration run (paper Sec. III-B; notes/model.md) fits every trial's free oscillation
+A calibration run (paper Sec. III-B; docs/model.md) fits every trial's free oscillation
 (:mod:`identification.oscillation`), then fits the two linear maps
 
     k_g = a_k K_p + b_k,    d_g = a_d K_d + b_d

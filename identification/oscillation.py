@@ -1,6 +1,6 @@
 """Fit one ground-emulator calibration trial: a weight released on the plate, oscillating freely.
 
-Physics (notes/model.md, "The ground emulator"; paper Sec. III-B). The plate with the weight
+Physics (docs/model.md, "The ground emulator"; paper Sec. III-B). The plate with the weight
 ``m_w`` on it obeys ``m_w r'' = -k_g (r - r0) - d_g r' - m_w g`` about the unloaded plate position
 ``r0``, so it rests at ``r0 - g/alpha`` and, released, moves as
 

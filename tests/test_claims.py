@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hasta_ctrl.claims import (
+from hasta_ctrl.study.claims import (
     CLAIM_TEXTS,
     Claim,
     claim1_leg_vs_ground,
@@ -17,7 +17,7 @@ from hasta_ctrl.claims import (
     claim6_limit_cycle,
     evaluate_claims,
 )
-from hasta_ctrl.sweep import SWEEP_COLUMNS, best_leg_table
+from hasta_ctrl.study.sweep import SWEEP_COLUMNS, best_leg_table
 
 LEGS = (3000.0, 5000.0)
 D_L = (30.0, 40.0)
@@ -188,7 +188,7 @@ def test_claim6_fails_without_a_common_limit_cycle(apex, status, stance, why):
 
 
 def test_claim6_on_the_real_phase_portrait():
-    from hasta_ctrl.claims import phase_portrait_runs
+    from hasta_ctrl.study.claims import phase_portrait_runs
 
     steady, traj = phase_portrait_runs(n_hops=5, rate_hz=500.0)
     assert len(steady) == 6 and set(traj["run"]) == set(range(6))

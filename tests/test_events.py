@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from hasta_ctrl.events import compiled_available, first_crossing, maximum_on_interval
-from hasta_ctrl.modal import Functional
+from hasta_ctrl.sim.events import compiled_available, first_crossing, maximum_on_interval
+from hasta_ctrl.sim.modal import Functional
 
 
 def poly(c0, c1, c2):

@@ -1,4 +1,4 @@
-"""Tests of the independent reference simulator (hasta_ctrl.reference)."""
+"""Tests of the independent reference simulator (hasta_ctrl.sim.reference)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hasta_ctrl.params import HopParams
-from hasta_ctrl.reference import (
+from hasta_ctrl.sim.reference import (
     FLIGHT,
     STANCE,
     _periodic_status,

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hasta_ctrl.reproduce import ReproduceReport, reproduce
-from hasta_ctrl.sweep import SWEEP_COLUMNS
+from hasta_ctrl.study.reproduce import ReproduceReport, reproduce
+from hasta_ctrl.study.sweep import SWEEP_COLUMNS
 
 TINY = {
     "k_l": np.array([3000.0, 5000.0]),

@@ -6,9 +6,9 @@ from conftest import MODEL_MD_APEX_MM, MODEL_MD_CASE, NO_LIFTOFF_CASE, random_pa
 
 from hasta_ctrl.model import evaluate, hopper_model, theta_from_params
 from hasta_ctrl.params import HopParams, ParamBatch
-from hasta_ctrl.reference import reference_run, reference_trajectory
-from hasta_ctrl.simulate import SimOptions, _classify_unconverged, simulate
-from hasta_ctrl.trajectory import trajectory
+from hasta_ctrl.sim.reference import reference_run, reference_trajectory
+from hasta_ctrl.sim.simulate import SimOptions, _classify_unconverged, simulate
+from hasta_ctrl.sim.trajectory import trajectory
 
 
 def test_model_md_number():
@@ -184,7 +184,7 @@ def test_options_validation():
 
 
 def test_paper_grid_has_no_numerical_failures():
-    from hasta_ctrl.sweep import default_grid, grid_batch
+    from hasta_ctrl.study.sweep import default_grid, grid_batch
 
     batch = grid_batch(default_grid())
     assert len(batch) == 5616
@@ -202,7 +202,7 @@ def test_paper_grid_has_no_numerical_failures():
 
 def test_simulator_same_with_numpy_kernels(monkeypatch):
     """The whole simulation with the compiled kernels and with the NumPy fallback."""
-    import hasta_ctrl._compiled as compiled
+    import hasta_ctrl.sim._compiled as compiled
 
     runs = random_params(21, 12)
     fast = simulate(runs)

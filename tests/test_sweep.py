@@ -4,7 +4,7 @@ import pytest
 
 from hasta_ctrl.cli import main
 from hasta_ctrl.params import ParameterError
-from hasta_ctrl.sweep import (
+from hasta_ctrl.study.sweep import (
     SWEEP_COLUMNS,
     best_leg_table,
     default_grid,

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from hasta_ctrl.simulate import SimOptions, simulate
+from hasta_ctrl.sim.simulate import SimOptions, simulate
 
 __all__ = ["trajectory"]
 

@@ -1,7 +1,7 @@
 """Independent reference simulator of the HASTA hopper (the check for the main simulator).
 
 This module is deliberately separate from the project's main simulator: the equations of
-motion below are typed by hand from ``/work/shared/notes/model.md`` (they are *not* derived
+motion below are typed by hand from ``docs/model.md`` (they are *not* derived
 from the CasADi model and nothing here imports CasADi or any other ``hasta_ctrl`` module
 except :mod:`hasta_ctrl.params`). Each mode is integrated numerically with
 :func:`scipy.integrate.solve_ivp` (DOP853, ``rtol = atol = 1e-12`` by default) and the mode
@@ -80,7 +80,7 @@ def _constants(params: HopParams):
 
 
 def _make_rhs(params: HopParams, mode: int):
-    """Right-hand side ``dz/dt`` of the given mode, hand-typed from model.md."""
+    """Right-hand side ``dz/dt`` of the given mode, hand-typed from docs/model.md."""
     m_b, m_t, l, g, k_l, d_l, k_g, d_g, p = _constants(params)  # noqa: E741
     if mode == FLIGHT:
 

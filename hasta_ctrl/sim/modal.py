@@ -15,7 +15,7 @@ starts at ``z0`` the exact solution is written as a polynomial part plus a sum o
 
 The modal sum is real (conjugate pairs); every quantity below takes its real part. A linear
 functional ``g = w . z + w0`` of the state inherits the same form (:class:`Functional`), which is
-what the event search (:mod:`hasta_ctrl.events`) and the dissipation integrals work on.
+what the event search (:mod:`hasta_ctrl.sim.events`) and the dissipation integrals work on.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hasta_ctrl._compiled import pointer, select
+from hasta_ctrl.sim._compiled import pointer, select
 
 __all__ = ["Functional", "Phase", "StanceBasis", "FlightBasis"]
 

@@ -1,9 +1,10 @@
-"""The paper's six simulation claims (``shared/notes/model.md``), checked against our numbers.
+"""The paper's six simulation claims (``docs/model.md``), checked against our numbers.
 
-Each claim is turned into a quantitative test on the sweep table (:func:`hasta_ctrl.sweep.
-run_sweep`), the best-leg table (:func:`hasta_ctrl.sweep.best_leg_table`) and the phase-portrait
-runs (:func:`phase_portrait_runs`). The definitions are fixed here, not tuned to the results; a
-claim that does not hold is reported as such (``holds=False``) with its numbers.
+Each claim is turned into a quantitative test on the sweep table
+(:func:`hasta_ctrl.study.sweep.run_sweep`), the best-leg table
+(:func:`hasta_ctrl.study.sweep.best_leg_table`) and the phase-portrait runs
+(:func:`phase_portrait_runs`). The definitions are fixed here, not tuned to the results; a claim
+that does not hold is reported as such (``holds=False``) with its numbers.
 
 Definitions used throughout:
 
@@ -36,7 +37,7 @@ __all__ = [
     "phase_portrait_runs",
 ]
 
-#: The paper's wording of each claim (model.md, "The paper's simulation study").
+#: The paper's wording of each claim (docs/model.md, "The paper's simulation study").
 CLAIM_TEXTS = {
     1: "Stiffer legs do better on hard, lightly damped ground; softer legs on soft, damped "
     "ground; stiffer legs fail more often.",
@@ -378,11 +379,11 @@ def phase_portrait_runs(*, n_hops: int = 30, rate_hz: float = 4000.0, options=No
 
     Returns ``(steady, traj)``: ``steady`` one row per release height from :func:`simulate`
     to steady state (``h0`` column included), ``traj`` the sampled trajectories of the release
-    hop plus ``n_hops`` hops (columns of :func:`hasta_ctrl.trajectory.trajectory`, ``run``
+    hop plus ``n_hops`` hops (columns of :func:`hasta_ctrl.sim.trajectory.trajectory`, ``run``
     indexing the release heights in order)."""
     from hasta_ctrl.params import HopParams, table1
-    from hasta_ctrl.simulate import simulate
-    from hasta_ctrl.trajectory import trajectory
+    from hasta_ctrl.sim.simulate import simulate
+    from hasta_ctrl.sim.trajectory import trajectory
 
     pp = dict(table1()["phase_portrait"])
     heights = [float(h) for h in np.atleast_1d(pp.pop("h0"))]

@@ -1,4 +1,4 @@
-"""``hasta sweep`` and ``hasta reproduce``: parse, call the library, print."""
+"""``hasta sweep`` and ``hasta reproduce`` (the paper study): parse, call the library, print."""
 
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ def register(subparsers) -> None:
 
 
 def _grid_from_args(args):
-    from hasta_ctrl.sweep import default_grid, load_grid, parse_values
+    from hasta_ctrl.study.sweep import default_grid, load_grid, parse_values
 
     grid = load_grid(args.grid) if args.grid else default_grid()
     for key, _flag in _AXES:
@@ -74,8 +74,8 @@ def _grid_from_args(args):
 
 def cmd_sweep(args) -> int:
     from hasta_ctrl.progress import Progress
-    from hasta_ctrl.simulate import SimOptions
-    from hasta_ctrl.sweep import best_leg_table, check_writable, grid_batch, write_table
+    from hasta_ctrl.sim.simulate import SimOptions
+    from hasta_ctrl.study.sweep import best_leg_table, check_writable, grid_batch, write_table
 
     for path in (args.out, args.best_out):
         if path:
@@ -84,7 +84,7 @@ def cmd_sweep(args) -> int:
         apex_tol_m=args.apex_tol, max_hops=args.max_hops, robot_guards=args.robot_guards
     )
     batch = grid_batch(_grid_from_args(args))
-    from hasta_ctrl.simulate import simulate
+    from hasta_ctrl.sim.simulate import simulate
 
     start = time.perf_counter()
     with Progress(len(batch), "sweep", enabled=False if args.no_progress else None) as bar:
@@ -110,7 +110,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from hasta_ctrl.reproduce import reproduce
+    from hasta_ctrl.study.reproduce import reproduce
 
     report = reproduce(args.out, progress=not args.no_progress)
     print(report.summary())

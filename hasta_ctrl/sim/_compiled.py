@@ -1,4 +1,4 @@
-"""Loader of the optional compiled kernels (``hasta_ctrl/_march.c``, built at install).
+"""Loader of the optional compiled kernels (``hasta_ctrl/sim/_march.c``, built at install).
 
 ``kernels()`` returns the ctypes functions, or None when the extension was not built (no C
 compiler at install) or is disabled with the environment variable ``HASTA_NUMPY_KERNELS=1``;
@@ -32,7 +32,7 @@ class Kernels:
 def kernels() -> Kernels | None:
     if os.environ.get("HASTA_NUMPY_KERNELS"):
         return None
-    spec = importlib.util.find_spec("hasta_ctrl._march")
+    spec = importlib.util.find_spec("hasta_ctrl.sim._march")
     if spec is None or not spec.origin:
         return None
     try:
@@ -73,7 +73,7 @@ def select(backend: str, modes: int) -> Kernels | None:
     found = kernels()
     if backend == "compiled":
         if found is None:
-            raise RuntimeError("the compiled kernels are not built (hasta_ctrl/_march.c)")
+            raise RuntimeError("the compiled kernels are not built (hasta_ctrl/sim/_march.c)")
         if modes > MAX_MODES:
             raise ValueError(f"the compiled kernels take at most {MAX_MODES} modes, not {modes}")
     return found if modes <= MAX_MODES else None

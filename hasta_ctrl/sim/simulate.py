@@ -1,10 +1,10 @@
-"""Exact, batched hybrid simulation of the hopper (definitions: ``shared/notes/model.md``).
+"""Exact, batched hybrid simulation of the hopper (definitions: ``docs/model.md``).
 
 Every run of a batch advances phase by phase together with the others: each phase is solved in
-closed form (:mod:`hasta_ctrl.modal`, matrices from the CasADi model), guard crossings are found by
-the certified search of :mod:`hasta_ctrl.events` (none can be missed, times to ~1e-14 s), and the
-apex of each flight is the maximum of ``x_b`` over the flight (endpoints and every downward zero
-of ``v_b``) minus ``l``.
+closed form (:mod:`hasta_ctrl.sim.modal`, matrices from the CasADi model), guard crossings are
+found by the certified search of :mod:`hasta_ctrl.sim.events` (none can be missed, times to
+~1e-14 s), and the apex of each flight is the maximum of ``x_b`` over the flight (endpoints and
+every downward zero of ``v_b``) minus ``l``.
 
 A hop is one flight followed by one stance; the release flight (from rest, toe at ``h0``, leg at
 ``l - p``) and its stance form hop 0, which is recorded but not counted. Statuses per run:
@@ -18,7 +18,7 @@ A hop is one flight followed by one stance; the release flight (from rest, toe a
 * ``no_touchdown``: a flight lasted ``flight_limit_s`` (10 s) without the toe crossing the ground
   downward. This happens (with little damping, a stiff leg on soft ground, or none at all) when
   the leg reaches ``l`` while the robot is still sinking into the ground: the lift-off guard
-  fires with the toe below the surface and falling, and model.md's guards never fire again.
+  fires with the toe below the surface and falling, and the paper's guards never fire again.
 * ``numerical``: an event search could not decide (tangency to rounding) or a mode is
   near-defective; never seen on the paper's grid, reported rather than guessed.
 
@@ -35,10 +35,10 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from hasta_ctrl.events import first_crossing, maximum_on_interval
-from hasta_ctrl.modal import FlightBasis, Functional, Phase, StanceBasis
 from hasta_ctrl.model import batch_terms
 from hasta_ctrl.params import ParamBatch
+from hasta_ctrl.sim.events import first_crossing, maximum_on_interval
+from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis
 
 __all__ = ["SimOptions", "BatchResult", "simulate", "HOP_FIELDS", "STATUSES"]
 
@@ -261,9 +261,9 @@ def simulate(
     them) to steady state or failure. A batch never fails because one run did.
 
     ``progress(finished_runs)`` is called after every hop round. ``on_phase(idx, mode, t0, phase,
-    duration)`` is called for every phase solved (``mode`` 0 flight, 1 stance; ``phase`` the exact
-    :class:`~hasta_ctrl.modal.Phase` of runs ``idx`` starting at absolute times ``t0``), which is
-    how :mod:`hasta_ctrl.trajectory` samples trajectories without re-deriving anything.
+    duration)`` is called for every phase solved (``mode`` 0 flight, 1 stance; ``phase`` the
+    exact :class:`~hasta_ctrl.sim.modal.Phase` of runs ``idx`` starting at absolute times ``t0``),
+    which is how :mod:`hasta_ctrl.sim.trajectory` samples trajectories without re-deriving anything.
     """
     options = options or SimOptions()
     if not isinstance(params, ParamBatch):

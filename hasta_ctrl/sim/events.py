@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hasta_ctrl._compiled import kernels, pointer, select
-from hasta_ctrl.modal import Functional
+from hasta_ctrl.sim._compiled import kernels, pointer, select
+from hasta_ctrl.sim.modal import Functional
 
 __all__ = ["first_crossing", "maximum_on_interval", "compiled_available"]
 

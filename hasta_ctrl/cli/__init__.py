@@ -14,15 +14,14 @@ __all__ = ["main", "build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl import cli_sim
-    from identification import cli as cli_identification
+    from hasta_ctrl.cli import calibration, study
 
     parser = argparse.ArgumentParser(
         prog="hasta", description="Model, simulate and identify the HASTA hopper."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    cli_sim.register(sub)
-    cli_identification.register(sub)
+    study.register(sub)
+    calibration.register(sub)
     return parser
 
 

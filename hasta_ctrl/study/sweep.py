@@ -15,7 +15,7 @@ import numpy as np
 
 from hasta_ctrl.atomic import atomic_path
 from hasta_ctrl.params import RUN_FIELDS, ParamBatch, ParameterError, load_toml, table1
-from hasta_ctrl.simulate import SimOptions, simulate
+from hasta_ctrl.sim.simulate import SimOptions, simulate
 
 __all__ = [
     "SWEEP_COLUMNS",
