@@ -30,8 +30,24 @@ __all__ = ["Functional", "Phase", "StanceBasis", "FlightBasis"]
 
 
 def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Batched matrix-vector product ``A[n] @ x[n]``."""
-    return (A @ x[:, :, None])[:, :, 0]
+    """Batched matrix-vector product ``A[n] @ x[n]``, summed term by term in index order.
+
+    Explicit sums (not BLAS) so that a run's result never depends on the batch it is in: the
+    number of modal terms ``m`` is the batch's largest, and unused terms are exact zeros, which
+    an in-order sum adds exactly (a BLAS kernel may group the products differently per size).
+    """
+    out = A[..., 0] * x[:, 0, None]
+    for j in range(1, A.shape[-1]):
+        out = out + A[..., j] * x[:, j, None]
+    return out
+
+
+def _modal_sum(terms: np.ndarray) -> np.ndarray:
+    """``sum_i terms[..., i]`` in index order (see :func:`_mv`)."""
+    out = terms[..., 0]
+    for i in range(1, terms.shape[-1]):
+        out = out + terms[..., i]
+    return out
 
 
 #: Largest eigenvector condition number accepted (a near-defective mode is reported, not used).
@@ -52,7 +68,7 @@ class Functional:
     def value(self, s: np.ndarray) -> np.ndarray:
         """``g(s)`` for one time per run (``s`` shape ``(n,)``)."""
         c = self.c
-        modal = (self.a * np.exp(self.lam * s[:, None])).real.sum(axis=1)
+        modal = _modal_sum((self.a * np.exp(self.lam * s[:, None])).real)
         return c[:, 0] + s * (c[:, 1] + s * c[:, 2]) + modal
 
     def integral_of_square(self, duration: np.ndarray, backend: str = "auto") -> np.ndarray:
@@ -72,7 +88,7 @@ class Functional:
             compiled.square_integral(n, m, pointer(a), pointer(lam), pointer(T), pointer(out))
             return out
         a, lam = self.a, self.lam
-        t = duration[:, None, None]
+        t = duration
         e = np.exp(lam * duration[:, None])  # one exponential per mode
 
         def phi(mu, growth):  # (e^{mu T} - 1) / mu, with its series where mu T is tiny
@@ -85,14 +101,18 @@ class Functional:
                 out[small] = ts * (1.0 + xs / 2.0 + xs * xs / 6.0 + xs * xs * xs / 24.0)
             return out
 
-        ei, ej = e[:, :, None], e[:, None, :]
-        same = a[:, :, None] * a[:, None, :] * phi(lam[:, :, None] + lam[:, None, :], ei * ej)
-        cross = (
-            a[:, :, None]
-            * a.conj()[:, None, :]
-            * phi(lam[:, :, None] + lam.conj()[:, None, :], ei * ej.conj())
-        )
-        return 0.5 * (same.real + cross.real).sum(axis=(1, 2))
+        total = np.zeros(a.shape[0])
+        m = a.shape[1]
+        for i in range(m):  # both terms are symmetric in (i, j): sum i <= j, doubling i < j
+            for j in range(i, m):
+                same = a[:, i] * a[:, j] * phi(lam[:, i] + lam[:, j], e[:, i] * e[:, j])
+                cross = (
+                    a[:, i]
+                    * a[:, j].conj()
+                    * phi(lam[:, i] + lam[:, j].conj(), e[:, i] * e[:, j].conj())
+                )
+                total = total + (1.0 if i == j else 2.0) * (same.real + cross.real)
+        return 0.5 * total
 
 
 @dataclass
@@ -116,17 +136,14 @@ class Phase:
         P = self.P
         sk = s[:, :, None]
         poly = P[:, None, :, 0] + sk * (P[:, None, :, 1] + sk * P[:, None, :, 2])
-        return poly + (e @ self.C.transpose(0, 2, 1)).real
+        modal = _modal_sum(e[:, :, None, :] * self.C[:, None, :, :])
+        return poly + modal.real
 
     def functional(self, w: np.ndarray, offset: np.ndarray | float = 0.0) -> Functional:
         """The functional ``w . z(s) + offset``; ``w`` is ``(4,)`` or ``(n, 4)``."""
-        w = np.asarray(w, dtype=float)
-        if w.ndim == 1:  # one functional for every run
-            c = np.tensordot(self.P, w, axes=([1], [0]))
-            a = np.tensordot(self.C, w, axes=([1], [0]))
-        else:
-            c = (w[:, None, :] @ self.P)[:, 0, :]
-            a = (w[:, None, :] @ self.C)[:, 0, :]
+        w = np.broadcast_to(np.asarray(w, dtype=float), (self.P.shape[0], self.P.shape[1]))
+        c = _mv(self.P.transpose(0, 2, 1), w)
+        a = _mv(self.C.transpose(0, 2, 1), w)
         c[:, 0] += offset
         return Functional(c=c, a=a, lam=self.lam)
 
@@ -142,25 +159,31 @@ def _eig(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     its eigenvector doubled, so ``z = Re(V diag(e^{lam s}) Vinv z0)`` (the dropped member is the
     complex conjugate of the kept one). Real eigenvalues are kept as they are; ``m`` is the
     largest number of kept terms over the batch (unused slots have zero coefficients).
+
+    Each run is decomposed on its own: a run whose matrix is not finite or whose eigenvectors
+    are near-defective (condition above :data:`MAX_CONDITION`) gets ``ok = False`` and a
+    placeholder basis, and never affects the other runs.
     """
     n, k = A.shape[0], A.shape[-1]
+    finite = np.isfinite(A).all(axis=(1, 2))
+    A = np.where(finite[:, None, None], A, -np.eye(k))
     lam, V = np.linalg.eig(A)
     V = V.astype(complex)
-    try:  # condition number in the 1-norm (an upper bound on the 2-norm one, up to k)
-        Vinv = np.linalg.inv(V)
-        cond = np.abs(V).sum(axis=1).max(axis=1) * np.abs(Vinv).sum(axis=1).max(axis=1)
-    except np.linalg.LinAlgError:  # an exactly singular V somewhere in the batch
-        cond = np.linalg.cond(V)
-        Vinv = None
-    ok = np.isfinite(cond) & (cond < MAX_CONDITION)
-    if Vinv is None or not ok.all():
+    good = np.isfinite(V).all(axis=(1, 2)) & np.isfinite(lam).all(axis=1)
+    Vinv, solved = _per_run(np.linalg.inv, np.where(good[:, None, None], V, np.eye(k)))
+    # Condition number in the 1-norm (an upper bound on the 2-norm one, up to k).
+    cond = np.abs(V).sum(axis=1).max(axis=1) * np.abs(Vinv).sum(axis=1).max(axis=1)
+    cond[~(good & solved)] = np.inf
+    ok = finite & np.isfinite(cond) & (cond < MAX_CONDITION)
+    if not ok.all():
         V = np.where(ok[:, None, None], V, np.eye(k))
-        Vinv = np.linalg.inv(V)
+        Vinv = np.where(ok[:, None, None], Vinv, np.eye(k))
     lam = np.where(ok[:, None], lam, -1.0).astype(complex)
     # LAPACK lists a conjugate pair consecutively, positive imaginary part first.
     weight = np.where(lam.imag > 0, 2.0, np.where(lam.imag < 0, 0.0, 1.0))
+    weight[~ok, 1:] = 0.0  # a failed run's placeholder takes one slot (never used)
     order = np.argsort(weight == 0, axis=1, kind="stable")
-    m = int((weight > 0).sum(axis=1).max())
+    m = int((weight > 0).sum(axis=1).max()) if n else 1
     order = order[:, :m]
     rows = np.arange(n)[:, None]
     w = weight[rows, order]
@@ -170,14 +193,52 @@ def _eig(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return lam, V, Vinv, ok
 
 
+def _per_run(solver, A: np.ndarray, *rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``solver(A, *rest)`` over a batch (``np.linalg.inv`` or ``np.linalg.solve``), run by run
+    only if the batched call fails, so that one singular run cannot fail the others (LAPACK
+    treats each matrix on its own, so the results are the same either way). Returns the result
+    (the identity's for failed runs) and a mask of the runs solved."""
+    try:
+        return solver(A, *rest), np.ones(A.shape[0], dtype=bool)
+    except np.linalg.LinAlgError:
+        pass
+    one = solver(np.eye(A.shape[-1], dtype=np.result_type(A, *rest))[None], *(r[:1] for r in rest))
+    out = np.repeat(one, A.shape[0], axis=0)
+    solved = np.zeros(A.shape[0], dtype=bool)
+    for i in range(A.shape[0]):
+        try:
+            out[i] = solver(A[i : i + 1], *(r[i : i + 1] for r in rest))[0]
+            solved[i] = True
+        except np.linalg.LinAlgError:
+            pass
+    return out, solved
+
+
+def _unstable(lam: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Runs with a growing mode (an eigenvalue with real part above 1e-9 s^-1)."""
+    return ok & (lam.real > 1e-9).any(axis=1)
+
+
 class StanceBasis:
-    """Per-run decomposition of the stance mode: equilibrium and eigenvectors."""
+    """Per-run decomposition of the stance mode: equilibrium ``z_eq = -A^{-1} b`` and
+    eigenvectors. ``ok`` flags the runs that can be solved; ``reason`` says why not."""
 
     def __init__(self, A: np.ndarray, b: np.ndarray):
-        self.z_eq = np.linalg.solve(A, -b[:, :, None])[:, :, 0]
         self.lam, self.V, self.Vinv, self.ok = _eig(A)
-        if np.any(self.lam.real[self.ok] > 1e-9):
-            raise ValueError("stance mode is unstable (an eigenvalue has a positive real part)")
+        self.reason = np.where(self.ok, "", "stance mode near-defective or not finite").astype(
+            object
+        )
+        # A is invertible where its eigenvalues are all non-zero; solve only those runs.
+        regular = self.ok & (np.abs(self.lam) > 0).all(axis=1) & np.isfinite(b).all(axis=1)
+        rhs = -np.where(regular[:, None], b, 0.0)[:, :, None]
+        safe = np.where(regular[:, None, None], A, np.eye(A.shape[-1]))
+        z_eq, solved = _per_run(np.linalg.solve, safe, rhs)
+        self.z_eq = z_eq[:, :, 0]
+        regular &= solved & np.isfinite(self.z_eq).all(axis=1)
+        self.reason[self.ok & ~regular] = "stance mode singular (no finite equilibrium)"
+        growing = _unstable(self.lam, regular)
+        self.reason[growing] = "stance mode unstable (a growing eigenmode)"
+        self.ok = regular & ~growing
 
     def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
         z_eq = self.z_eq[idx]
@@ -200,22 +261,46 @@ class FlightBasis:
         T[:, 1, 1], T[:, 1, 3] = m_b / M, m_t / M
         T[:, 2, 0], T[:, 2, 2] = 1.0, -1.0
         T[:, 3, 1], T[:, 3, 3] = 1.0, -1.0
-        Tinv = np.linalg.inv(T)
-        Ay = T @ A @ Tinv
-        by = np.einsum("nij,nj->ni", T, b)
+        Tinv = np.zeros((n, 4, 4))  # T^{-1} in closed form: x_b = x_cm + m_t/M q, ...
+        Tinv[:, 0, 0], Tinv[:, 0, 2] = 1.0, m_t / M
+        Tinv[:, 1, 1], Tinv[:, 1, 3] = 1.0, m_t / M
+        Tinv[:, 2, 0], Tinv[:, 2, 2] = 1.0, -m_b / M
+        Tinv[:, 3, 1], Tinv[:, 3, 3] = 1.0, -m_b / M
+        with np.errstate(over="ignore", invalid="ignore"):
+            Ay = T @ A @ Tinv
+            by = np.einsum("nij,nj->ni", T, b)
         scale = np.abs(Ay).max(axis=(1, 2))
         off = np.abs(np.concatenate([Ay[:, :2, 2:], Ay[:, 2:, :2]], axis=1)).max(axis=(1, 2))
-        cm_ok = np.allclose(Ay[:, :2, :2], [[0.0, 1.0], [0.0, 0.0]], atol=1e-12 * scale.max())
-        if np.any(off > 1e-12 * scale) or not cm_ok or np.any(np.abs(by[:, 0]) > 0):
-            raise ValueError("flight mode does not split into centre of mass and leg oscillator")
+        cm_err = np.abs(Ay[:, :2, :2] - np.array([[0.0, 1.0], [0.0, 0.0]])).max(axis=(1, 2))
+        split = (
+            np.isfinite(Ay).all(axis=(1, 2))
+            & np.isfinite(by).all(axis=1)
+            & np.isfinite(T).all(axis=(1, 2))
+            & (off <= 1e-12 * scale)
+            & (cm_err <= 1e-12 * scale)
+            & (by[:, 0] == 0)
+        )
         self.T, self.Tinv = T, Tinv
         self.a_cm = by[:, 1]
-        A_rel = Ay[:, 2:, 2:]
-        self.q_eq = np.linalg.solve(A_rel, -by[:, 2:, None])[:, :, 0]
-        self.lam, V_rel, Vinv_rel, self.ok = _eig(A_rel)
-        if np.any(self.lam.real[self.ok] > 1e-9):
-            raise ValueError("flight leg oscillator is unstable")
-        self.W = np.einsum("nij,njm->nim", Tinv[:, :, 2:].astype(complex), V_rel)
+        A_rel = np.where(split[:, None, None], Ay[:, 2:, 2:], -np.eye(2))
+        b_rel = np.where(split[:, None], by[:, 2:], 0.0)
+        self.lam, V_rel, Vinv_rel, ok = _eig(A_rel)
+        regular = ok & (np.abs(self.lam) > 0).all(axis=1)
+        safe = np.where(regular[:, None, None], A_rel, -np.eye(2))
+        q_eq, solved = _per_run(np.linalg.solve, safe, -b_rel[:, :, None])
+        self.q_eq = q_eq[:, :, 0]
+        regular &= solved
+        growing = _unstable(self.lam, regular)
+        self.ok = split & regular & ~growing & np.isfinite(self.q_eq).all(axis=1)
+        self.reason = np.full(n, "", dtype=object)
+        self.reason[~self.ok] = "flight leg oscillator near-defective or not finite"
+        self.reason[split & ok & ~regular] = "flight leg oscillator singular"
+        self.reason[growing] = "flight leg oscillator unstable (a growing eigenmode)"
+        self.reason[~split] = "flight mode does not split into centre of mass and leg oscillator"
+        with np.errstate(over="ignore", invalid="ignore"):
+            # W = T^{-1}[:, 2:] V_rel, summed in order (see _mv).
+            self.W = Tinv[:, :, 2, None] * V_rel[:, None, 0, :]
+            self.W = self.W + Tinv[:, :, 3, None] * V_rel[:, None, 1, :]
         self.Vinv_rel = Vinv_rel
 
     def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
@@ -231,4 +316,8 @@ class FlightBasis:
         Y[:, 0, 1], Y[:, 1, 1] = y0[:, 1], a_cm
         Y[:, 0, 2] = 0.5 * a_cm
         P = self.Tinv[idx] @ Y
+        # The constant term that reproduces z0 exactly at s = 0 (the same number as T^-1 Y0 up to
+        # the rounding of the centre-of-mass transform, which would otherwise blur a toe height
+        # below ~1e-17 m, e.g. a release from just above the ground).
+        P[:, :, 0] = z0 - _modal_sum(C).real
         return Phase(P=P, C=C, lam=self.lam[idx])

@@ -19,8 +19,11 @@ A hop is one flight followed by one stance; the release flight (from rest, toe a
   downward. This happens (with little damping, a stiff leg on soft ground, or none at all) when
   the leg reaches ``l`` while the robot is still sinking into the ground: the lift-off guard
   fires with the toe below the surface and falling, and the paper's guards never fire again.
-* ``numerical``: an event search could not decide (tangency to rounding) or a mode is
-  near-defective; never seen on the paper's grid, reported rather than guessed.
+* ``numerical``: the run cannot be solved reliably: a mode is near-defective, singular or
+  unstable for these parameters, a closed-form phase does not reproduce its own start state to
+  :data:`PHASE_START_TOL` (a parameter so extreme that the closed form loses its precision), a
+  result is not finite, or an event search could not decide (tangency to rounding). The reason
+  is in :attr:`BatchResult.reason`. Never seen on the paper's grid; reported, never guessed.
 
 Energy account per hop (J): ``E_injected_touchdown_J`` and ``E_injected_liftoff_J`` (the spring
 energy jumps at the rest-length switches), ``E_leg_damper_J = int d_l (v_b - v_t)^2 dt``,
@@ -43,6 +46,10 @@ from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis
 __all__ = ["SimOptions", "BatchResult", "simulate", "HOP_FIELDS", "STATUSES"]
 
 STATUSES = ("ok", "no_liftoff", "no_touchdown", "not_converged", "numerical")  # plus "period_<k>"
+
+#: A closed-form phase must reproduce its start state to this (m and m/s, absolute, plus 1e-12
+#: relative); a phase that does not is numerically unreliable and its run is ``numerical``.
+PHASE_START_TOL = 1e-9
 
 #: Per-hop records (arrays ``(N, max_hops + 1)``; column 0 is the uncounted release hop).
 HOP_FIELDS = (
@@ -127,6 +134,7 @@ class BatchResult:
     hops: np.ndarray  # counted hops completed
     period: np.ndarray  # k of a period-k orbit (1 for ok), 0 otherwise
     hop: dict  # name -> (N, H + 1) array, see HOP_FIELDS
+    reason: np.ndarray  # (N,) str: why a run is ``numerical`` ("" otherwise)
 
     def __len__(self) -> int:
         return len(self.status)
@@ -141,7 +149,8 @@ class BatchResult:
 
     def to_frame(self):
         """One row per run: ``k_l, d_l, E_in, k_g, d_g, apex_m, apex_std_m, hops, status`` first,
-        then the robot parameters, ``h0`` and the last hop's stance, clearance and energies."""
+        then the robot parameters, ``h0``, the last hop's stance, clearance and energies, the
+        cycle's apexes and ``reason`` (why a run is ``numerical``; empty otherwise)."""
         import pandas as pd
 
         p = self.params
@@ -167,6 +176,7 @@ class BatchResult:
         data["cycle_apexes_m"] = [
             ";".join(f"{a:.12g}" for a in self.cycle_apexes(i)) for i in range(len(self))
         ]
+        data["reason"] = self.reason
         return pd.DataFrame(data)
 
     def hop_frame(self):
@@ -204,6 +214,7 @@ class _Batch:
         self.flight = FlightBasis(t["A_flight"], t["b_flight"], params["m_b"], params["m_t"])
         self.stance = StanceBasis(t["A_stance"], t["b_stance"])
         self.ok = self.flight.ok & self.stance.ok
+        self.reason = np.where(self.flight.ok, self.stance.reason, self.flight.reason)
 
         # A guard or rate that is the same linear form for every run is kept as one vector.
         self.uniform = {}
@@ -226,11 +237,19 @@ class _Batch:
         ]
 
 
-def release_state(params: ParamBatch) -> np.ndarray:
-    """Start state per run: at rest, toe at ``h0``, leg at its flight rest length ``l - p``."""
+def release_state(params: ParamBatch, flight: FlightBasis | None = None) -> np.ndarray:
+    """Start state per run: at rest, toe at ``h0``, leg at its flight rest length ``l - p``.
+
+    Given the flight basis, the leg length is its equilibrium ``q_eq`` as computed there (``l - p``
+    to rounding), so that the leg oscillator starts exactly at rest and the release flight is an
+    exact parabola: a toe released from any height above the ground, however small, touches down.
+    """
     z = np.zeros((len(params), 4))
     z[:, 2] = params["h0"]
-    z[:, 0] = params["h0"] + params["l"] - params.precompression_m
+    leg = params["l"] - params.precompression_m
+    if flight is not None:
+        leg = np.where(flight.ok, flight.q_eq[:, 0], leg)
+    z[:, 0] = params["h0"] + leg
     return z
 
 
@@ -268,17 +287,25 @@ def simulate(
     options = options or SimOptions()
     if not isinstance(params, ParamBatch):
         params = ParamBatch.from_params(params)
+    # An extreme run may overflow; its status checks catch that (numerical, with the reason), so
+    # the floating-point warnings would only be noise beside the other runs' results.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _simulate(params, options, progress, on_phase)
+
+
+def _simulate(params: ParamBatch, options: SimOptions, progress, on_phase) -> BatchResult:
     n = len(params)
     H = options.hop_limit
     batch = _Batch(params)
     store = _HopStore(n, H)
     status = np.full(n, "", dtype=object)
     status[~batch.ok] = "numerical"
+    reason = batch.reason.astype(object)
     hops = np.zeros(n, dtype=int)
     period = np.zeros(n, dtype=int)
     apex = np.full(n, np.nan)
     apex_std = np.full(n, np.nan)
-    z = release_state(params)
+    z = release_state(params, batch.flight)
     t = np.zeros(n)
     active = np.flatnonzero(batch.ok)
     last_k = 0
@@ -288,7 +315,7 @@ def simulate(
         last_k = k
         idx = active
         z[idx], t[idx], lifted = _hop(
-            batch, params, options, idx, k, z[idx], t[idx], store, status, on_phase
+            batch, params, options, idx, k, z[idx], t[idx], store, status, reason, on_phase
         )
         done_idx = idx[lifted & (status[idx] == "")]
         if k >= 1:
@@ -322,17 +349,35 @@ def simulate(
         hops=hops,
         period=period,
         hop=hop,
+        reason=reason.astype(str),
     )
 
 
 _UNIT = np.eye(4)
 
 
-def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
+def _fail(status, reason, runs, why: str) -> None:
+    """Mark ``runs`` (global indices) ``numerical`` with ``why``, unless already failed."""
+    runs = runs[status[runs] == ""]
+    status[runs] = "numerical"
+    reason[runs] = why
+
+
+def _start_error(phase: Phase, z0: np.ndarray) -> np.ndarray:
+    """Runs whose closed-form phase does not reproduce its start state ``z0`` to
+    :data:`PHASE_START_TOL` (or is not finite): the closed form lost its precision."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        err = np.abs(phase.state(np.zeros(len(z0))) - z0)
+        tol = PHASE_START_TOL + 1e-12 * np.abs(z0)
+        return ~(err <= tol).all(axis=1)
+
+
+def _hop(batch, params, options, idx, k, z0, t0, store, status, reason, on_phase=None):
     """Hop ``k`` (flight then stance) of runs ``idx`` from lift-off state ``z0`` at time ``t0``.
 
-    Records everything in ``store``, marks failures in ``status`` and returns the lift-off state,
-    its time and whether each run lifted off.
+    Records everything in ``store``, marks failures in ``status`` (and ``reason``) and returns
+    the lift-off state, its time and whether each run lifted off. A run that fails in flight
+    (no touchdown, or numerically) gets no stance record.
     """
     terms = batch.terms
     put = store.put
@@ -343,17 +388,19 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
 
     # Flight: touchdown, then the maxima of x_b (apex) and x_t (toe clearance) before it.
     fl = batch.flight.start(idx, z0)
+    bad_fl = _start_error(fl, z0)
     T_f, found, stuck = first_crossing(
         batch.functional(fl, "touchdown", idx), zeros, np.full(n, options.flight_limit_s), -1
     )
+    found &= ~bad_fl
     T = np.where(found, T_f, 0.0)
     rows = [0, 2] if options.toe_clearance else [0]
     pos = _stack([fl.functional(_UNIT[r]) for r in rows])
     vel = _stack([fl.functional(_UNIT[r + 1]) for r in rows])
     best, stuck_max = maximum_on_interval(pos, vel, np.tile(T, len(rows)))
-    put("apex_m", idx, k, best[:n] - params["l"][idx])
+    put("apex_m", idx, k, np.where(found, best[:n] - params["l"][idx], np.nan))
     if options.toe_clearance:
-        put("toe_clearance_m", idx, k, best[n:])
+        put("toe_clearance_m", idx, k, np.where(found, best[n:], np.nan))
     put("flight_duration_s", idx, k, np.where(found, T_f, np.nan))
     (e_leg,) = batch.rate_integrals(fl, ["leg"], idx, T)
     z_td = fl.state(T)
@@ -363,15 +410,19 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
         "E_injected_touchdown_J",
         idx,
         k,
-        _quad(terms, "rest_length_switch", idx, z_td),
+        np.where(found, _quad(terms, "rest_length_switch", idx, z_td), np.nan),
     )
-    status[idx[~found]] = "no_touchdown"
-    status[idx[stuck | stuck_max.reshape(len(rows), n).any(axis=0)]] = "numerical"
+    _fail(status, reason, idx[bad_fl], "closed-form flight lost precision (extreme parameters)")
+    _fail(status, reason, idx[stuck], "touchdown search did not converge (tangency)")
+    stuck_max = stuck_max.reshape(len(rows), n).any(axis=0)
+    _fail(status, reason, idx[stuck_max & found], "apex search did not converge (tangency)")
+    status[idx[~found & (status[idx] == "")]] = "no_touchdown"
     if on_phase is not None:
-        on_phase(idx, 0, t0, fl, T)
+        on_phase(idx[found], 0, t0[found], fl.subset(found), T[found])
 
     # Stance: lift-off by the leg-length guard (or the robot's timer).
     st = batch.stance.start(idx, z_td)
+    bad_st = _start_error(st, z_td) & found
     if options.robot_guards:
         T_s = np.full(n, options.liftoff_delay_s)
         lifted = np.ones(n, dtype=bool)
@@ -379,16 +430,19 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
         T_s, lifted, stuck = first_crossing(
             batch.functional(st, "liftoff", idx), zeros, np.full(n, options.stance_limit_s), +1
         )
-        status[idx[stuck]] = "numerical"
-    T_end = np.where(lifted, T_s, options.stance_limit_s)
+        _fail(status, reason, idx[stuck & found], "lift-off search did not converge (tangency)")
+    _fail(status, reason, idx[bad_st], "closed-form stance lost precision (extreme parameters)")
+    in_stance = found & ~bad_st
+    lifted &= in_stance
+    T_end = np.where(lifted, T_s, np.where(in_stance, options.stance_limit_s, 0.0))
     z_lo = st.state(T_end)
     if on_phase is not None:
-        on_phase(idx, 1, t, st, T_end)
+        on_phase(idx[in_stance], 1, t[in_stance], st.subset(in_stance), T_end[in_stance])
     t = t + T_end
     put("stance_duration_s", idx, k, np.where(lifted, T_s, np.nan))
     e_leg_stance, e_ground = batch.rate_integrals(st, ["leg", "ground"], idx, T_end)
-    put("E_leg_damper_J", idx, k, e_leg + e_leg_stance)
-    put("E_ground_damper_J", idx, k, e_ground)
+    put("E_leg_damper_J", idx, k, np.where(found, e_leg + e_leg_stance, np.nan))
+    put("E_ground_damper_J", idx, k, np.where(in_stance, e_ground, np.nan))
     put("t_liftoff_s", idx, k, np.where(lifted, t, np.nan))
     put(
         "E_ground_spring_left_J",
@@ -398,8 +452,11 @@ def _hop(batch, params, options, idx, k, z0, t0, store, status, on_phase=None):
     )
     jump = -_quad(terms, "rest_length_switch", idx, z_lo)
     put("E_injected_liftoff_J", idx, k, np.where(lifted, jump, np.nan))
-    status[idx[~lifted & (status[idx] == "")]] = "no_liftoff"
-    return z_lo, t, lifted
+    status[idx[in_stance & ~lifted & (status[idx] == "")]] = "no_liftoff"
+    with np.errstate(invalid="ignore"):
+        broken = lifted & ~(np.isfinite(z_lo).all(axis=1) & np.isfinite(t))
+    _fail(status, reason, idx[broken], "state not finite at lift-off (extreme parameters)")
+    return z_lo, t, lifted & ~broken
 
 
 def _stack(fns):
