@@ -1,0 +1,739 @@
+"""Online ground estimator: the ground profile ``(k_g, d_g)`` from the touch sensor and the leg
+compression, with the leg (``k_l``, ``d_l``, ``E_in``) known. The filter, its bounds and the
+observability result are described in ``docs/estimator.md``.
+
+State ``w = [x_b, v_b, x_t, v_t, log k_g, log d_g]``: the robot's state at a known sample time
+and the ground in log space (positive by construction; a relative random walk).
+
+The filter: an iterated extended Kalman filter (filterpy 2.x ``predict``/``update``), processed
+phase by phase.
+
+* **Flight** is linear and does not depend on the ground: the samples of one flight are one
+  linear measurement of the state at the flight's first sample, ``c_j = l - e_q^T (Phi(s_j) z +
+  gamma(s_j))``, with ``Phi, gamma`` the exact closed-form flight solution
+  (:mod:`hasta_ctrl.sim.modal`, matrices from the CasADi model). The stacked, whitened rows are
+  compressed by a thin SVD into at most 4 rows (an exact sufficient statistic of a linear
+  Gaussian measurement) and applied with one filterpy ``update``: the same posterior as one update
+  per sample (``tests/test_estimator.py`` checks both this and the Riccati solution), at a small
+  fraction of the cost. Then filterpy ``predict`` with the exact flight transition carries the
+  state to the last sample before touchdown, adding the ground's random walk
+  ``Q = diag(q_k^2, q_d^2) * elapsed`` (and a small velocity noise per hop, the model's error).
+* **Stance** (a touch onset to the end of the tendon/contact episode) is nonlinear in the ground:
+  the exact hybrid map from the state at the last flight sample ``t_a`` to every stance sample:
+  flight to the touchdown (``x_t = 0``, solved), stance (the CasADi model's stance matrices at
+  ``(k_g, d_g)``, closed form) to the end of the episode (the leg-length guard, or the tendon
+  timer with the robot's guards), flight after it. Its measurements are the compression samples
+  (noise ``noise_m``) and the touch sensor's two edges, which place the touchdown and (paper
+  schedule) the lift-off within one sample interval: pseudo-measurements of those times, with
+  the standard deviation of a uniform over the interval. The update is an iterated EKF
+  (Gauss-Newton on the stance's MAP problem, Bell and Cathey 1993), each iterate one filterpy
+  ``update`` relinearized at the current estimate, with a step-halving safeguard. Jacobians are
+  central differences of the exact closed-form map (analytic in ``w``; one batched evaluation of
+  13 points per iteration). The posterior is then carried to the first sample after the
+  episode by the same map (EKF propagation).
+
+Why this filter: the stance data are far more informative than any prior after a terrain
+change (one stance pins ``k_g`` to ~1 %), so a single linearization (EKF) or a single unscented
+transform (UKF) at a prior that is 30 % off gives a poor, overconfident update; iterating to the
+MAP fixes that at the cost of a few evaluations of a closed-form map. An IMM would need every
+model to run this iterated update; the innovation test below gives the same fast reaction with
+one filter. Processing a phase at its end (not sample by sample) keeps :meth:`update` to a few
+list appends, which is what makes the filter much faster than real time.
+
+Change detector: after the iterated update, the normalized innovation squared of the stance's
+compressed measurement against the predicted prior, ``NIS = nu^T S^-1 nu`` (``chi^2`` with as
+many degrees of freedom as rows under "same ground"). Above ``change_quantile`` of that
+``chi^2`` the ground is declared changed: its block of the prior is reset to the population
+prior (``prior_*``), its cross-covariances dropped, and the stance is processed again.
+
+Tendon schedules (``robot_guards``):
+
+* paper (``False``): the leg's rest length is ``l`` while the touch sensor is on (the stance mode)
+  and ``l - p`` in flight; the stance ends at the leg-length guard, which the touch-off edge
+  brackets.
+* robot (``True``): the tendon is released at the touch onset and retracted ``liftoff_delay_s``
+  later, whatever the contact does. With the paper's physics the contact ends with the
+  retraction (the simulator's ``robot_guards``); a touch-off edge that does not bracket the
+  retraction means a physics with contact and tendon as separate modes, which this estimator
+  does not model yet: it reports the stance as skipped rather than fit the wrong model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hasta_ctrl.params import LegParams, RobotParams
+
+__all__ = [
+    "EstimatorConfig",
+    "StanceEstimate",
+    "EstimateResult",
+    "GroundEstimator",
+    "estimate",
+    "ESTIMATE_COLUMNS",
+]
+
+#: The columns of :meth:`EstimateResult.to_frame` (one row per stance), in this order.
+ESTIMATE_COLUMNS = (
+    "hop",
+    "t_s",
+    "k_g",
+    "d_g",
+    "k_g_sd",
+    "d_g_sd",
+    "k_g_d_g_corr",
+    "t_touchdown_s",
+    "t_stance_end_s",
+    "samples",
+    "nis",
+    "change",
+    "iterations",
+    "status",
+)
+
+_SQRT12 = math.sqrt(12.0)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Settings of :class:`GroundEstimator` (SI units).
+
+    ``k_l, d_l, E_in``: the known leg. ``robot_guards``: the robot's tendon schedule (see the
+    module docstring). ``noise_m``: standard deviation of ``leg_compression_m``.
+    ``prior_k_g, prior_d_g`` and ``prior_log_sd_k, prior_log_sd_d``: the population prior of the
+    ground (median and standard deviation of its log), used at the start and after a detected
+    change; the defaults cover the paper's grid (2400-5400 N/m, 15-75 N s/m) within about two
+    standard deviations. ``walk_k, walk_d``: random-walk intensity of ``log k_g``, ``log d_g``
+    [1/sqrt(s)]. ``velocity_noise_mps``: process noise added to ``v_b`` and ``v_t`` once per hop.
+    ``change_quantile``: the innovation test's quantile (1 - false-alarm rate per stance).
+    """
+
+    k_l: float
+    d_l: float
+    E_in: float
+    robot: RobotParams = field(default_factory=RobotParams)
+    robot_guards: bool = False
+    liftoff_delay_s: float = 0.150
+    noise_m: float = 3e-4
+    prior_k_g: float = 3700.0
+    prior_d_g: float = 36.0
+    prior_log_sd_k: float = 0.4
+    prior_log_sd_d: float = 0.7
+    walk_k: float = 0.002
+    walk_d: float = 0.004
+    velocity_noise_mps: float = 1e-3
+    change_quantile: float = 0.999
+    max_iterations: int = 15
+
+    def __post_init__(self):
+        LegParams(k_l=self.k_l, d_l=self.d_l)  # validates k_l > 0, d_l >= 0
+        for name in (
+            "E_in",
+            "liftoff_delay_s",
+            "noise_m",
+            "prior_k_g",
+            "prior_d_g",
+            "prior_log_sd_k",
+            "prior_log_sd_d",
+        ):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not math.isfinite(v)
+                or v <= 0
+            ):
+                raise ValueError(f"EstimatorConfig.{name} must be a positive number, got {v!r}")
+        for name in ("walk_k", "walk_d", "velocity_noise_mps"):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not math.isfinite(v)
+                or v < 0
+            ):
+                raise ValueError(f"EstimatorConfig.{name} must be a non-negative number, got {v!r}")
+        if not isinstance(self.robot_guards, bool):
+            raise ValueError(
+                f"EstimatorConfig.robot_guards must be True or False, got {self.robot_guards!r}"
+            )
+        if not (0.5 < self.change_quantile < 1.0):
+            raise ValueError(
+                f"EstimatorConfig.change_quantile must be in (0.5, 1), got {self.change_quantile!r}"
+            )
+        p = math.sqrt(2.0 * self.E_in / self.k_l)
+        if p >= self.robot.l:
+            raise ValueError(
+                f"pre-compression p = sqrt(2 E_in / k_l) = {p:.6g} m must be smaller than the leg "
+                f"rest length l = {self.robot.l:.6g} m"
+            )
+
+    @property
+    def precompression_m(self) -> float:
+        return math.sqrt(2.0 * self.E_in / self.k_l)
+
+
+@dataclass(frozen=True)
+class StanceEstimate:
+    """The ground estimate after one stance (the per-hop summary).
+
+    ``hop``: stance count in this log (0 = first processed); ``t_s``: time the estimate became
+    available (the sample that ended the stance episode) [s]; ``k_g`` [N/m], ``d_g`` [N s/m]:
+    posterior medians ``exp(mean of log)``; ``k_g_sd, d_g_sd``: standard deviations in the same
+    units (delta method, ``value * sd of log``); ``log_mean``, ``log_cov``: the Gaussian posterior
+    of ``(log k_g, log d_g)``; ``t_touchdown_s``, ``t_stance_end_s``: the estimated touchdown
+    and end of the episode; ``nis``: the innovation statistic, ``change``: whether the
+    test declared a new ground; ``status``: ``ok``, or why the stance was skipped.
+    """
+
+    hop: int
+    t_s: float
+    k_g: float
+    d_g: float
+    k_g_sd: float
+    d_g_sd: float
+    log_mean: tuple
+    log_cov: tuple
+    t_touchdown_s: float
+    t_stance_end_s: float
+    samples: int
+    nis: float
+    change: bool
+    iterations: int
+    status: str = "ok"
+
+    @property
+    def k_g_d_g_corr(self) -> float:
+        c = self.log_cov
+        return c[0][1] / math.sqrt(c[0][0] * c[1][1]) if c[0][0] > 0 and c[1][1] > 0 else math.nan
+
+    def row(self) -> dict:
+        return {
+            name: (getattr(self, name) if name != "change" else int(self.change))
+            for name in ESTIMATE_COLUMNS
+        }
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """All per-stance estimates of a log."""
+
+    stances: list
+    config: EstimatorConfig
+
+    def to_frame(self):
+        import pandas as pd
+
+        return pd.DataFrame([s.row() for s in self.stances], columns=list(ESTIMATE_COLUMNS))
+
+
+class _Model:
+    """The exact mode solutions the filter needs, from the CasADi model (built once)."""
+
+    def __init__(self, cfg: EstimatorConfig):
+        from hasta_ctrl.model import affine_matrices
+        from hasta_ctrl.sim.modal import FlightBasis
+
+        r = cfg.robot
+        self.l = r.l
+        self.p = cfg.precompression_m
+
+        def theta(k_g, d_g, l=r.l, e_in=cfg.E_in):
+            return [r.m_b, r.m_t, l, r.g, cfg.k_l, cfg.d_l, k_g, d_g, e_in]
+
+        # The stance matrix is affine in (k_g, d_g): A = A0 + k_g A_k + d_g A_d (checked).
+        th = np.array([theta(0.0, 0.0), theta(1.0, 0.0), theta(0.0, 1.0), theta(3e3, 40.0)])
+        A_f, b_f, A_s, b_s = affine_matrices(th)
+        self.A0, self.Ak, self.Ad = A_s[0], A_s[1] - A_s[0], A_s[2] - A_s[0]
+        self.b_s = b_s[0]
+        if not (
+            np.allclose(A_s[3], self.A0 + 3e3 * self.Ak + 40.0 * self.Ad, rtol=1e-12, atol=1e-9)
+            and np.allclose(b_s, b_s[0], rtol=0, atol=0)
+        ):  # pragma: no cover - a guard on future model edits
+            raise AssertionError("the stance mode is not affine in (k_g, d_g) with a fixed b")
+        self.flight = FlightBasis(A_f[:1], b_f[:1], np.array([r.m_b]), np.array([r.m_t]))
+        if not self.flight.ok[0]:
+            raise ValueError(f"the flight mode cannot be solved: {self.flight.reason[0]}")
+        self._flight_cache: dict = {}
+
+    def stance(self, log_k, log_d, z0) -> _StancePhase:
+        """The exact stance from ``z0`` (n, 4) on the grounds ``exp(log_k), exp(log_d)``."""
+        kg = np.exp(log_k)[:, None, None]
+        dg = np.exp(log_d)[:, None, None]
+        A = self.A0[None] + kg * self.Ak[None] + dg * self.Ad[None]
+        return _StancePhase(A, self.b_s, z0)
+
+    def flight_start(self, z: np.ndarray):
+        return self.flight.start(np.zeros(len(z), dtype=int), z)
+
+    def flight_linear(self, s: np.ndarray):
+        """``(Phi, gamma)`` of the flight over offsets ``s`` (N,): ``z(s) = Phi z0 + gamma``,
+        shapes ``(N, 4, 4)`` and ``(N, 4)``."""
+        Z0 = np.vstack([np.zeros(4), np.eye(4)])
+        ph = self.flight_start(Z0)
+        st = ph.states(np.broadcast_to(s, (5, len(s))))  # (5, N, 4)
+        gamma = st[0]
+        Phi = (st[1:] - st[0][None]).transpose(1, 2, 0)  # (N, 4 rows, 4 cols)
+        return Phi, gamma
+
+
+class _StancePhase:
+    """``z(s) = z_eq + Re V diag(exp(lam s)) V^-1 (z0 - z_eq)`` for a batch of stance matrices
+    (the same closed form as :class:`hasta_ctrl.sim.modal.StanceBasis`, without its batch
+    bookkeeping: the filter evaluates a handful of nearby grounds many times per stance).
+    ``ok`` flags rows that are finite and decaying."""
+
+    def __init__(self, A: np.ndarray, b: np.ndarray, z0: np.ndarray):
+        with np.errstate(all="ignore"):
+            try:
+                self.lam, V = np.linalg.eig(A)
+                self.z_eq = -np.linalg.solve(A, np.broadcast_to(b, z0.shape)[..., None])[..., 0]
+                gamma = np.linalg.solve(V, (z0 - self.z_eq)[..., None].astype(complex))[..., 0]
+            except np.linalg.LinAlgError:
+                n = A.shape[0]
+                self.lam = np.full((n, 4), np.nan + 0j)
+                self.z_eq = np.full((n, 4), np.nan)
+                V = np.full((n, 4, 4), np.nan + 0j)
+                gamma = np.full((n, 4), np.nan + 0j)
+            self.C = V * gamma[:, None, :]  # column i: V_i gamma_i
+        self.ok = (
+            np.isfinite(self.C).all(axis=(1, 2))
+            & np.isfinite(self.z_eq).all(axis=1)
+            & (self.lam.real < 0).all(axis=1)
+        )
+        # A conjugate pair contributes 2 Re(a e^{lam s}) of its upper member: fold the pairs
+        # (half the exponentials in values()).
+        weight = np.where(self.lam.imag > 0, 2.0, np.where(self.lam.imag < 0, 0.0, 1.0))
+        order = np.argsort(weight == 0, axis=1, kind="stable")
+        m = max(int((weight > 0).sum(axis=1).max()), 1)
+        rows = np.arange(len(weight))[:, None]
+        self._order, self._w = order[:, :m], weight[rows, order[:, :m]]
+        self._lam = self.lam[rows, self._order]
+
+    def state(self, s: np.ndarray) -> np.ndarray:
+        e = np.exp(self.lam * s[:, None])
+        return self.z_eq + np.einsum("nij,nj->ni", self.C, e).real
+
+    def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
+        """``w . z(s) + offset`` at times ``s`` (n, k)."""
+        a = w @ self.C  # (n, 4): the functional's modal coefficients
+        a = a[np.arange(len(a))[:, None], self._order] * self._w
+        e = np.exp(self._lam[:, None, :] * s[:, :, None])
+        return (self.z_eq @ w + offset)[:, None] + (e * a[:, None, :]).real.sum(axis=2)
+
+
+@dataclass
+class _Episode:
+    t_a: float  # last flight sample before the touch onset
+    t_b: float  # the touch onset sample
+    t: list = field(default_factory=list)  # samples with a compression, inside the episode
+    c: list = field(default_factory=list)
+    t_last_touch: float = math.nan
+    t_off: float = math.nan  # first sample with touch off
+
+
+class GroundEstimator:
+    """The streaming estimator: feed every sample to :meth:`update`; after each stance it
+    returns a :class:`StanceEstimate` (otherwise ``None``). Deterministic; plain Python and
+    NumPy (no pandas) in the per-sample path.
+
+    ``update(sample)`` takes a :class:`hasta_ctrl.sensorlog.Sample`, or any object with
+    ``t_s``, ``touch`` and ``leg_compression_m``, or a tuple ``(t_s, touch, leg_compression_m)``;
+    ``touch`` None/NaN means the sample is missing, ``leg_compression_m`` NaN means only the
+    compression is missing. Times must increase.
+    """
+
+    def __init__(self, config: EstimatorConfig):
+        self.config = config
+        self._m = _Model(config)
+        self._phase = "wait"  # "wait" (no flight sample yet), "flight", "contact", "tail"
+        self._t_prev = -math.inf
+        self._flight_t: list = []
+        self._flight_c: list = []
+        self._t_last_flight = math.nan
+        self._episode: _Episode | None = None
+        self._x: np.ndarray | None = None  # belief at self._t_ref
+        self._P: np.ndarray | None = None
+        self._t_ref = math.nan
+        self._t_walk = math.nan
+        self._hop = 0
+        self._keep_ground = None
+        self._thresholds: dict = {}
+        self.estimates: list = []
+
+    # ----------------------------------------------------------------- streaming
+    def update(self, sample) -> StanceEstimate | None:
+        """Consume one sample; returns the stance summary when this sample ended a stance."""
+        if isinstance(sample, tuple):
+            t, touch, c = sample
+        else:
+            t, touch, c = sample.t_s, sample.touch, sample.leg_compression_m
+        t = float(t)
+        if not t > self._t_prev:
+            raise ValueError(f"sample times must increase: {t!r} after {self._t_prev!r}")
+        if touch is None or touch != touch:
+            return None  # a missing sample: the phase is unknown, skip it
+        self._t_prev = t
+        touch = bool(touch)
+        c = float(c) if c is not None else math.nan
+        phase = self._phase
+        if phase == "wait":
+            if not touch:
+                self._phase = "flight"
+                self._flight_add(t, c)
+            return None
+        if phase == "flight":
+            if not touch:
+                self._flight_add(t, c)
+                return None
+            self._episode = _Episode(t_a=self._t_last_flight, t_b=t)
+            self._episode_add(t, c, touch)
+            self._phase = "contact"
+            return None
+        ep = self._episode
+        if phase == "contact":
+            if touch:
+                self._episode_add(t, c, touch)
+                return None
+            ep.t_off = t
+            if not self.config.robot_guards:
+                return self._close_episode(t, c)
+            self._phase = "tail"
+        # robot schedule: the episode ends at the first sample after the retraction timer
+        if t > ep.t_b + self.config.liftoff_delay_s:
+            return self._close_episode(t, c)
+        self._episode_add(t, c, touch)
+        if touch:  # contact again before the retraction: not the paper physics
+            ep.t_off = math.nan
+            self._phase = "contact"
+        return None
+
+    def _flight_add(self, t, c):
+        self._t_last_flight = t
+        if c == c:
+            self._flight_t.append(t)
+            self._flight_c.append(c)
+
+    def _episode_add(self, t, c, touch):
+        ep = self._episode
+        if touch:
+            ep.t_last_touch = t
+        if c == c:
+            ep.t.append(t)
+            ep.c.append(c)
+
+    def _close_episode(self, t, c) -> StanceEstimate | None:
+        ep = self._episode
+        self._episode = None
+        flight_t, flight_c = self._flight_t, self._flight_c
+        self._flight_t, self._flight_c = [], []
+        self._phase = "flight"
+        result = self._process(ep, flight_t, flight_c, t)
+        self._flight_add(t, c)
+        if result is not None:
+            self.estimates.append(result)
+            self._hop += 1
+        return result
+
+    # ----------------------------------------------------------------- filtering
+    def _process(self, ep: _Episode, flight_t, flight_c, t_close) -> StanceEstimate | None:
+        from filterpy.kalman import predict
+
+        if self._x is None:
+            x, P = self._initial_belief(ep, flight_c)
+        else:
+            x, P = self._flight_update(self._x, self._P, self._t_ref, flight_t, flight_c)
+            # exact flight transition to the last flight sample, plus the random walk
+            Phi, gamma = self._m.flight_linear(np.array([ep.t_a - self._t_ref]))
+            F = np.eye(6)
+            F[:4, :4] = Phi[0]
+            u = np.zeros(6)
+            u[:4] = gamma[0]
+            x, P = predict(x, P, F=F, Q=self._walk(ep.t_a), u=u, B=np.eye(6))
+        status = self._check_episode(ep)
+        if status != "ok":
+            return self._skip(ep, t_close, status, x, P)
+        fit = self._stance_update(x, P, ep, t_close)
+        if fit is None:
+            return self._skip(ep, t_close, "the stance fit did not converge", x, P)
+        (x_post, P_post, z_c, J_c, nis, change, iters, t_td, t_end) = fit
+        # propagate the posterior to the first sample after the episode (EKF)
+        self._x = np.concatenate([z_c, x_post[4:]])
+        self._P = J_c @ P_post @ J_c.T
+        self._P = 0.5 * (self._P + self._P.T)
+        self._t_ref = t_close
+        return self._summary(ep, t_close, x_post, P_post, nis, change, iters, t_td, t_end, "ok")
+
+    def _walk(self, t: float) -> np.ndarray:
+        cfg = self.config
+        elapsed = 0.0 if not math.isfinite(self._t_walk) else max(t - self._t_walk, 0.0)
+        self._t_walk = t
+        Q = np.zeros((6, 6))
+        Q[1, 1] = Q[3, 3] = cfg.velocity_noise_mps**2
+        Q[4, 4] = cfg.walk_k**2 * elapsed
+        Q[5, 5] = cfg.walk_d**2 * elapsed
+        return Q
+
+    def _population_prior(self):
+        cfg = self.config
+        mean = np.array([math.log(cfg.prior_k_g), math.log(cfg.prior_d_g)])
+        cov = np.diag([cfg.prior_log_sd_k**2, cfg.prior_log_sd_d**2])
+        return mean, cov
+
+    def _initial_belief(self, ep: _Episode, flight_c):
+        """A broad prior at the last flight sample ``t_a`` before the first touchdown: toe near
+        the ground (touchdown inside the touch interval for the prior touchdown speed), falling
+        at 0.6 +- 0.4 m/s, leg length from the last flight sample, leg nearly at rest."""
+        cfg = self.config
+        dt = ep.t_b - ep.t_a if math.isfinite(ep.t_a) else 1e-3
+        c_a = flight_c[-1] if flight_c else self._m.p
+        v0, v_sd = -0.6, 0.4
+        # independent components u = [x_t, v_t, q, q'] -> z = [x_t + q, v_t + q', x_t, v_t]
+        mu_u = np.array([-v0 * dt / 2, v0, self._m.l - c_a, 0.0])
+        sd_u = np.array([abs(v0) * dt, v_sd, cfg.noise_m, 0.05])
+        T = np.array([[1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0]], dtype=float)
+        x = np.zeros(6)
+        P = np.zeros((6, 6))
+        x[:4] = T @ mu_u
+        P[:4, :4] = T @ np.diag(sd_u**2) @ T.T
+        x[4:], P[4:, 4:] = self._keep_ground or self._population_prior()
+        self._t_walk = ep.t_a
+        return x, P
+
+    def _flight_update(self, x, P, t_ref, flight_t, flight_c):
+        """All samples of one flight as one linear measurement of the state at ``t_ref``,
+        compressed by an SVD (exact) and applied with filterpy's ``update``."""
+        from filterpy.kalman import update
+
+        if not flight_t:
+            return x, P
+        m = self._m
+        s = np.asarray(flight_t) - t_ref
+        Phi, gamma = m.flight_linear(s)
+        sigma = self.config.noise_m
+        q_row = Phi[:, 0, :] - Phi[:, 2, :]  # leg length rows
+        H = -q_row / sigma
+        y = (np.asarray(flight_c) - (m.l - (gamma[:, 0] - gamma[:, 2]))) / sigma
+        z, Hc = _compress(y, H)
+        if z.size == 0:
+            return x, P
+        H6 = np.zeros((len(z), 6))
+        H6[:, :4] = Hc
+        return update(x, P, z, np.eye(len(z)), H6)
+
+    def _check_episode(self, ep: _Episode) -> str:
+        if not math.isfinite(ep.t_a):
+            return "no flight sample before the touch onset"
+        if len(ep.t) < 3:
+            return "fewer than 3 compression samples in the stance"
+        if self.config.robot_guards:
+            delay = self.config.liftoff_delay_s
+            if not math.isfinite(ep.t_off):
+                return "contact again before the tendon retraction (not the paper physics)"
+            # the retraction lies in (t_a + delay, t_b + delay]; with the paper physics the
+            # contact ends with it, so the touch-off edge must bracket that interval
+            if ep.t_off <= ep.t_a + delay or ep.t_last_touch > ep.t_b + delay + 1e-9:
+                return "the contact did not end with the tendon retraction (not the paper physics)"
+        return "ok"
+
+    def _skip(self, ep, t_close, status, x, P) -> StanceEstimate:
+        # the state is lost track of: start again at the next touchdown, keeping the ground
+        self._x, self._P = None, None
+        self._keep_ground = (x[4:].copy(), P[4:, 4:].copy())
+        return self._summary(ep, t_close, x, P, math.nan, False, 0, math.nan, math.nan, status)
+
+    def _summary(self, ep, t_close, x, P, nis, change, iters, t_td, t_end, status):
+        lm = (float(x[4]), float(x[5]))
+        lc = ((float(P[4, 4]), float(P[4, 5])), (float(P[5, 4]), float(P[5, 5])))
+        k_g, d_g = math.exp(lm[0]), math.exp(lm[1])
+        return StanceEstimate(
+            hop=self._hop,
+            t_s=float(t_close),
+            k_g=k_g,
+            d_g=d_g,
+            k_g_sd=k_g * math.sqrt(lc[0][0]),
+            d_g_sd=d_g * math.sqrt(lc[1][1]),
+            log_mean=lm,
+            log_cov=lc,
+            t_touchdown_s=float(t_td),
+            t_stance_end_s=float(t_end),
+            samples=len(ep.t),
+            nis=float(nis),
+            change=bool(change),
+            iterations=int(iters),
+            status=status,
+        )
+
+    # ----------------------------------------------------------------- the stance map
+    def _stance_map(self, W: np.ndarray, ep: _Episode, ts: np.ndarray, t_close: float):
+        """The exact hybrid map for each row of ``W`` (m, 6): predicted compressions at ``ts``,
+        touchdown time, episode end time, and the state at ``t_close``."""
+        m = self._m
+        cfg = self.config
+        n = W.shape[0]
+        z_a = W[:, :4]
+        # flight from t_a to the touchdown x_t = 0 (Newton on the closed form)
+        fl = m.flight_start(z_a)
+        with np.errstate(all="ignore"):
+            delta = np.clip(-z_a[:, 2] / np.minimum(z_a[:, 3], -1e-3), -0.05, 0.05)
+            for _ in range(2):
+                zz = fl.state(delta)
+                delta = delta - zz[:, 2] / np.where(zz[:, 3] < -1e-6, zz[:, 3], -1e-6)
+            z_td = fl.state(delta)
+        tau_td = ep.t_a + delta
+        st = m.stance(W[:, 4], W[:, 5], z_td)
+        # end of the episode (stance duration s_end after the touchdown)
+        if cfg.robot_guards:
+            s_end = np.full(n, cfg.liftoff_delay_s)
+        else:
+            s_end = np.full(n, 0.5 * (ep.t_last_touch + ep.t_off)) - tau_td
+            w_q = np.array([1.0, 0.0, -1.0, 0.0])
+            with np.errstate(all="ignore"):
+                for _ in range(3):
+                    zz = st.state(s_end)
+                    g = zz @ w_q - m.l
+                    g1 = zz[:, 1] - zz[:, 3]
+                    s_end = s_end - g / np.where(np.abs(g1) > 1e-6, g1, 1e-6)
+        z_end = st.state(s_end)
+        after = m.flight_start(z_end)
+        s = ts[None, :] - tau_td[:, None]
+        w_c = np.array([-1.0, 0.0, 1.0, 0.0])  # c = l - (x_b - x_t)
+        c = st.values(w_c, m.l, s)
+        beyond = s >= s_end[:, None]
+        if beyond.any():
+            c = np.where(beyond, _values(after.functional(w_c, m.l), s - s_end[:, None]), c)
+        z_c = after.state(t_close - tau_td - s_end)
+        ok = np.isfinite(c).all(axis=1) & np.isfinite(z_c).all(axis=1) & st.ok
+        return c, tau_td, tau_td + s_end, z_c, ok
+
+    def _stance_update(self, x0, P0, ep: _Episode, t_close):
+        from scipy.stats import chi2
+
+        cfg = self.config
+        ts = np.asarray(ep.t)
+        cs = np.asarray(ep.c)
+        sig_td = max(ep.t_b - ep.t_a, 1e-9) / _SQRT12
+        y = [cs / cfg.noise_m, np.array([0.5 * (ep.t_a + ep.t_b) / sig_td])]
+        scale = [np.full(len(cs), 1.0 / cfg.noise_m), np.array([1.0 / sig_td])]
+        paper = not cfg.robot_guards
+        if paper:
+            sig_lo = max(ep.t_off - ep.t_last_touch, 1e-9) / _SQRT12
+            y.append(np.array([0.5 * (ep.t_last_touch + ep.t_off) / sig_lo]))
+            scale.append(np.array([1.0 / sig_lo]))
+        y = np.concatenate(y)
+        scale = np.concatenate(scale)
+        steps = np.array([1e-7, 1e-6, 1e-7, 1e-6, 1e-6, 1e-6])
+
+        def evaluate(xi):
+            W = np.vstack([xi, xi + np.diag(steps)])
+            c, tau_td, tau_end, z_c, ok = self._stance_map(W, ep, ts, t_close)
+            pred = [c, tau_td[:, None]] + ([tau_end[:, None]] if paper else [])
+            h = np.concatenate(pred, axis=1) * scale[None, :]
+            if not ok.all():
+                return None
+            Hj = ((h[1:7] - h[0]) / steps[:, None]).T
+            G = np.eye(6)  # d[z_c, log k_g, log d_g] / dw
+            G[:4, :] = ((z_c[1:7] - z_c[0]) / steps[:, None]).T
+            return h[0], Hj, z_c[0], G, tau_td[0], tau_end[0]
+
+        def cost(xi, hi, P0inv):
+            d = xi - x0
+            r = y - hi
+            return float(d @ P0inv @ d + r @ r)
+
+        def run(x0_, P0_):
+            from filterpy.kalman import update
+
+            P0inv = np.linalg.inv(P0_)
+            xi = x0_.copy()
+            ev = evaluate(xi)
+            if ev is None:
+                return None
+            J = cost(xi, ev[0], P0inv)
+            nis = math.nan
+            iterations = 0
+            while iterations < cfg.max_iterations:
+                iterations += 1
+                h, Hj, *_ = ev
+                z, Hc = _compress(y - h + Hj @ xi, Hj)
+                nu = z - Hc @ x0_
+                S = Hc @ P0_ @ Hc.T + np.eye(len(z))
+                nis = float(nu @ np.linalg.solve(S, nu))
+                x_new, P_new = update(x0_, P0_, z, np.eye(len(z)), Hc)
+                step = x_new - xi
+                for _ in range(8):  # step halving until the MAP cost falls
+                    ev_new = evaluate(xi + step)
+                    if ev_new is not None:
+                        J_new = cost(xi + step, ev_new[0], P0inv)
+                        if J_new <= J + 1e-9 * abs(J):
+                            break
+                    step = 0.5 * step
+                else:
+                    return None
+                xi = xi + step
+                ev, J = ev_new, J_new
+                # converged: the last step is below a tenth of a posterior standard deviation
+                small = float(step @ np.linalg.solve(P_new, step)) < 1e-2
+                if small:
+                    break
+            return xi, P_new, ev, nis, iterations, len(z)
+
+        res = run(x0, P0)
+        change = False
+        if res is not None:
+            dof = res[5]
+            if dof not in self._thresholds:
+                self._thresholds[dof] = float(chi2.ppf(cfg.change_quantile, dof))
+            threshold = self._thresholds[dof]
+            if res[3] > threshold:
+                change = True
+        if res is None or change:
+            x1, P1 = x0.copy(), P0.copy()
+            x1[4:], P1[4:, 4:] = self._population_prior()
+            P1[4:, :4] = 0.0
+            P1[:4, 4:] = 0.0
+            res2 = run(x1, P1)
+            if res2 is None:
+                return None
+            if res is None:
+                change = True
+            nis = res[3] if res is not None else res2[3]
+            res = res2
+        else:
+            nis = res[3]
+        xi, P_post, ev, _, iters, _ = res
+        _, _, z_c, G, t_td, t_end = ev
+        return xi, 0.5 * (P_post + P_post.T), z_c, G, nis, change, iters, t_td, t_end
+
+
+def _values(fn, s: np.ndarray) -> np.ndarray:
+    """A :class:`hasta_ctrl.sim.modal.Functional` at many times per run, ``s`` (n, k)."""
+    c = fn.c
+    modal = (fn.a[:, None, :] * np.exp(fn.lam[:, None, :] * s[:, :, None])).real.sum(axis=2)
+    return c[:, :1] + s * (c[:, 1:2] + s * c[:, 2:3]) + modal
+
+
+def _compress(y: np.ndarray, H: np.ndarray):
+    """An exact sufficient statistic of the whitened linear measurement ``y = H x + v``
+    (``v ~ N(0, I)``): ``(U_r^T y, S_r V_r^T)`` from the thin SVD of ``H`` (rank ``r``)."""
+    U, S, Vt = np.linalg.svd(H, full_matrices=False)
+    keep = S > S[0] * 1e-10 if S.size and S[0] > 0 else np.zeros(0, dtype=bool)
+    return U[:, keep].T @ y, S[keep, None] * Vt[keep]
+
+
+def estimate(log, config: EstimatorConfig) -> EstimateResult:
+    """Run the estimator over a whole log (a :class:`hasta_ctrl.sensorlog.SensorLog`, or
+    anything with arrays ``t_s``, ``touch``, ``leg_compression_m``): the same numbers as feeding
+    its samples to :meth:`GroundEstimator.update` one by one."""
+    est = GroundEstimator(config)
+    for t, touch, c in zip(
+        np.asarray(log.t_s, dtype=float).tolist(),
+        np.asarray(log.touch, dtype=float).tolist(),
+        np.asarray(log.leg_compression_m, dtype=float).tolist(),
+        strict=True,
+    ):
+        est.update((t, None if touch != touch else touch > 0.5, c))
+    return EstimateResult(stances=list(est.estimates), config=config)
