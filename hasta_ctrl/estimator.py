@@ -122,11 +122,11 @@ class EstimatorConfig:
     prior_d_g: float = 36.0
     prior_log_sd_k: float = 0.4
     prior_log_sd_d: float = 0.7
-    walk_k: float = 0.002
-    walk_d: float = 0.004
-    velocity_noise_mps: float = 1e-3
+    walk_k: float = 1e-4
+    walk_d: float = 1e-4
+    velocity_noise_mps: float = 1e-4
     change_quantile: float = 0.999
-    max_iterations: int = 15
+    max_iterations: int = 10
 
     def __post_init__(self):
         LegParams(k_l=self.k_l, d_l=self.d_l)  # validates k_l > 0, d_l >= 0
@@ -639,72 +639,102 @@ class GroundEstimator:
             G[:4, :] = ((z_c[1:7] - z_c[0]) / steps[:, None]).T
             return h[0], Hj, z_c[0], G, tau_td[0], tau_end[0]
 
-        def cost(xi, hi, P0inv):
-            d = xi - x0
+        def cost(xi, hi, x0_, P0inv):
+            d = xi - x0_
             r = y - hi
             return float(d @ P0inv @ d + r @ r)
 
-        def run(x0_, P0_):
+        def run(x0_, P0_, start):
+            """Iterated EKF from the prior ``(x0_, P0_)``, starting the iterations at
+            ``start``; returns ``(x, P, evaluation, nis, iterations, dof, map_cost)``."""
             from filterpy.kalman import update
 
             P0inv = np.linalg.inv(P0_)
-            xi = x0_.copy()
+            xi = start.copy()
             ev = evaluate(xi)
             if ev is None:
                 return None
-            J = cost(xi, ev[0], P0inv)
-            nis = math.nan
+            J = cost(xi, ev[0], x0_, P0inv)
+            nis, P_new, dof = math.nan, None, 0
             iterations = 0
             while iterations < cfg.max_iterations:
                 iterations += 1
                 h, Hj, *_ = ev
                 z, Hc = _compress(y - h + Hj @ xi, Hj)
+                dof = len(z)
                 nu = z - Hc @ x0_
-                S = Hc @ P0_ @ Hc.T + np.eye(len(z))
+                S = Hc @ P0_ @ Hc.T + np.eye(dof)
                 nis = float(nu @ np.linalg.solve(S, nu))
-                x_new, P_new = update(x0_, P0_, z, np.eye(len(z)), Hc)
+                x_new, P_new = update(x0_, P0_, z, np.eye(dof), Hc)
                 step = x_new - xi
-                for _ in range(8):  # step halving until the MAP cost falls
+                accepted = False
+                for _ in range(6):  # step halving until the MAP cost falls
                     ev_new = evaluate(xi + step)
                     if ev_new is not None:
-                        J_new = cost(xi + step, ev_new[0], P0inv)
+                        J_new = cost(xi + step, ev_new[0], x0_, P0inv)
                         if J_new <= J + 1e-9 * abs(J):
+                            accepted = True
                             break
                     step = 0.5 * step
-                else:
-                    return None
+                if not accepted:
+                    break  # xi is the minimum to within rounding
                 xi = xi + step
                 ev, J = ev_new, J_new
                 # converged: the last step is below a tenth of a posterior standard deviation
-                small = float(step @ np.linalg.solve(P_new, step)) < 1e-2
-                if small:
+                sd = np.sqrt(np.maximum(np.diag(P_new), 1e-300))
+                if np.max(np.abs(step) / sd) < 0.1:
                     break
-            return xi, P_new, ev, nis, iterations, len(z)
+            if P_new is None:
+                return None
+            return xi, P_new, ev, nis, iterations, dof, J
 
-        res = run(x0, P0)
+        # a fit whose data misfit exceeds its chi-square mean by 6 sd is a wrong minimum
+        misfit_limit = len(y) + 6.0 * math.sqrt(2.0 * len(y))
+
+        def misfit(r):
+            return float(np.sum((y - r[2][0]) ** 2))
+
+        def best_of(x0_, P0_, starts):
+            first = run(x0_, P0_, starts[0])
+            if first is not None and misfit(first) <= misfit_limit:
+                return first
+            results = [r for r in (run(x0_, P0_, st) for st in starts[1:]) if r is not None]
+            results += [first] if first is not None else []
+            return min(results, key=lambda r: r[6]) if results else None
+
+        def starts_for(x0_, P0_):
+            """The prior mean and, for a broad prior, points one standard deviation away in the
+            ground (and in the touchdown speed at the first stance): the stance's MAP problem
+            can have a second minimum far from the truth."""
+            out = [x0_]
+            sd = np.sqrt(np.diag(P0_))
+            for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                out.append(x0_ + np.array([0, 0, 0, 0, a * sd[4], b * sd[5]]))
+            if sd[3] > 0.1:  # the first stance: the touchdown speed is barely known
+                for a in (-1, 1):
+                    out.append(x0_ + a * sd[3] * np.array([0, 1, 0, 1, 0, 0]))
+            return out
+
+        first = P0[4, 4] >= self._population_prior()[1][0, 0] * 0.99
+        res = best_of(x0, P0, starts_for(x0, P0)) if first else run(x0, P0, x0)
         change = False
-        if res is not None:
+        if res is not None and not first:
             dof = res[5]
             if dof not in self._thresholds:
                 self._thresholds[dof] = float(chi2.ppf(cfg.change_quantile, dof))
-            threshold = self._thresholds[dof]
-            if res[3] > threshold:
+            if res[3] > self._thresholds[dof]:
                 change = True
-        if res is None or change:
+        nis = res[3] if res is not None else math.nan
+        if (res is None and not first) or change:
             x1, P1 = x0.copy(), P0.copy()
             x1[4:], P1[4:, 4:] = self._population_prior()
             P1[4:, :4] = 0.0
             P1[:4, 4:] = 0.0
-            res2 = run(x1, P1)
-            if res2 is None:
-                return None
-            if res is None:
-                change = True
-            nis = res[3] if res is not None else res2[3]
-            res = res2
-        else:
-            nis = res[3]
-        xi, P_post, ev, _, iters, _ = res
+            res = best_of(x1, P1, starts_for(x1, P1))
+            change = True
+        if res is None:
+            return None
+        xi, P_post, ev, _, iters, _, _ = res
         _, _, z_c, G, t_td, t_end = ev
         return xi, 0.5 * (P_post + P_post.T), z_c, G, nis, change, iters, t_td, t_end
 

@@ -1,0 +1,192 @@
+"""Benchmark: the ground estimator's targets (issue 8), on synthetic logs.
+
+Monte Carlo over ``--runs`` (50) runs. Each run draws a leg from the paper's grid (``k_l`` in
+{3000, 4000, 5000}, ``d_l`` in {30, 35, 40}, ``E_in`` in {1, 1.56, 2.25}), two grounds from the
+paper's grid (``k_g`` = 2400:200:5400, ``d_g`` = 15:5:75, the second different from the first)
+and a switch after 6-15 hops on the first ground, then 10 hops on the second; a draw whose leg
+cannot hop on one of its grounds (``no_liftoff``) is drawn again (there is nothing to estimate).
+Logs: the exact simulator sampled at 1 kHz, compression noise 0.3 mm (``hasta_ctrl.synthlog``).
+
+Prints, for the paper schedule and for the robot's guards (``--robot-guards`` physics and
+estimator):
+
+* accuracy after 5 stances on the new ground: the median over runs of ``|k_g_est/k_g - 1|``
+  (target 3 %) and ``|d_g_est/d_g - 1|`` (target 10 %); the same on the first ground;
+* consistency: NEES of ``(log k_g, log d_g)`` (2 dof) averaged over all runs and stances, with
+  the two-sided 95 % chi-square band for that many samples; the share of stance indices whose
+  50-run average lies in its own band; the same from the 2nd stance on each ground;
+* coverage of the 95 % intervals (``+-1.96 sd`` in log space) for ``k_g`` and ``d_g`` (90-98 %);
+* speed: mean wall time of ``update(sample)`` for samples that do not end a stance (vs the 1 ms
+  sample period) and of the ones that end a stance (the per-stance summary, vs the mean hop
+  period), and the CPU time of the whole stream vs the logs' duration.
+
+The closed-loop targets (``hasta adapt``) are printed by the closed-loop benchmark once the
+simulated-robot plant lands; see the placeholder at the end.
+
+    python benchmarks/estimate.py [--runs 50] [--seed 0] [--paper-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+from scipy.stats import chi2
+
+from hasta_ctrl.estimator import EstimatorConfig, GroundEstimator
+from hasta_ctrl.synthlog import GroundSpell, PaperPhysics, synthetic_log
+
+K_G = np.arange(2400.0, 5400.0 + 1, 200.0)
+D_G = np.arange(15.0, 75.0 + 1, 5.0)
+
+
+def draw_run(rng, robot_guards: bool):
+    physics = PaperPhysics(robot_guards=robot_guards)
+    while True:
+        k_l = float(rng.choice([3000.0, 4000.0, 5000.0]))
+        d_l = float(rng.choice([30.0, 35.0, 40.0]))
+        e_in = float(rng.choice([1.0, 1.56, 2.25]))
+        g1 = (float(rng.choice(K_G)), float(rng.choice(D_G)))
+        g2 = g1
+        while g2 == g1:
+            g2 = (float(rng.choice(K_G)), float(rng.choice(D_G)))
+        n1 = int(rng.integers(6, 16))
+        log = synthetic_log(
+            [GroundSpell(*g1, n1), GroundSpell(*g2, 10)],
+            k_l=k_l,
+            d_l=d_l,
+            E_in=e_in,
+            physics=physics,
+            seed=int(rng.integers(2**31)),
+        )
+        if log.status == "ok":
+            return log, (k_l, d_l, e_in), n1
+
+
+def run_set(runs: int, seed: int, robot_guards: bool) -> None:
+    rng = np.random.default_rng(seed)
+    err_new, err_first = [], []
+    nees_by_index: dict[int, list] = {}
+    nees_all, nees_settled = [], []
+    cover = {"k_g": [], "d_g": []}
+    t_sample, t_summary, cpu, duration, hop_periods = [], [], 0.0, 0.0, []
+    changes_detected, missed = 0, 0
+    for _ in range(runs):
+        log, (k_l, d_l, e_in), n1 = draw_run(rng, robot_guards)
+        cfg = EstimatorConfig(k_l=k_l, d_l=d_l, E_in=e_in, robot_guards=robot_guards)
+        est = GroundEstimator(cfg)
+        samples = list(
+            zip(log.t_s.tolist(), log.touch.tolist(), log.leg_compression_m.tolist(), strict=True)
+        )
+        c0 = time.process_time()
+        for s in samples:
+            t0 = time.perf_counter()
+            r = est.update(s)
+            dt = time.perf_counter() - t0
+            (t_summary if r is not None else t_sample).append(dt)
+        cpu += time.process_time() - c0
+        duration += log.t_s[-1] - log.t_s[0]
+        td = np.array([h.t_touchdown_s for h in log.hops])
+        hop_periods += list(np.diff(td))
+        stances = [s for s in est.estimates if s.status == "ok"]
+        # match each estimate to the true hop by its touchdown time
+        for s in stances:
+            i = int(np.argmin(np.abs(td - s.t_touchdown_s)))
+            truth = log.hops[i]
+            on_new = i >= n1
+            k_on_ground = i - n1 if on_new else i  # 0 = first stance on this ground
+            lt = np.log([truth.k_g, truth.d_g])
+            d = np.array(s.log_mean) - lt
+            C = np.array(s.log_cov)
+            nees = float(d @ np.linalg.solve(C, d))
+            nees_all.append(nees)
+            if k_on_ground >= 1:
+                nees_settled.append(nees)
+            nees_by_index.setdefault(i, []).append(nees)
+            for j, name in enumerate(("k_g", "d_g")):
+                cover[name].append(abs(d[j]) <= 1.96 * math.sqrt(C[j, j]))
+            if k_on_ground == 4:
+                rel = (abs(s.k_g / truth.k_g - 1), abs(s.d_g / truth.d_g - 1))
+                (err_new if on_new else err_first).append(rel)
+            if on_new and k_on_ground == 0:
+                changes_detected += int(s.change)
+                missed += int(not s.change)
+    err_new, err_first = np.array(err_new), np.array(err_first)
+    label = "robot guards" if robot_guards else "paper schedule"
+    print(f"--- {label}: {runs} runs, {len(nees_all)} stances")
+    med_new = 100 * np.median(err_new, axis=0)
+    p90_new = 100 * np.quantile(err_new, 0.9, axis=0)
+    med_first = 100 * np.median(err_first, axis=0)
+    print(
+        f"after 5 stances on the new ground: median |k_g err| {med_new[0]:.3f} % (target 3 %), "
+        f"median |d_g err| {med_new[1]:.3f} % (target 10 %); 90th percentile "
+        f"{p90_new[0]:.3f} % / {p90_new[1]:.3f} %"
+    )
+    print(
+        f"after 5 stances on the first ground: median |k_g err| {med_first[0]:.3f} %, "
+        f"median |d_g err| {med_first[1]:.3f} %"
+    )
+    print(
+        f"terrain changes detected at the first stance on the new ground: {changes_detected}/{runs}"
+    )
+
+    def band(n):
+        return chi2.ppf(0.025, 2 * n) / n, chi2.ppf(0.975, 2 * n) / n
+
+    for name, values in (
+        ("all stances", nees_all),
+        ("from the 2nd stance on each ground", nees_settled),
+    ):
+        lo, hi = band(len(values))
+        m = float(np.mean(values))
+        print(
+            f"NEES ({name}): mean {m:.3f} over {len(values)} stances, 95 % band "
+            f"[{lo:.3f}, {hi:.3f}] -> {'inside' if lo <= m <= hi else 'OUTSIDE'}"
+        )
+    inside = 0
+    counted = 0
+    for _i, vals in nees_by_index.items():
+        if len(vals) < 10:
+            continue
+        lo, hi = band(len(vals))
+        counted += 1
+        inside += lo <= np.mean(vals) <= hi
+    print(f"per-stance-index MC-average NEES inside its 95 % band: {inside}/{counted} indices")
+    print(
+        f"95 % interval coverage: k_g {100 * np.mean(cover['k_g']):.1f} %, d_g "
+        f"{100 * np.mean(cover['d_g']):.1f} % (target 90-98 %)"
+    )
+    per_sample = float(np.mean(t_sample))
+    per_summary = float(np.mean(t_summary))
+    hop = float(np.mean(hop_periods))
+    print(
+        f"speed (wall, shared machine): update(sample) {per_sample * 1e6:.2f} us mean vs 1000 us "
+        f"sample period -> {1e-3 / per_sample:.0f}x real time; per-stance summary "
+        f"{per_summary * 1e3:.2f} ms mean (max {np.max(t_summary) * 1e3:.2f} ms) vs "
+        f"{hop * 1e3:.0f} ms mean hop -> {hop / per_summary:.0f}x; whole stream CPU "
+        f"{cpu:.2f} s for {duration:.1f} s of logs -> {duration / cpu:.0f}x"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--paper-only", action="store_true", help="skip the robot-guards set")
+    args = ap.parse_args()
+    GroundEstimator(EstimatorConfig(k_l=4000.0, d_l=35.0, E_in=1.0))  # warm-up (imports, model)
+    run_set(args.runs, args.seed, robot_guards=False)
+    if not args.paper_only:
+        run_set(args.runs, args.seed, robot_guards=True)
+    print(
+        "closed loop (hasta adapt): not measured here yet; it needs the simulated-robot plant "
+        "(hasta_ctrl/sim/plant.py). Targets: best-or-tied setting within 8 hops of a switch and "
+        "held; settled apex within 0.5 mm of the best fixed setting; at most one stiffness "
+        "change per ground change."
+    )
+
+
+if __name__ == "__main__":
+    main()
