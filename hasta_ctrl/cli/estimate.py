@@ -1,0 +1,214 @@
+"""``hasta estimate`` (ground estimate from a sensor log) and ``hasta select`` (leg stiffness for
+an estimated ground): parse, call the library, print."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+
+def register(subparsers) -> None:
+    """Add ``estimate`` and ``select`` to the ``hasta`` parser."""
+    from hasta_ctrl.params import table1
+
+    d = table1()["defaults"]
+    p = subparsers.add_parser(
+        "estimate",
+        help="estimate the ground (k_g, d_g) stance by stance from a sensor log",
+        description=(
+            "Run the online ground estimator over LOG (CSV or Parquet with t, touch, "
+            "leg_compression_m) for a known leg, and write one row per stance: hop, t_s (when "
+            "the estimate became available), k_g, d_g, k_g_sd, d_g_sd and diagnostics."
+        ),
+    )
+    p.add_argument("log", metavar="LOG", help="the sensor log (.csv or .parquet)")
+    p.add_argument("--k-l", type=float, required=True, metavar="N/m", help="leg stiffness")
+    p.add_argument("--d-l", type=float, required=True, metavar="N*s/m", help="leg damping")
+    p.add_argument("--E-in", type=float, required=True, metavar="J", help="energy input per hop")
+    p.add_argument(
+        "--robot-guards",
+        action="store_true",
+        help="the robot's tendon schedule: released at touch onset, retracted 150 ms later",
+    )
+    p.add_argument(
+        "--noise", type=float, default=3e-4, metavar="M", help="compression noise sd (3e-4 m)"
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="the estimates (.csv or .parquet)")
+    p.add_argument("--plot", metavar="FILE", help="also draw the estimates (.png)")
+    p.set_defaults(func=cmd_estimate)
+
+    s = subparsers.add_parser(
+        "select",
+        help="the leg stiffness with the highest expected steady apex on an estimated ground",
+        description=(
+            "Score each leg setting over the ground posterior (exact simulator at 256 posterior "
+            "points): expected steady apex where it hops and failure probability; print "
+            "them and the choice (failure bound, 1 mm ties towards --current)."
+        ),
+    )
+    s.add_argument("--k-g", type=float, required=True, metavar="N/m", help="ground stiffness")
+    s.add_argument("--d-g", type=float, required=True, metavar="N*s/m", help="ground damping")
+    s.add_argument("--k-g-sd", type=float, default=0.0, metavar="N/m", help="its sd (0)")
+    s.add_argument("--d-g-sd", type=float, default=0.0, metavar="N*s/m", help="its sd (0)")
+    s.add_argument("--corr", type=float, default=0.0, help="correlation of k_g and d_g (0)")
+    s.add_argument(
+        "--settings",
+        metavar="VALUES",
+        help="leg settings [N/m]: 'a,b,c' or a range 'start:step:stop' "
+        "(default: the hardware's 3351,4279,5341)",
+    )
+    s.add_argument("--d-l", type=float, default=float(d["d_l"]), help="leg damping (Table I)")
+    s.add_argument("--E-in", type=float, default=float(d["E_in"]), help="energy input (Table I)")
+    s.add_argument("--robot-guards", action="store_true", help="the robot's guards")
+    s.add_argument("--current", type=float, metavar="N/m", help="the current setting (for ties)")
+    s.add_argument(
+        "--max-failure-prob",
+        type=float,
+        default=0.01,
+        metavar="P",
+        help="never choose a setting more likely than this to fail (0.01)",
+    )
+    s.set_defaults(func=cmd_select)
+
+
+def _positive(name: str, value: float, *, zero: bool = False) -> None:
+    if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
+        kind = "non-negative" if zero else "positive"
+        raise ValueError(f"{name} must be a {kind} number, got {value!r}")
+
+
+def cmd_estimate(args) -> int:
+    import contextlib
+
+    from hasta_ctrl.atomic import atomic_path
+    from hasta_ctrl.estimator import EstimatorConfig, estimate
+    from hasta_ctrl.sensorlog import read_sensor_log
+    from hasta_ctrl.study.sweep import check_writable
+
+    for name, v in (("--k-l", args.k_l), ("--E-in", args.E_in), ("--noise", args.noise)):
+        _positive(name, v)
+    _positive("--d-l", args.d_l, zero=True)
+    config = EstimatorConfig(
+        k_l=args.k_l,
+        d_l=args.d_l,
+        E_in=args.E_in,
+        robot_guards=args.robot_guards,
+        noise_m=args.noise,
+    )
+    check_writable(args.out)
+    if args.plot:
+        _check_png(args.plot)
+    log = read_sensor_log(args.log)
+    result = estimate(log, config)
+    frame = result.to_frame()
+    good = frame[frame["status"] == "ok"]
+    if good.empty:
+        reasons = "; ".join(sorted(set(frame["status"]))) or "no complete stance"
+        raise ValueError(f"sensor log {args.log}: no stance could be estimated ({reasons})")
+    with contextlib.ExitStack() as stack:
+        tmp_out = stack.enter_context(atomic_path(args.out))
+        if args.plot:
+            tmp_png = stack.enter_context(atomic_path(args.plot))
+            _plot(frame, tmp_png, args)
+        if args.out.lower().endswith((".parquet", ".pq")):
+            frame.to_parquet(tmp_out, index=False)
+        else:
+            frame.to_csv(tmp_out, index=False, float_format="%.9g")
+    last = good.iloc[-1]
+    print(
+        f"{len(frame)} stances ({len(good)} estimated, {int(good['change'].sum())} terrain changes"
+        f" detected); last at t = {last['t_s']:.3f} s: k_g = {last['k_g']:.1f} +- "
+        f"{last['k_g_sd']:.1f} N/m, d_g = {last['d_g']:.2f} +- {last['d_g_sd']:.2f} N s/m"
+    )
+    skipped = frame[frame["status"] != "ok"]
+    for _, row in skipped.iterrows():
+        print(f"warning: stance {int(row['hop'])} skipped: {row['status']}", file=sys.stderr)
+    print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
+    return 0
+
+
+def _check_png(path: str) -> None:
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    if p.suffix.lower() != ".png":
+        raise ValueError(f"cannot write {path}: the plot is a PNG file (.png)")
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise ValueError(f"cannot write {path}: it is a directory")
+    if not parent.is_dir():
+        raise ValueError(f"cannot write {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"cannot write {path}: folder {parent} is not writable")
+
+
+def _plot(frame, path, args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    good = frame[frame["status"] == "ok"]
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True, constrained_layout=True)
+    for ax, name, unit in ((axes[0], "k_g", "N/m"), (axes[1], "d_g", "N s/m")):
+        t, v, sd = good["t_s"], good[name], good[name + "_sd"]
+        ax.fill_between(t, v - 1.96 * sd, v + 1.96 * sd, step="post", alpha=0.3, label="95 %")
+        ax.step(t, v, where="post", label="estimate")
+        for tc in good.loc[good["change"] == 1, "t_s"]:
+            ax.axvline(tc, color="k", lw=0.8, ls=":")
+        ax.set_ylabel(f"{name} [{unit}]")
+    axes[0].legend(loc="best", fontsize="small")
+    axes[1].set_xlabel("t [s] (estimate available at the end of each stance; dotted: change)")
+    axes[0].set_title(
+        f"ground estimate, k_l = {args.k_l:g} N/m, d_l = {args.d_l:g} N s/m, E_in = {args.E_in:g} J"
+    )
+    fig.savefig(path, format="png", dpi=120)
+    plt.close(fig)
+
+
+def cmd_select(args) -> int:
+    from hasta_ctrl.selector import HARDWARE_SETTINGS, SimulatedApex, choose, score_settings
+    from hasta_ctrl.study.sweep import parse_values
+
+    for name, v in (("--k-g", args.k_g), ("--d-g", args.d_g), ("--E-in", args.E_in)):
+        _positive(name, v)
+    for name, v in (("--k-g-sd", args.k_g_sd), ("--d-g-sd", args.d_g_sd), ("--d-l", args.d_l)):
+        _positive(name, v, zero=True)
+    if not (math.isfinite(args.corr) and -1 < args.corr < 1):
+        raise ValueError(f"--corr must be in (-1, 1), got {args.corr!r}")
+    if not (0 <= args.max_failure_prob <= 1):
+        raise ValueError(f"--max-failure-prob must be in [0, 1], got {args.max_failure_prob!r}")
+    settings = (
+        [float(k) for k in parse_values("k_l", args.settings)]
+        if args.settings
+        else list(HARDWARE_SETTINGS)
+    )
+    for k in settings:
+        _positive("--settings", k)
+    sk, sd = args.k_g_sd / args.k_g, args.d_g_sd / args.d_g  # sd of the logs (delta method)
+    mean = [math.log(args.k_g), math.log(args.d_g)]
+    cov = [[sk * sk, args.corr * sk * sd], [args.corr * sk * sd, sd * sd]]
+    model = SimulatedApex(d_l=args.d_l, E_in=args.E_in, robot_guards=args.robot_guards)
+    scores = score_settings(mean, cov, settings, model)
+    ch = choose(scores, current=args.current, max_failure_prob=args.max_failure_prob)
+    print(
+        f"ground k_g = {args.k_g:g} +- {args.k_g_sd:g} N/m, d_g = {args.d_g:g} +- {args.d_g_sd:g} "
+        f"N s/m; leg d_l = {args.d_l:g} N s/m, E_in = {args.E_in:g} J"
+        + (", robot guards" if args.robot_guards else "")
+    )
+    print(f"{'k_l [N/m]':>10}  {'E[apex | ok] [mm]':>17}  {'P(fail)':>8}")
+    for s in scores:
+        mark = "  <- chosen" if s.k_l == ch.k_l else ("  (tie)" if s.k_l in ch.ties else "")
+        print(f"{s.k_l:10.1f}  {s.expected_apex_m * 1e3:17.3f}  {s.failure_prob:8.3f}{mark}")
+    if ch.admissible:
+        print(
+            f"choice: k_l = {ch.k_l:g} N/m (best {ch.best_k_l:g}; ties within 1 mm: "
+            f"{', '.join(f'{k:g}' for k in ch.ties)}; failure bound {args.max_failure_prob:g})"
+        )
+    else:
+        print(
+            f"choice: k_l = {ch.k_l:g} N/m, the least likely to fail: no setting meets the "
+            f"failure bound {args.max_failure_prob:g}"
+        )
+    return 0
