@@ -440,19 +440,11 @@ class GroundEstimator:
 
     # ----------------------------------------------------------------- filtering
     def _process(self, ep: _Episode, flight_t, flight_c, t_close) -> StanceEstimate | None:
-        from filterpy.kalman import predict
-
         if self._x is None:
             x, P = self._initial_belief(ep, flight_c)
         else:
             x, P = self._flight_update(self._x, self._P, self._t_ref, flight_t, flight_c)
-            # exact flight transition to the last flight sample, plus the random walk
-            Phi, gamma = self._m.flight_linear(np.array([ep.t_a - self._t_ref]))
-            F = np.eye(6)
-            F[:4, :4] = Phi[0]
-            u = np.zeros(6)
-            u[:4] = gamma[0]
-            x, P = predict(x, P, F=F, Q=self._walk(ep.t_a), u=u, B=np.eye(6))
+            x, P = self._flight_predict(x, P, self._t_ref, ep.t_a)
         status = self._check_episode(ep)
         if status != "ok":
             return self._skip(ep, t_close, status, x, P)
@@ -466,6 +458,18 @@ class GroundEstimator:
         self._P = 0.5 * (self._P + self._P.T)
         self._t_ref = t_close
         return self._summary(ep, t_close, x_post, P_post, nis, change, iters, t_td, t_end, "ok")
+
+    def _flight_predict(self, x, P, t_from: float, t_to: float):
+        """filterpy ``predict`` with the exact flight transition from ``t_from`` to ``t_to``,
+        plus the process noise (:meth:`_walk`)."""
+        from filterpy.kalman import predict
+
+        Phi, gamma = self._m.flight_linear(np.array([t_to - t_from]))
+        F = np.eye(6)
+        F[:4, :4] = Phi[0]
+        u = np.zeros(6)
+        u[:4] = gamma[0]
+        return predict(x, P, F=F, Q=self._walk(t_to), u=u, B=np.eye(6))
 
     def _walk(self, t: float) -> np.ndarray:
         cfg = self.config
