@@ -261,10 +261,12 @@ class _Model:
 
     def stance(self, log_k, log_d, z0) -> _StancePhase:
         """The exact stance from ``z0`` (n, 4) on the grounds ``exp(log_k), exp(log_d)``."""
-        kg = np.exp(log_k)[:, None, None]
-        dg = np.exp(log_d)[:, None, None]
+        # rows that differ only in the state share one eigendecomposition
+        grounds, inverse = np.unique(np.column_stack([log_k, log_d]), axis=0, return_inverse=True)
+        kg = np.exp(grounds[:, 0])[:, None, None]
+        dg = np.exp(grounds[:, 1])[:, None, None]
         A = self.A0[None] + kg * self.Ak[None] + dg * self.Ad[None]
-        return _StancePhase(A, self.b_s, z0)
+        return _StancePhase(A, self.b_s, z0, inverse.ravel())
 
     def flight_start(self, z: np.ndarray):
         return self.flight.start(np.zeros(len(z), dtype=int), z)
@@ -286,14 +288,19 @@ class _StancePhase:
     bookkeeping: the filter evaluates a handful of nearby grounds many times per stance).
     ``ok`` flags rows that are finite and decaying."""
 
-    def __init__(self, A: np.ndarray, b: np.ndarray, z0: np.ndarray):
+    def __init__(self, A: np.ndarray, b: np.ndarray, z0: np.ndarray, rows: np.ndarray):
+        """``A`` (g, 4, 4) distinct stance matrices, ``rows`` (n,) the matrix of each start
+        state ``z0`` (n, 4)."""
+        n = len(z0)
         with np.errstate(all="ignore"):
             try:
-                self.lam, V = np.linalg.eig(A)
-                self.z_eq = -np.linalg.solve(A, np.broadcast_to(b, z0.shape)[..., None])[..., 0]
-                gamma = np.linalg.solve(V, (z0 - self.z_eq)[..., None].astype(complex))[..., 0]
+                lam, V = np.linalg.eig(A)
+                z_eq = -np.linalg.solve(A, np.broadcast_to(b, (len(A), 4))[..., None])[..., 0]
+                Vinv = np.linalg.inv(V)
+                self.lam, self.z_eq = lam[rows], z_eq[rows]
+                gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
+                V = V[rows]
             except np.linalg.LinAlgError:
-                n = A.shape[0]
                 self.lam = np.full((n, 4), np.nan + 0j)
                 self.z_eq = np.full((n, 4), np.nan)
                 V = np.full((n, 4, 4), np.nan + 0j)
@@ -575,6 +582,10 @@ class GroundEstimator:
     def _stance_map(self, W: np.ndarray, ep: _Episode, ts: np.ndarray, t_close: float):
         """The exact hybrid map for each row of ``W`` (m, 6): predicted compressions at ``ts``,
         touchdown time, episode end time, and the state at ``t_close``."""
+        with np.errstate(all="ignore"):  # a wild trial point gives NaN, rejected by `ok`
+            return self._stance_map_unchecked(W, ep, ts, t_close)
+
+    def _stance_map_unchecked(self, W, ep, ts, t_close):
         m = self._m
         cfg = self.config
         n = W.shape[0]
@@ -631,13 +642,16 @@ class GroundEstimator:
         scale = np.concatenate(scale)
         steps = np.array([1e-7, 1e-6, 1e-7, 1e-6, 1e-6, 1e-6])
 
-        def evaluate(xi):
-            W = np.vstack([xi, xi + np.diag(steps)])
+        def evaluate(xi, like=None):
+            """The map at ``xi`` and (unless ``like`` gives them) its Jacobians."""
+            W = np.vstack([xi, xi + np.diag(steps)]) if like is None else xi[None, :]
             c, tau_td, tau_end, z_c, ok = self._stance_map(W, ep, ts, t_close)
             pred = [c, tau_td[:, None]] + ([tau_end[:, None]] if paper else [])
             h = np.concatenate(pred, axis=1) * scale[None, :]
             if not ok.all():
                 return None
+            if like is not None:
+                return h[0], like[1], z_c[0], like[3], tau_td[0], tau_end[0]
             Hj = ((h[1:7] - h[0]) / steps[:, None]).T
             G = np.eye(6)  # d[z_c, log k_g, log d_g] / dw
             G[:4, :] = ((z_c[1:7] - z_c[0]) / steps[:, None]).T
@@ -671,9 +685,13 @@ class GroundEstimator:
                 nis = float(nu @ np.linalg.solve(S, nu))
                 x_new, P_new = update(x0_, P0_, z, np.eye(dof), Hc)
                 step = x_new - xi
+                sd = np.sqrt(np.maximum(np.diag(P_new), 1e-300))
+                # a step below a tenth of a posterior standard deviation ends the iterations:
+                # the Jacobians at xi serve the end point too (only the map is evaluated there)
+                last = np.max(np.abs(step) / sd) < 0.1
                 accepted = False
                 for _ in range(6):  # step halving until the MAP cost falls
-                    ev_new = evaluate(xi + step)
+                    ev_new = evaluate(xi + step, ev if last else None)
                     if ev_new is not None:
                         J_new = cost(xi + step, ev_new[0], x0_, P0inv)
                         if J_new <= J + 1e-9 * abs(J):
@@ -684,9 +702,7 @@ class GroundEstimator:
                     break  # xi is the minimum to within rounding
                 xi = xi + step
                 ev, J = ev_new, J_new
-                # converged: the last step is below a tenth of a posterior standard deviation
-                sd = np.sqrt(np.maximum(np.diag(P_new), 1e-300))
-                if np.max(np.abs(step) / sd) < 0.1:
+                if last:
                     break
             if P_new is None:
                 return None
