@@ -122,9 +122,9 @@ class EstimatorConfig:
     prior_d_g: float = 36.0
     prior_log_sd_k: float = 0.4
     prior_log_sd_d: float = 0.7
-    walk_k: float = 1e-4
-    walk_d: float = 1e-4
-    velocity_noise_mps: float = 1e-4
+    walk_k: float = 2e-5
+    walk_d: float = 2e-5
+    velocity_noise_mps: float = 1e-5
     change_quantile: float = 0.999
     max_iterations: int = 10
 
@@ -624,9 +624,15 @@ class GroundEstimator:
         ok = np.isfinite(c).all(axis=1) & np.isfinite(z_c).all(axis=1) & st.ok
         return c, tau_td, tau_td + s_end, z_c, ok
 
-    def _stance_update(self, x0, P0, ep: _Episode, t_close):
-        from scipy.stats import chi2
+    def _threshold(self, dof: int) -> float:
+        """The change test's ``chi^2`` quantile for ``dof`` degrees of freedom (cached)."""
+        if dof not in self._thresholds:
+            from scipy.stats import chi2
 
+            self._thresholds[dof] = float(chi2.ppf(self.config.change_quantile, dof))
+        return self._thresholds[dof]
+
+    def _stance_update(self, x0, P0, ep: _Episode, t_close):
         cfg = self.config
         ts = np.asarray(ep.t)
         cs = np.asarray(ep.c)
@@ -641,6 +647,7 @@ class GroundEstimator:
         y = np.concatenate(y)
         scale = np.concatenate(scale)
         steps = np.array([1e-7, 1e-6, 1e-7, 1e-6, 1e-6, 1e-6])
+        linear = np.array([1e-4, 1e-3, 1e-4, 1e-3, 1e-3, 1e-3])  # m, m/s, m, m/s, log, log
 
         def evaluate(xi, like=None):
             """The map at ``xi`` and (unless ``like`` gives them) its Jacobians."""
@@ -662,12 +669,14 @@ class GroundEstimator:
             r = y - hi
             return float(d @ P0inv @ d + r @ r)
 
-        def run(x0_, P0_, start):
+        def run(x0_, P0_, start, test=False):
             """Iterated EKF from the prior ``(x0_, P0_)``, starting the iterations at
-            ``start``; returns ``(x, P, evaluation, nis, iterations, dof, map_cost)``."""
+            ``start``; returns ``(x, P, evaluation, nis, iterations, dof, map_cost)``, or with
+            ``test`` ``("change", nis)`` as soon as the first linearization's innovation fails
+            the change test (no point iterating towards the old ground)."""
             from filterpy.kalman import update
 
-            P0inv = np.linalg.inv(P0_)
+            P0inv = np.linalg.pinv(P0_, hermitian=True)
             xi = start.copy()
             ev = evaluate(xi)
             if ev is None:
@@ -682,13 +691,17 @@ class GroundEstimator:
                 dof = len(z)
                 nu = z - Hc @ x0_
                 S = Hc @ P0_ @ Hc.T + np.eye(dof)
-                nis = float(nu @ np.linalg.solve(S, nu))
+                if iterations == 1:  # the innovation of the linearization at the prior
+                    nis = float(nu @ np.linalg.solve(S, nu))
+                    if test and nis > self._threshold(dof):
+                        return ("change", nis)
                 x_new, P_new = update(x0_, P0_, z, np.eye(dof), Hc)
                 step = x_new - xi
                 sd = np.sqrt(np.maximum(np.diag(P_new), 1e-300))
-                # a step below a tenth of a posterior standard deviation ends the iterations:
-                # the Jacobians at xi serve the end point too (only the map is evaluated there)
-                last = np.max(np.abs(step) / sd) < 0.1
+                # a step below a tenth of a posterior standard deviation, or so small that the
+                # map is linear over it to ~1e-6 relative, ends the iterations: the Jacobians
+                # at xi serve the end point too (only the map is evaluated there)
+                last = np.max(np.abs(step) / sd) < 0.1 or bool(np.all(np.abs(step) < linear))
                 accepted = False
                 for _ in range(6):  # step halving until the MAP cost falls
                     ev_new = evaluate(xi + step, ev if last else None)
@@ -736,15 +749,9 @@ class GroundEstimator:
             return out
 
         first = P0[4, 4] >= self._population_prior()[1][0, 0] * 0.99
-        res = best_of(x0, P0, starts_for(x0, P0)) if first else run(x0, P0, x0)
-        change = False
-        if res is not None and not first:
-            dof = res[5]
-            if dof not in self._thresholds:
-                self._thresholds[dof] = float(chi2.ppf(cfg.change_quantile, dof))
-            if res[3] > self._thresholds[dof]:
-                change = True
-        nis = res[3] if res is not None else math.nan
+        res = best_of(x0, P0, starts_for(x0, P0)) if first else run(x0, P0, x0, test=True)
+        change = res is not None and isinstance(res[0], str)
+        nis = res[1] if change else (res[3] if res is not None else math.nan)
         if (res is None and not first) or change:
             x1, P1 = x0.copy(), P0.copy()
             x1[4:], P1[4:, 4:] = self._population_prior()
