@@ -261,12 +261,15 @@ class _Model:
 
     def stance(self, log_k, log_d, z0) -> _StancePhase:
         """The exact stance from ``z0`` (n, 4) on the grounds ``exp(log_k), exp(log_d)``."""
-        # rows that differ only in the state share one eigendecomposition
-        grounds, inverse = np.unique(np.column_stack([log_k, log_d]), axis=0, return_inverse=True)
-        kg = np.exp(grounds[:, 0])[:, None, None]
-        dg = np.exp(grounds[:, 1])[:, None, None]
+        # rows on the first row's ground (the state perturbations of a Jacobian) share its
+        # eigendecomposition
+        same = (log_k == log_k[0]) & (log_d == log_d[0])
+        rows = np.where(same, 0, np.cumsum(~same))
+        pick = np.concatenate([[0], np.flatnonzero(~same)])
+        kg = np.exp(log_k[pick])[:, None, None]
+        dg = np.exp(log_d[pick])[:, None, None]
         A = self.A0[None] + kg * self.Ak[None] + dg * self.Ad[None]
-        return _StancePhase(A, self.b_s, z0, inverse.ravel())
+        return _StancePhase(A, self.b_s, z0, rows)
 
     def flight_start(self, z: np.ndarray):
         return self.flight.start(np.zeros(len(z), dtype=int), z)
@@ -372,6 +375,17 @@ class GroundEstimator:
         self.estimates: list = []
 
     # ----------------------------------------------------------------- streaming
+    def set_leg(self, *, k_l: float | None = None, d_l: float | None = None, E_in=None) -> None:
+        """Change the known leg (the selector moved the bellows). It applies to every phase
+        processed from now on, including the flight in progress: call it while the toe is in the
+        air, after the :meth:`update` that returned the last stance's summary (that stance was
+        processed with the old leg); the stiffness is taken constant over a hop."""
+        import dataclasses
+
+        changes = {k: v for k, v in (("k_l", k_l), ("d_l", d_l), ("E_in", E_in)) if v is not None}
+        self.config = dataclasses.replace(self.config, **changes)
+        self._m = _Model(self.config)
+
     def update(self, sample) -> StanceEstimate | None:
         """Consume one sample; returns the stance summary when this sample ended a stance."""
         if isinstance(sample, tuple):
@@ -455,7 +469,8 @@ class GroundEstimator:
         status = self._check_episode(ep)
         if status != "ok":
             return self._skip(ep, t_close, status, x, P)
-        fit = self._stance_update(x, P, ep, t_close)
+        with np.errstate(all="ignore"):  # wild trial points are rejected, not reported
+            fit = self._stance_update(x, P, ep, t_close)
         if fit is None:
             return self._skip(ep, t_close, "the stance fit did not converge", x, P)
         (x_post, P_post, z_c, J_c, nis, change, iters, t_td, t_end) = fit

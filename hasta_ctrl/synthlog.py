@@ -165,11 +165,13 @@ class PaperPhysics:
 
 @dataclass(frozen=True)
 class GroundSpell:
-    """``hops`` consecutive hops on the ground ``(k_g, d_g)``."""
+    """``hops`` consecutive hops on the ground ``(k_g, d_g)``; ``k_l`` [N/m], if given, is the
+    leg stiffness during this spell (the pre-compression follows it), else the log's ``k_l``."""
 
     k_g: float
     d_g: float
     hops: int
+    k_l: float | None = None
 
 
 @dataclass(frozen=True)
@@ -260,9 +262,9 @@ def synthetic_log(
     if not (isinstance(noise_m, int | float) and math.isfinite(noise_m) and noise_m >= 0):
         raise ValueError(f"noise_m must be a non-negative number, got {noise_m!r}")
     robot = robot or RobotParams()
-    leg = LegParams(k_l=k_l, d_l=d_l)
 
     def hp(s: GroundSpell) -> HopParams:
+        leg = LegParams(k_l=s.k_l if s.k_l is not None else k_l, d_l=d_l)
         return HopParams(robot=robot, leg=leg, ground=GroundParams(s.k_g, s.d_g), E_in=E_in, h0=h0)
 
     z = physics.release_state(hp(spells[0]))

@@ -217,3 +217,28 @@ def test_config_validation():
         EstimatorConfig(k_l=10.0, d_l=35.0, E_in=1.5)
     with pytest.raises(ValueError, match="robot_guards"):
         EstimatorConfig(**LEG, robot_guards=1)
+
+
+def test_set_leg_follows_a_stiffness_change_between_hops():
+    """The selector moves the bellows: the log's leg changes from 4300 to 5341 N/m after hop 7
+    (same ground); telling the estimator keeps it on the ground, not telling it does not."""
+    log = synthetic_log(
+        [GroundSpell(4400.0, 35.0, 8), GroundSpell(4400.0, 35.0, 6, k_l=5341.0)], **LEG, seed=4
+    )
+    assert log.status == "ok"
+    switch = log.switch_times_s[0]
+    told = GroundEstimator(EstimatorConfig(**LEG))
+    blind = GroundEstimator(EstimatorConfig(**LEG))
+    samples = zip(log.t_s.tolist(), log.touch.tolist(), log.leg_compression_m.tolist(), strict=True)
+    for t, touch, c in samples:
+        told.update((t, touch, c))
+        blind.update((t, touch, c))
+        # the sample after the lift-off closed the old leg's last stance: now the bellows move
+        if t > switch and told.config.k_l != 5341.0:
+            told.set_leg(k_l=5341.0)
+    good = [s for s in told.estimates if s.status == "ok"]
+    after = [s for s in good if s.t_touchdown_s > switch]
+    assert len(after) == 5 and not any(s.change for s in after)
+    assert abs(after[-1].k_g / 4400.0 - 1) < 0.005 and abs(after[-1].d_g / 35.0 - 1) < 0.02
+    wrong = [s for s in blind.estimates if s.status == "ok" and s.t_touchdown_s > switch]
+    assert any(s.change for s in wrong) or abs(wrong[-1].k_g / 4400.0 - 1) > 0.02
