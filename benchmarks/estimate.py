@@ -170,6 +170,45 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
     )
 
 
+def selector_set(seed: int) -> None:
+    """The online selector: the interpolant's build time, its decision time against the hop
+    period, and its choices against the exact simulator's on random posteriors."""
+    from hasta_ctrl.selector import (
+        HARDWARE_SETTINGS,
+        ApexTable,
+        SimulatedApex,
+        choose,
+        score_settings,
+    )
+
+    t0 = time.perf_counter()
+    table = ApexTable.build(HARDWARE_SETTINGS, d_l=35.0, E_in=1.5)
+    build = time.perf_counter() - t0
+    rng = np.random.default_rng(seed)
+    posts = []
+    for _ in range(30):
+        mean = [math.log(rng.choice(K_G)), math.log(rng.choice(D_G))]
+        sd = rng.uniform([0.001, 0.002], [0.03, 0.08])
+        posts.append((mean, np.diag(sd**2)))
+    score_settings(*posts[0], HARDWARE_SETTINGS, table)  # warm-up (the point cloud)
+    t0 = time.perf_counter()
+    for mean, cov in posts * 10:
+        choose(score_settings(mean, cov, HARDWARE_SETTINGS, table))
+    decision = (time.perf_counter() - t0) / (10 * len(posts))
+    sim = SimulatedApex(35.0, 1.5)
+    agree = 0
+    for mean, cov in posts:
+        a = choose(score_settings(mean, cov, HARDWARE_SETTINGS, table, n_points=64))
+        b = choose(score_settings(mean, cov, HARDWARE_SETTINGS, sim, n_points=64))
+        agree += a.k_l == b.k_l or (a.k_l in b.ties and b.k_l in a.ties)
+    print(
+        f"--- selector (hardware settings, d_l 35, E_in 1.5): table of 3 x 49 x 49 runs built in "
+        f"{build:.2f} s; one decision (256 posterior points) {decision * 1e3:.3f} ms mean vs "
+        f"~250 ms hop -> {0.25 / decision:.0f}x; choices equal to (or tied with) the exact "
+        f"simulator's on {agree}/{len(posts)} random grid posteriors"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50)
@@ -180,6 +219,7 @@ def main() -> None:
     run_set(args.runs, args.seed, robot_guards=False)
     if not args.paper_only:
         run_set(args.runs, args.seed, robot_guards=True)
+    selector_set(args.seed)
     print(
         "closed loop (hasta adapt): not measured here yet; it needs the simulated-robot plant "
         "(hasta_ctrl/sim/plant.py). Targets: best-or-tied setting within 8 hops of a switch and "

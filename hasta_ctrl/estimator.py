@@ -664,16 +664,26 @@ class GroundEstimator:
         steps = np.array([1e-7, 1e-6, 1e-7, 1e-6, 1e-6, 1e-6])
         linear = np.array([1e-4, 1e-3, 1e-4, 1e-3, 1e-3, 1e-3])  # m, m/s, m, m/s, log, log
 
-        def evaluate(xi, like=None):
-            """The map at ``xi`` and (unless ``like`` gives them) its Jacobians."""
-            W = np.vstack([xi, xi + np.diag(steps)]) if like is None else xi[None, :]
+        n_c = len(cs)
+
+        def extrapolate(ev, step):
+            """The map at ``x + step`` from its linearization at ``x``."""
+            h, Hj, z_c, G, tau_td, tau_end = ev
+            dh = Hj @ step
+            tau_td = tau_td + dh[n_c] / scale[n_c]
+            tau_end = (
+                tau_end + dh[n_c + 1] / scale[n_c + 1] if paper else tau_td + (tau_end - ev[4])
+            )
+            return h + dh, Hj, z_c + G[:4] @ step, G, tau_td, tau_end
+
+        def evaluate(xi):
+            """The map at ``xi`` and its Jacobians (forward differences, one batch)."""
+            W = np.vstack([xi, xi + np.diag(steps)])
             c, tau_td, tau_end, z_c, ok = self._stance_map(W, ep, ts, t_close)
             pred = [c, tau_td[:, None]] + ([tau_end[:, None]] if paper else [])
             h = np.concatenate(pred, axis=1) * scale[None, :]
             if not ok.all():
                 return None
-            if like is not None:
-                return h[0], like[1], z_c[0], like[3], tau_td[0], tau_end[0]
             Hj = ((h[1:7] - h[0]) / steps[:, None]).T
             G = np.eye(6)  # d[z_c, log k_g, log d_g] / dw
             G[:4, :] = ((z_c[1:7] - z_c[0]) / steps[:, None]).T
@@ -714,12 +724,16 @@ class GroundEstimator:
                 step = x_new - xi
                 sd = np.sqrt(np.maximum(np.diag(P_new), 1e-300))
                 # a step below a tenth of a posterior standard deviation, or so small that the
-                # map is linear over it to ~1e-6 relative, ends the iterations: the Jacobians
-                # at xi serve the end point too (only the map is evaluated there)
-                last = np.max(np.abs(step) / sd) < 0.1 or bool(np.all(np.abs(step) < linear))
+                # map is linear over it to ~1e-6 relative, ends the iterations: the map at the
+                # end point is the linearization at xi (no further evaluation)
+                if np.max(np.abs(step) / sd) < 0.1 or bool(np.all(np.abs(step) < linear)):
+                    ev = extrapolate(ev, step)
+                    xi = xi + step
+                    J = cost(xi, ev[0], x0_, P0inv)
+                    break
                 accepted = False
                 for _ in range(6):  # step halving until the MAP cost falls
-                    ev_new = evaluate(xi + step, ev if last else None)
+                    ev_new = evaluate(xi + step)
                     if ev_new is not None:
                         J_new = cost(xi + step, ev_new[0], x0_, P0inv)
                         if J_new <= J + 1e-9 * abs(J):
@@ -730,8 +744,6 @@ class GroundEstimator:
                     break  # xi is the minimum to within rounding
                 xi = xi + step
                 ev, J = ev_new, J_new
-                if last:
-                    break
             if P_new is None:
                 return None
             return xi, P_new, ev, nis, iterations, dof, J
