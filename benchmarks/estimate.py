@@ -72,6 +72,7 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
     nees_all, nees_settled = [], []
     cover = {"k_g": [], "d_g": []}
     t_sample, t_summary, cpu, duration, hop_periods = [], [], 0.0, 0.0, []
+    cpu_summary = []
     changes_detected, missed = 0, 0
     for _ in range(runs):
         log, (k_l, d_l, e_in), n1 = draw_run(rng, robot_guards)
@@ -82,10 +83,14 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
         )
         c0 = time.process_time()
         for s in samples:
-            t0 = time.perf_counter()
+            t0, c1 = time.perf_counter(), time.process_time()
             r = est.update(s)
             dt = time.perf_counter() - t0
-            (t_summary if r is not None else t_sample).append(dt)
+            if r is None:
+                t_sample.append(dt)
+            else:
+                t_summary.append(dt)
+                cpu_summary.append(time.process_time() - c1)
         cpu += time.process_time() - c0
         duration += log.t_s[-1] - log.t_s[0]
         td = np.array([h.t_touchdown_s for h in log.hops])
@@ -160,13 +165,15 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
     )
     per_sample = float(np.mean(t_sample))
     per_summary = float(np.mean(t_summary))
+    cpu_per_summary = float(np.mean(cpu_summary))
     hop = float(np.mean(hop_periods))
     print(
-        f"speed (wall, shared machine): update(sample) {per_sample * 1e6:.2f} us mean vs 1000 us "
+        f"speed (shared machine): update(sample) {per_sample * 1e6:.2f} us mean wall vs 1000 us "
         f"sample period -> {1e-3 / per_sample:.0f}x real time; per-stance summary "
-        f"{per_summary * 1e3:.2f} ms mean (max {np.max(t_summary) * 1e3:.2f} ms) vs "
-        f"{hop * 1e3:.0f} ms mean hop -> {hop / per_summary:.0f}x; whole stream CPU "
-        f"{cpu:.2f} s for {duration:.1f} s of logs -> {duration / cpu:.0f}x"
+        f"{per_summary * 1e3:.2f} ms mean wall (max {np.max(t_summary) * 1e3:.2f} ms), "
+        f"{cpu_per_summary * 1e3:.2f} ms CPU, vs {hop * 1e3:.0f} ms mean hop -> "
+        f"{hop / per_summary:.0f}x (wall), {hop / cpu_per_summary:.0f}x (CPU); whole stream "
+        f"{cpu:.2f} s CPU for {duration:.1f} s of logs -> {duration / cpu:.0f}x"
     )
 
 
