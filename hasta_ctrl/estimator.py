@@ -240,6 +240,7 @@ class _Model:
         r = cfg.robot
         self.l = r.l
         self.p = cfg.precompression_m
+        self.noise_m = cfg.noise_m
 
         def theta(k_g, d_g, l=r.l, e_in=cfg.E_in):
             return [r.m_b, r.m_t, l, r.g, cfg.k_l, cfg.d_l, k_g, d_g, e_in]
@@ -273,6 +274,29 @@ class _Model:
 
     def flight_start(self, z: np.ndarray):
         return self.flight.start(np.zeros(len(z), dtype=int), z)
+
+    def uniform_flight(self, s: np.ndarray):
+        """For offsets ``s = 0, dt, 2 dt, ...`` (no gap): the leg length's affine part and the
+        SVD compression ``(U, S V^T)`` of the whitened flight rows, cached per ``(dt, N)``;
+        ``None`` for any other offsets."""
+        n = len(s)
+        if n < 2 or s[0] != 0.0:
+            return None
+        dt = float(s[1])
+        if not dt > 0 or np.max(np.abs(s - dt * np.arange(n))) > 1e-9:
+            return None
+        key = (round(dt, 12), n)
+        hit = self._flight_cache.get(key)
+        if hit is None:
+            if len(self._flight_cache) > 256:
+                self._flight_cache.clear()
+            Phi, gamma = self.flight_linear(dt * np.arange(n))
+            H = -(Phi[:, 0, :] - Phi[:, 2, :]) / self.noise_m
+            U, S, Vt = np.linalg.svd(H, full_matrices=False)
+            keep = S > S[0] * 1e-10
+            hit = (gamma[:, 0] - gamma[:, 2], U[:, keep], S[keep, None] * Vt[keep])
+            self._flight_cache[key] = hit
+        return hit
 
     def flight_linear(self, s: np.ndarray):
         """``(Phi, gamma)`` of the flight over offsets ``s`` (N,): ``z(s) = Phi z0 + gamma``,
@@ -538,12 +562,16 @@ class GroundEstimator:
             return x, P
         m = self._m
         s = np.asarray(flight_t) - t_ref
-        Phi, gamma = m.flight_linear(s)
         sigma = self.config.noise_m
-        q_row = Phi[:, 0, :] - Phi[:, 2, :]  # leg length rows
-        H = -q_row / sigma
-        y = (np.asarray(flight_c) - (m.l - (gamma[:, 0] - gamma[:, 2]))) / sigma
-        z, Hc = _compress(y, H)
+        uniform = m.uniform_flight(s)
+        if uniform is not None:  # the usual case: no gap; the compression is cached per length
+            q_gamma, U, Hc = uniform
+            z = U.T @ ((np.asarray(flight_c) - (m.l - q_gamma)) / sigma)
+        else:
+            Phi, gamma = m.flight_linear(s)
+            H = -(Phi[:, 0, :] - Phi[:, 2, :]) / sigma  # leg length rows
+            y = (np.asarray(flight_c) - (m.l - (gamma[:, 0] - gamma[:, 2]))) / sigma
+            z, Hc = _compress(y, H)
         if z.size == 0:
             return x, P
         H6 = np.zeros((len(z), 6))
@@ -692,7 +720,7 @@ class GroundEstimator:
         def cost(xi, hi, x0_, P0inv):
             d = xi - x0_
             r = y - hi
-            return float(d @ P0inv @ d + r @ r)
+            return float(d @ P0inv() @ d + r @ r)
 
         def run(x0_, P0_, start, test=False):
             """Iterated EKF from the prior ``(x0_, P0_)``, starting the iterations at
@@ -701,12 +729,12 @@ class GroundEstimator:
             the change test (no point iterating towards the old ground)."""
             from filterpy.kalman import update
 
-            P0inv = np.linalg.pinv(P0_, hermitian=True)
+            P0inv = _Lazy(lambda: np.linalg.pinv(P0_, hermitian=True))
             xi = start.copy()
             ev = evaluate(xi)
             if ev is None:
                 return None
-            J = cost(xi, ev[0], x0_, P0inv)
+            J = _Lazy(lambda x=xi, h=ev[0]: cost(x, h, x0_, P0inv))  # only to halve a step
             nis, P_new, dof = math.nan, None, 0
             iterations = 0
             while iterations < cfg.max_iterations:
@@ -729,21 +757,21 @@ class GroundEstimator:
                 if np.max(np.abs(step) / sd) < 0.1 or bool(np.all(np.abs(step) < linear)):
                     ev = extrapolate(ev, step)
                     xi = xi + step
-                    J = cost(xi, ev[0], x0_, P0inv)
+                    J = _Lazy(lambda x=xi, h=ev[0]: cost(x, h, x0_, P0inv))
                     break
                 accepted = False
                 for _ in range(6):  # step halving until the MAP cost falls
                     ev_new = evaluate(xi + step)
                     if ev_new is not None:
                         J_new = cost(xi + step, ev_new[0], x0_, P0inv)
-                        if J_new <= J + 1e-9 * abs(J):
+                        if J_new <= J() + 1e-9 * abs(J()):
                             accepted = True
                             break
                     step = 0.5 * step
                 if not accepted:
                     break  # xi is the minimum to within rounding
                 xi = xi + step
-                ev, J = ev_new, J_new
+                ev, J = ev_new, _Lazy(lambda v=J_new: v)
             if P_new is None:
                 return None
             return xi, P_new, ev, nis, iterations, dof, J
@@ -760,7 +788,7 @@ class GroundEstimator:
                 return first
             results = [r for r in (run(x0_, P0_, st) for st in starts[1:]) if r is not None]
             results += [first] if first is not None else []
-            return min(results, key=lambda r: r[6]) if results else None
+            return min(results, key=lambda r: r[6]()) if results else None
 
         def starts_for(x0_, P0_):
             """The prior mean and, for a broad prior, points one standard deviation away in the
@@ -791,6 +819,18 @@ class GroundEstimator:
         xi, P_post, ev, _, iters, _, _ = res
         _, _, z_c, G, t_td, t_end = ev
         return xi, 0.5 * (P_post + P_post.T), z_c, G, nis, change, iters, t_td, t_end
+
+
+class _Lazy:
+    """A value computed on first use (a MAP cost or an inverse the fast path never needs)."""
+
+    def __init__(self, fn):
+        self._fn, self._done, self._value = fn, False, None
+
+    def __call__(self):
+        if not self._done:
+            self._value, self._done = self._fn(), True
+        return self._value
 
 
 def _values(fn, s: np.ndarray) -> np.ndarray:

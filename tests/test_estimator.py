@@ -79,9 +79,11 @@ def test_flight_filter_covariance_is_the_riccati_solution():
     assert not np.allclose(history[0], P_scipy, rtol=1e-2)
 
 
-def test_compressed_update_equals_per_sample_kalman_filter():
+@pytest.mark.parametrize("gap", [False, True])
+def test_compressed_update_equals_per_sample_kalman_filter(gap):
     """One flight applied as one SVD-compressed update = filterpy's KalmanFilter run sample by
-    sample with the exact per-sample transition (no process noise inside the flight)."""
+    sample with the exact per-sample transition (no process noise inside the flight); with
+    uniform samples (the cached compression) and with missing samples (the general path)."""
     from filterpy.kalman import KalmanFilter
 
     cfg = EstimatorConfig(**LEG, velocity_noise_mps=0.0, walk_k=0.0, walk_d=0.0)
@@ -93,7 +95,10 @@ def test_compressed_update_equals_per_sample_kalman_filter():
     dt, n = 1e-3, 80
     ts = dt * np.arange(n)
     cs = 0.02 + 3e-4 * rng.standard_normal(n)
-    x_b, P_b = est._flight_update(x0, P0, 0.0, list(ts), list(cs))
+    used = np.ones(n, dtype=bool)
+    if gap:
+        used[[5, 6, 7, 30, 61]] = False  # absent rows
+    x_b, P_b = est._flight_update(x0, P0, 0.0, list(ts[used]), list(cs[used]))
 
     Phi, gamma = est._m.flight_linear(np.array([dt]))
     kf = KalmanFilter(dim_x=6, dim_z=1)
@@ -110,7 +115,8 @@ def test_compressed_update_equals_per_sample_kalman_filter():
     for j in range(n):
         if j:
             kf.predict(u=u)
-        kf.update(np.array([cs[j] - l]))
+        if used[j]:
+            kf.update(np.array([cs[j] - l]))
     # bring the batch posterior (at t = 0) to the last sample
     F = np.eye(6)
     Phi_n, gamma_n = est._m.flight_linear(np.array([ts[-1]]))
