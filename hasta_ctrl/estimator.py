@@ -17,7 +17,8 @@ phase by phase.
   per sample (``tests/test_estimator.py`` checks both this and the Riccati solution), at a small
   fraction of the cost. Then filterpy ``predict`` with the exact flight transition carries the
   state to the last sample before touchdown, adding the ground's random walk
-  ``Q = diag(q_k^2, q_d^2) * elapsed`` (and a small velocity noise per hop, the model's error).
+  ``Q = diag(walk_k^2, walk_d^2) * elapsed`` (and a small velocity noise per hop, the model's
+  error).
 * **Stance** (a touch onset to the end of the tendon/contact episode) is nonlinear in the ground:
   the exact hybrid map from the state at the last flight sample ``t_a`` to every stance sample:
   flight to the touchdown (``x_t = 0``, solved), stance (the CasADi model's stance matrices at
@@ -27,10 +28,12 @@ phase by phase.
   schedule) the lift-off within one sample interval: pseudo-measurements of those times, with
   the standard deviation of a uniform over the interval. The update is an iterated EKF
   (Gauss-Newton on the stance's MAP problem, Bell and Cathey 1993), each iterate one filterpy
-  ``update`` relinearized at the current estimate, with a step-halving safeguard. Jacobians are
-  central differences of the exact closed-form map (analytic in ``w``; one batched evaluation of
-  13 points per iteration). The posterior is then carried to the first sample after the
-  episode by the same map (EKF propagation).
+  ``update`` relinearized at the current estimate, with a step-halving safeguard; a step inside
+  the map's linear range ends it without another evaluation. Jacobians are forward differences
+  of the exact closed-form map (analytic in ``w``; one batched evaluation of 7 points per
+  iteration). A fit whose data misfit is 6 standard deviations above its chi-square mean is a
+  wrong minimum and is fitted again from several starts. The posterior is then carried to the
+  first sample after the episode by the same map (EKF propagation).
 
 Why this filter: the stance data are far more informative than any prior after a terrain
 change (one stance pins ``k_g`` to ~1 %), so a single linearization (EKF) or a single unscented
@@ -40,11 +43,11 @@ model to run this iterated update; the innovation test below gives the same fast
 one filter. Processing a phase at its end (not sample by sample) keeps :meth:`update` to a few
 list appends, which is what makes the filter much faster than real time.
 
-Change detector: after the iterated update, the normalized innovation squared of the stance's
-compressed measurement against the predicted prior, ``NIS = nu^T S^-1 nu`` (``chi^2`` with as
-many degrees of freedom as rows under "same ground"). Above ``change_quantile`` of that
-``chi^2`` the ground is declared changed: its block of the prior is reset to the population
-prior (``prior_*``), its cross-covariances dropped, and the stance is processed again.
+Change detector: the normalized innovation squared of the stance's compressed measurement,
+linearized at the predicted prior, ``NIS = nu^T S^-1 nu`` (``chi^2`` with as many degrees of
+freedom as rows under "same ground"). Above ``change_quantile`` of that ``chi^2`` the ground is
+declared changed: its block of the prior is reset to the population prior (``prior_*``), its
+cross-covariances dropped, and the stance is fitted from there.
 
 Tendon schedules (``robot_guards``):
 
