@@ -91,6 +91,7 @@ ESTIMATE_COLUMNS = (
     "t_touchdown_s",
     "t_stance_end_s",
     "samples",
+    "residual_rms_m",
     "nis",
     "change",
     "iterations",
@@ -188,8 +189,10 @@ class StanceEstimate:
     posterior medians ``exp(mean of log)``; ``k_g_sd, d_g_sd``: standard deviations in the same
     units (delta method, ``value * sd of log``); ``log_mean``, ``log_cov``: the Gaussian posterior
     of ``(log k_g, log d_g)``; ``t_touchdown_s``, ``t_stance_end_s``: the estimated touchdown
-    and end of the episode; ``nis``: the innovation statistic, ``change``: whether the
-    test declared a new ground; ``status``: ``ok``, or why the stance was skipped.
+    and end of the episode; ``samples``: compression samples used; ``residual_rms_m``: RMS of
+    the compression residuals at the estimate (about ``noise_m`` when the model fits; much more
+    means a wrong leg, schedule or physics); ``nis``: the innovation statistic, ``change``:
+    whether the test declared a new ground; ``status``: ``ok``, or why the stance was skipped.
     """
 
     hop: int
@@ -203,6 +206,7 @@ class StanceEstimate:
     t_touchdown_s: float
     t_stance_end_s: float
     samples: int
+    residual_rms_m: float
     nis: float
     change: bool
     iterations: int
@@ -500,13 +504,15 @@ class GroundEstimator:
             fit = self._stance_update(x, P, ep, t_close)
         if fit is None:
             return self._skip(ep, t_close, "the stance fit did not converge", x, P)
-        (x_post, P_post, z_c, J_c, nis, change, iters, t_td, t_end) = fit
+        (x_post, P_post, z_c, J_c, nis, change, iters, t_td, t_end, rms_m) = fit
         # propagate the posterior to the first sample after the episode (EKF)
         self._x = np.concatenate([z_c, x_post[4:]])
         self._P = J_c @ P_post @ J_c.T
         self._P = 0.5 * (self._P + self._P.T)
         self._t_ref = t_close
-        return self._summary(ep, t_close, x_post, P_post, nis, change, iters, t_td, t_end, "ok")
+        return self._summary(
+            ep, t_close, x_post, P_post, nis, change, iters, t_td, t_end, "ok", rms_m
+        )
 
     def _flight_predict(self, x, P, t_from: float, t_to: float):
         """filterpy ``predict`` with the exact flight transition from ``t_from`` to ``t_to``,
@@ -602,7 +608,7 @@ class GroundEstimator:
         self._keep_ground = (x[4:].copy(), P[4:, 4:].copy())
         return self._summary(ep, t_close, x, P, math.nan, False, 0, math.nan, math.nan, status)
 
-    def _summary(self, ep, t_close, x, P, nis, change, iters, t_td, t_end, status):
+    def _summary(self, ep, t_close, x, P, nis, change, iters, t_td, t_end, status, rms_m=math.nan):
         lm = (float(x[4]), float(x[5]))
         lc = ((float(P[4, 4]), float(P[4, 5])), (float(P[5, 4]), float(P[5, 5])))
         k_g, d_g = math.exp(lm[0]), math.exp(lm[1])
@@ -618,6 +624,7 @@ class GroundEstimator:
             t_touchdown_s=float(t_td),
             t_stance_end_s=float(t_end),
             samples=len(ep.t),
+            residual_rms_m=rms_m,
             nis=float(nis),
             change=bool(change),
             iterations=int(iters),
@@ -820,8 +827,9 @@ class GroundEstimator:
         if res is None:
             return None
         xi, P_post, ev, _, iters, _, _ = res
-        _, _, z_c, G, t_td, t_end = ev
-        return xi, 0.5 * (P_post + P_post.T), z_c, G, nis, change, iters, t_td, t_end
+        h, _, z_c, G, t_td, t_end = ev
+        rms_m = float(np.sqrt(np.mean((y[:n_c] - h[:n_c]) ** 2))) * cfg.noise_m
+        return xi, 0.5 * (P_post + P_post.T), z_c, G, nis, change, iters, t_td, t_end, rms_m
 
 
 class _Lazy:

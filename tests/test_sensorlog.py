@@ -148,8 +148,10 @@ def test_cli_estimate_on_the_example_log(tmp_path, capsys):
     out, png = tmp_path / "est.csv", tmp_path / "est.png"
     args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
     assert main(args + ["--out", str(out), "--plot", str(png)]) == 0
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
     assert "15 stances" in text and "1 terrain changes detected" in text
+    assert "warning" not in captured.err
     est = pd.read_csv(out)
     assert list(est.columns[:6]) == ["hop", "t_s", "k_g", "d_g", "k_g_sd", "d_g_sd"]
     truth = pd.read_csv("data/sensors/example_truth.csv")
@@ -158,3 +160,21 @@ def test_cli_estimate_on_the_example_log(tmp_path, capsys):
     assert abs(last["d_g"] / truth["d_g"].iloc[-1] - 1) < 0.03
     assert png.stat().st_size > 10000 and png.read_bytes()[:4] == b"\x89PNG"
     assert (est["t_s"].diff().dropna() > 0).all()
+
+
+def test_cli_estimate_warns_when_the_schedule_does_not_fit(tmp_path, capsys):
+    """A robot-guards log read with the paper's schedule: the fit is poor and the command says
+    so (the residuals are several times the noise); with --robot-guards it is not."""
+    log = synthetic_log(
+        [GroundSpell(3410.8, 35.2, 6)], **LEG, physics=PaperPhysics(robot_guards=True), seed=2
+    )
+    path = tmp_path / "robot.parquet"
+    log.to_frame().to_parquet(path)
+    args = ["estimate", str(path), "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
+    assert main(args + ["--out", str(tmp_path / "a.csv")]) == 0
+    assert "residuals" in capsys.readouterr().err
+    assert main(args + ["--robot-guards", "--out", str(tmp_path / "b.csv")]) == 0
+    assert "warning" not in capsys.readouterr().err
+    est = pd.read_csv(tmp_path / "b.csv")
+    assert (est["residual_rms_m"] < 4e-4).all()
+    assert abs(est["k_g"].iloc[-1] / 3410.8 - 1) < 0.01

@@ -120,6 +120,14 @@ def cmd_estimate(args) -> int:
         f" detected); last at t = {last['t_s']:.3f} s: k_g = {last['k_g']:.1f} +- "
         f"{last['k_g_sd']:.1f} N/m, d_g = {last['d_g']:.2f} +- {last['d_g_sd']:.2f} N s/m"
     )
+    rms = float(good["residual_rms_m"].median())
+    if rms > 2.0 * args.noise:
+        print(
+            f"warning: the compression residuals (median RMS {rms * 1e3:.2f} mm) are "
+            f"{rms / args.noise:.1f}x the noise: check the leg (--k-l, --d-l, --E-in), the "
+            "schedule (--robot-guards) and --noise",
+            file=sys.stderr,
+        )
     skipped = frame[frame["status"] != "ok"]
     for _, row in skipped.iterrows():
         print(f"warning: stance {int(row['hop'])} skipped: {row['status']}", file=sys.stderr)
