@@ -33,6 +33,21 @@ def register(subparsers) -> None:
     p.add_argument(
         "--noise", type=float, default=3e-4, metavar="M", help="compression noise sd (3e-4 m)"
     )
+    p.add_argument(
+        "--velocity-noise",
+        type=float,
+        default=1e-5,
+        metavar="M/S",
+        help="process noise on the velocities per hop (1e-5 m/s suits exact simulated logs; "
+        "raise it for a real robot, whose hops the model does not reproduce exactly)",
+    )
+    p.add_argument(
+        "--walk",
+        type=float,
+        default=2e-5,
+        metavar="1/sqrt(s)",
+        help="random-walk intensity of log k_g and log d_g (2e-5)",
+    )
     p.add_argument("--out", required=True, metavar="FILE", help="the estimates (.csv or .parquet)")
     p.add_argument("--plot", metavar="FILE", help="also draw the estimates (.png)")
     p.set_defaults(func=cmd_estimate)
@@ -87,13 +102,18 @@ def cmd_estimate(args) -> int:
 
     for name, v in (("--k-l", args.k_l), ("--E-in", args.E_in), ("--noise", args.noise)):
         _positive(name, v)
-    _positive("--d-l", args.d_l, zero=True)
+    for name, v in (("--d-l", args.d_l), ("--velocity-noise", args.velocity_noise)):
+        _positive(name, v, zero=True)
+    _positive("--walk", args.walk, zero=True)
     config = EstimatorConfig(
         k_l=args.k_l,
         d_l=args.d_l,
         E_in=args.E_in,
         robot_guards=args.robot_guards,
         noise_m=args.noise,
+        velocity_noise_mps=args.velocity_noise,
+        walk_k=args.walk,
+        walk_d=args.walk,
     )
     check_writable(args.out)
     if args.plot:
