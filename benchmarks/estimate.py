@@ -72,7 +72,7 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
     nees_all, nees_settled = [], []
     cover = {"k_g": [], "d_g": []}
     t_sample, t_summary, cpu, duration, hop_periods = [], [], 0.0, 0.0, []
-    cpu_summary = []
+    cpu_summary, cpu_new, cpu_known = [], [], []
     changes_detected, missed = 0, 0
     for _ in range(runs):
         log, (k_l, d_l, e_in), n1 = draw_run(rng, robot_guards)
@@ -91,6 +91,7 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
             else:
                 t_summary.append(dt)
                 cpu_summary.append(time.process_time() - c1)
+                (cpu_new if (r.change or r.hop == 0) else cpu_known).append(cpu_summary[-1])
         cpu += time.process_time() - c0
         duration += log.t_s[-1] - log.t_s[0]
         td = np.array([h.t_touchdown_s for h in log.hops])
@@ -174,6 +175,12 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
         f"{cpu_per_summary * 1e3:.2f} ms CPU, vs {hop * 1e3:.0f} ms mean hop -> "
         f"{hop / per_summary:.0f}x (wall), {hop / cpu_per_summary:.0f}x (CPU); whole stream "
         f"{cpu:.2f} s CPU for {duration:.1f} s of logs -> {duration / cpu:.0f}x"
+    )
+    print(
+        f"per-stance summary CPU: on a known ground {np.mean(cpu_known) * 1e3:.2f} ms mean, "
+        f"{np.median(cpu_known) * 1e3:.2f} ms median ({len(cpu_known)} stances) -> "
+        f"{hop / np.mean(cpu_known):.0f}x; first stance on a new ground "
+        f"{np.mean(cpu_new) * 1e3:.2f} ms mean ({len(cpu_new)} stances)"
     )
 
 

@@ -801,16 +801,34 @@ class GroundEstimator:
             return min(results, key=lambda r: r[6]()) if results else None
 
         def starts_for(x0_, P0_):
-            """The prior mean and, for a broad prior, points one standard deviation away in the
-            ground (and in the touchdown speed at the first stance): the stance's MAP problem
-            can have a second minimum far from the truth."""
-            out = [x0_]
+            """Starting points for a broad prior (the first stance, a new ground): the best
+            point of a coarse grid over the prior (+-2 sd in the ground, and at the first stance
+            +-1 sd in the touchdown speed; one batched evaluation of the map, no Jacobian),
+            then the prior mean and points one standard deviation away in the ground, tried
+            only if the first fit is a wrong minimum."""
             sd = np.sqrt(np.diag(P0_))
+            out = [x0_]
             for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
                 out.append(x0_ + np.array([0, 0, 0, 0, a * sd[4], b * sd[5]]))
-            if sd[3] > 0.1:  # the first stance: the touchdown speed is barely known
+            speeds = (-1.0, 0.0, 1.0) if sd[3] > 0.1 else (0.0,)
+            if len(speeds) > 1:  # the first stance: the touchdown speed is barely known
                 for a in (-1, 1):
                     out.append(x0_ + a * sd[3] * np.array([0, 1, 0, 1, 0, 0]))
+            g = np.linspace(-2.0, 2.0, 5)
+            grid = np.array([(a, b, v) for a in g for b in g for v in speeds])
+            W = np.repeat(x0_[None, :], len(grid), axis=0)
+            W[:, 4] += grid[:, 0] * sd[4]
+            W[:, 5] += grid[:, 1] * sd[5]
+            W[:, 1] += grid[:, 2] * sd[3]
+            W[:, 3] += grid[:, 2] * sd[3]
+            c, tau_td, tau_end, _, ok = self._stance_map(W, ep, ts, t_close)
+            pred = [c, tau_td[:, None]] + ([tau_end[:, None]] if paper else [])
+            r = y[None, :] - np.concatenate(pred, axis=1) * scale[None, :]
+            d = W - x0_[None, :]
+            Pinv = np.linalg.pinv(P0_, hermitian=True)
+            J = np.where(ok, np.einsum("ni,ij,nj->n", d, Pinv, d) + (r * r).sum(axis=1), np.inf)
+            if np.isfinite(J).any():
+                out.insert(0, W[int(np.argmin(J))])
             return out
 
         first = P0[4, 4] >= self._population_prior()[1][0, 0] * 0.99

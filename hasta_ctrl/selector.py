@@ -212,9 +212,10 @@ class ApexTable:
         apex = np.zeros((len(rows), len(x)))
         wsum = np.zeros((len(rows), len(x)))
         okf = np.zeros((len(rows), len(x)))
+        r = np.asarray(rows)[:, None]
         for ci, cj, w in corners:
-            o = self.ok[rows][:, ci, cj]
-            ap = self.apex_m[rows][:, ci, cj]
+            o = self.ok[r, ci[None, :], cj[None, :]]
+            ap = self.apex_m[r, ci[None, :], cj[None, :]]
             okf += w * o
             apex += np.where(o > 0, w * np.nan_to_num(ap), 0.0)
             wsum += np.where(o > 0, w, 0.0)
