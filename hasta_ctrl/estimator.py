@@ -831,7 +831,8 @@ class GroundEstimator:
                 out.insert(0, W[int(np.argmin(J))])
             return out
 
-        first = P0[4, 4] >= self._population_prior()[1][0, 0] * 0.99
+        # a broad prior (the first stance, or after a skipped one): grid start, no change test
+        first = P0[4, 4] >= self._population_prior()[1][0, 0] * 0.99 or P0[3, 3] > 0.01
         res = best_of(x0, P0, starts_for(x0, P0)) if first else run(x0, P0, x0, test=True)
         change = res is not None and isinstance(res[0], str)
         nis = res[1] if change else (res[3] if res is not None else math.nan)

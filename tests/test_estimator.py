@@ -248,3 +248,22 @@ def test_set_leg_follows_a_stiffness_change_between_hops():
     assert abs(after[-1].k_g / 4400.0 - 1) < 0.005 and abs(after[-1].d_g / 35.0 - 1) < 0.02
     wrong = [s for s in blind.estimates if s.status == "ok" and s.t_touchdown_s > switch]
     assert any(s.change for s in wrong) or abs(wrong[-1].k_g / 4400.0 - 1) > 0.02
+
+
+def test_a_stance_without_compression_is_skipped_and_the_estimator_recovers(switch_log):
+    log = switch_log
+    td = log.hops[3].t_touchdown_s
+    lo = log.hops[3].t_liftoff_s
+    est = GroundEstimator(EstimatorConfig(**LEG))
+    for t, touch, c in zip(
+        log.t_s.tolist(), log.touch.tolist(), log.leg_compression_m.tolist(), strict=True
+    ):
+        est.update((t, touch, math.nan if td <= t <= lo else c))
+    skipped = [s for s in est.estimates if s.status != "ok"]
+    assert len(skipped) == 1 and "fewer than 3" in skipped[0].status
+    assert math.isnan(skipped[0].nis)
+    after = [s for s in est.estimates if s.status == "ok" and s.t_s > lo]
+    assert after and all(
+        abs(s.k_g / 4400.0 - 1) < 0.01 for s in after if s.t_touchdown_s < log.switch_times_s[0]
+    )
+    assert abs(after[-1].k_g / 3200.0 - 1) < 0.01
