@@ -262,10 +262,14 @@ class _Model:
             and np.allclose(b_s, b_s[0], rtol=0, atol=0)
         ):  # pragma: no cover - a guard on future model edits
             raise AssertionError("the stance mode is not affine in (k_g, d_g) with a fixed b")
-        self.flight = FlightBasis(A_f[:1], b_f[:1], np.array([r.m_b]), np.array([r.m_t]))
-        if not self.flight.ok[0]:
-            raise ValueError(f"the flight mode cannot be solved: {self.flight.reason[0]}")
+        self.basis = FlightBasis(A_f[:1], b_f[:1], np.array([r.m_b]), np.array([r.m_t]))
+        if not self.basis.ok[0]:
+            raise ValueError(f"the flight mode cannot be solved: {self.basis.reason[0]}")
         self._flight_cache: dict = {}
+        fb = self.basis  # the lean flight form's constants (see _FlightPhase)
+        self.fl_T, self.fl_Tinv = fb.T[0], fb.Tinv[0]
+        self.fl_a, self.fl_q_eq = float(fb.a_cm[0]), fb.q_eq[0]
+        self.fl_lam, self.fl_W, self.fl_Vinv = fb.lam[0], fb.W[0], fb.Vinv_rel[0]
 
     def stance(self, log_k, log_d, z0) -> _StancePhase:
         """The exact stance from ``z0`` (n, 4) on the grounds ``exp(log_k), exp(log_d)``."""
@@ -279,8 +283,12 @@ class _Model:
         A = self.A0[None] + kg * self.Ak[None] + dg * self.Ad[None]
         return _StancePhase(A, self.b_s, z0, rows)
 
+    def flight(self, z: np.ndarray) -> _FlightPhase:
+        """The exact flight from states ``z`` (n, 4), in a lean form of the same closed form."""
+        return _FlightPhase(self, z)
+
     def flight_start(self, z: np.ndarray):
-        return self.flight.start(np.zeros(len(z), dtype=int), z)
+        return self.basis.start(np.zeros(len(z), dtype=int), z)
 
     def uniform_flight(self, s: np.ndarray):
         """For offsets ``s = 0, dt, 2 dt, ...`` (no gap): the leg length's affine part and the
@@ -314,6 +322,36 @@ class _Model:
         gamma = st[0]
         Phi = (st[1:] - st[0][None]).transpose(1, 2, 0)  # (N, 4 rows, 4 cols)
         return Phi, gamma
+
+
+class _FlightPhase:
+    """The flight solution of :class:`hasta_ctrl.sim.modal.FlightBasis` written from its start
+    state: with ``y = T z`` (centre of mass and leg) and the leg modes ``gamma = V^-1 (q - q_eq)``,
+    ``z(s) = z0 + Tinv_0 (v_cm s + a s^2 / 2) + Tinv_1 a s + Re W (gamma (exp(lam s) - 1))``,
+    exact at ``s = 0`` and a handful of array operations per evaluation."""
+
+    def __init__(self, m: _Model, z0: np.ndarray):
+        self.m = m
+        self.z0 = z0
+        y0 = z0 @ m.fl_T.T
+        self.v_cm = y0[:, 1]
+        self.gamma = (y0[:, 2:] - m.fl_q_eq) @ m.fl_Vinv.T  # (n, modes)
+
+    def state(self, s: np.ndarray) -> np.ndarray:
+        m = self.m
+        poly = (self.v_cm * s + 0.5 * m.fl_a * s * s)[:, None] * m.fl_Tinv[:, 0]
+        poly = poly + (m.fl_a * s)[:, None] * m.fl_Tinv[:, 1]
+        modal = ((self.gamma * np.expm1(m.fl_lam * s[:, None])) @ m.fl_W.T).real
+        return self.z0 + poly + modal
+
+    def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
+        """``w . z(s) + offset`` at times ``s`` (n, k)."""
+        m = self.m
+        w0, w1 = w @ m.fl_Tinv[:, 0], w @ m.fl_Tinv[:, 1]
+        a = self.gamma * (w @ m.fl_W)[None, :]  # (n, modes)
+        e = np.expm1(m.fl_lam[None, None, :] * s[:, :, None])
+        poly = (self.v_cm[:, None] * s + 0.5 * m.fl_a * s * s) * w0 + m.fl_a * s * w1
+        return (self.z0 @ w + offset)[:, None] + poly + (e * a[:, None, :]).real.sum(axis=2)
 
 
 class _StancePhase:
@@ -644,7 +682,7 @@ class GroundEstimator:
         n = W.shape[0]
         z_a = W[:, :4]
         # flight from t_a to the touchdown x_t = 0 (Newton on the closed form)
-        fl = m.flight_start(z_a)
+        fl = m.flight(z_a)
         with np.errstate(all="ignore"):
             delta = np.clip(-z_a[:, 2] / np.minimum(z_a[:, 3], -1e-3), -0.05, 0.05)
             for _ in range(2):
@@ -666,13 +704,13 @@ class GroundEstimator:
                     g1 = zz[:, 1] - zz[:, 3]
                     s_end = s_end - g / np.where(np.abs(g1) > 1e-6, g1, 1e-6)
         z_end = st.state(s_end)
-        after = m.flight_start(z_end)
+        after = m.flight(z_end)
         s = ts[None, :] - tau_td[:, None]
         w_c = np.array([-1.0, 0.0, 1.0, 0.0])  # c = l - (x_b - x_t)
         c = st.values(w_c, m.l, s)
         beyond = s >= s_end[:, None]
         if beyond.any():
-            c = np.where(beyond, _values(after.functional(w_c, m.l), s - s_end[:, None]), c)
+            c = np.where(beyond, after.values(w_c, m.l, s - s_end[:, None]), c)
         z_c = after.state(t_close - tau_td - s_end)
         ok = np.isfinite(c).all(axis=1) & np.isfinite(z_c).all(axis=1) & st.ok
         return c, tau_td, tau_td + s_end, z_c, ok
@@ -861,13 +899,6 @@ class _Lazy:
         if not self._done:
             self._value, self._done = self._fn(), True
         return self._value
-
-
-def _values(fn, s: np.ndarray) -> np.ndarray:
-    """A :class:`hasta_ctrl.sim.modal.Functional` at many times per run, ``s`` (n, k)."""
-    c = fn.c
-    modal = (fn.a[:, None, :] * np.exp(fn.lam[:, None, :] * s[:, :, None])).real.sum(axis=2)
-    return c[:, :1] + s * (c[:, 1:2] + s * c[:, 2:3]) + modal
 
 
 def _compress(y: np.ndarray, H: np.ndarray):

@@ -267,3 +267,35 @@ def test_a_stance_without_compression_is_skipped_and_the_estimator_recovers(swit
         abs(s.k_g / 4400.0 - 1) < 0.01 for s in after if s.t_touchdown_s < log.switch_times_s[0]
     )
     assert abs(after[-1].k_g / 3200.0 - 1) < 0.01
+
+
+def test_lean_phase_solutions_equal_the_simulators():
+    """The estimator's lean flight and stance solutions reproduce the simulator's closed-form
+    phases (hasta_ctrl.sim.modal) on random states, grounds and times."""
+    from hasta_ctrl.model import affine_matrices
+    from hasta_ctrl.sim.modal import StanceBasis
+
+    est = GroundEstimator(EstimatorConfig(**LEG))
+    m = est._m
+    rng = np.random.default_rng(0)
+    n = 9
+    z = np.column_stack(
+        [
+            0.08 + rng.normal(0, 0.01, n),
+            rng.normal(0, 1, n),
+            rng.normal(0.0, 0.01, n),
+            rng.normal(0, 1, n),
+        ]
+    )
+    s = rng.uniform(0, 0.3, n)
+    np.testing.assert_allclose(m.flight(z).state(s), m.flight_start(z).state(s), atol=1e-14)
+    k_g = rng.uniform(2400, 5400, n)
+    d_g = rng.uniform(15, 75, n)
+    theta = np.column_stack(
+        [np.full(n, 2.5), np.full(n, 0.3), np.full(n, 0.0975), np.full(n, 9.81)]
+        + [np.full(n, LEG["k_l"]), np.full(n, LEG["d_l"]), k_g, d_g, np.full(n, LEG["E_in"])]
+    )
+    _, _, A_s, b_s = affine_matrices(theta)
+    ref = StanceBasis(A_s, b_s).start(np.arange(n), z).state(s)
+    lean = m.stance(np.log(k_g), np.log(d_g), z).state(s)
+    np.testing.assert_allclose(lean, ref, atol=1e-12)
