@@ -31,6 +31,7 @@ __all__ = [
     "PaperPhysics",
     "GroundSpell",
     "SyntheticLog",
+    "sample_segments",
     "synthetic_log",
 ]
 
@@ -227,6 +228,34 @@ class SyntheticLog:
         return validate_arrays(self.t_s, self.touch, self.leg_compression_m, source="<synthetic>")
 
 
+def sample_segments(segments, *, l: float, rate_hz: float, noise_m: float, rng):
+    """The sensor model on exact segments (any :class:`Physics`): samples on the grid
+    ``t_j = j / rate_hz`` from the first segment's start to the last one's end, ``touch`` =
+    the segment's contact, ``leg_compression_m = l - (x_b - x_t)`` plus ``N(0, noise_m^2)``
+    from ``rng`` (a ``numpy.random.Generator``; unused when ``noise_m`` is 0). Returns
+    ``(t_s, touch, noisy, exact)`` arrays; a closed loop can call it hop by hop on the segments
+    of each hop."""
+    if not segments:
+        empty = np.zeros(0)
+        return empty, np.zeros(0, dtype=bool), empty, empty
+    j_first = math.ceil(segments[0].t0_s * rate_hz - 1e-9)
+    j_end = math.ceil(segments[-1].t1_s * rate_hz - 1e-9)
+    n = max(j_end - j_first, 0)
+    t_s = (j_first + np.arange(n)) / rate_hz
+    touch = np.zeros(n, dtype=bool)
+    comp = np.full(n, np.nan)
+    for seg in segments:
+        j0 = math.ceil(seg.t0_s * rate_hz - 1e-9) - j_first
+        j1 = min(math.ceil(seg.t1_s * rate_hz - 1e-9) - j_first, n)
+        if j1 <= j0:
+            continue
+        states = seg.states(t_s[j0:j1])
+        touch[j0:j1] = seg.contact
+        comp[j0:j1] = l - (states[:, 0] - states[:, 2])
+    noisy = comp + noise_m * rng.standard_normal(n) if noise_m > 0 else comp.copy()
+    return t_s, touch, noisy, comp
+
+
 def synthetic_log(
     spells,
     *,
@@ -280,21 +309,10 @@ def synthetic_log(
         z, t, status = run.z_end, run.t_end_s, run.status
         if status != "ok":
             break
-    t_end = segments[-1].t1_s if segments else 0.0
-    n = math.ceil(t_end * rate_hz - 1e-9)
-    t_s = np.arange(n) / rate_hz
-    touch = np.zeros(n, dtype=bool)
-    comp = np.empty(n)
-    for seg in segments:
-        j0 = math.ceil(seg.t0_s * rate_hz - 1e-9)
-        j1 = min(math.ceil(seg.t1_s * rate_hz - 1e-9), n)
-        if j1 <= j0:
-            continue
-        states = seg.states(t_s[j0:j1])
-        touch[j0:j1] = seg.contact
-        comp[j0:j1] = robot.l - (states[:, 0] - states[:, 2])
     rng = np.random.default_rng(seed)
-    noisy = comp + noise_m * rng.standard_normal(n)
+    t_s, touch, noisy, comp = sample_segments(
+        segments, l=robot.l, rate_hz=rate_hz, noise_m=noise_m, rng=rng
+    )
     return SyntheticLog(
         t_s=t_s,
         touch=touch,

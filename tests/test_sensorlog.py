@@ -178,3 +178,24 @@ def test_cli_estimate_warns_when_the_schedule_does_not_fit(tmp_path, capsys):
     est = pd.read_csv(tmp_path / "b.csv")
     assert (est["residual_rms_m"] < 4e-4).all()
     assert abs(est["k_g"].iloc[-1] / 3410.8 - 1) < 0.01
+
+
+def test_sampling_hop_by_hop_equals_sampling_the_whole_run():
+    """A closed loop samples each hop's segments as they come: the same samples as the log."""
+    from hasta_ctrl.synthlog import sample_segments
+
+    hp = HopParams.from_values(**LEG, k_g=4400.0, d_g=35.0)
+    physics = PaperPhysics()
+    z, t = physics.release_state(hp), 0.0
+    pieces = []
+    for _ in range(4):
+        run = physics.run(hp, z, t, 1)
+        pieces.append(
+            sample_segments(run.segments, l=hp.robot.l, rate_hz=1000.0, noise_m=0.0, rng=None)
+        )
+        z, t = run.z_end, run.t_end_s
+    t_all = np.concatenate([p[0] for p in pieces])
+    c_all = np.concatenate([p[3] for p in pieces])
+    log = synthetic_log([GroundSpell(4400.0, 35.0, 4)], **LEG, noise_m=0.0)
+    np.testing.assert_allclose(t_all, log.t_s, atol=1e-12)
+    np.testing.assert_allclose(c_all, log.compression_true_m, atol=1e-12)
