@@ -316,11 +316,18 @@ class _Model:
     def flight_linear(self, s: np.ndarray):
         """``(Phi, gamma)`` of the flight over offsets ``s`` (N,): ``z(s) = Phi z0 + gamma``,
         shapes ``(N, 4, 4)`` and ``(N, 4)``."""
-        Z0 = np.vstack([np.zeros(4), np.eye(4)])
-        ph = self.flight_start(Z0)
-        st = ph.states(np.broadcast_to(s, (5, len(s))))  # (5, N, 4)
-        gamma = st[0]
-        Phi = (st[1:] - st[0][None]).transpose(1, 2, 0)  # (N, 4 rows, 4 cols)
+        s = np.asarray(s, dtype=float)
+        # gamma(s) = z(s) from z0 = 0; column j of Phi(s) = z(s) from e_j minus gamma(s); the
+        # lean form is linear in z0, so both come from its terms evaluated once
+        T, Tinv, a = self.fl_T, self.fl_Tinv, self.fl_a
+        gamma_modes = -self.fl_q_eq @ self.fl_Vinv.T  # modes of z0 = 0 (y0 = 0)
+        e = np.expm1(self.fl_lam[None, :] * s[:, None])  # (N, modes)
+        poly = (0.5 * a * s * s)[:, None] * Tinv[:, 0] + (a * s)[:, None] * Tinv[:, 1]
+        gamma = poly + ((gamma_modes[None, :] * e) @ self.fl_W.T).real
+        # d z(s) / d z0 = I + Tinv_0 (d v_cm / d z0) s + Re W diag(e) Vinv T[2:]
+        G = self.fl_Vinv @ T[2:]  # (modes, 4): d gamma / d z0
+        Phi = np.eye(4)[None] + s[:, None, None] * (Tinv[:, 0][:, None] * T[1][None, :])[None]
+        Phi = Phi + np.einsum("im,nm,mj->nij", self.fl_W, e, G).real
         return Phi, gamma
 
 
