@@ -1,0 +1,234 @@
+"""The robot's own CAN protocol (``hasta.dbc``): encoding and decoding through cantools only.
+
+Every message carries an end-to-end check in the style of AUTOSAR E2E profile 1:
+
+- byte 0, signal ``crc``: CRC-8/SAE-J1850 (polynomial 0x1D, initial value 0xFF, final XOR 0xFF,
+  not reflected) over the frame id as two little-endian bytes followed by bytes ``1..n-1`` of
+  the payload;
+- ``counter``: an alive counter 0..14 (wrapping to 0; 15 is invalid), except ``PICO_SAMPLE``,
+  whose 32-bit ``counter`` is the sample index at the Pico's 1 kHz clock;
+- ``boot``: 1 in the first frame a node sends after it (re)started.
+
+:meth:`Protocol.decode` refuses anything the DBC does not allow: an unknown id in the robot's
+id band, the wrong frame type (standard/extended, classic/FD), the wrong length, a CRC mismatch,
+or any signal outside its DBC range. moteus traffic is not described here; the moteus library
+encodes and parses it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "DBC_PATH",
+    "Decoded",
+    "MalformedFrame",
+    "Protocol",
+    "ProtocolError",
+    "UnknownFrame",
+    "crc8_sae_j1850",
+    "e2e_crc",
+    "is_robot_node_id",
+]
+
+DBC_PATH = Path(__file__).with_name("hasta.dbc")
+
+#: Standard ids 0x020..0x07F are the robot's own nodes (docs/can-protocol.md). Their low seven
+#: bits (a moteus controller's destination field) are >= 0x20, so a moteus controller with an
+#: id below 0x20 never takes them for a command addressed to it.
+ROBOT_ID_MIN = 0x020
+ROBOT_ID_MAX = 0x07F
+
+
+def is_robot_node_id(arbitration_id: int, is_extended_id: bool) -> bool:
+    """True for an id in the band reserved for the robot's own nodes (standard 0x020..0x07F)."""
+    return (not is_extended_id) and ROBOT_ID_MIN <= arbitration_id <= ROBOT_ID_MAX
+
+
+def crc8_sae_j1850(data: bytes) -> int:
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, no reflection
+    (check value: ``crc8_sae_j1850(b"123456789") == 0x4B``)."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def e2e_crc(frame_id: int, payload: bytes) -> int:
+    """The ``crc`` signal of a frame: CRC-8/SAE-J1850 over ``frame_id`` (2 bytes, little
+    endian) and ``payload[1:]`` (byte 0 holds the CRC itself)."""
+    return crc8_sae_j1850(frame_id.to_bytes(2, "little") + bytes(payload[1:]))
+
+
+class ProtocolError(ValueError):
+    """A frame that does not follow ``hasta.dbc``."""
+
+
+class UnknownFrame(ProtocolError):
+    """An id in the robot's id band that the DBC does not define."""
+
+
+class MalformedFrame(ProtocolError):
+    """A frame of a known message whose type, length, CRC or signal values are wrong."""
+
+    def __init__(self, name: str, reason: str):
+        super().__init__(f"{name}: {reason}")
+        self.name = name
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """One decoded robot frame: message ``name``, ``signals`` in the DBC's units (SI except
+    pressures in kPa), and the receive ``timestamp`` [s]."""
+
+    name: str
+    frame_id: int
+    signals: Mapping[str, float]
+    timestamp: float = 0.0
+    raw: bytes = field(default=b"", repr=False)
+
+    def __getitem__(self, key: str) -> float:
+        return self.signals[key]
+
+
+class Protocol:
+    """The messages of ``hasta.dbc`` (``path``), loaded with cantools on first use."""
+
+    def __init__(self, path: str | Path = DBC_PATH):
+        self.path = Path(path)
+
+    @cached_property
+    def db(self):
+        import cantools
+
+        try:
+            return cantools.database.load_file(str(self.path), strict=True)
+        except FileNotFoundError as exc:
+            raise ProtocolError(f"{self.path}: no such DBC file") from exc
+        except Exception as exc:  # cantools raises its own ParseError types
+            raise ProtocolError(f"{self.path}: not a valid DBC file ({exc})") from exc
+
+    @cached_property
+    def _by_id(self) -> dict[tuple[int, bool], Any]:
+        return {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
+
+    @cached_property
+    def _brs(self) -> dict[str, bool]:
+        out = {}
+        for m in self.db.messages:
+            attr = m.dbc.attributes.get("CANFD_BRS") if m.dbc is not None else None
+            out[m.name] = bool(m.is_fd and attr is not None and int(attr.value) == 1)
+        return out
+
+    @cached_property
+    def _ranges(self) -> dict[str, list[tuple[str, float, float, float]]]:
+        out = {}
+        for m in self.db.messages:
+            out[m.name] = [
+                (s.name, s.minimum, s.maximum, abs(s.scale) * 1e-6)
+                for s in m.signals
+                if s.minimum is not None and s.maximum is not None
+            ]
+        return out
+
+    def message(self, name: str):
+        """The cantools ``Message`` called ``name``."""
+        try:
+            return self.db.get_message_by_name(name)
+        except KeyError:
+            raise ProtocolError(f"no message {name!r} in {self.path.name}") from None
+
+    @property
+    def names(self) -> list[str]:
+        return [m.name for m in self.db.messages]
+
+    def frame_id(self, name: str) -> int:
+        return self.message(name).frame_id
+
+    def cycle_time_s(self, name: str) -> float | None:
+        """The message's period from the DBC (``GenMsgCycleTime``) in seconds, or None."""
+        ct = self.message(name).cycle_time
+        return None if not ct else ct / 1000.0
+
+    def encode(self, name: str, signals: Mapping[str, float], *, timestamp: float = 0.0):
+        """A ``can.Message`` for ``name`` with ``signals`` (every signal but ``crc``).
+
+        cantools encodes with ``strict=True`` (every signal present, every value within its DBC
+        range, else ``cantools.database.EncodeError``, re-raised as :class:`ProtocolError`);
+        the CRC is computed over that encoding and encoded by cantools in a second pass.
+        """
+        import can
+
+        msg_def = self.message(name)
+        values = dict(signals)
+        if "crc" in values:
+            raise ProtocolError(f"{name}: 'crc' is computed, do not pass it")
+        values["crc"] = 0
+        try:
+            data = msg_def.encode(values, strict=True)
+            values["crc"] = e2e_crc(msg_def.frame_id, data)
+            data = msg_def.encode(values, strict=True)
+        except Exception as exc:
+            if isinstance(exc, ProtocolError):
+                raise
+            raise ProtocolError(f"{name}: cannot encode ({exc})") from exc
+        return can.Message(
+            arbitration_id=msg_def.frame_id,
+            is_extended_id=msg_def.is_extended_frame,
+            is_fd=msg_def.is_fd,
+            bitrate_switch=self._brs[name],
+            data=data,
+            timestamp=timestamp,
+        )
+
+    def lookup(self, msg) -> Any | None:
+        """The cantools message for a received frame's id, or None for ids outside the DBC."""
+        return self._by_id.get((msg.arbitration_id, bool(msg.is_extended_id)))
+
+    def decode(self, msg) -> Decoded:
+        """Decode a received ``can.Message`` strictly (see the module docstring).
+
+        Raises :class:`UnknownFrame` for an undefined id in the robot's band, and
+        :class:`MalformedFrame` for a wrong frame type, length, CRC or a value out of range.
+        Frames outside the robot's band raise :class:`UnknownFrame` too; callers route moteus
+        traffic elsewhere before calling this.
+        """
+        msg_def = self.lookup(msg)
+        if msg_def is None:
+            kind = "extended" if msg.is_extended_id else "standard"
+            raise UnknownFrame(f"unknown {kind} frame id 0x{msg.arbitration_id:03X}")
+        name = msg_def.name
+        if bool(msg.is_fd) != bool(msg_def.is_fd):
+            want = "CAN-FD" if msg_def.is_fd else "classic CAN"
+            raise MalformedFrame(
+                name, f"sent as {'CAN-FD' if msg.is_fd else 'classic'}, the DBC says {want}"
+            )
+        data = bytes(msg.data)
+        if len(data) != msg_def.length:
+            raise MalformedFrame(name, f"{len(data)} data bytes, the DBC says {msg_def.length}")
+        crc = e2e_crc(msg_def.frame_id, data)
+        if data[0] != crc:
+            raise MalformedFrame(name, f"CRC 0x{data[0]:02X}, computed 0x{crc:02X}")
+        try:
+            values = msg_def.decode(
+                data,
+                decode_choices=False,
+                scaling=True,
+                allow_truncated=False,
+                allow_excess=False,
+            )
+        except Exception as exc:
+            raise MalformedFrame(name, f"cannot decode ({exc})") from exc
+        for sig, lo, hi, tol in self._ranges[name]:
+            v = values[sig]
+            if not (math.isfinite(v) and lo - tol <= v <= hi + tol):
+                raise MalformedFrame(name, f"{sig} = {v:g} outside [{lo:g}, {hi:g}]")
+        return Decoded(name, msg_def.frame_id, values, float(msg.timestamp), data)
