@@ -50,14 +50,26 @@ def is_robot_node_id(arbitration_id: int, is_extended_id: bool) -> bool:
     return (not is_extended_id) and ROBOT_ID_MIN <= arbitration_id <= ROBOT_ID_MAX
 
 
-def crc8_sae_j1850(data: bytes) -> int:
-    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, no reflection
-    (check value: ``crc8_sae_j1850(b"123456789") == 0x4B``)."""
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
+def _crc8_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC8 = _crc8_table()
+
+
+def crc8_sae_j1850(data: bytes) -> int:
+    """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, no reflection
+    (check value: ``crc8_sae_j1850(b"123456789") == 0x4B``); table driven."""
+    crc = 0xFF
+    table = _CRC8
+    for byte in data:
+        crc = table[crc ^ byte]
     return crc ^ 0xFF
 
 
@@ -163,7 +175,8 @@ class Protocol:
 
         cantools encodes with ``strict=True`` (every signal present, every value within its DBC
         range, else ``cantools.database.EncodeError``, re-raised as :class:`ProtocolError`);
-        the CRC is computed over that encoding and encoded by cantools in a second pass.
+        the CRC is computed over that encoding and encoded by cantools in a second pass (only
+        the ``crc`` signal changes, 0..255 by construction, so that pass skips the checks).
         """
         import can
 
@@ -175,11 +188,31 @@ class Protocol:
         try:
             data = msg_def.encode(values, strict=True)
             values["crc"] = e2e_crc(msg_def.frame_id, data)
-            data = msg_def.encode(values, strict=True)
+            data = msg_def.encode(values, strict=False)
         except Exception as exc:
             if isinstance(exc, ProtocolError):
                 raise
             raise ProtocolError(f"{name}: cannot encode ({exc})") from exc
+        return can.Message(
+            arbitration_id=msg_def.frame_id,
+            is_extended_id=msg_def.is_extended_frame,
+            is_fd=msg_def.is_fd,
+            bitrate_switch=self._brs[name],
+            data=data,
+            timestamp=timestamp,
+        )
+
+    def encode_unchecked(self, name: str, signals: Mapping[str, float], *, timestamp: float = 0.0):
+        """Like :meth:`encode` but with cantools' range checks off (``strict=False``) and a
+        valid CRC: frames that break the DBC only in their values. For fault injection only."""
+        import can
+
+        msg_def = self.message(name)
+        values = {k: v for k, v in signals.items() if k != "crc"}
+        values["crc"] = 0
+        data = msg_def.encode(values, strict=False)
+        values["crc"] = e2e_crc(msg_def.frame_id, data)
+        data = msg_def.encode(values, strict=False)
         return can.Message(
             arbitration_id=msg_def.frame_id,
             is_extended_id=msg_def.is_extended_frame,

@@ -1,0 +1,232 @@
+"""The controller's two clocks: simulated lockstep time and the wall clock.
+
+Both give the controller the same three things: ``now()`` [s since the start], ``sleep_until(t)``
+and ``transact(awaitable, timeout_s)`` (a request/reply exchange bounded by a timeout), plus
+``frame_time(msg)``, a received frame's time on the same axis.
+
+:class:`RealtimeClock`: ``time.monotonic()``. asyncio's own timers wake up to a millisecond
+late on Linux (epoll rounds its timeout up to whole milliseconds), too coarse for a 1 kHz loop,
+so by default a helper thread sleeps to each deadline with ``time.sleep`` (nanosleep) and wakes
+the event loop through ``call_soon_threadsafe``; ``timer="asyncio"`` uses ``asyncio.sleep``.
+
+:class:`LockstepClock`: simulated time in integer nanoseconds, advanced in ticks (1 ms, the
+Pico's sample period) only when the controller waits, by a *world* (the simulated robot and its
+bus) that the backend attaches. One tick of the world is::
+
+    world.service()       the robot acts on every frame it has received, at the current time
+    world.before_tick()   frames waiting for the controller are stamped with the current time
+    t += tick
+    world.tick(t)         physics to t, the nodes send their samples for t, delayed frames due
+
+``sleep_until(t)`` runs ticks until ``now() >= t``. ``transact(aw, timeout)`` first lets the
+request go out and the robot answer at the current time (no simulated time passes while the
+exchange completes); if the robot did not answer, ticks run until it does or ``timeout`` of
+simulated time has passed (then ``TimeoutError``). Everything happens in this one thread, in
+this order: the buses are ``hasta_virtual`` buses (``firmware_bridge.sim.vbus``), which the
+moteus transport's ``can.Notifier`` watches from the event loop instead of a thread, so a
+lockstep run is deterministic.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from typing import Protocol
+
+__all__ = ["Clock", "LockstepClock", "LockstepError", "RealtimeClock", "World"]
+
+
+class LockstepError(RuntimeError):
+    """The lockstep simulation lost track of a frame (a bug, never a timing effect)."""
+
+
+class World(Protocol):
+    """What a :class:`LockstepClock` drives (implemented by the simulated backend)."""
+
+    def service(self) -> int:
+        """Act on the frames received (at the current time); return how many there were."""
+
+    def before_tick(self) -> None: ...
+
+    def tick(self, t: float) -> None: ...
+
+
+class Clock(Protocol):
+    lockstep: bool
+
+    def now(self) -> float: ...
+
+    def frame_time(self, msg) -> float: ...
+
+    async def sleep_until(self, t: float) -> None: ...
+
+    async def transact(self, aw, timeout_s: float): ...
+
+
+class RealtimeClock:
+    """Wall-clock time (see the module docstring); ``timer`` is ``"thread"`` or ``"asyncio"``."""
+
+    lockstep = False
+
+    def __init__(self, *, timer: str = "thread"):
+        if timer not in ("thread", "asyncio"):
+            raise ValueError(f"timer must be 'thread' or 'asyncio', got {timer!r}")
+        self.timer = timer
+        self._t0 = time.monotonic()
+        self._epoch0 = time.time()
+        self._thread: threading.Thread | None = None
+        self._cv = threading.Condition()
+        self._request: tuple[float, asyncio.AbstractEventLoop, asyncio.Future] | None = None
+        self._closed = False
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def frame_time(self, msg) -> float:
+        """A received frame's timestamp (epoch seconds) on the clock's axis."""
+        return float(msg.timestamp) - self._epoch0
+
+    def wall_to_epoch(self, t: float) -> float:
+        return t + self._epoch0
+
+    async def sleep_until(self, t: float) -> None:
+        delay = t - self.now()
+        if delay <= 0:
+            await asyncio.sleep(0)
+            return
+        if self.timer == "asyncio":
+            await asyncio.sleep(delay)
+            return
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        self._ensure_thread()
+        with self._cv:
+            if self._request is not None:
+                raise RuntimeError("RealtimeClock.sleep_until has one waiter at a time")
+            self._request = (self._t0 + t, loop, fut)
+            self._cv.notify()
+        try:
+            await fut
+        finally:
+            with self._cv:
+                if self._request is not None and self._request[2] is fut:
+                    self._request = None
+
+    def _ensure_thread(self) -> None:
+        if self._thread is None or not self._thread.is_alive():
+            self._thread = threading.Thread(target=self._run, name="realtime-clock", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._request is None and not self._closed:
+                    self._cv.wait()
+                if self._closed:
+                    return
+                deadline, loop, fut = self._request
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            with self._cv:
+                if self._request is not None and self._request[2] is fut:
+                    self._request = None
+            try:
+                loop.call_soon_threadsafe(_resolve, fut)
+            except RuntimeError:  # the loop is closed
+                return
+
+    async def transact(self, aw, timeout_s: float):
+        return await asyncio.wait_for(aw, timeout_s)
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+
+
+def _resolve(fut: asyncio.Future) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+class LockstepClock:
+    """Simulated time advanced tick by tick by an attached :class:`World` (module docstring)."""
+
+    lockstep = True
+    #: Event-loop iterations without a frame for the robot after which an exchange that is not
+    #: complete waits for the next tick.
+    QUIET_SPINS = 24
+
+    def __init__(self, tick_s: float = 0.001):
+        if not (math.isfinite(tick_s) and tick_s > 0):
+            raise ValueError(f"tick_s must be a positive number, got {tick_s!r}")
+        self.tick_ns = int(round(tick_s * 1e9))
+        self._t_ns = 0
+        self.world: World | None = None
+        self.ticks = 0
+
+    def attach(self, world: World) -> None:
+        self.world = world
+
+    def now(self) -> float:
+        return self._t_ns * 1e-9
+
+    @property
+    def tick_s(self) -> float:
+        return self.tick_ns * 1e-9
+
+    def frame_time(self, msg) -> float:
+        return float(msg.timestamp)
+
+    def _need_world(self) -> World:
+        if self.world is None:
+            raise LockstepError("a LockstepClock needs a world (the simulated backend)")
+        return self.world
+
+    async def _tick(self) -> None:
+        world = self._need_world()
+        world.service()
+        world.before_tick()
+        self._t_ns += self.tick_ns
+        self.ticks += 1
+        world.tick(self.now())
+        await asyncio.sleep(0)
+
+    async def sleep_until(self, t: float) -> None:
+        target_ns = int(math.ceil(t * 1e9 - 0.5))
+        await asyncio.sleep(0)
+        while self._t_ns < target_ns:
+            await self._tick()
+
+    async def _settle(self, task: asyncio.Future) -> None:
+        """Let ``task`` send its request and the robot answer, at the current time: run the
+        event loop, the robot acting on what it receives, until ``task`` is done or nothing
+        has reached the robot for :attr:`QUIET_SPINS` loop iterations (a reply needs about
+        seven: the moteus transport's reader, its handler task, the futures it resolves)."""
+        world = self._need_world()
+        quiet = 0
+        while not task.done() and quiet < self.QUIET_SPINS:
+            await asyncio.sleep(0)
+            quiet = 0 if world.service() else quiet + 1
+
+    async def transact(self, aw, timeout_s: float):
+        task = asyncio.ensure_future(aw)
+        deadline_ns = self._t_ns + int(round(timeout_s * 1e9))
+        try:
+            while True:
+                await self._settle(task)
+                if task.done():
+                    return task.result()
+                if self._t_ns >= deadline_ns:
+                    raise TimeoutError(f"no reply within {timeout_s:g} s (simulated)")
+                await self._tick()
+        finally:
+            if not task.done():
+                task.cancel()
+                try:
+                    await task
+                except (asyncio.CancelledError, Exception):
+                    pass

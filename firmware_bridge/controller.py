@@ -1,0 +1,778 @@
+"""The hopping controller that runs on the Pi (asyncio).
+
+Each control period (1 ms by default) it
+
+1. drains the bus (:meth:`Backend.drain`), writes every frame to the log, decodes the robot's
+   frames strictly and checks them (:mod:`firmware_bridge.safety`), and hands each Pico sample
+   to the sample sinks (the sensor log; the ground estimator);
+2. checks how old each node's newest frame is;
+3. runs the hop: in flight it holds the pre-compression angle
+   ``theta_hold = f_p^-1(sqrt(2 E_in / k_l), k_l)`` with ``k_l`` the stiffness the Arduino
+   reports (so the energy put in stays ``E_in`` while the bellows move); a rising touch sensor
+   releases the tendon (``theta_release``, below the taut point); ``liftoff_delay_s`` (150 ms)
+   after the touch sample it retracts to ``theta_hold`` again. A hop runs from one sensed
+   touchdown to the next. At the end of each stance the estimator, if any, gives its estimate
+   and the selector, if any, the next stiffness setpoint;
+4. sends the heartbeat (10 ms) and the stiffness setpoint (50 ms and on change);
+5. sends the tendon motor its position command (with the moteus watchdog) and checks the reply.
+
+A fault at any step latches the safe state (module :mod:`firmware_bridge.safety`): a moteus stop,
+the bellows held, the heartbeat in ``safe`` mode with the reason; the controller keeps logging
+and repeating the stop and the hold until :meth:`HoppingController.reset` or the end.
+
+Timing is measured every period: the wake-up lateness against the schedule, the period, the
+computation time (wall clock) and the moteus round trip; and per hop the touch-to-release
+latency. ``hops.csv``, ``timing.csv``, ``events.csv`` and ``summary.json`` are written at the end
+(:meth:`HoppingController.write_tables`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from firmware_bridge.backend import BusError
+from firmware_bridge.canlog import FrameLog, classify, sample_from
+from firmware_bridge.hooks import GroundEstimate, SensorSample
+from firmware_bridge.protocol import MalformedFrame, Protocol, ProtocolError, UnknownFrame
+from firmware_bridge.safety import SafeReason, SafetyLatch, SafetyLimits
+from firmware_bridge.tendon import (
+    MODE_FAULT,
+    MODE_POSITION,
+    MODE_STOPPED,
+    MODE_TIMEOUT,
+    MotorReplyError,
+    MotorReplyTimeout,
+    MotorState,
+    TendonMotor,
+)
+
+__all__ = ["ControllerConfig", "HopRecord", "HoppingController", "Phase", "SensorLog"]
+
+PREPARING_MODES = (2, 3, 4)  # moteus enabling, calibrating, calibration complete
+PI_MODES = {"init": 0, "run": 1, "safe": 2, "shutdown": 3}
+
+
+class Phase:
+    STARTUP = "startup"
+    FLIGHT = "flight"
+    STANCE = "stance"
+    SAFE = "safe"
+    DONE = "done"
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """What the controller does: energy ``E_in`` [J] per hop, the leg stiffness ``k_l`` [N/m]
+    it commands (until a selector chooses), its period, the lift-off delay, the release angle
+    (``release_margin_rev`` below the compression table's first angle), the velocity and
+    acceleration limits of the release and retract moves (the moteus trajectory planner; a
+    14 V / 10 A supply cannot feed full-torque moves),
+    the moteus limits, the node periods, the time the nodes get to appear, the safety limits."""
+
+    E_in: float = 0.97
+    k_l: float = 4279.0
+    period_s: float = 0.001
+    liftoff_delay_s: float = 0.150
+    release_margin_rev: float = 0.1
+    release_velocity_rev_s: float = 15.0
+    release_accel_rev_s2: float = 1000.0
+    retract_velocity_rev_s: float = 5.0
+    retract_accel_rev_s2: float = 200.0
+    moteus_id: int = 1
+    max_torque_nm: float = 2.0
+    watchdog_timeout_s: float = 0.05
+    reply_timeout_s: float = 0.005
+    heartbeat_period_s: float = 0.010
+    setpoint_period_s: float = 0.050
+    startup_timeout_s: float = 0.5
+    safety: SafetyLimits = field(default_factory=SafetyLimits)
+
+    def __post_init__(self):
+        for name in (
+            "E_in",
+            "k_l",
+            "period_s",
+            "liftoff_delay_s",
+            "release_velocity_rev_s",
+            "release_accel_rev_s2",
+            "retract_velocity_rev_s",
+            "retract_accel_rev_s2",
+            "max_torque_nm",
+            "watchdog_timeout_s",
+            "reply_timeout_s",
+            "heartbeat_period_s",
+            "setpoint_period_s",
+            "startup_timeout_s",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (math.isfinite(self.release_margin_rev) and self.release_margin_rev >= 0):
+            raise ValueError("release_margin_rev must be >= 0")
+
+
+@dataclass
+class HopRecord:
+    """One hop, from its sensed touchdown to the next (SI units; NaN where not known)."""
+
+    hop: int
+    t_s: float  # controller time of the touchdown sample
+    t_pico_s: float  # the touchdown on the Pico's clock
+    k_l_cmd: float
+    k_l_actual: float
+    theta_hold_rev: float
+    p_cmd_m: float
+    E_in_cmd_j: float
+    release_latency_s: float = math.nan
+    stance_s: float = math.nan
+    flight_s: float = math.nan
+    max_compression_m: float = math.nan
+    energy_j: float = math.nan
+    max_motor_torque_nm: float = math.nan
+    period_max_s: float = math.nan
+    lateness_max_s: float = math.nan
+    k_g_est: float = math.nan
+    d_g_est: float = math.nan
+    k_g_sd: float = math.nan
+    d_g_sd: float = math.nan
+    complete: bool = False
+
+
+class SensorLog:
+    """A sample sink that keeps the sensor log (``sensors.md`` columns first)."""
+
+    def __init__(self):
+        self.rows: list[SensorSample] = []
+
+    def update(self, sample: SensorSample) -> None:
+        self.rows.append(sample)
+
+    def frame(self):
+        import pandas as pd
+
+        return pd.DataFrame(
+            [asdict(r) for r in self.rows], columns=list(SensorSample.__dataclass_fields__)
+        )
+
+
+@dataclass
+class _NodeWatch:
+    last_t: float = math.nan  # controller time of the last valid frame
+    counter: int | None = None
+    seen: bool = False
+
+
+class HoppingController:
+    """The controller on ``backend`` with the compression LUT ``lut``
+    (a :class:`~firmware_bridge.compression.CompressionMap`).
+
+    ``sinks`` get every sample; ``estimator`` (a
+    :class:`~firmware_bridge.hooks.GroundEstimator`) gets them too and is asked for a summary
+    after each stance; ``selector`` (a :class:`~firmware_bridge.hooks.StiffnessSelector`)
+    chooses the stiffness from that summary. ``log`` is the frame log (:class:`FrameLog`).
+    """
+
+    def __init__(
+        self,
+        backend,
+        lut,
+        config: ControllerConfig | None = None,
+        *,
+        log: FrameLog | None = None,
+        sinks=(),
+        estimator=None,
+        selector=None,
+        protocol: Protocol | None = None,
+    ):
+        self.backend = backend
+        self.clock = backend.clock
+        self.lut = lut
+        self.config = cfg = config or ControllerConfig()
+        self.log = log
+        self.protocol = protocol or Protocol()
+        self.sensor_log = SensorLog()
+        self.sinks = [self.sensor_log, *sinks]
+        if estimator is not None:
+            self.sinks.append(estimator)
+        self.estimator = estimator
+        self.selector = selector
+        self.motor = TendonMotor(
+            backend.moteus_transport,
+            self.clock,
+            moteus_id=cfg.moteus_id,
+            max_torque_nm=cfg.max_torque_nm,
+            watchdog_timeout_s=cfg.watchdog_timeout_s,
+            reply_timeout_s=cfg.reply_timeout_s,
+        )
+        lo, hi = lut.k_l_range
+        if not lo <= cfg.k_l <= hi:
+            raise ValueError(
+                f"k_l = {cfg.k_l:g} N/m is outside the compression table [{lo:g}, {hi:g}] N/m"
+            )
+        self.theta_hold(cfg.k_l)  # E_in reachable at the starting leg, or a clear error now
+        self.latch = SafetyLatch()
+        self.phase = Phase.STARTUP
+        self.k_l_cmd = float(cfg.k_l)
+        self.k_l_actual = math.nan
+        self.arduino_moving = False
+        self.motor_state: MotorState | None = None
+        self.theta_cmd: float | None = None
+        self.hop = 0
+        self.hops: list[HopRecord] = []
+        self.events: list[dict] = []
+        self.timing: list[tuple] = []
+        self._watch = {n: _NodeWatch() for n in ("pico", "arduino", "esp32")}
+        self._pico_offset = math.inf  # controller time - Pico time, smallest seen
+        self._last_touch = 0
+        self._touch_t = math.nan
+        self._touch_pico_t = math.nan
+        self._stance_end_pico_t = math.nan
+        self._hb_counter = 0
+        self._sp_counter = 0
+        self._seq = 0
+        self._next_heartbeat = 0.0
+        self._next_setpoint = 0.0
+        self._setpoint_dirty = True
+        self._energy_last = math.nan
+        self._energy_hop = 0.0
+        self._stop_requested: str | None = None
+        self._shutdown = False
+        self._prev_wake = math.nan
+        self._hop_period_max = 0.0
+        self._hop_lateness_max = 0.0
+        self._hop_torque_max = 0.0
+        self._hop_comp_max = -math.inf
+        self.frames_seen = 0
+
+    # ------------------------------------------------------------------ public API
+    def theta_hold(self, k_l: float) -> float:
+        """``f_p^-1(sqrt(2 E_in / k_l), k_l)`` [rev]."""
+        return self.lut.precompression_theta(self.config.E_in, k_l)
+
+    def theta_release(self, k_l: float) -> float:
+        return self.lut.theta_range(k_l)[0] - self.config.release_margin_rev
+
+    def request_stop(self, why: str = "stop requested") -> None:
+        """Ask the loop to make a safe stop and end (what Ctrl-C and SIGTERM do)."""
+        if self._stop_requested is None:
+            self._stop_requested = why
+
+    def reset(self) -> bool:
+        """Clear the safe-state latch (an explicit operator action). Refused (False) while a
+        node is still silent; afterwards the controller starts again from ``startup``."""
+        now = self.clock.now()
+        if self._stale(now):
+            return False
+        state = self.latch.reset()
+        if state is not None:
+            self._event(now, "reset", f"cleared {state.reason.label}")
+            self.phase = Phase.STARTUP
+            self._startup_t0 = now
+        return True
+
+    @property
+    def safe(self):
+        return self.latch.state
+
+    # ------------------------------------------------------------------- events
+    def _event(self, t: float, kind: str, detail: str = "") -> None:
+        self.events.append({"t_s": t, "kind": kind, "detail": detail})
+
+    def _trip(self, reason: SafeReason, detail: str) -> None:
+        now = self.clock.now()
+        if self.latch.trip(reason, now, detail):
+            self._event(now, "safe", f"{reason.label}: {detail}")
+            self.phase = Phase.SAFE
+            self._setpoint_dirty = True
+            self._next_heartbeat = now  # tell the nodes at once
+
+    # ----------------------------------------------------------------- frames in
+    def _process_frames(self) -> None:
+        now = self.clock.now()
+        frames = self.backend.drain()
+        for msg in frames:
+            self.frames_seen += 1
+            if self.log is not None:
+                self.log.write(msg)
+            kind = classify(msg, (self.config.moteus_id,))
+            if kind == "error":
+                aid = msg.arbitration_id
+                what = "bus-off" if aid & 0x40 else f"error frame 0x{aid:X}"
+                self._trip(SafeReason.BUS_ERROR, what)
+                continue
+            if kind in ("moteus_command", "moteus_reply"):
+                continue  # the moteus transport handles its own traffic
+            if kind == "unknown":
+                self._trip(
+                    SafeReason.UNKNOWN_FRAME,
+                    f"frame id 0x{msg.arbitration_id:X} belongs to no node",
+                )
+                continue
+            try:
+                dec = self.protocol.decode(msg)
+            except UnknownFrame as exc:
+                self._trip(SafeReason.UNKNOWN_FRAME, str(exc))
+                continue
+            except (MalformedFrame, ProtocolError) as exc:
+                self._trip(SafeReason.MALFORMED_FRAME, str(exc))
+                continue
+            t_rx = self.clock.frame_time(msg)
+            if dec.name == "PICO_SAMPLE":
+                self._on_pico(dec, t_rx, now)
+            elif dec.name == "ARDUINO_STATUS":
+                self._on_node("arduino", dec, now)
+                self.k_l_actual = float(dec["k_l_actual"])
+                self.arduino_moving = bool(dec["moving"])
+                if dec["fault"]:
+                    self._trip(SafeReason.ARDUINO_FAULT, f"Arduino fault {int(dec['fault'])}")
+            elif dec.name == "ESP32_POWER":
+                self._on_node("esp32", dec, now)
+                self._on_power(dec)
+            # PI_HEARTBEAT and ARDUINO_SETPOINT are our own frames, seen again on the bus.
+
+    def _on_node(self, node: str, dec, now: float) -> None:
+        w = self._watch[node]
+        counter = int(dec["counter"])
+        if w.seen and dec["boot"]:
+            self._trip(SafeReason.NODE_REBOOT, f"{node} restarted")
+        elif w.counter is not None and counter != (0 if w.counter >= 14 else w.counter + 1):
+            self._trip(SafeReason.COUNTER_GAP, f"{node} alive counter {w.counter} -> {counter}")
+        w.counter = counter
+        w.last_t = now
+        w.seen = True
+
+    def _on_power(self, dec) -> None:
+        v = float(dec["bus_voltage"])
+        lo, hi = self.config.safety.bus_voltage_v
+        if not lo <= v <= hi:
+            self._trip(SafeReason.POWER, f"bus voltage {v:.2f} V outside [{lo:g}, {hi:g}] V")
+        e = float(dec["energy"])
+        if math.isfinite(self._energy_last):  # signed difference modulo the 6553.6 J wrap
+            self._energy_hop += (e - self._energy_last + 3276.8) % 6553.6 - 3276.8
+        self._energy_last = e
+
+    def _on_pico(self, dec, t_rx: float, now: float) -> None:
+        w = self._watch["pico"]
+        lim = self.config.safety
+        counter = int(dec["counter"])
+        if w.seen and dec["boot"]:
+            self._trip(SafeReason.NODE_REBOOT, "pico restarted")
+        elif w.counter is not None:
+            gap = counter - w.counter - 1
+            if gap < 0 or gap > lim.pico_max_gap:
+                self._trip(SafeReason.PICO_GAP, f"sample counter {w.counter} -> {counter}")
+        w.counter = counter
+        w.last_t = now
+        w.seen = True
+        t_pico = counter / 1000.0
+        self._pico_offset = min(self._pico_offset, t_rx - t_pico)
+        age = now - (t_pico + self._pico_offset)
+        if age > lim.pico_max_age_s:
+            self._trip(SafeReason.PICO_LATE, f"sample {counter} is {age * 1e3:.1f} ms old")
+        sample = sample_from(dec, self.k_l_actual)
+        for sink in self.sinks:
+            sink.update(sample)
+        self._hop_comp_max = max(self._hop_comp_max, sample.leg_compression_m)
+        rising = sample.touch and not self._last_touch
+        falling = self._last_touch and not sample.touch
+        self._last_touch = sample.touch
+        if rising and self.phase == Phase.FLIGHT:
+            self._touchdown(sample, t_pico + self._pico_offset)
+        elif falling and self.phase in (Phase.STANCE, Phase.FLIGHT) and self.hops:
+            self._stance_end(sample)
+
+    # ------------------------------------------------------------------ the hop
+    def _touchdown(self, sample: SensorSample, t_sample: float) -> None:
+        now = self.clock.now()
+        if self.hops:
+            prev = self.hops[-1]
+            prev.flight_s = sample.t - self._stance_end_pico_t
+            self._close_hop(prev)
+        self.hop += 1
+        k_act = self.k_l_actual if math.isfinite(self.k_l_actual) else self.k_l_cmd
+        theta = self.theta_cmd if self.theta_cmd is not None else math.nan
+        p = self.lut.p(theta, k_act) if math.isfinite(theta) else math.nan
+        rec = HopRecord(
+            hop=self.hop,
+            t_s=t_sample,
+            t_pico_s=sample.t,
+            k_l_cmd=self.k_l_cmd,
+            k_l_actual=k_act,
+            theta_hold_rev=theta,
+            p_cmd_m=p,
+            E_in_cmd_j=0.5 * k_act * p * p,
+        )
+        rec.release_latency_s = now - t_sample
+        self.hops.append(rec)
+        self._touch_t = t_sample
+        self._touch_pico_t = sample.t
+        self._hop_comp_max = sample.leg_compression_m
+        self.phase = Phase.STANCE
+        self.theta_cmd = self.theta_release(k_act)
+        self._event(now, "release", f"hop {self.hop} touch at {sample.t:.3f} s (Pico)")
+
+    def _stance_end(self, sample: SensorSample) -> None:
+        rec = self.hops[-1]
+        if not math.isnan(rec.stance_s):
+            return
+        rec.stance_s = sample.t - self._touch_pico_t
+        self._stance_end_pico_t = sample.t
+        if self.estimator is not None:
+            est = self.estimator.stance_summary()
+            if est is not None:
+                self._apply_estimate(rec, est)
+
+    def _apply_estimate(self, rec: HopRecord, est: GroundEstimate) -> None:
+        rec.k_g_est, rec.d_g_est = est.k_g, est.d_g
+        rec.k_g_sd, rec.d_g_sd = est.k_g_sd, est.d_g_sd
+        if self.selector is not None and not self.latch.latched:
+            k_new = float(self.selector.choose(est, k_l_current=self.k_l_cmd))
+            lo, hi = self.lut.k_l_range
+            if not (math.isfinite(k_new) and lo <= k_new <= hi):
+                self._event(
+                    self.clock.now(),
+                    "selector",
+                    f"refused k_l = {k_new!r} outside [{lo:g}, {hi:g}] N/m",
+                )
+                return
+            if k_new != self.k_l_cmd:
+                self._event(self.clock.now(), "stiffness", f"{self.k_l_cmd:g} -> {k_new:g} N/m")
+                self.k_l_cmd = k_new
+                self._setpoint_dirty = True
+
+    def _close_hop(self, rec: HopRecord) -> None:
+        rec.max_compression_m = self._hop_comp_max
+        rec.energy_j = self._energy_hop
+        rec.max_motor_torque_nm = self._hop_torque_max
+        rec.period_max_s = self._hop_period_max
+        rec.lateness_max_s = self._hop_lateness_max
+        rec.complete = True
+        self._energy_hop = 0.0
+        self._hop_torque_max = 0.0
+        self._hop_period_max = 0.0
+        self._hop_lateness_max = 0.0
+
+    def _run_hop(self, now: float) -> None:
+        if self.phase == Phase.STANCE and now >= self._touch_t + self.config.liftoff_delay_s - 1e-9:
+            self.phase = Phase.FLIGHT
+            self._event(now, "retract", f"hop {self.hop}")
+        if self.phase == Phase.FLIGHT:
+            k_act = self.k_l_actual if math.isfinite(self.k_l_actual) else self.k_l_cmd
+            self.theta_cmd = self.theta_hold(k_act)
+
+    # ------------------------------------------------------------------ checks
+    def _stale(self, now: float) -> str | None:
+        lim = self.config.safety
+        for node, limit in (
+            ("pico", lim.pico_timeout_s),
+            ("arduino", lim.arduino_timeout_s),
+            ("esp32", lim.esp32_timeout_s),
+        ):
+            w = self._watch[node]
+            if not w.seen or now - w.last_t > limit + 1e-9:
+                return node
+        return None
+
+    def _check_timeouts(self, now: float) -> None:
+        lim = self.config.safety
+        reasons = {
+            "pico": SafeReason.PICO_SILENT,
+            "arduino": SafeReason.ARDUINO_SILENT,
+            "esp32": SafeReason.ESP32_SILENT,
+        }
+        for node, limit in (
+            ("pico", lim.pico_timeout_s),
+            ("arduino", lim.arduino_timeout_s),
+            ("esp32", lim.esp32_timeout_s),
+        ):
+            w = self._watch[node]
+            if w.seen and now - w.last_t > limit + 1e-9:
+                self._trip(reasons[node], f"no {node} frame for {(now - w.last_t) * 1e3:.1f} ms")
+
+    def _check_motor(self, st: MotorState) -> None:
+        if st.mode == MODE_FAULT:
+            self._trip(SafeReason.MOTEUS_FAULT, f"moteus fault {st.fault}")
+        elif st.mode == MODE_TIMEOUT:
+            self._trip(SafeReason.MOTEUS_FAULT, "moteus watchdog timeout (mode 11)")
+        elif self.phase in (Phase.FLIGHT, Phase.STANCE) and st.mode not in (
+            MODE_POSITION,
+            *PREPARING_MODES,
+        ):
+            self._trip(SafeReason.MOTEUS_FAULT, f"moteus in {st.mode_name} mode")
+
+    # ---------------------------------------------------------------- frames out
+    def _send(self, name: str, signals: dict) -> None:
+        try:
+            self.backend.send(self.protocol.encode(name, signals, timestamp=self.clock.now()))
+        except BusError as exc:
+            self._trip(SafeReason.BUS_ERROR, str(exc))
+
+    def _send_periodic(self, now: float) -> None:
+        cfg = self.config
+        if now >= self._next_heartbeat - 1e-9:
+            if self._shutdown:
+                mode = PI_MODES["shutdown"]
+            elif self.latch.latched:
+                mode = PI_MODES["safe"]
+            elif self.phase == Phase.STARTUP:
+                mode = PI_MODES["init"]
+            else:
+                mode = PI_MODES["run"]
+            reason = self.latch.state.reason if self.latch.latched else SafeReason.NONE
+            self._send(
+                "PI_HEARTBEAT",
+                {
+                    "counter": self._hb_counter,
+                    "boot": 0,
+                    "mode": mode,
+                    "safe_reason": int(reason),
+                    "hop": self.hop % 65536,
+                },
+            )
+            self._hb_counter = 0 if self._hb_counter >= 14 else self._hb_counter + 1
+            self._next_heartbeat = now + cfg.heartbeat_period_s
+        if self._setpoint_dirty or now >= self._next_setpoint - 1e-9:
+            hold = self.latch.latched or self._shutdown
+            if self._setpoint_dirty:
+                self._seq = (self._seq + 1) % 256
+            self._send(
+                "ARDUINO_SETPOINT",
+                {
+                    "counter": self._sp_counter,
+                    "boot": 0,
+                    "hold": int(hold),
+                    "k_l_setpoint": self.k_l_cmd,
+                    "seq": self._seq,
+                },
+            )
+            self._sp_counter = 0 if self._sp_counter >= 14 else self._sp_counter + 1
+            self._next_setpoint = now + cfg.setpoint_period_s
+            self._setpoint_dirty = False
+
+    async def _motor_exchange(self, now: float) -> float:
+        """One moteus exchange; returns its round trip (wall seconds)."""
+        w0 = time.perf_counter()
+        try:
+            if self.latch.latched or self._shutdown or self.theta_cmd is None:
+                st = await self.motor.stop()
+            elif self.phase == Phase.STANCE:
+                st = await self.motor.hold(
+                    self.theta_cmd,
+                    velocity_limit=self.config.release_velocity_rev_s,
+                    accel_limit=self.config.release_accel_rev_s2,
+                )
+            else:
+                st = await self.motor.hold(
+                    self.theta_cmd,
+                    velocity_limit=self.config.retract_velocity_rev_s,
+                    accel_limit=self.config.retract_accel_rev_s2,
+                )
+        except MotorReplyTimeout as exc:
+            self._trip(SafeReason.MOTEUS_NO_REPLY, str(exc))
+            return time.perf_counter() - w0
+        except MotorReplyError as exc:
+            self._trip(SafeReason.MOTEUS_NO_REPLY, str(exc))
+            return time.perf_counter() - w0
+        except (BusError, OSError) as exc:
+            self._trip(SafeReason.BUS_ERROR, f"moteus frame not sent: {exc}")
+            return time.perf_counter() - w0
+        self.motor_state = st
+        self._hop_torque_max = max(self._hop_torque_max, abs(st.torque_nm))
+        if not self.latch.latched:
+            self._check_motor(st)
+        return time.perf_counter() - w0
+
+    # -------------------------------------------------------------------- the loop
+    async def _startup_step(self, now: float) -> None:
+        if now - self._startup_t0 > self.config.startup_timeout_s:
+            missing = self._stale(now)
+            self._trip(
+                SafeReason[f"{missing.upper()}_SILENT"] if missing else SafeReason.MOTEUS_FAULT,
+                f"{missing} did not appear within {self.config.startup_timeout_s:g} s"
+                if missing
+                else "moteus did not reach position mode",
+            )
+            return
+        if (
+            self._stale(now) is None
+            and self.motor_state is not None
+            and self.motor_state.mode == MODE_STOPPED
+        ):
+            self.phase = Phase.FLIGHT
+            self.theta_cmd = self.theta_hold(
+                self.k_l_actual if math.isfinite(self.k_l_actual) else self.k_l_cmd
+            )
+            self._event(now, "run", f"holding {self.theta_cmd:.4f} rev")
+
+    async def step(self, t_sched: float) -> None:
+        """One control period scheduled at ``t_sched`` (the clock is already there)."""
+        w0 = time.perf_counter()
+        now = self.clock.now()
+        period = now - self._prev_wake if math.isfinite(self._prev_wake) else math.nan
+        self._prev_wake = now
+        lateness = now - t_sched
+        self._process_frames()
+        if self.phase != Phase.STARTUP and not self.latch.latched:
+            self._check_timeouts(now)
+        if self._stop_requested is not None and not self._shutdown:
+            self._shutdown = True
+            self._event(now, "shutdown", self._stop_requested)
+            if not self.latch.latched:
+                self.latch.trip(SafeReason.SHUTDOWN, now, self._stop_requested)
+            self.phase = Phase.SAFE
+            self._next_heartbeat = now
+            self._setpoint_dirty = True
+        if self.phase == Phase.STARTUP and not self.latch.latched:
+            await self._startup_step(now)
+        elif not self.latch.latched:
+            self._run_hop(now)
+        self._send_periodic(now)
+        rtt = await self._motor_exchange(now)
+        compute = time.perf_counter() - w0
+        if math.isfinite(period):
+            self._hop_period_max = max(self._hop_period_max, period)
+        self._hop_lateness_max = max(self._hop_lateness_max, lateness)
+        self.timing.append((t_sched, now, lateness, period, compute, rtt, self.phase))
+
+    async def run(
+        self,
+        *,
+        hops: int | None = None,
+        duration_s: float | None = None,
+        handle_signals: bool = False,
+    ) -> None:
+        """Run until ``hops`` hops are complete, ``duration_s`` has passed, or a stop request;
+        then a safe stop (motor stopped, bellows held, heartbeat ``shutdown``) and a final
+        drain so that the log holds every frame up to the stop. With ``handle_signals``,
+        SIGINT and SIGTERM request the stop."""
+        cfg = self.config
+        loop = asyncio.get_running_loop()
+        installed = []
+        if handle_signals:
+            import signal
+
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
+                installed.append(sig)
+        try:
+            t0 = self.clock.now()
+            self._startup_t0 = t0
+            self._next_heartbeat = t0
+            self._next_setpoint = t0
+            self._event(t0, "start", f"E_in = {cfg.E_in:g} J, k_l = {cfg.k_l:g} N/m")
+            k = 0
+            while True:
+                t_sched = t0 + k * cfg.period_s
+                await self.clock.sleep_until(t_sched)
+                await self.step(t_sched)
+                k += 1
+                now = self.clock.now()
+                done_hops = hops is not None and sum(h.complete for h in self.hops) >= hops
+                done_time = duration_s is not None and now - t0 >= duration_s - 1e-9
+                if self._shutdown:
+                    break
+                if (done_hops or done_time) and self._stop_requested is None:
+                    self.request_stop("done")
+            await self._final_stop(t0 + k * cfg.period_s)
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+
+    async def _final_stop(self, t_next: float) -> None:
+        """Repeat the stop until the motor reports stopped (a few periods at most), then drain
+        the bus once more so that the last frames are logged."""
+        cfg = self.config
+        for k in range(10):
+            await self.clock.sleep_until(t_next + k * cfg.period_s)
+            await self.step(t_next + k * cfg.period_s)
+            if self.motor_state is not None and self.motor_state.mode == MODE_STOPPED:
+                break
+        await self.clock.sleep_until(self.clock.now() + cfg.period_s)
+        self._process_frames()
+        self.phase = Phase.DONE
+        self._event(
+            self.clock.now(), "stopped", self.latch.state.reason.label if self.latch.state else ""
+        )
+
+    # ------------------------------------------------------------------ tables
+    def hops_frame(self):
+        import pandas as pd
+
+        return pd.DataFrame(
+            [asdict(h) for h in self.hops], columns=list(HopRecord.__dataclass_fields__)
+        )
+
+    def timing_frame(self):
+        import pandas as pd
+
+        return pd.DataFrame(
+            self.timing,
+            columns=[
+                "t_sched_s",
+                "t_wake_s",
+                "lateness_s",
+                "period_s",
+                "compute_s",
+                "moteus_rtt_s",
+                "phase",
+            ],
+        )
+
+    def summary(self) -> dict:
+        import numpy as np
+
+        tf = self.timing_frame()
+        run = tf[tf["phase"].isin([Phase.FLIGHT, Phase.STANCE])]
+        per = run["period_s"].to_numpy(dtype=float)
+        per = per[np.isfinite(per)]
+        jitter = np.abs(per - self.config.period_s)
+        lat = [h.release_latency_s for h in self.hops]
+
+        def q(a, p):
+            return float(np.quantile(a, p)) if len(a) else math.nan
+
+        return {
+            "clock": "lockstep" if self.clock.lockstep else "realtime",
+            "steps": len(tf),
+            "hops_complete": int(sum(h.complete for h in self.hops)),
+            "frames": self.frames_seen,
+            "safe_state": None
+            if self.latch.state is None
+            else {
+                "reason": self.latch.state.reason.label,
+                "t_s": self.latch.state.t,
+                "detail": self.latch.state.detail,
+            },
+            "period_jitter_p50_s": q(jitter, 0.5),
+            "period_jitter_p99_s": q(jitter, 0.99),
+            "period_jitter_max_s": float(jitter.max()) if len(jitter) else math.nan,
+            "lateness_p99_s": q(run["lateness_s"].to_numpy(dtype=float), 0.99),
+            "compute_p99_s": q(run["compute_s"].to_numpy(dtype=float), 0.99),
+            "moteus_rtt_p99_s": q(run["moteus_rtt_s"].to_numpy(dtype=float), 0.99),
+            "release_latency_max_s": max(lat) if lat else math.nan,
+        }
+
+    def write_tables(self, out_dir: str | Path) -> None:
+        """``hops.csv``, ``timing.csv``, ``samples.csv``, ``events.csv``, ``summary.json``."""
+        import pandas as pd
+
+        from hasta_ctrl.atomic import atomic_path
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        tables = {
+            "hops.csv": self.hops_frame(),
+            "timing.csv": self.timing_frame(),
+            "samples.csv": self.sensor_log.frame(),
+            "events.csv": pd.DataFrame(self.events, columns=["t_s", "kind", "detail"]),
+        }
+        for name, df in tables.items():
+            with atomic_path(out / name) as tmp:
+                df.to_csv(tmp, index=False)
+        with atomic_path(out / "summary.json") as tmp:
+            tmp.write_text(json.dumps(self.summary(), indent=1, default=float) + "\n")

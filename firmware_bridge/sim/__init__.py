@@ -1,0 +1,1 @@
+"""The simulated robot: physics seam, node and moteus emulations, faults, the sim backend."""

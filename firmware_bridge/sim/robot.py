@@ -1,0 +1,338 @@
+"""The simulated robot: the Pico, Arduino, ESP32 and the moteus controller on one bus, and the
+robot's physics behind them.
+
+It joins a ``hasta_virtual`` channel (``firmware_bridge.sim.vbus``) like any other node and
+answers exactly as the real boards would (same DBC, same moteus protocol, same periods). Two
+ways to run it:
+
+- lockstep: a :class:`~firmware_bridge.clock.LockstepClock` calls :meth:`service` (act on the
+  frames received, at the current simulated time) and :meth:`tick` (advance to the next tick);
+- real time: :meth:`start` runs the same two calls from a thread on the wall clock.
+
+One tick ``t_{k-1} -> t_k`` (:meth:`tick`): the moteus emulator integrates the motor with the
+tendon load of the current leg compression, the bellows lag and the power monitor advance, the
+physics advances to ``t_k`` (``Physics.advance_to``), scheduled faults fire, then the nodes send
+what is due at ``t_k`` (the Pico every tick, the others at their periods) and delayed frames
+whose time has come.
+
+The tendon and the physics: the physics switches the tendon instantly (its model), so the robot
+tells it what the motor is *commanded* to do, at the simulated time the emulated moteus
+controller takes the command (in :meth:`service`): a commanded position at or below the taut
+angle of the spool, or any mode but position control (stopped, fault, timeout: the motor no
+longer holds the tendon), is ``release()``; a commanded position above it is ``retract()``
+after ``set_leg(k_l=<bellows now>, E_in=k_l p^2 / 2)`` with ``p`` the spool model's compression
+at that angle (``firmware_bridge.spool``, the robot's truth). Only a new commanded position
+(or mode) is news to the physics; while the bellows move, ``set_leg`` follows them once per
+tick. The motor's own motion (PD, trajectory limits, the tendon's load) is what the moteus
+replies report.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_bridge.protocol import Protocol, ProtocolError, is_robot_node_id
+from firmware_bridge.sim.faults import CAN_ERR_BUSOFF, CAN_ERR_PROT, FaultInjector
+from firmware_bridge.sim.moteus_emu import POSITION, MoteusConfig, MoteusEmulator
+from firmware_bridge.sim.nodes import ArduinoConfig, SimArduino, SimEsp32, SimPico
+from firmware_bridge.spool import SpoolModel
+
+__all__ = ["RobotConfig", "SimRobot"]
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The simulated robot: its tick, moteus id, starting leg, spool, sensor noise, seed."""
+
+    tick_s: float = 0.001
+    moteus_id: int = 1
+    k_l0: float = 4279.0
+    spool: SpoolModel = SpoolModel()
+    moteus: MoteusConfig = MoteusConfig()
+    arduino: ArduinoConfig = ArduinoConfig()
+    compression_noise_m: float = 3e-4
+    seed: int = 0
+
+
+class SimRobot:
+    """The robot on ``channel`` with ``physics`` (a ``Physics``, :mod:`.physics`)."""
+
+    def __init__(
+        self,
+        physics,
+        channel: str,
+        *,
+        config: RobotConfig | None = None,
+        faults: FaultInjector | None = None,
+        protocol: Protocol | None = None,
+        interface: str = "hasta_virtual",
+    ):
+        import can
+
+        self.config = cfg = config or RobotConfig()
+        self.physics = physics
+        self.protocol = protocol or Protocol()
+        self.faults = faults or FaultInjector()
+        self.channel = channel
+        self.bus = can.Bus(
+            interface=interface,
+            channel=channel,
+            preserve_timestamps=True,
+            receive_own_messages=False,
+        )
+        self.t = float(physics.t)
+        rng = np.random.default_rng(cfg.seed)
+        self.pico = SimPico(
+            self.protocol,
+            rng,
+            t0=self.t,
+            compression_noise_m=cfg.compression_noise_m,
+            rate_hz=1.0 / cfg.tick_s,
+        )
+        self.arduino = SimArduino(self.protocol, k_l0=cfg.k_l0, t0=self.t, config=cfg.arduino)
+        self.esp32 = SimEsp32(self.protocol, t0=self.t)
+        self.moteus = MoteusEmulator(
+            cfg.moteus_id, cfg.moteus, t=self.t, load_torque=self._load_torque
+        )
+        self._state = physics.state()
+        self._moteus_alive = True
+        self._delayed: list[tuple[float, int, object]] = []
+        self._seq = 0
+        self.replies_sent = 0
+        self.frames_sent = 0
+        self.frames_received = 0
+        self.events = []  # physics contact events with their exact times
+        self._last_target = None
+        self._released = None
+        self._last_k_set = None
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.error: BaseException | None = None
+
+    # ---------------------------------------------------------------------- the tendon
+    def _load_torque(self, theta_rev: float) -> float:
+        return self.config.spool.load_torque_nm(theta_rev, self._state.leg_compression_m)
+
+    def _couple_tendon(self) -> None:
+        """Tell the physics what the tendon motor does now (see the module docstring)."""
+        emu = self.moteus
+        holding = emu.mode == POSITION or (
+            emu.mode in (2, 3, 4) and emu._cmd.get("mode") == POSITION
+        )
+        target = emu.command_target if holding else None
+        spool = self.config.spool
+        if target is None or not math.isfinite(target) or target <= spool.theta_taut_rev:
+            if self._released is not True:
+                self.physics.release()
+                self._released = True
+            self._last_target = target
+            return
+        k = self.arduino.k_l
+        if self._released is not False or target != self._last_target:
+            p = spool.compression_m(target, k)
+            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
+            self._last_k_set = k
+            self.physics.retract()
+            self._released = False
+        self._last_target = target
+
+    def _follow_bellows(self) -> None:
+        k = self.arduino.k_l
+        if self._released is False and self._last_k_set is not None and k != self._last_k_set:
+            p = self.config.spool.compression_m(self._last_target, k)
+            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
+            self._last_k_set = k
+
+    # --------------------------------------------------------------------- the bus
+    def _send(self, node: str, msg, t: float) -> None:
+        for t_send, m in self.faults.outgoing(node, msg, t, self.protocol):
+            if t_send <= t + 1e-12:
+                m.timestamp = t
+                self._transmit(m)
+            else:
+                self._seq += 1
+                self._delayed.append((t_send, self._seq, m))
+
+    def _transmit(self, msg) -> None:
+        self.bus.send(msg)
+        self.frames_sent += 1
+        if (
+            msg.arbitration_id >> 8 & 0x7F == self.config.moteus_id
+            and not msg.is_error_frame
+            and not is_robot_node_id(msg.arbitration_id, msg.is_extended_id)
+        ):
+            self.replies_sent += 1
+
+    def service(self) -> int:
+        """Act on every frame received so far, at the current time; the number received."""
+        import can
+
+        with self._lock:
+            n = 0
+            while True:
+                msg = self.bus.recv(0)
+                if msg is None:
+                    break
+                n += 1
+                self.frames_received += 1
+                if msg.is_error_frame:
+                    continue
+                if is_robot_node_id(msg.arbitration_id, msg.is_extended_id):
+                    try:
+                        dec = self.protocol.decode(msg)
+                    except ProtocolError:
+                        continue  # a node's firmware drops a frame that fails its checks
+                    self.arduino.on_frame(dec, self.t)
+                    continue
+                if not self._moteus_alive or self.faults.silenced("moteus", self.t):
+                    continue
+                reply = self.moteus.handle(msg.arbitration_id, bytes(msg.data))
+                self._couple_tendon()
+                if reply is not None:
+                    out = can.Message(
+                        arbitration_id=reply.arbitration_id,
+                        is_extended_id=reply.arbitration_id > 0x7FF,
+                        is_fd=True,
+                        bitrate_switch=True,
+                        data=reply.data,
+                        timestamp=self.t,
+                    )
+                    self._send("moteus", out, self.t)
+            return n
+
+    # ---------------------------------------------------------------------- time
+    def tick(self, t: float) -> None:
+        """Advance from the current time to ``t`` and send what is due (module docstring)."""
+        import can
+
+        with self._lock:
+            t_prev = self.t
+            cfg = self.config
+            self.moteus.advance_to(t)
+            self.arduino.advance_to(t)
+            self.esp32.advance_to(
+                t,
+                motor_torque_nm=self.moteus.torque,
+                motor_velocity_rev_s=self.moteus.velocity,
+                torque_constant=cfg.moteus.torque_constant_nm_per_a,
+                bellows_moving=self.arduino.moving,
+            )
+            self.events.extend(self.physics.advance_to(t))
+            self._state = self.physics.state()
+            self.t = t
+            self._follow_bellows()
+            if self._last_target is not None or self._released is not None:
+                # a stopped or faulted motor no longer holds the tendon
+                self._couple_tendon()
+            for i, spec, what in self.faults.scheduled(t_prev, t):
+                self._fire(i, spec, what, t, can)
+            nodes = (("pico", self.pico), ("arduino", self.arduino), ("esp32", self.esp32))
+            for name, node in nodes:
+                if not node.due(t) or self.faults.silenced(name, t):
+                    if node.due(t):
+                        node._schedule(t)
+                    continue
+                if name == "pico":
+                    msg = node.sample(t, self._state, self.arduino.k_l)
+                elif name == "arduino":
+                    msg = node.status(t)
+                else:
+                    msg = node.power(t)
+                self._send(name, msg, t)
+            if self._delayed:
+                self._delayed.sort()
+                while self._delayed and self._delayed[0][0] <= t + 1e-12:
+                    _, _, m = self._delayed.pop(0)
+                    m.timestamp = t
+                    self._transmit(m)
+
+    def _fire(self, i: int, spec, what: str, t: float, can) -> None:
+        if spec.kind == "moteus_fault":
+            self.moteus.inject_fault(spec.code)
+            self.faults.note_action(i, t, f"moteus fault {spec.code}")
+        elif spec.kind in ("error_frame", "bus_off"):
+            err = CAN_ERR_PROT if spec.kind == "error_frame" else CAN_ERR_BUSOFF
+            self._transmit(
+                can.Message(
+                    arbitration_id=err,
+                    is_error_frame=True,
+                    is_extended_id=False,
+                    dlc=8,
+                    data=bytes(8),
+                    timestamp=t,
+                )
+            )
+            self.faults.note_action(i, t, spec.kind)
+        elif spec.kind == "reboot":
+            if what == "start":
+                self.faults.note_action(i, t, "reboot")
+                if spec.node == "moteus":
+                    self._moteus_alive = False
+            else:
+                if spec.node == "moteus":
+                    self._moteus_alive = True
+                    self.moteus = MoteusEmulator(
+                        self.config.moteus_id,
+                        self.config.moteus,
+                        t=t,
+                        position_rev=self.moteus.position,
+                        load_torque=self._load_torque,
+                    )
+                else:
+                    getattr(self, spec.node).reboot(t)
+
+    # ------------------------------------------------------------------ real time
+    def start(self) -> None:
+        """Run on the wall clock from a thread (tick ``k`` at ``start + k * tick_s``)."""
+        if self._thread is not None:
+            raise RuntimeError("the simulated robot is already running")
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="sim-robot", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        tick = self.config.tick_s
+        t_sim0 = self.t
+        wall0 = time.monotonic()
+        k = 0
+        try:
+            while not self._stop.is_set():
+                k += 1
+                due = wall0 + k * tick
+                while True:
+                    self.service()
+                    left = due - time.monotonic()
+                    if left <= 0 or self._stop.is_set():
+                        break
+                    # wake at once for a frame (a moteus command wants its reply now)
+                    if self._wait_frame(min(left, tick)):
+                        continue
+                self.tick(t_sim0 + k * tick)
+        except BaseException as exc:  # noqa: BLE001 - reported to the owner
+            self.error = exc
+
+    def _wait_frame(self, timeout: float) -> bool:
+        import select
+
+        try:
+            ready, _, _ = select.select([self.bus.fileno()], [], [], timeout)
+        except (OSError, ValueError, NotImplementedError):
+            time.sleep(timeout)
+            return False
+        return bool(ready)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        self.bus.shutdown()
