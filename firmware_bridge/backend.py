@@ -92,18 +92,23 @@ class BusConfig:
         try:
             cfg = dict(can.util.load_config(config=given))
         except can.CanInterfaceNotImplementedError as exc:
+            if 'type "None"' in str(exc):
+                raise BusUnavailable(_NO_INTERFACE) from None
             raise BusUnavailable(f"unknown CAN interface: {exc}") from None
         except (ValueError, OSError) as exc:
             raise BusUnavailable(f"bad CAN configuration: {exc}") from None
         finally:
             can.rc = saved
         if not cfg.get("interface"):
-            raise BusUnavailable(
-                "no CAN interface configured: pass --interface and --channel, set CAN_INTERFACE "
-                "and CAN_CHANNEL, or write ~/.canrc"
-            )
+            raise BusUnavailable(_NO_INTERFACE)
         cfg.setdefault("fd", True)
         return cfg
+
+
+_NO_INTERFACE = (
+    "no CAN interface configured: pass --interface and --channel, set CAN_INTERFACE and "
+    "CAN_CHANNEL, or write ~/.canrc"
+)
 
 
 def describe(cfg: dict) -> str:

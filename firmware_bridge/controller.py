@@ -214,6 +214,7 @@ class HoppingController:
             raise ValueError(
                 f"k_l = {cfg.k_l:g} N/m is outside the compression table [{lo:g}, {hi:g}] N/m"
             )
+        self._theta_cache: tuple[float, float] | None = None
         self.theta_hold(cfg.k_l)  # E_in reachable at the starting leg, or a clear error now
         self.latch = SafetyLatch()
         self.phase = Phase.STARTUP
@@ -251,8 +252,13 @@ class HoppingController:
 
     # ------------------------------------------------------------------ public API
     def theta_hold(self, k_l: float) -> float:
-        """``f_p^-1(sqrt(2 E_in / k_l), k_l)`` [rev]."""
-        return self.lut.precompression_theta(self.config.E_in, k_l)
+        """``f_p^-1(sqrt(2 E_in / k_l), k_l)`` [rev] (recomputed only when ``k_l`` changes)."""
+        cached = self._theta_cache
+        if cached is not None and cached[0] == k_l:
+            return cached[1]
+        theta = self.lut.precompression_theta(self.config.E_in, k_l)
+        self._theta_cache = (k_l, theta)
+        return theta
 
     def theta_release(self, k_l: float) -> float:
         return self.lut.theta_range(k_l)[0] - self.config.release_margin_rev

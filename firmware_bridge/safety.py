@@ -97,11 +97,15 @@ class SafeState:
 
 
 class SafetyLatch:
-    """Holds the first fault until :meth:`reset`; later faults are kept in :attr:`history`."""
+    """Holds the first fault until :meth:`reset`. :attr:`history` keeps every fault that
+    latched and, while latched, the first occurrence of each other reason; :attr:`counts`
+    counts them all."""
 
     def __init__(self):
         self.state: SafeState | None = None
         self.history: list[SafeState] = []
+        self.counts: dict[SafeReason, int] = {}
+        self._seen: set[SafeReason] = set()
 
     @property
     def latched(self) -> bool:
@@ -110,10 +114,15 @@ class SafetyLatch:
     def trip(self, reason: SafeReason, t: float, detail: str) -> bool:
         """Record a fault; True when it latched now (the first one)."""
         s = SafeState(SafeReason(reason), t, detail)
-        self.history.append(s)
+        self.counts[s.reason] = self.counts.get(s.reason, 0) + 1
         if self.state is None:
             self.state = s
+            self.history.append(s)
+            self._seen = {s.reason}
             return True
+        if s.reason not in self._seen:
+            self._seen.add(s.reason)
+            self.history.append(s)
         return False
 
     def reset(self) -> SafeState | None:

@@ -117,6 +117,10 @@ class TendonMotor:
         self.max_torque_nm = float(max_torque_nm)
         self.watchdog_timeout_s = float(watchdog_timeout_s)
         self.reply_timeout_s = float(reply_timeout_s)
+        self._last_key = None
+        self._last_cmd = None
+        self._stop_cmd = self.controller.make_stop(query=True)
+        self._query_cmd = self.controller.make_query()
 
     async def _exchange(self, command) -> MotorState:
         try:
@@ -162,13 +166,18 @@ class TendonMotor:
         )
 
     async def hold(self, position_rev: float, **kwargs) -> MotorState:
-        """Position mode at ``position_rev`` [rev], velocity 0, with the watchdog; the reply."""
-        return await self._exchange(self.position_command(position_rev, **kwargs))
+        """Position mode at ``position_rev`` [rev], velocity 0, with the watchdog; the reply.
+        The command the library builds is kept and sent again while the arguments stay."""
+        key = (position_rev, tuple(sorted(kwargs.items())))
+        if self._last_key != key:
+            self._last_cmd = self.position_command(position_rev, **kwargs)
+            self._last_key = key
+        return await self._exchange(self._last_cmd)
 
     async def stop(self) -> MotorState:
         """Stop mode (driver off; also clears a fault or the timeout latch); the reply."""
-        return await self._exchange(self.controller.make_stop(query=True))
+        return await self._exchange(self._stop_cmd)
 
     async def query(self) -> MotorState:
         """Only the query (does not feed the watchdog)."""
-        return await self._exchange(self.controller.make_query())
+        return await self._exchange(self._query_cmd)

@@ -273,6 +273,6 @@ def test_the_real_client_over_the_bus():
         return states, world.emu
 
     states, emu = asyncio.run(main())
-    assert [s.mode for s in states[:3]] == [0, 2, 2]
+    assert [s.mode for s in states[:3]] == [0, 2, 3]  # 1 ms enabling, then calibrating
     assert states[-1].mode == 10
     assert states[-1].position_rev == pytest.approx(emu.position, abs=1e-6)

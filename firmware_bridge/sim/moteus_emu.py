@@ -34,8 +34,9 @@ Behaviour follows the moteus firmware (``fw/bldc_servo_control.h``) and its refe
   padded with 0x50 (NOP) to a valid FD length.
 
 The motor and spool: ``J_rev w' = torque - load(theta) - b w`` (``J_rev = 2 pi J`` in N m s^2 per
-revolution), integrated with semi-implicit Euler in ``substep_s`` steps (50 us), where the load
-is the tendon's pull on the spool (``firmware_bridge.spool``) given by the robot.
+revolution), integrated with semi-implicit Euler in ``substep_s`` steps (100 us; skipped
+while nothing moves), where the load is the tendon's pull on the spool
+(``firmware_bridge.spool``) given by the robot.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ class MoteusConfig:
     torque_constant_nm_per_a: float = 0.0827
     bus_voltage_v: float = 14.0
     temperature_c: float = 30.0
-    substep_s: float = 5e-5
+    substep_s: float = 1e-4
 
     def __post_init__(self):
         if self.timeout_mode not in (STOPPED, ZERO_VELOCITY, BRAKE):
@@ -290,9 +291,43 @@ class MoteusEmulator:
             raise ValueError(f"cannot go back in time to {t_end!r}")
         h_max = self.config.substep_s
         while self.t < t_end - 1e-12:
-            h = min(h_max, t_end - self.t)
-            self._step(h)
+            if self._idle():
+                self._skip_to(t_end)
+                continue
+            self._step(min(h_max, t_end - self.t))
         self.t = t_end
+
+    def _idle(self) -> bool:
+        """No torque, at rest, no load: nothing moves until the next mode change."""
+        return (
+            self.mode in (STOPPED, FAULT, ENABLING, CALIBRATING, CALIBRATION_COMPLETE)
+            and self.velocity == 0.0
+            and self.load_torque(self.position) == 0.0
+        )
+
+    def _skip_to(self, t_end: float) -> None:
+        t = t_end
+        if self.mode == ENABLING:
+            t = min(t, self._enable_start + ENABLING_S)
+        elif self.mode == CALIBRATING:
+            t = min(t, self._enable_start + ENABLING_S + CALIBRATING_S)
+        h = t - self.t
+        if not math.isnan(self._timer) and self._timer > 0.0:
+            self._timer = max(0.0, self._timer - h)
+        self.torque = 0.0
+        self.t = t
+        self._modes()
+
+    def _modes(self) -> None:
+        if self.mode == ENABLING and self.t >= self._enable_start + ENABLING_S - 1e-12:
+            self.mode = CALIBRATING
+        if (
+            self.mode == CALIBRATING
+            and self.t >= self._enable_start + ENABLING_S + CALIBRATING_S - 1e-12
+        ):
+            self.mode = self._cmd.get("mode", STOPPED)
+        if self.mode == POSITION and not math.isnan(self._timer) and self._timer <= 0.0:
+            self.mode = TIMEOUT
 
     def _trajectory(self, h: float) -> None:
         """Advance the control position and velocity by ``h``. Without limits they are the
@@ -326,15 +361,7 @@ class MoteusEmulator:
         cfg = self.config
         if not math.isnan(self._timer) and self._timer > 0.0:
             self._timer = max(0.0, self._timer - h)
-        if self.mode == ENABLING and self.t >= self._enable_start + ENABLING_S - 1e-12:
-            self.mode = CALIBRATING
-        if (
-            self.mode == CALIBRATING
-            and self.t >= self._enable_start + ENABLING_S + CALIBRATING_S - 1e-12
-        ):
-            self.mode = self._cmd.get("mode", STOPPED)
-        if self.mode == POSITION and not math.isnan(self._timer) and self._timer <= 0.0:
-            self.mode = TIMEOUT
+        self._modes()
         torque = 0.0
         if self.mode != FAULT:
             self.fault = 0

@@ -114,6 +114,7 @@ class SimRobot:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.error: BaseException | None = None
+        self.realtime = False
 
     # ---------------------------------------------------------------------- the tendon
     def _load_torque(self, theta_rev: float) -> float:
@@ -160,6 +161,8 @@ class SimRobot:
                 self._delayed.append((t_send, self._seq, m))
 
     def _transmit(self, msg) -> None:
+        if self.realtime:  # real time: frames carry the wall clock, as a real bus stamps them
+            msg.timestamp = time.time()
         self.bus.send(msg)
         self.frames_sent += 1
         if (
@@ -293,6 +296,7 @@ class SimRobot:
         if self._thread is not None:
             raise RuntimeError("the simulated robot is already running")
         self._stop.clear()
+        self.realtime = True
         self._thread = threading.Thread(target=self._run, name="sim-robot", daemon=True)
         self._thread.start()
 

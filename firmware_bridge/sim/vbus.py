@@ -112,6 +112,8 @@ class SelectableVirtualBus(VirtualBus):
 
     def _recv_internal(self, timeout):
         self._check_if_open()
+        if timeout == 0 and not self.queue.qsize():
+            return None, False
         try:
             if timeout == 0:
                 msg = self.queue.get_nowait()
