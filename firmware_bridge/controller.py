@@ -22,7 +22,9 @@ and repeating the stop and the hold until :meth:`HoppingController.reset` or the
 
 Timing is measured every period: the wake-up lateness against the schedule, the period, the
 computation time (wall clock) and the moteus round trip; and per hop the touch-to-release
-latency. ``hops.csv``, ``timing.csv``, ``events.csv`` and ``summary.json`` are written at the end
+latency. A period that ends after the next one was due is not caught up: the missed periods
+are skipped and counted (``missed_periods`` in ``summary.json``). ``hops.csv``,
+``timing.csv``, ``samples.csv``, ``events.csv`` and ``summary.json`` are written at the end
 (:meth:`HoppingController.write_tables`).
 """
 
@@ -249,6 +251,7 @@ class HoppingController:
         self._hop_torque_max = 0.0
         self._hop_comp_max = -math.inf
         self.frames_seen = 0
+        self.missed_periods = 0
 
     # ------------------------------------------------------------------ public API
     def theta_hold(self, k_l: float) -> float:
@@ -378,7 +381,7 @@ class HoppingController:
         t_pico = counter / 1000.0
         self._pico_offset = min(self._pico_offset, t_rx - t_pico)
         age = now - (t_pico + self._pico_offset)
-        if age > lim.pico_max_age_s:
+        if age > lim.pico_max_age_s and self.phase != Phase.STARTUP:  # start-up drains backlog
             self._trip(SafeReason.PICO_LATE, f"sample {counter} is {age * 1e3:.1f} ms old")
         sample = sample_from(dec, self.k_l_actual)
         for sink in self.sinks:
@@ -678,6 +681,10 @@ class HoppingController:
                 await self.step(t_sched)
                 k += 1
                 now = self.clock.now()
+                behind = int((now - t0) / cfg.period_s + 1e-9) - k + 1
+                if behind > 0:  # a late period: skip the ones already missed, never catch up
+                    self.missed_periods += behind
+                    k += behind
                 done_hops = hops is not None and sum(h.complete for h in self.hops) >= hops
                 done_time = duration_s is not None and now - t0 >= duration_s - 1e-9
                 if self._shutdown:
@@ -745,6 +752,7 @@ class HoppingController:
         return {
             "clock": "lockstep" if self.clock.lockstep else "realtime",
             "steps": len(tf),
+            "missed_periods": self.missed_periods,
             "hops_complete": int(sum(h.complete for h in self.hops)),
             "frames": self.frames_seen,
             "safe_state": None

@@ -198,3 +198,55 @@ def test_setpoints_reach_the_arduino(traj, lut):
     ard = run.robot.arduino
     assert ard.target == 3800.0 and ard.holding  # held by the final stop
     assert 3800.0 < ard.k_l < 4279.0
+
+
+def test_estimator_and_selector_seams(traj, lut):
+    """The contract phase 2 plugs into: every sample in order to the estimator, one summary per
+    stance at its end, the selector's answer sent to the Arduino and used for the hold angle.
+    (Recording test instruments, not an estimator: they check the controller's side.)"""
+    from firmware_bridge.hooks import GroundEstimate, GroundEstimator, StiffnessSelector
+
+    class Recorder:
+        def __init__(self):
+            self.samples, self.summaries = [], []
+
+        def update(self, sample):
+            self.samples.append(sample)
+
+        def stance_summary(self):
+            n = len(self.summaries) + 1
+            est = GroundEstimate(
+                hop=n, t_s=self.samples[-1].t, k_g=4000.0 + n, d_g=30.0 + n, k_g_sd=10.0, d_g_sd=1.0
+            )
+            self.summaries.append((est, self.samples[-1]))
+            return est
+
+    class AfterTwo:
+        def __init__(self):
+            self.calls = []
+
+        def choose(self, estimate, *, k_l_current):
+            self.calls.append((estimate.hop, k_l_current))
+            return 3800.0 if estimate.hop >= 2 else k_l_current
+
+    rec, sel = Recorder(), AfterTwo()
+    assert isinstance(rec, GroundEstimator) and isinstance(sel, StiffnessSelector)
+    run = run_controller(
+        physics_of(traj),
+        lut,
+        config=ControllerConfig(k_l=4279.0),
+        hops=3,
+        estimator=rec,
+        selector=sel,
+    )
+    ctl = run.controller
+    assert [(s.counter, s.touch) for s in rec.samples] == [
+        (s.counter, s.touch) for s in ctl.sensor_log.rows
+    ]
+    assert all(last.touch == 0 for _, last in rec.summaries)  # asked when the touch fell
+    hops = ctl.hops_frame()
+    assert list(hops["k_g_est"][:3]) == [4001.0, 4002.0, 4003.0]
+    assert [c[0] for c in sel.calls] == [1, 2, 3]
+    assert sel.calls[2][1] == 3800.0  # the choice after stance 2 is the command now
+    assert run.robot.arduino.target == 3800.0
+    assert any(e["kind"] == "stiffness" and "4279 -> 3800" in e["detail"] for e in ctl.events)
