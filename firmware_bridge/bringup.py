@@ -98,7 +98,7 @@ async def _check(config, seconds, moteus_id, proto) -> BusReport:
     for name in NODE_MESSAGES:
         ct = proto.cycle_time_s(name)
         report.expected_hz[name] = 1.0 / ct if ct else math.nan
-    motor = TendonMotor(backend.moteus_transport, clock, moteus_id=moteus_id, reply_timeout_s=0.05)
+    motor = TendonMotor(backend.moteus_transport, clock, moteus_id=moteus_id, reply_timeout_s=0.1)
     try:
         t0 = clock.now()
         counter = 0

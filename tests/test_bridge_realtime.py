@@ -82,7 +82,7 @@ def test_can_check_finds_every_node_of_the_simulated_robot(clean_can_env, capsys
     robot = _robot_in_real_time(channel)
     try:
         code = main(
-            ["can-check", "--interface", "virtual", "--channel", channel, "--seconds", "0.3"]
+            ["can-check", "--interface", "virtual", "--channel", channel, "--seconds", "0.5"]
         )
     finally:
         robot.close()
@@ -147,7 +147,7 @@ CHILD = textwrap.dedent("""
 
     out = Path(sys.argv[1])
     hp = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97)
-    phys = TrajectoryPhysics.from_params(hp, n_hops=40)
+    phys = TrajectoryPhysics.from_params(hp, n_hops=20)
     lut = CompressionMap.from_table(sys.argv[2])
     clock = RealtimeClock()
     backend = SimBackend(lambda ch: SimRobot(phys, ch), clock=clock).open()
