@@ -5,7 +5,8 @@ Runs the controller (1 kHz) against the simulated robot (its own thread: Pico at
 time, for ``--seconds``, and prints:
 
 - the control period's jitter ``|period - 1 ms|`` (p50, p99, max) and the wake-up lateness;
-- the computation per period and the moteus round trip (wall clock);
+- the computation per period and the moteus round trip (wall clock; the motor is exchanged with
+  when its command changes and every 4 ms otherwise);
 - the frame rate on the bus (every frame the controller logged, per second);
 - the CPU used by the whole process (controller, robot thread, logging), in % of one core;
 - any safe-state trip (on a loaded machine a late period can trip the 5 ms moteus timeout).
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import resource
 import time
 from pathlib import Path
@@ -46,6 +48,7 @@ def cpu_seconds() -> float:
 
 def stats_ms(a) -> str:
     a = np.asarray(a, dtype=float) * 1e3
+    a = a[np.isfinite(a)]
     if a.size == 0:
         return "no data"
     return f"p50 {np.quantile(a, 0.5):.3f}, p99 {np.quantile(a, 0.99):.3f}, max {a.max():.3f} ms"
@@ -138,6 +141,7 @@ def main() -> None:
             print(f"  computation per period {stats_ms(r['compute'])}")
             print(f"  moteus round trip {stats_ms(r['rtt'])}")
             print(f"  safe-state trips: {trips}")
+    print(f"load average at the end: {os.getloadavg()[0]:.2f}")
     best = results["thread"]
     print(f"period_jitter_p99_ms: {np.quantile(best['jitter'], 0.99) * 1e3:.3f}")
     print(f"frame_rate_hz: {best['frames'] / best['wall']:.0f}")

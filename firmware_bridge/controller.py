@@ -14,7 +14,9 @@ Each control period (1 ms by default) it
    touchdown to the next. At the end of each stance the estimator, if any, gives its estimate
    and the selector, if any, the next stiffness setpoint;
 4. sends the heartbeat (10 ms) and the stiffness setpoint (50 ms and on change);
-5. sends the tendon motor its position command (with the moteus watchdog) and checks the reply.
+5. sends the tendon motor its position command (with the moteus watchdog) and checks the reply:
+   at once when the command changes (release, retract, a new hold angle, the stop), else every
+   ``motor_period_s`` (4 ms: it feeds the 50 ms watchdog and brings the motor's state).
 
 A fault at any step latches the safe state (module :mod:`firmware_bridge.safety`): a moteus stop,
 the bellows held, the heartbeat in ``safe`` mode with the reason; the controller keeps logging
@@ -74,7 +76,8 @@ class ControllerConfig:
     (``release_margin_rev`` below the compression table's first angle), the velocity and
     acceleration limits of the release and retract moves (the moteus trajectory planner; a
     14 V / 10 A supply cannot feed full-torque moves),
-    the moteus limits, the node periods, the time the nodes get to appear, the safety limits."""
+    the moteus limits and the period of the motor's keep-alive exchange, the node periods, the
+    time the nodes get to appear, the safety limits."""
 
     E_in: float = 0.97
     k_l: float = 4279.0
@@ -87,6 +90,7 @@ class ControllerConfig:
     retract_accel_rev_s2: float = 200.0
     moteus_id: int = 1
     max_torque_nm: float = 2.0
+    motor_period_s: float = 0.004
     watchdog_timeout_s: float = 0.05
     reply_timeout_s: float = 0.005
     heartbeat_period_s: float = 0.010
@@ -105,6 +109,7 @@ class ControllerConfig:
             "retract_velocity_rev_s",
             "retract_accel_rev_s2",
             "max_torque_nm",
+            "motor_period_s",
             "watchdog_timeout_s",
             "reply_timeout_s",
             "heartbeat_period_s",
@@ -116,6 +121,11 @@ class ControllerConfig:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not (math.isfinite(self.release_margin_rev) and self.release_margin_rev >= 0):
             raise ValueError("release_margin_rev must be >= 0")
+        if self.motor_period_s >= self.watchdog_timeout_s:
+            raise ValueError(
+                f"motor_period_s = {self.motor_period_s:g} s must be shorter than the moteus "
+                f"watchdog_timeout_s = {self.watchdog_timeout_s:g} s"
+            )
 
 
 @dataclass
@@ -252,6 +262,8 @@ class HoppingController:
         self._hop_comp_max = -math.inf
         self.frames_seen = 0
         self.missed_periods = 0
+        self._last_motor_command = None
+        self._next_motor = 0.0
 
     # ------------------------------------------------------------------ public API
     def theta_hold(self, k_l: float) -> float:
@@ -563,6 +575,12 @@ class HoppingController:
             self._next_setpoint = now + cfg.setpoint_period_s
             self._setpoint_dirty = False
 
+    def _motor_command_key(self):
+        """What the motor is to do now; a change is sent at once, not at the next period."""
+        if self.latch.latched or self._shutdown or self.theta_cmd is None:
+            return ("stop",)
+        return (self.phase == Phase.STANCE, self.theta_cmd)
+
     async def _motor_exchange(self, now: float) -> float:
         """One moteus exchange; returns its round trip (wall seconds)."""
         w0 = time.perf_counter()
@@ -641,7 +659,12 @@ class HoppingController:
         elif not self.latch.latched:
             self._run_hop(now)
         self._send_periodic(now)
-        rtt = await self._motor_exchange(now)
+        rtt = math.nan
+        command = self._motor_command_key()
+        if command != self._last_motor_command or now >= self._next_motor - 1e-9:
+            rtt = await self._motor_exchange(now)
+            self._last_motor_command = command
+            self._next_motor = now + self.config.motor_period_s
         compute = time.perf_counter() - w0
         if math.isfinite(period):
             self._hop_period_max = max(self._hop_period_max, period)
@@ -747,6 +770,8 @@ class HoppingController:
         lat = [h.release_latency_s for h in self.hops]
 
         def q(a, p):
+            a = np.asarray(a, dtype=float)
+            a = a[np.isfinite(a)]
             return float(np.quantile(a, p)) if len(a) else math.nan
 
         return {
