@@ -6,10 +6,10 @@ closing it finishes the file (BLF writes its header and last container on close)
 
 :func:`decode_log` reads such a log back with ``can.LogReader`` and decodes it with the robot's
 DBC and the moteus library into tables; :func:`decode_log_to_folder` writes them as CSV
-(``hasta decode-log``). ``samples`` is the sensor log of ``sensors.md`` (``t`` on the Pico's
-clock, ``touch``, ``leg_compression_m``, then the other columns), built from the frames by the
-same code the controller uses (:func:`sample_from`), so the samples of a log are the samples the
-controller saw.
+(``hasta decode-log``). ``samples`` is the sensor log (the columns ``hasta estimate`` reads:
+``t`` on the Pico's clock, ``touch``, ``leg_compression_m``, then the other columns), built from
+the frames by the same code the controller uses (:func:`sample_from`), so the samples of a log
+are the samples the controller saw.
 """
 
 from __future__ import annotations

@@ -121,6 +121,11 @@ class ControllerConfig:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not (math.isfinite(self.release_margin_rev) and self.release_margin_rev >= 0):
             raise ValueError("release_margin_rev must be >= 0")
+        if not (isinstance(self.moteus_id, int) and 1 <= self.moteus_id < 0x20):
+            raise ValueError(
+                f"moteus_id must be 1..31 (ids from 0x20 up would collide with the robot's "
+                f"frames, docs/can-protocol.md), got {self.moteus_id!r}"
+            )
         if self.motor_period_s >= self.watchdog_timeout_s:
             raise ValueError(
                 f"motor_period_s = {self.motor_period_s:g} s must be shorter than the moteus "
@@ -156,7 +161,8 @@ class HopRecord:
 
 
 class SensorLog:
-    """A sample sink that keeps the sensor log (``sensors.md`` columns first)."""
+    """A sample sink that keeps the sensor log (``t, touch, leg_compression_m`` first, the columns
+    ``hasta estimate`` reads; docs/firmware-bridge.md)."""
 
     def __init__(self):
         self.rows: list[SensorSample] = []

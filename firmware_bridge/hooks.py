@@ -21,7 +21,7 @@ __all__ = ["GroundEstimate", "GroundEstimator", "SampleSink", "SensorSample", "S
 
 @dataclass(frozen=True)
 class SensorSample:
-    """One Pico sample, in the names of the sensor log (``sensors.md``): ``t`` [s] on the
+    """One Pico sample, in the names of the sensor log (docs/firmware-bridge.md): ``t`` [s] on the
     Pico's clock (``counter / 1000``), ``touch`` (0/1), ``leg_compression_m`` [m], the raw
     ``touch_v`` [V] and bellows pressures [kPa], and ``k_l`` [N/m], the leg stiffness of the
     last Arduino status before this sample (NaN before the first)."""

@@ -8,7 +8,7 @@ here and in ``docs/firmware-bridge.md``:
 
 - Pico: ``touch`` = contact; touch-sensor voltage 2.8 V pressed / 0.2 V released (20 mV noise);
   ``leg_compression`` = the physics' ``l - (x_b - x_t)`` plus 0.3 mm (1 sigma) noise, as
-  ``sensors.md`` gives for the calibrated bellows pressure; bellows pressures
+  expected of the calibrated bellows pressure; bellows pressures
   ``p_i = g_i (p_0(k_l) + beta c)`` with ``p_0`` from 100 kPa (3351 N/m) to 140 kPa (5341 N/m),
   ``beta = 2000 kPa/m``, gains ``g = (1.0, 0.97, 1.03)``, 0.05 kPa noise.
 - Arduino: the bellows follow the setpoint with a first-order lag, ``k' = (k_set - k) / tau``

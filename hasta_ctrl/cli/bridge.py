@@ -57,7 +57,9 @@ def register(subparsers) -> None:
     )
     _bus_options(c)
     c.add_argument("--seconds", type=float, default=1.0, help="listening time (default 1 s)")
-    c.add_argument("--moteus-id", type=int, default=1, help="moteus controller id (default 1)")
+    c.add_argument(
+        "--moteus-id", type=int, default=1, help="moteus controller id, 1..31 (default 1)"
+    )
     c.set_defaults(func=_can_check)
 
 
@@ -119,6 +121,8 @@ def _can_check(args) -> int:
     )
     if not (math.isfinite(args.seconds) and 0 < args.seconds <= 60):
         raise ValueError(f"--seconds must be in (0, 60], got {args.seconds!r}")
+    if not 1 <= args.moteus_id < 0x20:
+        raise ValueError(f"--moteus-id must be 1..31 (docs/can-protocol.md), got {args.moteus_id}")
     report = check_bus(cfg, seconds=args.seconds, moteus_id=args.moteus_id)
     print(report.text())
     if not report.ok:
