@@ -131,6 +131,7 @@ async def _check(config, seconds, moteus_id, proto) -> BusReport:
                     report.counts[dec.name] = report.counts.get(dec.name, 0) + 1
                     report.last[dec.name] = dict(dec.signals)
             await clock.sleep_until(now + 0.01)
+        report.seconds = clock.now() - t0
     finally:
         backend.close()
         if hasattr(clock, "close"):

@@ -16,7 +16,10 @@ Each control period (1 ms by default) it
 4. sends the heartbeat (10 ms) and the stiffness setpoint (50 ms and on change);
 5. sends the tendon motor its position command (with the moteus watchdog) and checks the reply:
    at once when the command changes (release, retract, a new hold angle, the stop), else every
-   ``motor_period_s`` (4 ms: it feeds the 50 ms watchdog and brings the motor's state).
+   ``motor_period_s`` (4 ms: it feeds the 50 ms watchdog and brings the motor's state). In real
+   time the exchange runs beside the loop (one at a time; its reply is checked in the period it
+   arrives, its timeout bounds it), so a slow reply never holds the loop; in lockstep the reply
+   comes at the same simulated time and the step waits for it.
 
 A fault at any step latches the safe state (module :mod:`firmware_bridge.safety`): a moteus stop,
 the bellows held, the heartbeat in ``safe`` mode with the reason; the controller keeps logging
@@ -38,6 +41,8 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+import can
 
 from firmware_bridge.backend import BusError
 from firmware_bridge.canlog import FrameLog, classify, sample_from
@@ -213,6 +218,7 @@ class HoppingController:
         self.config = cfg = config or ControllerConfig()
         self.log = log
         self.protocol = protocol or Protocol()
+        self.protocol.message("PICO_SAMPLE")  # load the DBC now, not in the first period
         self.sensor_log = SensorLog()
         self.sinks = [self.sensor_log, *sinks]
         if estimator is not None:
@@ -270,6 +276,7 @@ class HoppingController:
         self.missed_periods = 0
         self._last_motor_command = None
         self._next_motor = 0.0
+        self._motor_task: asyncio.Future | None = None
 
     # ------------------------------------------------------------------ public API
     def theta_hold(self, k_l: float) -> float:
@@ -611,7 +618,7 @@ class HoppingController:
         except MotorReplyError as exc:
             self._trip(SafeReason.MOTEUS_NO_REPLY, str(exc))
             return time.perf_counter() - w0
-        except (BusError, OSError) as exc:
+        except (BusError, OSError, can.CanError) as exc:
             self._trip(SafeReason.BUS_ERROR, f"moteus frame not sent: {exc}")
             return time.perf_counter() - w0
         self.motor_state = st
@@ -667,8 +674,20 @@ class HoppingController:
         self._send_periodic(now)
         rtt = math.nan
         command = self._motor_command_key()
-        if command != self._last_motor_command or now >= self._next_motor - 1e-9:
-            rtt = await self._motor_exchange(now)
+        due = command != self._last_motor_command or now >= self._next_motor - 1e-9
+        if self.clock.lockstep:  # the reply comes at the same simulated time: wait for it
+            if due:
+                rtt = await self._motor_exchange(now)
+        else:  # real time: the exchange runs beside the loop, one at a time
+            task = self._motor_task
+            if task is not None and task.done():
+                self._motor_task = None
+                rtt = task.result()
+            if self._motor_task is not None:
+                due = False  # still waiting (the reply timeout bounds it)
+            elif due:
+                self._motor_task = asyncio.ensure_future(self._motor_exchange(now))
+        if due:
             self._last_motor_command = command
             self._next_motor = now + self.config.motor_period_s
         compute = time.perf_counter() - w0
@@ -698,6 +717,11 @@ class HoppingController:
                 loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
                 installed.append(sig)
         try:
+            # Frames that waited for the run to start are logged but not acted on: stale.
+            for msg in self.backend.drain():
+                self.frames_seen += 1
+                if self.log is not None:
+                    self.log.write(msg)
             t0 = self.clock.now()
             self._startup_t0 = t0
             self._next_heartbeat = t0
@@ -734,6 +758,9 @@ class HoppingController:
             await self.step(t_next + k * cfg.period_s)
             if self.motor_state is not None and self.motor_state.mode == MODE_STOPPED:
                 break
+        if self._motor_task is not None:  # the last exchange (bounded by the reply timeout)
+            await self._motor_task
+            self._motor_task = None
         await self.clock.sleep_until(self.clock.now() + cfg.period_s)
         self._process_frames()
         self.phase = Phase.DONE

@@ -211,3 +211,41 @@ def test_signal_makes_a_safe_stop_and_a_complete_log(tmp_path, sig):
     assert dec.setpoints["hold"].iloc[-1] == 1
     frames = list(can.LogReader(str(tmp_path / "run.blf")))
     assert len(frames) == len(dec.frames) == summary["frames"]
+
+
+def test_ipc_bus_between_processes_keeps_fd_frames(tmp_path):
+    """The ``hasta_ipc`` bus (the simulated robot in its own process) carries frames intact."""
+    from firmware_bridge.sim.ipcbus import IpcHub
+
+    path = str(tmp_path / "bus.sock")
+    hub = IpcHub(path)
+    a = can.Bus(interface="hasta_ipc", channel=path, receive_own_messages=True)
+    b = can.Bus(interface="hasta_ipc", channel=path)
+    try:
+        assert a.fileno() >= 0
+        sent = can.Message(
+            arbitration_id=0x8001,
+            is_extended_id=True,
+            is_fd=True,
+            bitrate_switch=True,
+            data=bytes(range(24)),
+        )
+        a.send(sent)
+        got = b.recv(2.0)
+        echo = a.recv(2.0)
+        for m in (got, echo):
+            assert (
+                m.arbitration_id,
+                m.is_extended_id,
+                m.is_fd,
+                m.bitrate_switch,
+                bytes(m.data),
+            ) == (0x8001, True, True, True, bytes(range(24)))
+        assert got.is_rx and not echo.is_rx
+        b.send(can.Message(arbitration_id=0x40, is_extended_id=False, is_error_frame=True))
+        assert a.recv(2.0).is_error_frame
+        assert b.recv(0.05) is None  # b does not get its own frames back
+    finally:
+        a.shutdown()
+        b.shutdown()
+        hub.close()
