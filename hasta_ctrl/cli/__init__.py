@@ -14,7 +14,7 @@ __all__ = ["main", "build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import calibration, estimate, study
+    from hasta_ctrl.cli import bridge, calibration, estimate, study
 
     parser = argparse.ArgumentParser(
         prog="hasta", description="Model, simulate and identify the HASTA hopper."
@@ -23,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     study.register(sub)
     calibration.register(sub)
     estimate.register(sub)
+    bridge.register(sub)
     return parser
 
 
