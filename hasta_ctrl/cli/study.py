@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 import time
 
+from hasta_ctrl.cli.options import integer, number
+
 _AXES = (
     ("k_l", "--k-l"),
     ("d_l", "--d-l"),
@@ -24,7 +26,8 @@ def register(subparsers) -> None:
         "sweep",
         help="steady-state apex for every run of a parameter grid",
         description="Simulate a grid (default: the paper's 5616 runs, Table I) and write one "
-        "row per run. Axis values: 'a,b,c' or 'start:step:stop' (stop included).",
+        "row per run. Axis values: 'a,b,c' or 'start:step:stop' (stop included); each value "
+        "once. Negative values need no '=' (--k-l -3000,4000 reaches the parameter checks).",
     )
     sweep.add_argument("--grid", metavar="TOML", help="grid file (keys at top level or [grid])")
     for key, flag in _AXES:
@@ -38,16 +41,21 @@ def register(subparsers) -> None:
     )
     sweep.add_argument(
         "--apex-tol",
-        type=float,
+        type=number(low=0, low_open=True),
         default=1e-9,
         metavar="M",
         help="steady-state tolerance on 10 apexes [m] (default 1e-9)",
     )
-    sweep.add_argument("--max-hops", type=int, default=300, help="hop limit (default 300)")
+    sweep.add_argument(
+        "--max-hops",
+        type=integer(low=10, high=100_000),
+        default=300,
+        help="hop limit, 10 to 100000 (default 300)",
+    )
     sweep.add_argument(
         "--toe-clearance",
         action="store_true",
-        help="also report the last hop's toe clearance (slower)",
+        help="also report the last hop's toe clearance, column last_toe_clearance_m (slower)",
     )
     sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
     sweep.set_defaults(func=cmd_sweep)
@@ -73,6 +81,7 @@ def _grid_from_args(args):
 
 
 def cmd_sweep(args) -> int:
+    from hasta_ctrl.atomic import same_file
     from hasta_ctrl.progress import Progress
     from hasta_ctrl.sim.simulate import SimOptions
     from hasta_ctrl.study.sweep import best_leg_table, check_writable, grid_batch, write_table
@@ -80,8 +89,16 @@ def cmd_sweep(args) -> int:
     for path in (args.out, args.best_out):
         if path:
             check_writable(path)
+    if args.out and args.best_out and same_file(args.out, args.best_out):
+        raise ValueError(
+            f"--out {args.out} and --best-out {args.best_out} are the same file; "
+            "give the two tables different names"
+        )
     options = SimOptions(
-        apex_tol_m=args.apex_tol, max_hops=args.max_hops, robot_guards=args.robot_guards
+        apex_tol_m=args.apex_tol,
+        max_hops=args.max_hops,
+        robot_guards=args.robot_guards,
+        toe_clearance=args.toe_clearance,
     )
     batch = grid_batch(_grid_from_args(args))
     from hasta_ctrl.sim.simulate import simulate

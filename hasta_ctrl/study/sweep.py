@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hasta_ctrl.atomic import atomic_path
+from hasta_ctrl.atomic import atomic_path, resolve_output
 from hasta_ctrl.params import RUN_FIELDS, ParamBatch, ParameterError, load_toml, table1
 from hasta_ctrl.sim.simulate import SimOptions, simulate
 
@@ -40,9 +40,37 @@ SWEEP_OPTIONS = SimOptions(toe_clearance=False)
 _ORDER = ("k_l", "d_l", "E_in", "k_g", "d_g")
 
 
+def _shown(value) -> str:
+    """A value as the user wrote it, shortened (a 401-digit integer is not echoed whole)."""
+    text = repr(value)
+    return text if len(text) <= 24 else f"{text[:12]}...{text[-4:]} ({len(text)} characters)"
+
+
+def _float(name: str, value, what: str = "value") -> float:
+    """One number of axis ``name`` as a float, refusing bools, non-numbers and huge integers."""
+    if isinstance(value, bool) or not isinstance(value, int | float | str | np.number):
+        raise ParameterError(f"grid key {name!r}: expected numbers, got {_shown(value)}")
+    try:
+        number = float(value)
+    except OverflowError:
+        raise ParameterError(
+            f"grid key {name!r}: {what} {_shown(value)} is too large for a floating-point number"
+        ) from None
+    except ValueError:
+        raise ParameterError(f"grid key {name!r}: expected numbers, got {_shown(value)}") from None
+    if np.isinf(number) and "inf" not in str(value).lower():  # "1e999", a 401-digit integer
+        raise ParameterError(
+            f"grid key {name!r}: {what} {_shown(value)} is too large for a floating-point number"
+        )
+    if not np.isfinite(number):
+        raise ParameterError(f"grid key {name!r}: {name} must be finite, got {_shown(value)}")
+    return number
+
+
 def parse_values(name: str, spec) -> np.ndarray:
     """Values of one grid axis from a number, a list, ``"a:step:b"``, ``"a,b,c"`` or a table
-    ``{start, stop, step}``; raises ``ValueError`` naming the axis."""
+    ``{start, stop, step}``; raises ``ValueError`` naming the axis. Every value must be a finite
+    number and appear once (a repeated leg would be "tied with itself")."""
     if name not in RUN_FIELDS:
         raise ParameterError(f"unknown grid key {name!r}; known: {', '.join(RUN_FIELDS)}")
     if isinstance(spec, dict):
@@ -51,42 +79,52 @@ def parse_values(name: str, spec) -> np.ndarray:
         if missing or extra:
             raise ParameterError(
                 f"grid key {name!r}: a range needs exactly start, stop and step"
-                f" (got {', '.join(sorted(spec))})"
+                f" (got {', '.join(sorted(map(str, spec)))})"
             )
-        return _range(name, spec["start"], spec["step"], spec["stop"])
+        bounds = [_float(name, spec[k], f"range {k}") for k in ("start", "step", "stop")]
+        return _unique(name, _range(name, *bounds))
     if isinstance(spec, str):
         text = spec.strip()
+        ranged = ":" in text
+        tokens = [p.strip() for p in text.split(":" if ranged else ",") if p.strip()]
         try:
-            numbers = [float(p) for p in text.split(":" if ":" in text else ",") if p.strip()]
+            [float(p) for p in tokens]
         except ValueError:
-            numbers = None
-        if numbers is None or (":" in text and len(numbers) != 3):
+            tokens = []
+        if not tokens or (ranged and len(tokens) != 3):
             raise ParameterError(
-                f"grid key {name!r}: cannot read {spec!r} (use 'a,b,c' or 'start:step:stop')"
+                f"grid key {name!r}: cannot read {_shown(spec)} (use 'a,b,c' or 'start:step:stop')"
             )
-        if ":" in text:
-            return _range(name, *numbers)
+        numbers = [_float(name, p) for p in tokens]
+        if ranged:
+            return _unique(name, _range(name, *numbers))
         spec = numbers
     if isinstance(spec, bool):
         raise ParameterError(f"grid key {name!r}: expected numbers, got {spec!r}")
-    values = np.atleast_1d(np.asarray(spec, dtype=object))
-    try:
-        arr = values.astype(float)
-    except (TypeError, ValueError):
-        raise ParameterError(f"grid key {name!r}: expected numbers, got {spec!r}") from None
-    if arr.ndim != 1 or arr.size == 0:
+    items = spec if isinstance(spec, list | tuple | np.ndarray) else [spec]
+    if isinstance(spec, np.ndarray) and spec.ndim != 1:
         raise ParameterError(f"grid key {name!r}: expected a non-empty list of numbers")
-    if any(isinstance(v, bool) for v in values):
-        raise ParameterError(f"grid key {name!r}: expected numbers, got {spec!r}")
-    return arr
+    if len(items) == 0:
+        raise ParameterError(f"grid key {name!r}: expected a non-empty list of numbers")
+    if any(isinstance(v, list | tuple | dict | np.ndarray) for v in items):
+        raise ParameterError(f"grid key {name!r}: expected a non-empty list of numbers")
+    return _unique(name, np.array([_float(name, v) for v in items], dtype=float))
+
+
+def _unique(name: str, values: np.ndarray) -> np.ndarray:
+    """``values`` if each appears once; else a ``ParameterError`` naming the first repeat."""
+    uniq, counts = np.unique(values, return_counts=True)
+    if (counts > 1).any():
+        v = float(uniq[np.flatnonzero(counts > 1)[0]])
+        raise ParameterError(
+            f"grid key {name!r}: value {v:g} appears {int(counts.max())} times; "
+            "give each value once"
+        )
+    return values
 
 
 def _range(name, start, step, stop) -> np.ndarray:
-    try:
-        start, step, stop = float(start), float(step), float(stop)
-    except (TypeError, ValueError):
-        raise ParameterError(f"grid key {name!r}: range bounds must be numbers") from None
-    if not all(np.isfinite([start, step, stop])) or step <= 0 or stop < start:
+    if step <= 0 or stop < start:
         raise ParameterError(
             f"grid key {name!r}: range start:step:stop = {start:g}:{step:g}:{stop:g} needs a "
             "positive step and stop >= start"
@@ -101,9 +139,19 @@ def default_grid() -> dict[str, np.ndarray]:
 
 
 def load_grid(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """A grid from a TOML file: keys at the top level or under ``[grid]``."""
+    """A grid from a TOML file: keys at the top level or under ``[grid]``, not both (a file
+    with both is refused, so no key is silently ignored)."""
     data = load_toml(path)
     grid = data.get("grid", data)
+    if "grid" in data:
+        others = [k for k in data if k != "grid"]
+        if others:
+            raise ParameterError(
+                f"{path}: keys at the top level ({', '.join(others)}) and a [grid] table; "
+                "put every grid key in one place"
+            )
+        if not isinstance(grid, dict):
+            raise ParameterError(f"{path}: 'grid' must be a table of grid keys")
     if not isinstance(grid, dict) or not grid:
         raise ParameterError(f"{path}: no grid keys found")
     return {k: parse_values(k, v) for k, v in grid.items()}
@@ -140,6 +188,14 @@ def best_leg_table(frame, tie_m: float = TIE_M):
     keys = [
         k for k in ("d_l", "E_in", "k_g", "d_g", "m_b", "m_t", "l", "g", "h0") if k in frame.columns
     ]
+    repeated = frame.duplicated(keys + ["k_l"])
+    if repeated.any():
+        row = frame[repeated].iloc[0]
+        where = ", ".join(f"{k} = {row[k]:g}" for k in keys)
+        raise ValueError(
+            f"k_l = {row['k_l']:g} appears more than once for {where}; each leg must be run once "
+            "per ground profile (a leg cannot be tied with itself)"
+        )
     out = frame.groupby(keys, sort=True).size().rename("n_legs").to_frame()
     order = [True] * len(keys) + [False]
     ok = frame[frame["status"] == "ok"].sort_values(keys + ["apex_m"], ascending=order)
@@ -167,21 +223,25 @@ _FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
 
 
 def check_writable(path: str | os.PathLike) -> Path:
-    """Fail early, with one clear line, if ``path`` cannot be written as a table."""
+    """Fail early, with one clear line, if ``path`` cannot be written as a table (a symbolic
+    link is checked, and later written, through: the file it points to is replaced)."""
     path = Path(path)
     if path.suffix.lower() not in _FORMATS:
         raise ValueError(
             f"cannot write {path}: unknown table format {path.suffix or '(none)'!r}; "
             "use .csv or .parquet"
         )
-    if path.is_dir():
+    real = resolve_output(path)
+    if real.is_dir():
         raise ValueError(f"cannot write {path}: it is a directory")
-    parent = path.parent if str(path.parent) else Path(".")
+    if os.path.lexists(real) and not real.is_file():
+        raise ValueError(f"cannot write {path}: {real} is not a regular file")
+    parent = real.parent if str(real.parent) else Path(".")
     if not parent.is_dir():
         raise ValueError(f"cannot write {path}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK):
         raise ValueError(f"cannot write {path}: folder {parent} is not writable")
-    if path.exists() and not os.access(path, os.W_OK):
+    if real.exists() and not os.access(real, os.W_OK):
         raise ValueError(f"cannot write {path}: file is not writable")
     return path
 
