@@ -306,6 +306,9 @@ class Staging:
             if self._sigterm is not None:
                 self._sigterm.__exit__(None, None, None)
                 self._sigterm = None
+        if isinstance(exc, OutputError) and str(self.path) in str(exc):
+            shown = self.final(exc.filename) if exc.filename else self.out
+            raise OutputError(self._rewrite(str(exc)), exc.errno, shown) from None
         if isinstance(exc, OSError) and not isinstance(exc, OutputError):
             name = getattr(exc, "filename", None)
             stage = str(self.path)
