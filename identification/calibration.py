@@ -40,16 +40,15 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
+import re
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from hasta_ctrl.atomic import default_mode
+from hasta_ctrl.atomic import Staging, atomic_path
 
 __all__ = [
     "LinearMap",
@@ -155,32 +154,66 @@ class LinearMap:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "mapping") -> LinearMap:
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}: expected an object, got {type(d).__name__}")
         for key in ("vs", "slope", "intercept", "slope_ci95", "intercept_ci95", "r2"):
             if key not in d:
                 raise ValueError(f"{where}: missing key {key!r}")
+
+        def num(key, value=None):
+            v = d.get(key, float("nan")) if value is None else value
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"{where}: {key} must be a number, got {_shown(v)}")
+            try:
+                return float(v)
+            except OverflowError:
+                raise ValueError(f"{where}: {key} is too large ({_shown(v)})") from None
+
+        def pair(key):
+            v = d.get(key)
+            if not isinstance(v, list) or len(v) != 2:
+                raise ValueError(f"{where}: {key} must be a list of two numbers, got {_shown(v)}")
+            return (num(key, v[0]), num(key, v[1]))
+
         cov = d.get("cov")
-        xr = d.get("x_range")
+        if cov is not None:
+            if not isinstance(cov, list) or len(cov) != 2:
+                raise ValueError(f"{where}: cov must be a 2 x 2 list, got {_shown(cov)}")
+            rows = [r if isinstance(r, list) and len(r) == 2 else None for r in cov]
+            if None in rows:
+                raise ValueError(f"{where}: cov must be a 2 x 2 list, got {_shown(cov)}")
+            cov = tuple(tuple(num("cov", v) for v in r) for r in rows)
+        n = d.get("n", 0)
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"{where}: n must be a non-negative integer, got {_shown(n)}")
+        sd = d.get("between_trial_sd")
         try:
             return cls(
                 vs=str(d["vs"]),
-                slope=float(d["slope"]),
-                intercept=float(d["intercept"]),
-                slope_ci95=tuple(float(v) for v in d["slope_ci95"]),
-                intercept_ci95=tuple(float(v) for v in d["intercept_ci95"]),
-                r2=float(d["r2"]),
-                n=int(d.get("n", 0)),
-                slope_se=float(d.get("slope_se", float("nan"))),
-                intercept_se=float(d.get("intercept_se", float("nan"))),
-                cov=None if cov is None else tuple(tuple(float(v) for v in r) for r in cov),
-                residual_std=float(d.get("residual_std", float("nan"))),
-                x_range=None if xr is None else (float(xr[0]), float(xr[1])),
+                slope=num("slope"),
+                intercept=num("intercept"),
+                slope_ci95=pair("slope_ci95"),
+                intercept_ci95=pair("intercept_ci95"),
+                r2=num("r2"),
+                n=n,
+                slope_se=num("slope_se"),
+                intercept_se=num("intercept_se"),
+                cov=cov,
+                residual_std=num("residual_std"),
+                x_range=None if d.get("x_range") is None else pair("x_range"),
                 method=str(d.get("method", "ols")),
-                between_trial_sd=(
-                    None if d.get("between_trial_sd") is None else float(d["between_trial_sd"])
-                ),
+                between_trial_sd=None if sd is None else num("between_trial_sd", sd),
             )
-        except (TypeError, ValueError) as exc:
+        except ValueError as exc:
+            if str(exc).startswith(where):
+                raise
             raise ValueError(f"{where}: malformed entry ({exc})") from None
+
+
+def _shown(value) -> str:
+    """A JSON value for a message, shortened."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:36] + "...]"
 
 
 def _ols(X: np.ndarray, y: np.ndarray):
@@ -309,6 +342,16 @@ def _coupling(
             "note": f"{other_name} does not vary; coupling not testable",
         }
     X = np.column_stack([own, other, np.ones_like(own)])
+    if np.linalg.matrix_rank(X) < 3:
+        return {
+            "quantity": what,
+            "vs": [own_name, other_name],
+            "coefficient": None,
+            "ci95": None,
+            "p_value": None,
+            "significant": None,
+            "note": f"{own_name} and {other_name} vary together; coupling not testable",
+        }
     if se is not None:
         sw = 1.0 / np.sqrt(se**2 + _between_trial_sd(X, y, se) ** 2)
         X, y_fit = X * sw[:, None], y * sw
@@ -356,11 +399,28 @@ class GroundMapping:
         return float(self.k_g(K_p)), float(self.d_g(K_d))
 
     def gains_for(self, k_g: float, d_g: float) -> tuple[float, float]:
-        """The gains ``(K_p, K_d)`` to program for a wanted ``(k_g, d_g)``."""
-        for name, v in (("k_g", k_g), ("d_g", d_g)):
+        """The gains ``(K_p, K_d)`` to program for a wanted ``(k_g, d_g)``.
+
+        Raises ``ValueError`` when the answer is a gain no controller can use: negative (the
+        wanted value is below what a zero gain gives, the map's intercept) or not finite (a map
+        whose slope is too small to invert)."""
+        gains = []
+        for name, v, m, unit in (("k_g", k_g, self.k_g, "N/m"), ("d_g", d_g, self.d_g, "N s/m")):
             if not math.isfinite(v):
                 raise ValueError(f"{name} must be finite, got {v!r}")
-        return self.k_g.inverse(k_g), self.d_g.inverse(d_g)
+            gain = m.inverse(v)
+            if not math.isfinite(gain):
+                raise ValueError(
+                    f"{m.vs} for {name} = {v:g} {unit} is not finite: the map's slope "
+                    f"{m.slope:.3g} is too small to invert"
+                )
+            if gain < 0:
+                raise ValueError(
+                    f"{m.vs} = {gain:.6g} for {name} = {v:g} {unit}: a controller cannot use a "
+                    f"negative gain ({name} = {m.intercept:.6g} {unit} is what {m.vs} = 0 gives)"
+                )
+            gains.append(gain)
+        return gains[0], gains[1]
 
     def extrapolation(self, K_p: float, K_d: float) -> list[str]:
         """Warnings for gains outside the calibrated ranges (empty when inside)."""
@@ -389,7 +449,7 @@ class GroundMapping:
         if not isinstance(d, dict):
             raise ValueError(f"{where}: not a JSON object")
         for key in ("k_g", "d_g"):
-            if key not in d or not isinstance(d[key], dict):
+            if key not in d:
                 raise ValueError(f"{where}: missing key {key!r}")
         k_g = LinearMap.from_dict(d["k_g"], f"{where} k_g")
         d_g = LinearMap.from_dict(d["d_g"], f"{where} d_g")
@@ -404,22 +464,38 @@ class GroundMapping:
 
     def save(self, path) -> None:
         """Write ``mapping.json`` (atomically: a temporary file moved into place)."""
-        path = Path(path)
         text = json.dumps(self.to_dict(), indent=2, allow_nan=False, default=_json_default)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(text + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            tmp.write_text(text + "\n", encoding="utf-8")
 
     @classmethod
     def load(cls, path) -> GroundMapping:
-        """Read a ``mapping.json``; malformed files raise one-line ``ValueError``."""
+        """Read a ``mapping.json``; any malformed file raises a one-line ``ValueError`` naming
+        the file and the problem."""
         path = Path(path)
         try:
-            d = json.loads(path.read_text(encoding="utf-8"))
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"mapping {path} not found") from None
+        except OSError as exc:
+            raise ValueError(f"mapping {path}: cannot read ({exc.strerror or exc})") from None
+        try:
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise ValueError(
+                f"mapping {path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset "
+                f"{exc.start}); expected a mapping.json written by calibrate-emulator"
+            ) from None
+        try:
+            d = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(
                 f"mapping {path}: not valid JSON ({exc.msg}, line {exc.lineno})"
             ) from None
+        except RecursionError:
+            raise ValueError(f"mapping {path}: not a mapping (JSON nested too deeply)") from None
+        except ValueError as exc:  # e.g. an integer beyond Python's digit limit
+            raise ValueError(f"mapping {path}: not valid JSON ({exc})") from None
         return cls.from_dict(d, f"mapping {path}")
 
 
@@ -512,6 +588,26 @@ def read_manifest(path):
         if col not in df.columns:
             df[col] = default
         df[col] = [v if v != "" else default for v in df[col]]
+    # one trial, one row: a repeated row would count twice (narrower intervals, hidden outliers)
+    first_row: dict = {}
+    for i, (p, track, column) in enumerate(zip(df["path"], df["track"], df["column"], strict=True)):
+        key = (str(Path(p).resolve()), track, column)
+        if key in first_row:
+            j = first_row[key]
+            what = df["file"].iat[i] + (f", track {track!r}" if track else "")
+            raise ValueError(
+                f"manifest {path}: rows {j + 2} and {i + 2} list the same trial ({what}, "
+                f"column {column!r}); list each trial once"
+            )
+        first_row[key] = i
+    outside = [not Path(p).resolve().is_relative_to(base) for p in df["path"]]
+    df["outside"] = outside
+    df.attrs["warnings"] = [
+        f"manifest {path}, row {i + 2}: {f} is outside the manifest's folder {base}; "
+        "messages and outputs do not quote it"
+        for i, (f, out) in enumerate(zip(df["file"], outside, strict=True))
+        if out
+    ]
     return df
 
 
@@ -537,6 +633,7 @@ class CalibrationResult:
     mapping: GroundMapping
     trials: list
     seconds: float
+    warnings: list = field(default_factory=list)  # one line each, e.g. rows outside the folder
 
     @property
     def failed(self):
@@ -582,10 +679,11 @@ class CalibrationResult:
         return "\n".join(lines)
 
     def write(self, out_dir, figures: bool = True) -> None:
-        """Write ``fits.csv``, ``mapping.json`` (and the figures) into ``out_dir``, atomically."""
-        with _Staging(out_dir) as stage:
-            self._write_into(stage.tmp, figures)
-            stage.commit()
+        """Write ``fits.csv``, ``mapping.json`` (and the figures) into ``out_dir``, all or
+        nothing (:class:`hasta_ctrl.atomic.Staging`)."""
+        with Staging(out_dir, label="--out") as stage:
+            self._write_into(stage.path, figures)
+            stage.publish(last=("mapping.json",))
 
     def _write_into(self, d: Path, figures: bool) -> None:
         if figures:
@@ -596,40 +694,7 @@ class CalibrationResult:
         self.mapping.save(d / "mapping.json")
 
 
-class _Staging:
-    """A temporary folder beside ``out`` whose files move into ``out`` only on commit."""
-
-    def __init__(self, out) -> None:
-        self.out = Path(out)
-        if self.out.exists() and not self.out.is_dir():
-            raise NotADirectoryError(f"--out {self.out} exists and is not a directory")
-        try:
-            self.out.parent.mkdir(parents=True, exist_ok=True)
-            self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.tmp-", dir=self.out.parent))
-        except OSError as exc:
-            raise OSError(f"cannot write to --out {self.out}: {exc.strerror or exc}") from None
-        self.done = False
-
-    def __enter__(self) -> _Staging:
-        return self
-
-    def commit(self) -> None:
-        if not self.out.exists():
-            self.tmp.chmod(default_mode(0o777))  # mkdtemp makes it private; out/ should not be
-            os.replace(self.tmp, self.out)
-        else:
-            names = sorted(p.name for p in self.tmp.iterdir())
-            # mapping.json last: a reader that sees it sees the rest
-            names.sort(key=lambda n: n == "mapping.json")
-            for stale in self.out.glob("trials_*.png"):  # pages of an earlier, larger run
-                if stale.name not in names:
-                    stale.unlink()
-            for name in names:
-                os.replace(self.tmp / name, self.out / name)
-        self.done = True
-
-    def __exit__(self, *exc) -> None:
-        shutil.rmtree(self.tmp, ignore_errors=True)
+_WITHHELD = "details withheld: the file is outside the manifest's folder"
 
 
 def _fit_one(row: dict):
@@ -640,6 +705,12 @@ def _fit_one(row: dict):
     try:
         frame = read_tracker(row["path"])
     except (TrackerFormatError, ValueError, OSError) as exc:
+        if row.get("outside"):
+            line = re.search(r": line (\d+): ", str(exc))
+            where = f" (line {line.group(1)})" if line else ""
+            return TrialRecord(
+                row, None, None, None, "failed", f"unreadable Tracker file{where}; {_WITHHELD}"
+            )
         return TrialRecord(row, None, None, None, "failed", f"unreadable Tracker file: {exc}")
     scale = row.get("length_scale")
     scale = 1.0 if scale is None or not np.isfinite(scale) else float(scale)
@@ -657,6 +728,8 @@ def _fit_one(row: dict):
             length_scale=scale,
         )
     except OscillationFitError as exc:
+        if row.get("outside"):
+            return TrialRecord(row, None, None, None, "failed", f"no fit; {_WITHHELD}")
         reason = str(exc)
         prefix = f"trial {name}: "
         reason = reason[len(prefix) :] if reason.startswith(prefix) else reason
@@ -709,40 +782,52 @@ def run_calibration(
     """Fit every trial of a manifest and the two gain maps; write outputs if ``out_dir``.
 
     Outputs (``fits.csv``, ``mapping.json`` and with ``figures`` the PNGs) are written only
-    after every fit is done, into a temporary folder moved into place, so an interrupted or
-    failed run never leaves a partial result. ``progress`` shows a bar on a terminal.
-    Raises ``ValueError``/``OSError`` for a bad manifest, missing files or an unwritable
-    ``out_dir``, and ``ValueError`` if fewer than 3 trials survive for a map.
+    after every fit is done, into a staging folder published all or nothing
+    (:class:`hasta_ctrl.atomic.Staging`): an interrupted (Ctrl-C, SIGTERM) or failed run never
+    leaves a partial result, a folder it created or a temporary folder, and never removes a
+    file it did not write. ``progress`` shows a bar on a terminal. Raises
+    ``ValueError``/``OSError`` for a bad manifest, missing files, an unwritable ``out_dir`` or
+    an ``r2_min`` outside [0, 1] or an ``outlier_threshold`` that is not a finite positive
+    number, and ``ValueError`` if fewer than 3 trials survive for a map or a map's gain does
+    not vary. Manifest rows whose files lie outside the manifest's folder are listed in
+    ``result.warnings`` and their failure reasons never quote the file.
     """
     import pandas as pd
 
     from hasta_ctrl.progress import Progress
 
     start = time.perf_counter()
+    for name, value, ok in (
+        ("r2_min", r2_min, lambda v: 0 <= v <= 1),
+        ("outlier_threshold", outlier_threshold, lambda v: v > 0),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        if not (math.isfinite(value) and ok(value)):
+            rule = "between 0 and 1" if name == "r2_min" else "a finite positive number"
+            raise ValueError(f"{name} must be {rule}, got {value!r}")
     manifest_path = Path(manifest_path)
     df = read_manifest(manifest_path)
-    stage = _Staging(out_dir) if out_dir is not None else None
-    try:
+    stage = Staging(out_dir, label="--out") if out_dir is not None else None
+    with stage if stage is not None else nullcontext():
         records = []
         with Progress(len(df), "calibrate-emulator", enabled=None if progress else False) as bar:
             for row in df.to_dict("records"):
                 records.append(_fit_one(row))
                 bar.update()
         result = _assemble(manifest_path, df, records, r2_min, outlier_threshold, pd)
+        result.warnings = list(df.attrs.get("warnings", []))
         result.seconds = time.perf_counter() - start
         if stage is not None:
-            result._write_into(stage.tmp, figures)
-            stage.commit()
-    finally:
-        if stage is not None:
-            stage.__exit__()
+            result._write_into(stage.path, figures)
+            stage.publish(last=("mapping.json",))
     return result
 
 
 def _assemble(manifest_path, df, records, r2_min, threshold, pd) -> CalibrationResult:
     rows = []
     for rec in records:
-        r = {k: v for k, v in rec.row.items() if k != "path"}
+        r = {k: v for k, v in rec.row.items() if k not in ("path", "outside")}
         fitd = rec.fit.to_dict() if rec.fit is not None else {}
         for c in _FIT_COLUMNS:
             r[c] = fitd.get(c, np.nan)
@@ -758,6 +843,12 @@ def _assemble(manifest_path, df, records, r2_min, threshold, pd) -> CalibrationR
     used = {}
     for q, x in (("k_g", "K_p"), ("d_g", "K_d")):
         idx = np.flatnonzero(usable)
+        gains = fits[x].to_numpy(float)[idx]
+        if idx.size >= 2 and np.ptp(gains) == 0:
+            raise ValueError(
+                f"manifest {manifest_path}: all trials have the same {x} = {gains[0]:g} (the "
+                f"{idx.size} usable for the {q} map); the {q} map needs at least two {x} values"
+            )
         use = usable.copy()
         if idx.size >= 4:
             ts = _studentized(fits[x].to_numpy(float)[idx], fits[q].to_numpy(float)[idx])

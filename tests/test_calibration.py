@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -121,8 +122,9 @@ def test_failed_and_outlier_trials_are_listed_not_dropped(tmp_path):
     )
     extra = [
         {"file": "trials/still.txt", "m_w": 2.0, "K_p": 2750, "K_d": 30, "repeat": 2},
-        # a wrong weight in the manifest: k_g and d_g come out too low by 1/3
-        {"file": "trials/t04.txt", "m_w": 2.0 * 2 / 3, "K_p": 2750, "K_d": 30, "repeat": 2},
+        # a wrong weight in the manifest: k_g and d_g come out too low by 1/3 (the trial is a
+        # copy of t04: one file listed twice is refused, see test_duplicate_manifest_rows...)
+        {"file": "trials/t04b.txt", "m_w": 2.0 * 2 / 3, "K_p": 2750, "K_d": 30, "repeat": 2},
         # a track that is not in the file
         {
             "file": "trials/t05.txt",
@@ -134,6 +136,7 @@ def test_failed_and_outlier_trials_are_listed_not_dropped(tmp_path):
         },
     ]
     manifest, _ = make_set(tmp_path, noise=2e-4, extra=extra)
+    shutil.copyfile(tmp_path / "trials/t04.txt", tmp_path / "trials/t04b.txt")
     res = run_calibration(manifest, progress=False)
     f = res.fits
     assert len(f) == 21
@@ -141,7 +144,7 @@ def test_failed_and_outlier_trials_are_listed_not_dropped(tmp_path):
     assert still["status"] == "failed" and "no oscillation" in still["reason"]
     lost = f[(f["file"] == "trials/t05.txt") & (f["repeat"] == 2)].iloc[0]
     assert lost["status"] == "failed" and "track 'weight' not found" in lost["reason"]
-    wrong = f[(f["file"] == "trials/t04.txt") & (f["repeat"] == 2)].iloc[0]
+    wrong = f[(f["file"] == "trials/t04b.txt") & (f["repeat"] == 2)].iloc[0]
     assert wrong["status"] == "outlier" and "studentized residual" in wrong["reason"]
     assert not wrong["used_k_g"]
     assert res.mapping.k_g.n == 18
@@ -266,7 +269,7 @@ def test_cli_bad_input_returns_2_and_writes_nothing(tmp_path, capsys):
     for k_g in ("4400", "nan"):
         args = ["ground-gains", "--mapping", missing_mapping, "--k-g", k_g, "--d-g", "35"]
         assert main(args) == 2
-    assert "--k-g must be a positive number" in capsys.readouterr().err
+    assert "argument --k-g: must be a finite number, got 'nan'" in capsys.readouterr().err
 
 
 def test_failed_run_keeps_previous_outputs(tmp_path):
@@ -288,14 +291,15 @@ def test_failed_run_keeps_previous_outputs(tmp_path):
     before = (out / "mapping.json").read_text()
     # every trial fails: the run must stop without touching the previous result
     t = np.arange(0, 1, 1 / 240)
-    _write_trial(tmp_path / "flat.txt", t, np.full(t.size, 0.2))
+    for i in range(4):
+        _write_trial(tmp_path / f"flat{i}.txt", t, np.full(t.size, 0.2))
     bad = _manifest(
         tmp_path,
-        "file,m_w,K_p,K_d,repeat\n" + "".join(f"flat.txt,2,{1000 + i},10,1\n" for i in range(4)),
+        "file,m_w,K_p,K_d,repeat\n" + "".join(f"flat{i}.txt,2,{1000 + i},10,1\n" for i in range(4)),
     )
     assert main(["calibrate-emulator", str(bad), "--out", str(out), "--no-progress"]) == 2
     assert (out / "mapping.json").read_text() == before
-    assert not list(tmp_path.glob(".cal.tmp-*"))
+    assert not list(tmp_path.glob(".cal.tmp-*")) and not list(out.glob(".cal.tmp-*"))
 
 
 def test_shipped_synthetic_set_meets_the_targets():

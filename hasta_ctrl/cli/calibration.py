@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import math
 import sys
+
+from hasta_ctrl.cli.options import number
 
 
 def register(subparsers) -> None:
@@ -13,9 +14,9 @@ def register(subparsers) -> None:
         help="fit Tracker exports of released weights and map PD gains to (k_g, d_g)",
         description=(
             "Fit each trial of MANIFEST (CSV: file, m_w, K_p, K_d, repeat[, track, column, y0, "
-            "length_scale]; paths relative to it) to a damped oscillation and fit "
-            "k_g = a_k K_p + b_k and d_g = a_d K_d + b_d. Writes fits.csv, mapping.json and "
-            "PNG figures into --out, only once every fit is done."
+            "length_scale]; paths relative to it; each trial once) to a damped oscillation and "
+            "fit k_g = a_k K_p + b_k and d_g = a_d K_d + b_d. Writes fits.csv, mapping.json and "
+            "PNG figures into --out, all or nothing, only once every fit is done."
         ),
     )
     p.add_argument("manifest", metavar="MANIFEST", help="the calibration manifest (CSV)")
@@ -24,26 +25,40 @@ def register(subparsers) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--r2-min",
-        type=float,
+        type=number(low=0, high=1),
         default=0.9,
-        help="fits with a lower R^2 are left out of the maps (default 0.9)",
+        help="fits with a lower R^2 are left out of the maps, 0 to 1 (default 0.9)",
     )
     p.add_argument(
         "--outlier-threshold",
-        type=float,
+        type=number(low=0, low_open=True),
         default=3.0,
-        help="studentized-residual limit for outliers (default 3)",
+        help="studentized-residual limit for outliers, > 0 (default 3)",
     )
     p.set_defaults(func=_calibrate)
 
     g = subparsers.add_parser(
         "ground-gains",
         help="the PD gains to program for a wanted ground (k_g, d_g)",
-        description="Invert a calibration's mapping.json: print K_p and K_d for (k_g, d_g).",
+        description="Invert a calibration's mapping.json: print K_p and K_d for (k_g, d_g). "
+        "Gains a controller cannot use (negative, not finite) are an error (exit 2); gains "
+        "outside the calibrated range are printed with a warning.",
     )
     g.add_argument("--mapping", required=True, metavar="FILE", help="mapping.json")
-    g.add_argument("--k-g", type=float, required=True, metavar="N/m", help="ground stiffness")
-    g.add_argument("--d-g", type=float, required=True, metavar="N*s/m", help="ground damping")
+    g.add_argument(
+        "--k-g",
+        type=number(low=0, low_open=True),
+        required=True,
+        metavar="N/m",
+        help="ground stiffness (> 0)",
+    )
+    g.add_argument(
+        "--d-g",
+        type=number(low=0),
+        required=True,
+        metavar="N*s/m",
+        help="ground damping (>= 0)",
+    )
     g.set_defaults(func=_ground_gains)
 
 
@@ -58,6 +73,8 @@ def _calibrate(args) -> int:
         r2_min=args.r2_min,
         outlier_threshold=args.outlier_threshold,
     )
+    for warning in result.warnings:
+        print(f"hasta calibrate-emulator: warning: {warning}", file=sys.stderr)
     print(result.summary())
     print(
         f"wrote {args.out}/fits.csv and {args.out}/mapping.json"
@@ -69,10 +86,7 @@ def _calibrate(args) -> int:
 def _ground_gains(args) -> int:
     from identification.calibration import load_mapping
 
-    for name, v in (("--k-g", args.k_g), ("--d-g", args.d_g)):
-        if not math.isfinite(v) or v <= 0:
-            raise ValueError(f"{name} must be a positive number, got {v!r}")
-    mapping = load_mapping(args.mapping)
+    mapping = load_mapping(args.mapping)  # negative or non-finite gains raise: exit 2
     K_p, K_d = mapping.gains_for(args.k_g, args.d_g)
     print(f"K_p = {K_p:.6g}")
     print(f"K_d = {K_d:.6g}")
