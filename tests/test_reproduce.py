@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hasta_ctrl.atomic import LEDGER
 from hasta_ctrl.study.reproduce import ReproduceReport, reproduce
 from hasta_ctrl.study.sweep import SWEEP_COLUMNS
 
@@ -53,7 +54,8 @@ def test_tiny_run_writes_every_file(tiny):
         assert (out / name).is_file(), name
     assert {p.name for p in (out / "figures").iterdir()} == FIGURES
     assert not (out / "calibration").exists()
-    assert not [p for p in out.rglob(".*")], "temporary files left behind"
+    hidden = [p for p in out.rglob(".*") if p.name != LEDGER]
+    assert not hidden, "temporary files left behind"
 
 
 def test_sweep_csv_columns_and_rows(tiny):
@@ -151,13 +153,26 @@ def test_calibration_step_on_the_shipped_synthetic_set(tmp_path):
     assert "SYNTHETIC" in report.summary()
 
 
-def test_rerun_removes_stale_figures_only(tmp_path):
+def test_rerun_removes_stale_figures_only(tiny, tmp_path):
+    """A rerun removes the figures its earlier run wrote and this one does not (another grid's
+    d_l), while they are unchanged; files it did not write (or that were changed since) stay."""
+    import shutil
+
     out = tmp_path / "out"
-    (out / "figures").mkdir(parents=True)
-    stale = out / "figures" / "apex_dl99.png"
-    stale.write_bytes(b"old")
+    shutil.copytree(tiny[0], out)  # an earlier run with d_l = 30, 40
+    stale = out / "figures" / "apex_dl40.png"
+    assert stale.is_file()
+    edited = out / "figures" / "best_leg_dl40.png"
+    edited.write_bytes(b"my own annotated copy")
     mine = out / "figures" / "my_notes.png"
     mine.write_bytes(b"user file")
-    report = reproduce(out, progress=False, grid=TINY, calibration=False)
-    assert not stale.exists() and mine.exists()
+    my_own_kind = out / "figures" / "apex_dl99.png"  # named like ours, but never written by us
+    my_own_kind.write_bytes(b"user file of the same kind")
+    grid = {**TINY, "d_l": np.array([30.0, 35.0])}
+    report = reproduce(out, progress=False, grid=grid, calibration=False)
+    assert not stale.exists()
+    assert edited.read_bytes() == b"my own annotated copy"
+    assert mine.read_bytes() == b"user file"
+    assert my_own_kind.read_bytes() == b"user file of the same kind"
+    assert (out / "figures" / "apex_dl35.png").is_file()
     assert all(p.exists() for p in report.figures)

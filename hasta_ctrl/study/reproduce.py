@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hasta_ctrl.atomic import atomic_path
+from hasta_ctrl.atomic import OutputError, Staging, atomic_path
 
 __all__ = ["ReproduceReport", "reproduce", "check_out_dir"]
 
@@ -78,27 +78,29 @@ class ReproduceReport:
 
 
 def check_out_dir(out_dir) -> Path:
-    """Create ``out_dir`` (and ``figures/`` in it) or raise ``ValueError`` saying why not."""
+    """Raise ``ValueError`` saying why if ``out_dir`` cannot be created or written (nothing is
+    created: the outputs are staged and published at the end, see :func:`reproduce`)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"cannot use {out} as the output folder: it exists and is not a folder")
     for sub in ("figures", "calibration"):
         if (out / sub).exists() and not (out / sub).is_dir():
             raise ValueError(f"cannot use {out}: {out / sub} exists and is not a folder")
+    exists = out.is_dir()
+    probe_dir = Path(os.path.realpath(out))
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    what = "write into" if exists else "create"
+    if not probe_dir.is_dir():
+        raise ValueError(f"cannot create the output folder {out}: {probe_dir} is not a folder")
+    if not os.access(probe_dir, os.W_OK | os.X_OK):
+        raise ValueError(f"cannot {what} the output folder {out}: permission denied")
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"cannot create the output folder {out}: {exc.strerror or exc}") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise ValueError(f"cannot write into the output folder {out}: permission denied")
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=out)
+        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=probe_dir)
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise ValueError(
-            f"cannot write into the output folder {out}: {exc.strerror or exc}"
-        ) from None
+        raise ValueError(f"cannot {what} the output folder {out}: {exc.strerror or exc}") from None
     return out
 
 
@@ -122,6 +124,12 @@ def reproduce(
     ``grid`` replaces Table I's sweep grid (for tests); ``calibration=False`` skips the emulator
     calibration; ``calibration_figures=False`` skips its per-trial figures (about 10 s).
     Raises ``ValueError`` before any work if ``out_dir`` cannot be created or written.
+
+    All or nothing: the files are written into a staging folder and published together at the
+    end (:class:`hasta_ctrl.atomic.Staging`); files in ``out_dir`` that this run does not write
+    are left alone, except its own earlier outputs that it no longer writes. A failure to write
+    (e.g. a full disk) raises :class:`hasta_ctrl.atomic.OutputError` naming the path, and
+    Ctrl-C or SIGTERM raise ``KeyboardInterrupt``; either way ``out_dir`` is left as it was.
     """
     from hasta_ctrl.progress import Progress
     from hasta_ctrl.sim.simulate import simulate
@@ -134,67 +142,90 @@ def reproduce(
     grid = default_grid() if grid is None else grid
     batch = grid_batch(grid)  # invalid grids raise here, before any output
 
-    t0 = time.perf_counter()
-    with Progress(len(batch), "sweep", enabled=None if progress else False) as bar:
-        result = simulate(batch, options, progress=bar.set)
-    frame = result.to_frame()
-    report.sweep_seconds = time.perf_counter() - t0
-    report.n_runs = len(frame)
-    report.status_counts = {str(k): int(v) for k, v in frame["status"].value_counts().items()}
-    best = best_leg_table(frame)
-    report.files["sweep"] = write_table(frame, out / "sweep.csv")
-    report.files["best_leg"] = write_table(best, out / "best_leg.csv")
-
-    portrait = traj = None
-    try:
-        portrait, traj = claims_mod.phase_portrait_runs(options=options)
-        report.files["phase_portrait"] = write_table(portrait, out / "phase_portrait.csv")
-    except Exception as exc:  # noqa: BLE001 - reported, the rest still runs
-        report.errors.append(("phase portrait", _err(exc)))
-
-    try:
-        if portrait is None:
-            raise RuntimeError("no phase-portrait runs")
-        report.claims = claims_mod.evaluate_claims(frame, best, portrait)
-    except Exception as exc:  # noqa: BLE001
-        report.errors.append(("claims", _err(exc)))
-        try:  # the sweep claims do not need the portrait
-            report.claims = claims_mod.evaluate_claims(frame, best, _empty_portrait())[:5]
-        except Exception:  # noqa: BLE001
-            pass
-
-    try:
-        from hasta_ctrl.study import figures
-
-        report.figures = figures.make_all(frame, best, portrait, traj, out / "figures")
-    except Exception as exc:  # noqa: BLE001
-        report.errors.append(("figures", _err(exc)))
-
-    if calibration:
+    # Everything is written into a staging folder and published at the end: a failure, a full
+    # disk, Ctrl-C or SIGTERM leaves `out` as it was (hasta_ctrl.atomic.Staging).
+    with Staging(out) as stage:
+        s = stage.path
         t0 = time.perf_counter()
+        with Progress(len(batch), "sweep", enabled=None if progress else False) as bar:
+            result = simulate(batch, options, progress=bar.set)
+        frame = result.to_frame()
+        report.sweep_seconds = time.perf_counter() - t0
+        report.n_runs = len(frame)
+        report.status_counts = {str(k): int(v) for k, v in frame["status"].value_counts().items()}
+        best = best_leg_table(frame)
+        report.files["sweep"] = write_table(frame, s / "sweep.csv")
+        report.files["best_leg"] = write_table(best, s / "best_leg.csv")
+
+        portrait = traj = None
         try:
-            from hasta_ctrl.params import data_dir
-            from identification.calibration import compare_to_truth, run_calibration
+            portrait, traj = claims_mod.phase_portrait_runs(options=options)
+            report.files["phase_portrait"] = write_table(portrait, s / "phase_portrait.csv")
+        except Exception as exc:  # noqa: BLE001 - reported, the rest still runs
+            _step_failed(report, stage, "phase portrait", exc, s / "phase_portrait.csv")
 
-            emu = data_dir() / "emulator"
-            cal = run_calibration(
-                emu / "manifest.csv",
-                out_dir=out / "calibration",
-                progress=progress,
-                figures=calibration_figures,
-            )
-            report.calibration = compare_to_truth(cal, emu / "truth.json")
-            report.calibration_summary = cal.summary()
-            report.files["calibration"] = out / "calibration"
+        try:
+            if portrait is None:
+                raise RuntimeError("no phase-portrait runs")
+            report.claims = claims_mod.evaluate_claims(frame, best, portrait)
         except Exception as exc:  # noqa: BLE001
-            report.errors.append(("emulator calibration", _err(exc)))
-        report.calibration_seconds = time.perf_counter() - t0
+            _step_failed(report, stage, "claims", exc, s)
+            try:  # the sweep claims do not need the portrait
+                report.claims = claims_mod.evaluate_claims(frame, best, _empty_portrait())[:5]
+            except Exception:  # noqa: BLE001
+                pass
 
-    report.total_seconds = time.perf_counter() - t_start
-    report.files["report"] = _write_text(
-        out / "report.md", _markdown(report, frame, best, grid, portrait, calibration)
-    )
+        try:
+            from hasta_ctrl.study import figures
+
+            report.figures = figures.make_all(frame, best, portrait, traj, s / "figures")
+        except Exception as exc:  # noqa: BLE001
+            _step_failed(report, stage, "figures", exc, s / "figures")
+
+        if calibration:
+            t0 = time.perf_counter()
+            try:
+                from hasta_ctrl.params import data_dir
+                from identification.calibration import compare_to_truth, run_calibration
+
+                emu = data_dir() / "emulator"
+                cal = run_calibration(
+                    emu / "manifest.csv",
+                    out_dir=s / "calibration",
+                    progress=progress,
+                    figures=calibration_figures,
+                )
+                report.calibration = compare_to_truth(cal, emu / "truth.json")
+                report.calibration_summary = cal.summary()
+                report.files["calibration"] = s / "calibration"
+            except Exception as exc:  # noqa: BLE001
+                _step_failed(report, stage, "emulator calibration", exc, s / "calibration")
+            report.calibration_seconds = time.perf_counter() - t0
+
+        # the report names the files where they will be once published
+        report.files = {k: stage.final(v) for k, v in report.files.items()}
+        report.figures = [stage.final(p) for p in report.figures]
+        report.total_seconds = time.perf_counter() - t_start
+        _write_text(s / "report.md", _markdown(report, frame, best, grid, portrait, calibration))
+        report.files["report"] = out / "report.md"
+        stage.publish(last=("report.md",))
     return report
+
+
+def _step_failed(report, stage: Staging, step: str, exc: Exception, into: Path) -> None:
+    """Record a failed step; a failure to write the outputs (a full disk...) ends the run with
+    an error naming where the step was writing (``into``, a path in the staging folder)."""
+    if not stage.owns(exc):
+        report.errors.append((step, _err(exc)))
+        return
+    named = str(stage.path) in f"{exc} {getattr(exc, 'filename', '') or ''}"
+    if isinstance(exc, OutputError) or named:
+        raise exc
+    raise OutputError(
+        f"cannot write the {step} into {stage.final(into)}: {exc.strerror or exc}",
+        exc.errno,
+        stage.final(into),
+    ) from None
 
 
 def _err(exc: BaseException) -> str:
