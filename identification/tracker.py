@@ -62,6 +62,7 @@ _CANDIDATES: tuple[tuple[str | None, str], ...] = (
     (";", ","),
     (";", "."),
     (",", "."),
+    (",", ","),  # comma for both (seen in real exports): full-precision numbers only, see _split
     (" ", "."),
     (" ", ","),
     (_WS, "."),
@@ -81,6 +82,8 @@ class _Fail(Exception):
         self.line = line
         self.what = what
         self.progress = line
+        # columns this candidate saw: of two candidates that got as far, the one seeing more wins
+        self.ncols = 0
 
 
 # --------------------------------------------------------------------------------------- reading
@@ -104,9 +107,10 @@ def read_tracker(path: str | os.PathLike) -> pd.DataFrame:
         lines.pop()
     if not lines:
         raise TrackerFormatError(f"{path}: line 1: file is empty (no header and no data rows)")
-    if lines[0].startswith("#") and lines[0].rstrip(" \t;,").lower() == "#multi:":
-        start = 1
-        if len(lines) == 1:
+    start = _skip_blank(lines, 0)  # blank lines before the header carry nothing
+    if lines[start].startswith("#") and lines[start].rstrip(" \t;,").lower() == "#multi:":
+        start = _skip_blank(lines, start + 1)
+        if start >= len(lines):
             raise TrackerFormatError(f"{path}: line 2: no header and no data after '#multi:'")
     has_tab = any("\t" in line for line in lines)
     best: _Fail | None = None
@@ -116,7 +120,7 @@ def read_tracker(path: str | os.PathLike) -> pd.DataFrame:
         try:
             return _parse(lines, start, delim, decimal, path.stem)
         except _Fail as fail:
-            if best is None or fail.progress > best.progress:
+            if best is None or (fail.progress, fail.ncols) > (best.progress, best.ncols):
                 best = fail
     assert best is not None
     raise TrackerFormatError(f"{path}: line {best.line}: {best.what}")
@@ -159,10 +163,65 @@ def _aligned(lines: list[str], start: int) -> bool:
     return True
 
 
+def _skip_blank(lines: list[str], k: int) -> int:
+    while k < len(lines) and not lines[k].strip():
+        k += 1
+    return k
+
+
 def _split(line: str, delim: str | None) -> list[str]:
     if delim is _WS:
         return line.split()
     return [c.strip() for c in line.split(delim)]
+
+
+def _names(lines: list[str], k: int, delim: str | None) -> list[str]:
+    """The cells of line ``k`` read as a column-name row: split on the delimiter, or on runs of
+    spaces when the row holds no delimiter (nor tab) but the row below does (names aligned
+    with spaces over delimited data rows)."""
+    line = lines[k]
+    if delim is not _WS and delim != " " and delim not in line and "\t" not in line:
+        below = _skip_blank(lines, k + 1)
+        if len(line.split()) > 1 and below < len(lines) and delim in lines[below]:
+            return line.split()
+    return _split(line, delim)
+
+
+_FULL_MANTISSA = re.compile(r"[+\-\u2212]?\d")
+_FULL_REST = re.compile(r"\d+[eE][+\-\u2212]?\d+")
+
+
+def _split_data(line: str, delim: str | None, decimal: str, k: int) -> list[str]:
+    """The cells of a data row. With a comma as both delimiter and decimal separator (Tracker
+    writes that in comma-decimal locales when the comma delimiter is chosen) a number is two
+    comma-separated pieces, which is unambiguous only for full-precision numbers
+    (``−1,555276E1``: one digit, the comma, digits, an exponent) and empty cells; anything else
+    fails this candidate."""
+    if not (delim == "," and decimal == ","):
+        return _split(line, delim)
+    pieces = [p.strip() for p in line.split(",")]
+    cells, i = [], 0
+    while i < len(pieces):
+        if not pieces[i]:
+            cells.append("")
+            i += 1
+        elif (
+            i + 1 < len(pieces)
+            and _FULL_MANTISSA.fullmatch(pieces[i])
+            and _FULL_REST.fullmatch(pieces[i + 1])
+        ):
+            cells.append(f"{pieces[i]},{pieces[i + 1]}")
+            i += 2
+        else:
+            raise _Fail(
+                k + 1, f"cannot split {pieces[i]!r}: a comma is both delimiter and decimal comma"
+            )
+    return cells
+
+
+def _fmt(value) -> str:
+    """A number for a message, as Python writes it (never a numpy repr)."""
+    return repr(float(value))
 
 
 def _number(cell: str, decimal: str) -> float | None:
@@ -185,13 +244,29 @@ def _parse(lines: list[str], start: int, delim: str | None, decimal: str, stem: 
     """Parse under one (delimiter, decimal) candidate; raise _Fail on the first problem."""
     # -- header: a column-name row starting with 't' on the first or second line
     names_at = None
-    for k in (start, start + 1):
-        if k < len(lines) and _split(lines[k], delim)[:1] == ["t"]:
+    second = _skip_blank(lines, start + 1)  # a blank line may separate track and name rows
+    for k in (start, second):
+        if k < len(lines) and _names(lines, k, delim)[:1] == ["t"]:
             names_at = k
             break
     if names_at is None:
         first = _split(lines[start], delim)
         if not any(c and _number(c, decimal) is not None for c in first):
+            for k in (start, second):
+                cells = [c for c in _names(lines, k, delim) if c] if k < len(lines) else []
+                nxt = _skip_blank(lines, k + 1)
+                below = _split(lines[nxt], delim) if nxt < len(lines) else []
+                if (
+                    len(cells) > 1
+                    and all(_number(c, decimal) is None for c in cells)
+                    and any(c and _number(c, decimal) is not None for c in below)
+                ):
+                    shown = ", ".join(cells[:6]) + (", ..." if len(cells) > 6 else "")
+                    raise _Fail(
+                        k + 1,
+                        f"column names {shown} but no time column 't' first (export the "
+                        "track with its t column)",
+                    )
             shown = lines[start] if len(lines[start]) <= 40 else lines[start][:40] + "..."
             raise _Fail(
                 start + 1,
@@ -201,7 +276,7 @@ def _parse(lines: list[str], start: int, delim: str | None, decimal: str, stem: 
         track_cells = None
         data_at = start
     else:
-        names = _split(lines[names_at], delim)
+        names = _names(lines, names_at, delim)
         while names and not names[-1]:
             names.pop()
         for j, name in enumerate(names):
@@ -219,7 +294,7 @@ def _parse(lines: list[str], start: int, delim: str | None, decimal: str, stem: 
         line = lines[k]
         if not line.strip():
             raise _Fail(k + 1, "blank line inside the data")
-        cells = _split(line, delim)
+        cells = _split_data(line, delim, decimal, k)
         if names is not None and len(cells) > ncols:
             extra = cells[ncols:]
             if any(extra):
@@ -254,6 +329,7 @@ def _parse(lines: list[str], start: int, delim: str | None, decimal: str, stem: 
         return _assemble(rows, names, track_cells, delim, stem, start, data_at, hdr_line)
     except _Fail as fail:
         fail.progress = len(lines) + 1  # every row was read: this candidate got furthest
+        fail.ncols = ncols
         raise
 
 
@@ -294,9 +370,11 @@ def _assemble(rows, names, track_cells, delim, stem, start, data_at, hdr_line):
         if (dt <= 0).any():
             i = int(np.flatnonzero(dt <= 0)[0])
             kind = "duplicate time" if dt[i] == 0 else "time goes backwards"
+            hint = _rounding_hint(t, t[i]) if dt[i] == 0 else ""
             raise _Fail(
                 int(rowno[i + 1]),
-                f"{kind}: {t[i + 1]!r} after {t[i]!r} (times must be strictly increasing)",
+                f"{kind}: {_fmt(t[i + 1])} after {_fmt(t[i])} (times must be strictly "
+                f"increasing){hint}",
             )
         columns = []
         for track, j in tnames:
@@ -322,6 +400,42 @@ def _assemble(rows, names, track_cells, delim, stem, start, data_at, hdr_line):
     index = pd.Index(union, dtype="float64", name="t")
     mi = pd.MultiIndex.from_tuples(all_columns, names=["track", "variable"])
     return pd.DataFrame(out, index=index, columns=mi)
+
+
+def _rounding_hint(t: np.ndarray, value: float) -> str:
+    """Why times repeat (at ``value``), when they do because they were rounded: written with so
+    few digits (fixed decimals or significant figures) that neighbouring frames, about
+    ``(t_max - t_min) / (n - 1)`` apart, get the same time."""
+    vals = [float(v) for v in t if np.isfinite(v) and v != 0]
+    if len(vals) < 2 or value == 0:
+        return ""
+    step = (max(vals) - min(vals)) / (len(t) - 1)
+
+    def fewest(fmt) -> int | None:
+        for digits in range(1, 8):
+            if all(float(fmt(v, digits)) == v for v in vals):
+                return digits
+        return None
+
+    decimals = fewest(lambda v, d: f"{v:.{d - 1}f}")
+    decimals = None if decimals is None else decimals - 1
+    figures = fewest(lambda v, d: f"{v:.{d - 1}e}")
+    largest = max(abs(v) for v in vals)
+    whole = max(int(np.floor(np.log10(largest))) + 1, 1)
+    if figures is not None and figures <= 4 and (decimals is None or figures < whole + decimals):
+        how = f"{figures} significant figure{'s' if figures != 1 else ''}"
+        resolution = 10.0 ** (np.floor(np.log10(abs(value))) - figures + 1)
+    elif decimals is not None and decimals <= 3:
+        how = f"{decimals} decimal place{'s' if decimals != 1 else ''}"
+        resolution = 10.0**-decimals
+    else:
+        return ""
+    if resolution < 0.5 * step:
+        return ""
+    return (
+        f"; the times were rounded to {how}, too few to tell neighbouring frames apart: "
+        "export the time column with more digits (Tracker: full precision)"
+    )
 
 
 def _track_names(track_cells, groups, names, delim, stem, line):

@@ -272,7 +272,7 @@ def _raises(path: Path, line: int | None, what: str) -> TrackerFormatError:
         ("t\tx\n0\t1\n2\t2\n1\t3\n", 4, "backwards"),
         ("t\tx\n0\t1\n\t2\n", 3, "no time"),
         ("t\tx\n0\t1\n\n1\t2\n", 3, "blank line"),
-        ("mass_A\nx\ty\n1\t2\n", 1, "starting with 't'"),
+        ("mass_A\nx\ty\n1\t2\n", 2, "column names x, y but no time column 't' first"),
         ("hello world\n", 1, "starting with 't'"),
         ("t\n0\n1\n", 1, "no data columns"),
         ("t\tx\tx\n0\t1\t2\n", 1, "duplicate column 'x'"),

@@ -1,4 +1,7 @@
-"""Property tests for identification.tracker: exact round trips and garbage handling."""
+"""Property tests for identification.tracker: exact round trips and garbage handling.
+
+Derandomized (the same examples on every run, so CI is deterministic); a wider random search
+is run by hand when the reader changes."""
 
 from __future__ import annotations
 
@@ -16,7 +19,10 @@ from hypothesis import strategies as st
 from identification.tracker import TrackerFormatError, read_tracker, write_tracker
 
 SETTINGS = settings(
-    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=150,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
 # Unicode-ish names; no delimiters (tab , ;) since Tracker's own names never hold them
 ALPHABET = "abcxyzXYZθωαβéøÅ中_-.0123456789\u2212"
@@ -144,7 +150,7 @@ def test_repr_round_trip_is_exact(case):
     pd.testing.assert_frame_equal(back, expected(frame, opts["layout"]), check_exact=True)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(cases(exact_times=False), st.sampled_from(["full", "formatted"]))
 def test_full_and_formatted_round_trip_closely(case, number_format):
     opts, frame = case
@@ -245,7 +251,7 @@ def _read_or_format_error(payload: bytes):
         return None
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(st.binary(max_size=400))
 def test_random_bytes_raise_only_format_errors(payload):
     df = _read_or_format_error(payload)
@@ -253,7 +259,7 @@ def test_random_bytes_raise_only_format_errors(payload):
         assert df.index.is_monotonic_increasing and df.index.is_unique
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, derandomize=True)
 @given(st.text(max_size=300) | st.text("0123456789.,;\t -eE\u2212\nt xy", max_size=200))
 def test_random_text_raises_only_format_errors(text):
     df = _read_or_format_error(text.encode("utf-8", "surrogatepass"))
