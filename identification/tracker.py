@@ -23,13 +23,19 @@ Tracker's exports vary by version, export path and locale. :func:`read_tracker` 
   The tracks are aligned on time (outer join, sorted; NaN where a track has no sample).
 
 Delimiter (tab, ``;``, ``,``, a single space, or runs of spaces for aligned columns) and decimal
-separator (``.`` or ``,``; a comma decimal only with tab, ``;`` or space delimiters) are detected
-by trying each candidate in turn and keeping the first under which the header is well formed and
-every data cell is a number or empty. Cells may use E-notation (``1.352E3``), the U+2212 minus,
+separator (``.`` or ``,``) are detected by trying each candidate in turn and keeping the first
+under which the header is well formed and every data cell is a number or empty; when all fail,
+the message comes from the candidate that read furthest (then: that saw the most columns). A
+comma as both delimiter and decimal separator (Tracker writes that in comma-decimal locales) is
+read when every number has full precision (``−1,555276E1``: the pieces pair up one way only);
+otherwise it is refused. A column-name row aligned with spaces over delimited data rows
+(``t       x       y`` over tab-separated rows) is split on the spaces, and blank lines before
+the header are skipped. Cells may use E-notation (``1.352E3``), the U+2212 minus,
 surrounding spaces; an empty cell (or ``NaN``) is NaN, never 0; a row may stop early (the rest is
 NaN) or carry extra empty cells. UTF-8 with or without BOM, LF/CRLF/CR line endings and blank
 lines at the end are accepted. Times must be finite and strictly increasing (a duplicate or
-unsorted time is an error). Anything else raises :class:`TrackerFormatError` naming the file and
+unsorted time is an error; when times repeat because they were written with too few digits, the
+message says so). Anything else raises :class:`TrackerFormatError` naming the file and
 the 1-based line.
 
 :func:`write_tracker` writes those layouts (used by tests and by the synthetic-data generator).
