@@ -148,8 +148,8 @@ def _small_set(folder, K_p_values, K_d_values, m_w=2.0):
 @pytest.mark.parametrize(
     "K_p, K_d, text",
     [
-        ([1500] * 5, [8, 20, 32, 44, 56], "all trials have the same K_p = 1500"),
-        ([1500, 2125, 2750, 3375, 4000], [20] * 5, "all trials have the same K_d = 20"),
+        ([1500] * 4, [8, 20, 32, 44], "all trials have the same K_p = 1500"),
+        ([1500, 2125, 2750, 3375], [20] * 4, "all trials have the same K_d = 20"),
     ],
 )
 def test_gains_that_do_not_vary_are_named_not_a_singular_matrix(K_p, K_d, text, tmp_path, capsys):

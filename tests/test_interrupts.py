@@ -215,14 +215,15 @@ def test_calibrate_on_a_full_disk_exits_2_and_keeps_the_old_result(tmp_path, sma
     folder = tmp_path / "disk"
     folder.mkdir()
 
-    def preexec():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (40_000, 40_000))
+    def preexec():  # fits.csv of 30 trials is about 9 kB
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4_000, 4_000))
 
     out = folder / "cal"
     out.mkdir()
     (out / "fits.csv").write_text("earlier fits\n")
     before = snapshot(out)
     args = ["calibrate-emulator", str(small_manifest), "--out", "cal", "--no-progress"]
+    args.append("--no-figures")
     proc = start(args, folder, preexec)
     code, _, err = finish(proc)
     assert code == 2 and err.count("\n") == 1, err
