@@ -47,6 +47,8 @@ def data_dir() -> Path:
 def load_toml(path: str | Path) -> dict:
     """Read a TOML file, turning every failure into one clear ``ValueError``."""
     path = Path(path)
+    if path.exists() and not path.is_file():  # a folder, a device, a FIFO: never read forever
+        raise ValueError(f"cannot read TOML file {path}: not a regular file")
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)

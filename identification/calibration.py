@@ -473,6 +473,8 @@ class GroundMapping:
         """Read a ``mapping.json``; any malformed file raises a one-line ``ValueError`` naming
         the file and the problem."""
         path = Path(path)
+        if path.exists() and not path.is_file():  # a folder, a device, a FIFO
+            raise ValueError(f"mapping {path}: cannot read (not a regular file)")
         try:
             raw = path.read_bytes()
         except FileNotFoundError:
@@ -534,6 +536,8 @@ def read_manifest(path):
     import pandas as pd
 
     path = Path(path)
+    if path.exists() and not path.is_file():  # a folder, a device, a FIFO
+        raise ValueError(f"manifest {path}: not a regular file")
     try:
         df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
     except FileNotFoundError:

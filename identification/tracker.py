@@ -103,6 +103,8 @@ def read_tracker(path: str | os.PathLike) -> pd.DataFrame:
     that is not a Tracker export, :class:`FileNotFoundError` if ``path`` does not exist.
     """
     path = Path(os.fspath(path))
+    if path.exists() and not path.is_file():  # a folder, a device, a FIFO: never read forever
+        raise TrackerFormatError(f"{path}: line 1: not a regular file")
     try:
         raw = path.read_bytes()
     except FileNotFoundError as exc:

@@ -236,3 +236,22 @@ def test_toe_clearance_option_adds_the_last_hops_toe_clearance(in_tmp, capsys):
         assert row.status == "ok" and row.last_toe_clearance_m > 0
         assert row.last_toe_clearance_m == pytest.approx(last.toe_clearance_m, rel=1e-12)
         assert np.isclose(row.last_toe_clearance_m, hops["toe_clearance_m"].iloc[-1])
+
+
+# ------------------------------------------------------------------ inputs that never end
+def test_inputs_that_are_not_regular_files_are_refused_unread(tmp_path, capsys):
+    """A FIFO or a device (``--grid /dev/zero``) used to be read until memory ran out."""
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for argv, text in (
+        (["sweep", "--grid", str(fifo), "--no-progress"], "not a regular file"),
+        (["ground-gains", "--mapping", str(fifo), "--k-g", "1", "--d-g", "1"], "not a regular"),
+        (["calibrate-emulator", str(fifo), "--out", str(tmp_path / "c")], "not a regular file"),
+    ):
+        assert main(argv) == 2
+        _one_line_error(capsys, text, str(fifo))
+    from identification.tracker import TrackerFormatError, read_tracker
+
+    with pytest.raises(TrackerFormatError, match="not a regular file"):
+        read_tracker(fifo)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pipe"]
