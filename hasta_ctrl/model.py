@@ -26,7 +26,7 @@ estimator) takes its matrices from here.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, lru_cache
 
 import casadi as ca
 import numpy as np
@@ -42,6 +42,17 @@ __all__ = [
     "affine_matrices",
     "evaluate",
     "batch_terms",
+    "ROBOT_STATE_NAMES",
+    "ROBOT_PARAM_NAMES",
+    "ROBOT_MODES",
+    "RETRACTED",
+    "RELEASED",
+    "FREE",
+    "CONTACT",
+    "RobotModel",
+    "robot_model",
+    "robot_theta",
+    "robot_terms",
 ]
 
 STATE_NAMES = ("x_b", "v_b", "x_t", "v_t")
@@ -267,3 +278,231 @@ def batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
             arr = arr[:, 0]
         result[name] = np.ascontiguousarray(arr)
     return result
+
+
+# ---------------------------------------------------------------------------------------------
+# The robot's physics: contact and actuation as separate modes (docs/model.md, "robot physics").
+
+#: State of the robot physics: the hopper's four plus the plate height ``r`` and velocity ``v_r``.
+ROBOT_STATE_NAMES = ("x_b", "v_b", "x_t", "v_t", "r", "v_r")
+#: Parameters of the robot physics: :data:`PARAM_NAMES` plus the plate mass ``m_p`` [kg].
+ROBOT_PARAM_NAMES = PARAM_NAMES + ("m_p",)
+#: Tendon states (the leg spring's rest length is ``l - p`` retracted, ``l`` released).
+RETRACTED, RELEASED = 0, 1
+#: Contact states of the robot physics.
+FREE, CONTACT = 0, 1
+#: The four modes, numbered ``2 * contact + tendon``.
+ROBOT_MODES = ("free_retracted", "free_released", "contact_retracted", "contact_released")
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """Symbols and ``casadi.Function``s of the robot physics (four affine modes).
+
+    State ``z = [x_b, v_b, x_t, v_t, r, v_r]``, parameters ``theta`` in
+    :data:`ROBOT_PARAM_NAMES` order. With ``p = sqrt(2 E_in / k_l)`` and the tendon's rest
+    length ``L`` (``l - p`` retracted, ``l`` released)::
+
+        F_l = k_l (L - (x_b - x_t)) - d_l (v_b - v_t),    F_g = -k_g x_t - d_g v_t
+        free:     m_b v_b' = F_l - m_b g,   m_t v_t' = -F_l - m_t g
+                  plate, massless (m_p = 0): k_g r + d_g r' = 0  (r' = -kappa r, kappa = k_g/d_g;
+                  v_r' = -kappa v_r keeps v_r = r'; with d_g = 0 the plate stays where it is)
+                  plate with mass:           r' = v_r,  m_p v_r' = -k_g r - d_g v_r
+        contact:  (r, v_r) = (x_t, v_t);  m_b v_b' = F_l - m_b g,
+                  (m_t + m_p) v_t' = -F_l + F_g - m_t g   (the plate's rest at 0 holds its weight)
+
+    Guards: contact starts when ``x_t - r`` falls through 0; it ends when the plate's force on
+    the toe ``F_c = F_g + m_p (F_l + m_t g - F_g) / (m_t + m_p)`` (``= F_g`` for a massless
+    plate) falls through 0. At a contact start the toe and plate velocities merge (a plastic
+    impact, ``v = (m_t v_t + m_p v_r) / (m_t + m_p)``, no loss with ``m_p = 0``).
+
+    Functions (``(z, theta) -> ...``): ``f[mode]`` (vector fields, ``mode`` in
+    :data:`ROBOT_MODES` order), ``contact_start``, ``contact_force[tendon]``, ``energy[tendon]``
+    (kinetic + gravity from height 0 + leg spring at ``L`` + plate ``k_g r^2/2 + m_p v_r^2/2``),
+    ``tendon_switch`` (the spring energy gained when the rest length goes from ``l - p`` to
+    ``l``), ``impact`` and ``separate`` (the state maps at a contact start and end; the latter
+    puts a massless plate on its relaxation, ``v_r = -kappa r``); ``terms_stacked`` (every
+    numeric piece the simulator needs, see :func:`robot_terms`).
+    """
+
+    z: ca.SX
+    theta: ca.SX
+    f: tuple
+    contact_start: ca.Function
+    contact_force: tuple
+    energy: tuple
+    tendon_switch: ca.Function
+    impact: ca.Function
+    separate: ca.Function
+    terms_stacked: ca.Function
+    term_shapes: tuple  # (name, shape) of each piece of terms_stacked, in order
+
+
+@cache
+def robot_model() -> RobotModel:
+    """Build the robot-physics model once (cached)."""
+    n = len(ROBOT_STATE_NAMES)
+    z = ca.SX.sym("z", n)
+    theta = ca.SX.sym("theta", len(ROBOT_PARAM_NAMES))
+    x_b, v_b, x_t, v_t, r, v_r = (z[i] for i in range(n))
+    m_b, m_t, l, g, k_l, d_l, k_g, d_g, e_in, m_p = (
+        theta[i] for i in range(len(ROBOT_PARAM_NAMES))
+    )
+    p = ca.sqrt(2 * e_in / k_l)
+    rest = (l - p, l)  # RETRACTED, RELEASED
+    leg_length = x_b - x_t
+    leg_rate = v_b - v_t
+    f_ground = -k_g * x_t - d_g * v_t
+    massive = m_p > 0
+    m_p_safe = ca.if_else(massive, m_p, 1.0)  # no division by zero in the unused branch
+    kappa = ca.if_else(d_g > 0, k_g / ca.if_else(d_g > 0, d_g, 1.0), 0.0)
+    plate_free = ca.vertcat(
+        ca.if_else(massive, v_r, -kappa * r),
+        ca.if_else(massive, (-k_g * r - d_g * v_r) / m_p_safe, -kappa * v_r),
+    )
+    m_toe = m_t + m_p
+
+    fields_, forces, energies = [], [], []
+    for tendon in (RETRACTED, RELEASED):
+        f_leg = k_l * (rest[tendon] - leg_length) - d_l * leg_rate
+        a_body = f_leg / m_b - g
+        free = ca.vertcat(v_b, a_body, v_t, -f_leg / m_t - g, plate_free)
+        a_toe = (-f_leg + f_ground - m_t * g) / m_toe
+        contact = ca.vertcat(v_b, a_body, v_t, a_toe, v_t, a_toe)
+        fields_.append((free, contact))
+        forces.append(f_ground + m_p * (f_leg + m_t * g - f_ground) / m_toe)
+        energies.append(
+            0.5 * m_b * v_b**2
+            + 0.5 * m_t * v_t**2
+            + 0.5 * m_p * v_r**2
+            + m_b * g * x_b
+            + m_t * g * x_t
+            + 0.5 * k_l * (rest[tendon] - leg_length) ** 2
+            + 0.5 * k_g * r**2
+        )
+    f_modes = (fields_[0][0], fields_[1][0], fields_[0][1], fields_[1][1])
+    for name, f in zip(ROBOT_MODES, f_modes, strict=True):
+        if not ca.is_linear(f, z):  # pragma: no cover - a guard on future edits
+            raise AssertionError(f"robot mode {name} is not affine in the state")
+    switch = (
+        0.5 * k_l * (rest[RELEASED] - leg_length) ** 2
+        - 0.5 * k_l * (rest[RETRACTED] - leg_length) ** 2
+    )
+    v_merged = (m_t * v_t + m_p * v_r) / m_toe
+    impact = ca.vertcat(x_b, v_b, x_t, v_merged, x_t, v_merged)
+    separate = ca.vertcat(x_b, v_b, x_t, v_t, r, ca.if_else(massive, v_r, -kappa * r))
+    zero = ca.SX.zeros(n)
+
+    def fn(name, expr):
+        return ca.Function(name, [z, theta], [expr], ["z", "theta"], [name])
+
+    pieces: list[tuple[str, ca.SX, tuple]] = []
+
+    def affine(key, expr):  # matrix (n, n) (column-major vec) and offset (n,)
+        pieces.append((key + "_A", ca.vec(ca.jacobian(expr, z)), (n, n)))
+        pieces.append((key + "_b", ca.substitute(expr, z, zero), (n,)))
+
+    def linear(key, expr):  # w . z + w0
+        pieces.append((key + "_w", ca.jacobian(expr, z).T, (n,)))
+        pieces.append((key + "_w0", ca.substitute(expr, z, zero), ()))
+
+    def quadratic(key, expr):  # z.H.z/2 + h.z + e0
+        hess, grad = ca.hessian(expr, z)
+        pieces.append((key + "_H", ca.vec(hess), (n, n)))
+        pieces.append((key + "_h", ca.substitute(grad, z, zero), (n,)))
+        pieces.append((key + "_e0", ca.substitute(expr, z, zero), ()))
+
+    for name, f in zip(ROBOT_MODES, f_modes, strict=True):
+        affine(name, f)
+    affine("impact", impact)
+    affine("separate", separate)
+    linear("contact_start", x_t - r)
+    linear("contact_force_retracted", forces[RETRACTED])
+    linear("contact_force_released", forces[RELEASED])
+    linear("leg_rate", leg_rate)
+    linear("plate_rate", v_r)
+    quadratic("energy_retracted", energies[RETRACTED])
+    quadratic("energy_released", energies[RELEASED])
+    quadratic("tendon_switch", switch)
+    quadratic("plate_energy", 0.5 * k_g * r**2 + 0.5 * m_p * v_r**2)
+    for key, expr in (("leg_damping", d_l), ("plate_damping", d_g), ("rest_retracted", l - p)):
+        pieces.append((key, expr, ()))
+    stacked = ca.Function(
+        "robot_terms_stacked", [theta], [ca.densify(ca.vertcat(*(e for _, e, _ in pieces)))]
+    )
+    return RobotModel(
+        z=z,
+        theta=theta,
+        f=tuple(fn("f_" + name, f) for name, f in zip(ROBOT_MODES, f_modes, strict=True)),
+        contact_start=fn("contact_start", x_t - r),
+        contact_force=tuple(
+            fn(f"contact_force_{t}", forces[i]) for i, t in enumerate(("retracted", "released"))
+        ),
+        energy=tuple(
+            fn(f"energy_{t}", energies[i]) for i, t in enumerate(("retracted", "released"))
+        ),
+        tendon_switch=fn("tendon_switch", switch),
+        impact=fn("impact", impact),
+        separate=fn("separate", separate),
+        terms_stacked=stacked,
+        term_shapes=tuple((name, shape) for name, _, shape in pieces),
+    )
+
+
+def robot_theta(params, plate_mass_kg: float | np.ndarray = 0.0) -> np.ndarray:
+    """``(N, 10)`` robot-physics parameters (:data:`ROBOT_PARAM_NAMES`) from a ``ParamBatch``,
+    a ``HopParams`` or a sequence of them, and the plate mass [kg] (scalar or per run)."""
+    from hasta_ctrl.params import ParamBatch
+
+    theta = (
+        params.theta if isinstance(params, ParamBatch) else np.atleast_2d(theta_from_params(params))
+    )
+    m_p = np.broadcast_to(np.asarray(plate_mass_kg, dtype=float), (theta.shape[0],))
+    return np.column_stack([theta, m_p])
+
+
+_TERMS_CHUNK = 64
+
+
+@lru_cache(maxsize=16)
+def _mapped_robot_terms(n: int) -> ca.Function:
+    return robot_model().terms_stacked.map(n)
+
+
+def robot_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
+    """Every numeric piece of the robot physics for a batch ``theta`` ``(N, 10)``, from one
+    evaluation of the model's stacked terms (mapped over the batch).
+
+    Keys: per mode in :data:`ROBOT_MODES` and for the state maps ``impact``, ``separate``:
+    ``<key>_A`` ``(N, 6, 6)`` and ``<key>_b`` ``(N, 6)`` (``z' = A z + b``, ``z+ = A z + b``);
+    for the guards and rates ``contact_start``, ``contact_force_retracted``,
+    ``contact_force_released``, ``leg_rate``, ``plate_rate``: ``<key>_w`` ``(N, 6)`` and
+    ``<key>_w0`` ``(N,)``; for the quadratics ``energy_retracted``, ``energy_released``,
+    ``tendon_switch``, ``plate_energy``: ``<key>_H`` ``(N, 6, 6)``, ``<key>_h``, ``<key>_e0``;
+    and ``leg_damping``, ``plate_damping``, ``rest_retracted`` ``(N,)``.
+    """
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    n = theta.shape[0]
+    model = robot_model()
+    sizes = [int(np.prod(shape)) for _, shape in model.term_shapes]
+    table = np.empty((n, sum(sizes)))
+    theta_c = np.ascontiguousarray(theta)
+    # Evaluated in chunks of a cached mapped Function: building ``map(n)`` costs O(n) (0.2 s
+    # for 5616 runs), a chunk's map is built once. Each column is evaluated on its own, so the
+    # chunking changes no number.
+    for lo in range(0, n, _TERMS_CHUNK):
+        hi = min(n, lo + _TERMS_CHUNK)
+        buf, evaluate_now = _mapped_robot_terms(hi - lo).buffer()
+        buf.set_arg(0, memoryview(theta_c[lo:hi]))
+        buf.set_res(0, memoryview(table[lo:hi]))
+        evaluate_now()
+    out, start = {}, 0
+    for (name, shape), size in zip(model.term_shapes, sizes, strict=True):
+        arr = table[:, start : start + size]
+        start += size
+        if len(shape) == 2:  # column-major vec -> (N, k, k)
+            arr = arr.reshape(n, shape[1], shape[0]).transpose(0, 2, 1)
+        elif not shape:
+            arr = arr[:, 0]
+        out[name] = np.ascontiguousarray(arr)
+    return out

@@ -69,12 +69,22 @@ HOP_FIELDS = (
 )
 
 
+#: The two physics (docs/model.md): the paper's model and the robot's (contact and actuation
+#: as separate modes, :mod:`hasta_ctrl.sim.robot`).
+PHYSICS = ("paper", "robot")
+
+
 @dataclass(frozen=True)
 class SimOptions:
     """Simulation settings (SI units).
 
-    ``robot_guards=True`` uses the hardware's guards: touchdown from the toe touch sensor (toe at
-    the ground, the same as the simulation guard) and lift-off ``liftoff_delay_s`` after touchdown.
+    ``physics``: ``"paper"`` (default; the paper's sticky stance, lift-off when the leg reaches
+    ``l``) or ``"robot"`` (contact and actuation as separate modes, a relaxing plate, the robot's
+    touch sensor and 150 ms timer; :mod:`hasta_ctrl.sim.robot`). ``plate_mass_kg`` (robot physics
+    only, default 0: a massless plate) gives the plate a mass driven by the ground's PD force.
+    ``robot_guards=True`` (paper physics only) uses the hardware's guards: touchdown from the toe
+    touch sensor (toe at the ground, the same as the simulation guard) and lift-off
+    ``liftoff_delay_s`` after touchdown, with the paper's sticky stance.
     ``fixed_hops=N`` runs exactly ``N`` counted hops (no convergence stop; status ``ok`` unless the
     run fails). ``toe_clearance=False`` skips the toe-clearance search (NaN) for speed.
     """
@@ -89,15 +99,33 @@ class SimOptions:
     liftoff_delay_s: float = 0.150
     fixed_hops: int | None = None
     toe_clearance: bool = True
+    physics: str = "paper"
+    plate_mass_kg: float = 0.0
 
     def __post_init__(self):
+        if self.physics not in PHYSICS:
+            raise ValueError(
+                f"SimOptions.physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}"
+            )
+        m_p = self.plate_mass_kg
+        if isinstance(m_p, bool) or not isinstance(m_p, int | float) or not m_p >= 0:
+            raise ValueError(f"SimOptions.plate_mass_kg must be a non-negative number, got {m_p!r}")
+        if m_p == float("inf"):
+            raise ValueError(f"SimOptions.plate_mass_kg must be finite, got {m_p!r}")
+        if self.physics == "paper" and m_p != 0:
+            raise ValueError("SimOptions.plate_mass_kg applies to the robot physics only")
+        if self.physics == "robot" and self.robot_guards is True:
+            raise ValueError(
+                "SimOptions.robot_guards applies to the paper physics only (the robot physics "
+                "always uses the robot's touch sensor and timer)"
+            )
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name in ("robot_guards", "toe_clearance"):
                 if not isinstance(v, bool):
                     raise ValueError(f"SimOptions.{f.name} must be True or False, got {v!r}")
                 continue
-            if v is None:
+            if v is None or f.name in ("physics", "plate_mass_kg"):
                 continue
             if (
                 isinstance(v, bool)
@@ -163,15 +191,19 @@ class BatchResult:
         rows = np.arange(len(self))
         has = self.hops > 0
         names = ["toe_clearance_m"] if self.options.toe_clearance else []
-        for name in names + [
-            "stance_duration_s",
-            "flight_duration_s",
-            "E_injected_touchdown_J",
-            "E_injected_liftoff_J",
-            "E_leg_damper_J",
-            "E_ground_damper_J",
-            "E_ground_spring_left_J",
-        ]:
+        if self.options.physics == "robot":
+            from hasta_ctrl.sim.robot import ROBOT_LAST_FIELDS as per_hop
+        else:
+            per_hop = [
+                "stance_duration_s",
+                "flight_duration_s",
+                "E_injected_touchdown_J",
+                "E_injected_liftoff_J",
+                "E_leg_damper_J",
+                "E_ground_damper_J",
+                "E_ground_spring_left_J",
+            ]
+        for name in names + list(per_hop):
             data["last_" + name] = np.where(has, self.hop[name][rows, last], np.nan)
         data["cycle_apexes_m"] = [
             ";".join(f"{a:.12g}" for a in self.cycle_apexes(i)) for i in range(len(self))
@@ -187,9 +219,10 @@ class BatchResult:
         n, h = self.hop["apex_m"].shape
         run = np.repeat(np.arange(n), h)
         hop = np.tile(np.arange(h), n)
-        keep = np.isfinite(self.hop["t_flight_start_s"].ravel())
+        start = "t_start_s" if self.options.physics == "robot" else "t_flight_start_s"
+        keep = np.isfinite(self.hop[start].ravel())
         data = {"run": run[keep], "hop": hop[keep]}
-        for name in HOP_FIELDS:
+        for name in self.hop:
             if name != "toe_clearance_m" or self.options.toe_clearance:
                 data[name] = self.hop[name].ravel()[keep]
         return pd.DataFrame(data)
@@ -277,7 +310,9 @@ def simulate(
     params, options: SimOptions | None = None, *, progress=None, on_phase=None
 ) -> BatchResult:
     """Simulate every run of ``params`` (a :class:`ParamBatch`, a ``HopParams`` or a sequence of
-    them) to steady state or failure. A batch never fails because one run did.
+    them) to steady state or failure, with the physics of ``options`` (paper by default; the
+    robot's: :func:`hasta_ctrl.sim.robot.simulate_robot`). A batch never fails because one run
+    did.
 
     ``progress(finished_runs)`` is called after every hop round. ``on_phase(idx, mode, t0, phase,
     duration)`` is called for every phase solved (``mode`` 0 flight, 1 stance; ``phase`` the
@@ -287,6 +322,11 @@ def simulate(
     options = options or SimOptions()
     if not isinstance(params, ParamBatch):
         params = ParamBatch.from_params(params)
+    if options.physics == "robot":
+        from hasta_ctrl.sim.robot import simulate_robot
+
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return simulate_robot(params, options, progress=progress, on_phase=on_phase)
     # An extreme run may overflow; its status checks catch that (numerical, with the reason), so
     # the floating-point warnings would only be noise beside the other runs' results.
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):

@@ -1,0 +1,224 @@
+"""The single-run plant (hasta_ctrl.sim.plant) against simulate() and the solve_ivp reference."""
+
+import math
+
+import numpy as np
+import pytest
+
+from hasta_ctrl.params import HopParams, ParameterError
+from hasta_ctrl.sim.plant import Plant, PlantError
+from hasta_ctrl.sim.reference_robot import reference_robot_run
+from hasta_ctrl.sim.robot import ROBOT_HOP_FIELDS
+from hasta_ctrl.sim.simulate import HOP_FIELDS, SimOptions, simulate
+
+#: The paper's hardware example (Fig. 3): k_l 4279, k_g 4420, d_g 35.2, E_in 0.97.
+HARDWARE = dict(k_l=4279.0, d_l=35.0, k_g=4420.0, d_g=35.2, E_in=0.97)
+#: A stiff leg on hard, heavily damped ground: the tendon retracts while the toe is still on the
+#: plate, the toe leaves it and lands again in every hop (a bounce; found by a random search).
+BOUNCY = dict(k_l=5378.3, d_l=38.25, k_g=5079.3, d_g=69.2, E_in=1.0, h0=0.02)
+
+
+def _params(**kw):
+    return HopParams.from_values(**kw)
+
+
+def _same_records(plant_hops, result, fields, atol=0.0):
+    assert len(plant_hops) >= 2
+    for rec in plant_hops:
+        k = rec.index
+        if k >= result.hop["apex_m"].shape[1]:
+            break
+        for name in fields:
+            a, b = rec.values[name], result.hop[name][0, k]
+            if math.isnan(a) and math.isnan(b):
+                continue
+            assert abs(a - b) <= atol, (k, name, a, b)
+
+
+@pytest.mark.parametrize(
+    "physics, plate_mass",
+    [("robot", 0.0), ("robot", 0.4), ("paper", 0.0)],
+)
+def test_builtin_controller_reproduces_simulate(physics, plate_mass):
+    hp = _params(**HARDWARE)
+    opts = SimOptions(physics=physics, plate_mass_kg=plate_mass, fixed_hops=12)
+    result = simulate(hp, opts)
+    plant = Plant(hp, opts)
+    # stepped in uneven pieces, with samples: the steps do not change the numbers
+    t = 0.0
+    for dt in np.r_[np.full(700, 1e-3), np.full(80, 0.037)]:
+        t += dt
+        plant.advance_to(t, sample_times=[t])
+    fields = ROBOT_HOP_FIELDS if physics == "robot" else HOP_FIELDS
+    assert len(plant.hops) >= 13
+    _same_records(plant.hops, result, fields, atol=1e-12)
+    assert plant.hops[3].apex_m == result.hop["apex_m"][0, 3]  # same code: the same numbers
+
+
+def test_plant_on_random_runs_matches_simulate_hop_for_hop():
+    rng = np.random.default_rng(4)
+    for _ in range(4):
+        hp = _params(
+            k_l=rng.uniform(2500, 6000),
+            d_l=rng.uniform(5, 45),
+            k_g=rng.uniform(2000, 6000),
+            d_g=rng.uniform(3, 80),
+            E_in=rng.uniform(0.7, 2.2),
+            h0=rng.uniform(0.01, 0.1),
+        )
+        m_p = float(rng.choice([0.0, 0.3]))
+        opts = SimOptions(physics="robot", plate_mass_kg=m_p, fixed_hops=8)
+        result = simulate(hp, opts)
+        plant = Plant(hp, opts)
+        plant.advance_to(result.hop["t_touchdown_s"][0, 8])
+        _same_records(plant.hops, result, ROBOT_HOP_FIELDS, atol=1e-12)
+
+
+def test_events_and_samples_against_the_reference():
+    """Contact starts and ends, retractions, apexes and 1 kHz samples against solve_ivp with
+    hand-typed equations (bounces included)."""
+    hp = _params(**BOUNCY)
+    times = np.arange(1, 1801) / 1000.0
+    ref = reference_robot_run(hp, fixed_hops=5, sample_times=times, max_step=2e-4)
+    plant = Plant(hp)
+    step = plant.advance_to(1.8, sample_times=times)
+    kinds = [e.kind for e in step.events]
+    assert kinds.count("contact_start") >= 1, "the case should bounce"
+    starts = [e.t_s for e in step.events if e.kind in ("touchdown", "contact_start")]
+    ends = [e.t_s for e in step.events if e.kind == "contact_end"]
+    retracts = [e.t_s for e in step.events if e.kind == "retract"]
+    n = min(len(starts), len(ref.contact_starts_s))
+    assert n >= 6
+    np.testing.assert_allclose(starts[:n], ref.contact_starts_s[:n], rtol=0, atol=1e-9)
+    m = min(len(ends), len(ref.contact_ends_s))
+    np.testing.assert_allclose(ends[:m], ref.contact_ends_s[:m], rtol=0, atol=1e-9)
+    m = min(len(retracts), len(ref.retract_times_s))
+    np.testing.assert_allclose(retracts[:m], ref.retract_times_s[:m], rtol=0, atol=1e-9)
+    apexes = [h.apex_m for h in plant.hops if h.index >= 1]
+    k = min(len(apexes), len(ref.apexes_m))
+    np.testing.assert_allclose(apexes[:k], ref.apexes_m[:k], rtol=0, atol=1e-9)
+    rs = ref.samples
+    k = len(rs["t"])
+    assert k > 1000
+    np.testing.assert_array_equal(step.samples.contact[:k], rs["contact"])
+    for col in (0, 2, 4):  # positions (and the plate)
+        np.testing.assert_allclose(step.samples.z[:k, col], rs["z"][:, col], rtol=0, atol=1e-9)
+    for col in (1, 3):
+        np.testing.assert_allclose(step.samples.z[:k, col], rs["z"][:, col], rtol=0, atol=1e-7)
+
+
+def test_external_controller_mirroring_the_builtin_one():
+    """Release at each sensed touchdown, retract 150 ms later: the built-in controller's hops."""
+    hp = _params(**HARDWARE)
+    builtin = Plant(hp)
+    builtin.advance_to(3.0)
+    ext = Plant(hp, controller="external")
+    due = None
+    while ext.t_s < 3.0:
+        step = ext.advance_to(min(3.0, due) if due is not None else 3.0, until="touchdown")
+        if step.events and step.events[-1].kind == "touchdown":
+            assert not ext.released and ext.contact
+            ext.release()
+            due = ext.t_s + 0.150
+        elif due is not None and ext.t_s == due:
+            ext.retract()
+            due = None
+    assert len(ext.hops) == len(builtin.hops) >= 10
+    for a, b in zip(builtin.hops, ext.hops, strict=True):
+        for name in ROBOT_HOP_FIELDS:
+            x, y = a.values[name], b.values[name]
+            assert (math.isnan(x) and math.isnan(y)) or abs(x - y) < 1e-12, name
+
+
+def test_external_controller_that_never_releases_rests_on_the_plate():
+    plant = Plant(_params(**HARDWARE), controller="external")
+    step = plant.advance_to(4.0)
+    assert [e.kind for e in step.events][:1] == ["touchdown"]
+    assert plant.contact and not plant.released
+    # at rest on the plate: leg at l - p under the body's weight, toe on the deflected plate
+    z = plant.z
+    assert abs(z[1]) < 1e-6 and abs(z[3]) < 1e-6
+    assert z[4] == z[2] < 0
+    assert plant.hops[0].index == 0  # the release interval was recorded at the touchdown
+    with pytest.raises(ValueError, match="external"):
+        Plant(_params(**HARDWARE)).release()
+
+
+def test_set_leg_and_set_ground_converge_to_the_new_steady_state():
+    hp = _params(**HARDWARE)
+    plant = Plant(hp)
+    plant.advance_to(2.0)
+    plant.set_leg(k_l=5341.0)
+    plant.set_ground(k_g=3410.8, d_g=17.1)
+    assert plant.params.precompression_m == pytest.approx(math.sqrt(2 * 0.97 / 5341.0))
+    plant.advance_to(16.0)
+    new = _params(**{**HARDWARE, "k_l": 5341.0, "k_g": 3410.8, "d_g": 17.1})
+    steady = simulate(new, SimOptions(physics="robot"))
+    assert steady.status[0] == "ok"
+    last = [h.apex_m for h in plant.hops[-10:]]
+    assert np.ptp(last) < 1e-9
+    assert abs(np.mean(last) - steady.apex_m[0]) < 1e-9
+    # the energy account, with the jump the changes caused, closes hop by hop
+    for a, b in zip(plant.hops[1:-1], plant.hops[2:], strict=False):
+        v = a.values
+        lhs = b.values["E_mech_start_J"] - v["E_mech_start_J"]
+        rhs = (
+            v["E_tendon_release_J"]
+            + v["E_tendon_retract_J"]
+            + v["E_parameter_change_J"]
+            - v["E_impact_J"]
+            - v["E_leg_damper_J"]
+            - v["E_ground_damper_J"]
+        )
+        assert abs(lhs - rhs) < 1e-10
+
+
+def test_paper_physics_plant_and_its_limits():
+    hp = _params(**HARDWARE)
+    plant = Plant(hp, physics="paper")
+    step = plant.advance_to(1.0, sample_times=np.linspace(0.01, 1.0, 100))
+    assert {e.kind for e in step.events} == {"touchdown", "release", "contact_end", "retract"}
+    # flight: plate at 0; stance: the ground surface follows the toe
+    s = step.samples
+    assert (s.z[~s.contact, 4] == 0).all() and (s.z[s.contact, 4] == s.z[s.contact, 2]).all()
+    with pytest.raises(ValueError, match="external controller needs the robot physics"):
+        Plant(hp, physics="paper", controller="external")
+    failing = Plant(_params(k_l=5000.0, d_l=35.0, k_g=2400.0, d_g=75.0, E_in=1.0), physics="paper")
+    with pytest.raises(PlantError, match="no_liftoff"):
+        failing.advance_to(5.0)
+
+
+def test_bad_input_is_refused_clearly():
+    plant = Plant(_params(**HARDWARE))
+    plant.advance_to(0.5)
+    with pytest.raises(ValueError, match="before the plant's time"):
+        plant.advance_to(0.4)
+    with pytest.raises(ValueError, match=r"sample_times must lie in \(t, t_end\]"):
+        plant.advance_to(0.6, sample_times=[0.5])
+    with pytest.raises(ValueError, match="increasing"):
+        plant.advance_to(0.6, sample_times=[0.58, 0.55])
+    with pytest.raises(ValueError, match="unknown event kind"):
+        plant.advance_to(0.6, until="lift-off")
+    with pytest.raises(ValueError, match="t_end must be finite"):
+        plant.advance_to(float("nan"))
+    with pytest.raises(ParameterError, match="k_l must be positive"):
+        plant.set_leg(k_l=-1.0)
+    with pytest.raises(ParameterError, match="pre-compression"):
+        plant.set_leg(E_in=100.0)
+    assert plant.params.leg.k_l == 4279.0 and plant.t_s == 0.5
+    with pytest.raises(ValueError, match="disagrees"):
+        Plant(_params(**HARDWARE), SimOptions(physics="paper"), physics="robot")
+    with pytest.raises(ValueError, match="controller must be"):
+        Plant(_params(**HARDWARE), controller="pi")
+
+
+def test_sample_views_match_the_sensor_log_names():
+    plant = Plant(_params(**HARDWARE))
+    step = plant.advance_to(0.5, sample_times=np.arange(1, 501) / 1000)
+    s = step.samples
+    assert len(s) == 500
+    np.testing.assert_array_equal(s.touch, s.contact.astype(np.int8))
+    np.testing.assert_allclose(s.leg_compression_m, 0.0975 - (s.z[:, 0] - s.z[:, 2]))
+    assert s.touch.sum() > 50 and (s.touch == 0).sum() > 50
+    # leg compression during the release drop is the pre-compression p
+    assert s.leg_compression_m[0] == pytest.approx(plant.params.precompression_m, abs=1e-12)
