@@ -13,7 +13,15 @@ import os
 from dataclasses import dataclass
 from functools import cache
 
-__all__ = ["Kernels", "kernels", "select", "pointer", "MAX_MODES"]
+__all__ = [
+    "Kernels",
+    "kernels",
+    "select",
+    "pointer",
+    "MAX_MODES",
+    "FlightArrays",
+    "StanceArrays",
+]
 
 #: Most modes per functional the kernels take (``MAXM`` in _march.c; the hopper has 1 or 2).
 MAX_MODES = 16
@@ -26,6 +34,21 @@ class Kernels:
     first_crossing: ctypes._CFuncPtr
     square_integral: ctypes._CFuncPtr
     maximum: ctypes._CFuncPtr
+    robot_plan: ctypes._CFuncPtr | None = None  # the robot physics' fused phase kernels
+    robot_finish: ctypes._CFuncPtr | None = None
+    robot_phase: ctypes._CFuncPtr | None = None
+
+
+class FlightArrays(ctypes.Structure):
+    """Pointers to one flight basis's arrays (``FlightArrays`` in _march.c)."""
+
+    _fields_ = [(name, _PTR) for name in ("T", "Tinv", "q_eq", "a_cm", "W", "Vinv", "lam")]
+
+
+class StanceArrays(ctypes.Structure):
+    """Pointers to one stance basis's arrays (``StanceArrays`` in _march.c)."""
+
+    _fields_ = [(name, _PTR) for name in ("V", "Vinv", "lam", "z_eq")]
 
 
 @cache
@@ -60,7 +83,27 @@ def kernels() -> Kernels | None:
     si.restype = None
     mx.argtypes = [_LONG, _LONG, _PTR, _PTR, _PTR, _PTR, _PTR, _PTR, _DBL, _LONG, _PTR, _PTR]
     mx.restype = None
-    return Kernels(first_crossing=fc, square_integral=si, maximum=mx)
+    rp = getattr(lib, "hasta_robot_plan", None)
+    rf = getattr(lib, "hasta_robot_finish", None)
+    rph = getattr(lib, "hasta_robot_phase", None)
+    if rp is not None and rf is not None and rph is not None:
+        rph.argtypes = [_LONG] + [_PTR] * 5 + [_LONG, _PTR, _LONG] + [_PTR] * 5 + [_LONG, _LONG]
+        rph.argtypes += [_PTR] * 3
+        rph.restype = None
+        rp.argtypes = [_LONG, _LONG] + [_PTR] * 9 + [_DBL, _LONG] + [_PTR] * 6
+        rp.restype = None
+        rf.argtypes = [_LONG, _LONG] + [_PTR] * 9 + [_DBL, _LONG] + [_PTR] * 6
+        rf.restype = None
+    else:  # an extension built before these kernels: the NumPy path is used for them
+        rp = rf = rph = None
+    return Kernels(
+        first_crossing=fc,
+        square_integral=si,
+        maximum=mx,
+        robot_plan=rp,
+        robot_finish=rf,
+        robot_phase=rph,
+    )
 
 
 def select(backend: str, modes: int) -> Kernels | None:

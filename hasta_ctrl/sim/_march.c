@@ -33,7 +33,8 @@ static double sign(double x) { return (x > 0.0) - (x < 0.0); }
  * 0 (none before smax) or -1 (max_iter reached: a tangency to within rounding). */
 static int march(const double *c, const double complex *ak, const double complex *lk, long m,
                  double s0, double smax, int direction, double time_tol, long max_iter,
-                 double *root) {
+                 double *root, int fast) {
+    /* fast: a real mode skips cos(0) = 1 and sin(0) = 0 (the same numbers; robot kernels) */
     const double c0 = c[0], c1 = c[1], c2 = c[2];
     double s = s0, s_prev = s0, prev_sgn = 0.0;
     double abs_a[MAXM], l2[MAXM], l3[MAXM];
@@ -49,7 +50,9 @@ static int march(const double *c, const double complex *ak, const double complex
         for (long i = 0; i < m; ++i) {
             double sigma = creal(lk[i]), omega = cimag(lk[i]);
             double E = exp(sigma * s);
-            double complex ae = ak[i] * E * (cos(omega * s) + I * sin(omega * s));
+            double complex ae = fast && omega == 0.0
+                                    ? ak[i] * E
+                                    : ak[i] * E * (cos(omega * s) + I * sin(omega * s));
             double complex ael = ae * lk[i];
             G += creal(ae);
             G1 += creal(ael);
@@ -114,7 +117,7 @@ void hasta_first_crossing(long n, long m, const double *c, const double complex 
     for (long k = 0; k < n; ++k) {
         double r = NAN;
         int st = march(c + 3 * k, a + k * m, lam + k * m, m, s0[k], smax[k], direction,
-                       time_tol, max_iter, &r);
+                       time_tol, max_iter, &r, 0);
         root[k] = st == 1 ? r : NAN;
         found[k] = st == 1;
         stuck[k] = st == -1;
@@ -128,29 +131,37 @@ static double value(const double *c, const double complex *ak, const double comp
     return g;
 }
 
-/* Maximum of a position functional over [0, T] per run: its endpoints and its value at every
- * downward zero of the velocity functional (same modes), as events.maximum_on_interval. */
+/* Maximum of one run's position functional over [0, T]: its endpoints and its value at every
+ * downward zero of the velocity functional (same modes). Returns 1 if a search got stuck. */
+static int maximum_one(const double *pck, const double complex *pak, const double *vck,
+                       const double complex *vak, const double complex *lk, long m, double T,
+                       double time_tol, long max_iter, double *best, int fast) {
+    double b = value(pck, pak, lk, m, 0.0), end = value(pck, pak, lk, m, T);
+    double s = 0.0, r = NAN;
+    int stuck = 0;
+    if (end > b) b = end;
+    for (;;) {
+        int st = march(vck, vak, lk, m, s, T, -1, time_tol, max_iter, &r, fast);
+        if (st != 1) {
+            stuck = st == -1;
+            break;
+        }
+        double v = value(pck, pak, lk, m, r);
+        if (v > b) b = v;
+        s = r + NUDGE_S;
+    }
+    *best = b;
+    return stuck;
+}
+
+/* Maximum of a position functional over [0, T] per run, as events.maximum_on_interval. */
 void hasta_maximum(long n, long m, const double *pc, const double complex *pa, const double *vc,
                    const double complex *va, const double complex *lam, const double *T,
                    double time_tol, long max_iter, double *best, unsigned char *stuck) {
     for (long k = 0; k < n; ++k) {
-        const double *pck = pc + 3 * k, *vck = vc + 3 * k;
-        const double complex *pak = pa + k * m, *vak = va + k * m, *lk = lam + k * m;
-        double b = value(pck, pak, lk, m, 0.0), end = value(pck, pak, lk, m, T[k]);
-        double s = 0.0, r = NAN;
-        if (end > b) b = end;
-        stuck[k] = 0;
-        for (;;) {
-            int st = march(vck, vak, lk, m, s, T[k], -1, time_tol, max_iter, &r);
-            if (st != 1) {
-                stuck[k] = st == -1;
-                break;
-            }
-            double v = value(pck, pak, lk, m, r);
-            if (v > b) b = v;
-            s = r + NUDGE_S;
-        }
-        best[k] = b;
+        stuck[k] = (unsigned char)maximum_one(pc + 3 * k, pa + k * m, vc + 3 * k, va + k * m,
+                                              lam + k * m, m, T[k], time_tol, max_iter, best + k,
+                                              0);
     }
 }
 
@@ -163,23 +174,280 @@ static double complex phi(double complex mu, double complex growth, double T) {
     return (growth - 1.0) * conj(mu) / (creal(mu) * creal(mu) + cimag(mu) * cimag(mu));
 }
 
+static double square_integral_one(const double complex *ak, const double complex *lk, long m,
+                                  double t) {
+    double complex e[MAXM];
+    double total = 0.0;
+    for (long i = 0; i < m && i < MAXM; ++i) e[i] = cexp(lk[i] * t);
+    /* both terms are symmetric in (i, j) in their real parts: sum i <= j, doubling i < j */
+    for (long i = 0; i < m; ++i) {
+        for (long j = i; j < m; ++j) {
+            double complex same = ak[i] * ak[j] * phi(lk[i] + lk[j], e[i] * e[j], t);
+            double complex cross =
+                ak[i] * conj(ak[j]) * phi(lk[i] + conj(lk[j]), e[i] * conj(e[j]), t);
+            total += (i == j ? 1.0 : 2.0) * (creal(same) + creal(cross));
+        }
+    }
+    return 0.5 * total;
+}
+
 void hasta_square_integral(long n, long m, const double complex *a, const double complex *lam,
                            const double *T, double *out) {
-    double complex e[MAXM];
+    for (long k = 0; k < n; ++k) out[k] = square_integral_one(a + k * m, lam + k * m, m, T[k]);
+}
+
+/* ---- The robot physics (hasta_ctrl/sim/robot.py): one phase per run, fused ----------------
+ * A phase has NS = 6 states, z_j(s) = P_j0 + P_j1 s + P_j2 s^2 + Re sum_i C_ji e^{lam_i s}.
+ * Functionals w . z are formed state by state in order and their modes with an exactly zero
+ * coefficient are dropped before the searches (an exact zero term changes no sum), so the
+ * numbers are those of the per-functional kernels above. */
+#define NS 6
+
+static long form(const double *P, const double complex *C, const double complex *lk, long m,
+                 const double *w, double *c, double complex *a, double complex *ac,
+                 double complex *lc) {
+    /* c = sum_j w_j P_j, a = sum_j w_j C_j (full), then the non-zero modes (ac, lc) */
+    int first = 1;
+    c[0] = c[1] = c[2] = 0.0;
+    for (long i = 0; i < m; ++i) a[i] = 0.0;
+    for (long j = 0; j < NS; ++j) {
+        double wj = w[j];
+        if (wj == 0.0) continue;
+        for (long q = 0; q < 3; ++q) c[q] = first ? P[3 * j + q] * wj : c[q] + P[3 * j + q] * wj;
+        for (long i = 0; i < m; ++i) a[i] = first ? C[j * m + i] * wj : a[i] + C[j * m + i] * wj;
+        first = 0;
+    }
+    long k = 0;
+    for (long i = 0; i < m; ++i)
+        if (a[i] != 0.0) {
+            ac[k] = a[i];
+            lc[k] = lk[i];
+            ++k;
+        }
+    return k;
+}
+
+/* codes: 0 fine, 1 closed form does not reproduce its start, 2 separation undecidable,
+ * 3 toe at or below the plate at a free-phase start, 4 contact search stuck */
+void hasta_robot_plan(long n, long m, const double *P, const double complex *C,
+                      const double complex *lam, const double *z0, const double *w,
+                      const double *w0, const signed char *sep, const unsigned char *contact,
+                      const double *smax, double time_tol, long max_iter, double *gc,
+                      double complex *ga, double *s0, double *s_event, unsigned char *found,
+                      unsigned char *code) {
+    double complex ac[MAXM], lc[MAXM];
     for (long k = 0; k < n; ++k) {
-        const double complex *ak = a + k * m, *lk = lam + k * m;
-        double t = T[k], total = 0.0;
-        for (long i = 0; i < m && i < MAXM; ++i) e[i] = cexp(lk[i] * t);
-        /* both terms are symmetric in (i, j) in their real parts: sum i <= j, doubling i < j */
-        for (long i = 0; i < m; ++i) {
-            for (long j = i; j < m; ++j) {
-                double complex same = ak[i] * ak[j] * phi(lk[i] + lk[j], e[i] * e[j], t);
-                double complex cross =
-                    ak[i] * conj(ak[j]) * phi(lk[i] + conj(lk[j]), e[i] * conj(e[j]), t);
-                total += (i == j ? 1.0 : 2.0) * (creal(same) + creal(cross));
+        const double *Pk = P + k * NS * 3, *zk = z0 + k * NS;
+        const double complex *Ck = C + k * NS * m, *lk = lam + k * m;
+        double *c = gc + 3 * k;
+        double complex *a = ga + k * m;
+        unsigned char cd = 0;
+        for (long j = 0; j < NS; ++j) {
+            double re = 0.0;
+            for (long i = 0; i < m; ++i) re += creal(Ck[j * m + i]);
+            double err = fabs(Pk[3 * j] + re - zk[j]);
+            if (!(err <= 1e-9 + 1e-12 * fabs(zk[j]))) cd = 1;
+        }
+        long mc = form(Pk, Ck, lk, m, w + k * NS, c, a, ac, lc);
+        c[0] += w0[k];
+        double modal = 0.0;
+        for (long i = 0; i < m; ++i) modal += creal(a[i]);
+        double g0 = c[0] + 0.0 * (c[1] + 0.0 * c[2]) + modal;
+        double start = 0.0;
+        if (!contact[k] && sep[k] > 0) {
+            double d0 = c[0], d1 = c[1], d2 = 2.0 * c[2], d3 = 0.0, M3 = 0.0, M4 = 0.0;
+            double s0r = 0.0, s1r = 0.0, s2r = 0.0;
+            for (long i = 0; i < m; ++i) {
+                double complex l2 = lk[i] * lk[i];
+                s0r += creal(a[i]);
+                s1r += creal(a[i] * lk[i]);
+                s2r += creal(a[i] * l2);
+                d3 += creal(a[i] * l2 * lk[i]);
+                double al = cabs(a[i]), ll = cabs(lk[i]);
+                M3 += al * (ll * ll * ll);
+                M4 += al * (ll * ll * ll * ll);
+            }
+            d0 += s0r;
+            d1 += s1r;
+            d2 += s2r;
+            int order = sep[k];
+            double dk = order == 3 ? d3 : d2, M = order == 3 ? M4 : M3;
+            double fact = order == 3 ? 6.0 : 2.0;
+            double h = M > 0.0 ? (order + 1) * dk / (2.0 * M) : INFINITY;
+            if (h > smax[k]) h = smax[k];
+            double hk = order == 3 ? h * h * h : h * h;
+            double main = dk * hk / (2.0 * fact);
+            double noise = fabs(d0) + fabs(d1) * h + (order == 3 ? 0.5 * fabs(d2) * h * h : 0.0);
+            int ok = dk > 0.0 && isfinite(h) && main > noise;
+            if (ok)
+                start = h;
+            else if (!cd)
+                cd = 2;
+        }
+        if (!contact[k] && sep[k] == 0 && !(g0 > 0.0) && !cd) cd = 3;
+        s0[k] = start;
+        s_event[k] = NAN;
+        found[k] = 0;
+        if (!cd) {
+            if (contact[k] && !(g0 > 0.0)) { /* no force left: the contact ends at once */
+                s_event[k] = 0.0;
+                found[k] = 1;
+            } else {
+                double r = NAN;
+                int st = march(c, ac, lc, mc, start, smax[k], -1, time_tol, max_iter, &r, 1);
+                if (st == -1)
+                    cd = 4;
+                else if (st == 1) {
+                    s_event[k] = r;
+                    found[k] = 1;
+                }
             }
         }
-        out[k] = 0.5 * total;
+        code[k] = cd;
+    }
+}
+
+/* End the phases after T: the end state, the maximum of x_b (and of x_t where toe[k]), and the
+ * integrals of the squared leg and plate rates (w . z, modal parts) times their dampings. */
+void hasta_robot_finish(long n, long m, const double *P, const double complex *C,
+                        const double complex *lam, const double *T, const unsigned char *toe,
+                        const double *lw, const double *pw, const double *dl, const double *dg,
+                        double time_tol, long max_iter, double *z_end, double *xb_max,
+                        double *xt_max, double *e_leg, double *e_plate, unsigned char *stuck) {
+    double complex e[MAXM], pa[MAXM], va[MAXM], lc[MAXM], a[MAXM], ac[MAXM], lc2[MAXM];
+    double c[3];
+    for (long k = 0; k < n; ++k) {
+        const double *Pk = P + k * NS * 3;
+        const double complex *Ck = C + k * NS * m, *lk = lam + k * m;
+        double t = T[k];
+        for (long i = 0; i < m; ++i) e[i] = cexp(lk[i] * t);
+        for (long j = 0; j < NS; ++j) {
+            double complex modal = 0.0;
+            for (long i = 0; i < m; ++i) modal = i ? modal + Ck[j * m + i] * e[i] : Ck[j * m] * e[0];
+            z_end[k * NS + j] = Pk[3 * j] + t * (Pk[3 * j + 1] + t * Pk[3 * j + 2]) + creal(modal);
+        }
+        unsigned char st = 0;
+        for (int row = 0; row < (toe[k] ? 2 : 1); ++row) {
+            long jp = row ? 2 : 0, jv = jp + 1, q = 0;
+            for (long i = 0; i < m; ++i)
+                if (Ck[jp * m + i] != 0.0 || Ck[jv * m + i] != 0.0) {
+                    pa[q] = Ck[jp * m + i];
+                    va[q] = Ck[jv * m + i];
+                    lc[q] = lk[i];
+                    ++q;
+                }
+            double best = NAN;
+            st |= (unsigned char)maximum_one(Pk + 3 * jp, pa, Pk + 3 * jv, va, lc, q, t,
+                                             time_tol, max_iter, &best, 1);
+            if (row)
+                xt_max[k] = best;
+            else
+                xb_max[k] = best;
+        }
+        if (!toe[k]) xt_max[k] = NAN;
+        long q = form(Pk, Ck, lk, m, lw + k * NS, c, a, ac, lc2);
+        e_leg[k] = dl[k] * square_integral_one(ac, lc2, q, t);
+        q = form(Pk, Ck, lk, m, pw + k * NS, c, a, ac, lc2);
+        e_plate[k] = dg[k] * square_integral_one(ac, lc2, q, t);
+        stuck[k] = st;
+    }
+}
+
+/* The exact phase of each run from its mode's basis (hasta_ctrl/sim/robot.py RobotBases.phase;
+ * the formulas of modal.FlightBasis.start and StanceBasis.start). Bases are indexed by the run's
+ * index idx[k] in the batch; per tendon state t (0 retracted, 1 released):
+ *   flight: T, Tinv (4x4), W (4 x mf), Vinv (mf x 2), q_eq (2), a_cm, lam (mf)
+ *   stance: V (4 x ms), Vinv (ms x 4), z_eq (4), lam (ms)
+ * plate: massive, kappa, V (2 x mp), Vinv (mp x 2), lam (mp). Output layout (M modes): free:
+ * the leg's modes, then the plate's; contact: the stance's; the rest zero (lam -1). */
+typedef struct {
+    const double *T, *Tinv, *q_eq, *a_cm;
+    const double complex *W, *Vinv, *lam;
+} FlightArrays;
+typedef struct {
+    const double complex *V, *Vinv, *lam;
+    const double *z_eq;
+} StanceArrays;
+
+void hasta_robot_phase(long n, const long *idx, const double *z0, const unsigned char *contact,
+                       const signed char *tendon, const FlightArrays *fb, long mf,
+                       const StanceArrays *sb, long ms, const unsigned char *massive,
+                       const double *kappa, const double complex *pV,
+                       const double complex *pVinv, const double complex *plam, long mp, long M,
+                       double *P, double complex *C, double complex *lam) {
+    for (long k = 0; k < n; ++k) {
+        long g = idx[k];
+        const double *z = z0 + k * NS;
+        double *Pk = P + k * NS * 3;
+        double complex *Ck = C + k * NS * M, *lk = lam + k * M;
+        for (long q = 0; q < NS * 3; ++q) Pk[q] = 0.0;
+        for (long q = 0; q < NS * M; ++q) Ck[q] = 0.0;
+        for (long i = 0; i < M; ++i) lk[i] = -1.0;
+        int t = tendon[k];
+        if (contact[k]) {
+            const StanceArrays *b = sb + t;
+            const double complex *V = b->V + g * 4 * ms, *Vi = b->Vinv + g * ms * 4;
+            const double *ze = b->z_eq + g * 4;
+            double d[4];
+            for (long j = 0; j < 4; ++j) d[j] = z[j] - ze[j];
+            for (long i = 0; i < ms; ++i) {
+                double complex gamma = Vi[i * 4] * d[0];
+                for (long j = 1; j < 4; ++j) gamma = gamma + Vi[i * 4 + j] * d[j];
+                for (long r = 0; r < 4; ++r) Ck[r * M + i] = V[r * ms + i] * gamma;
+                lk[i] = b->lam[g * ms + i];
+            }
+            for (long r = 0; r < 4; ++r) Pk[3 * r] = ze[r];
+            for (long q = 0; q < 3; ++q) {
+                Pk[3 * 4 + q] = Pk[3 * 2 + q];
+                Pk[3 * 5 + q] = Pk[3 * 3 + q];
+            }
+            for (long i = 0; i < M; ++i) {
+                Ck[4 * M + i] = Ck[2 * M + i];
+                Ck[5 * M + i] = Ck[3 * M + i];
+            }
+            continue;
+        }
+        const FlightArrays *b = fb + t;
+        const double *T = b->T + g * 16, *Ti = b->Tinv + g * 16, *qe = b->q_eq + g * 2;
+        const double complex *W = b->W + g * 4 * mf, *Vi = b->Vinv + g * mf * 2;
+        double y[4], a_cm = b->a_cm[g];
+        for (long r = 0; r < 4; ++r) {
+            y[r] = T[4 * r] * z[0];
+            for (long j = 1; j < 4; ++j) y[r] = y[r] + T[4 * r + j] * z[j];
+        }
+        for (long i = 0; i < mf; ++i) {
+            double complex gamma = Vi[i * 2] * (y[2] - qe[0]) + Vi[i * 2 + 1] * (y[3] - qe[1]);
+            for (long r = 0; r < 4; ++r) Ck[r * M + i] = W[r * mf + i] * gamma;
+            lk[i] = b->lam[g * mf + i];
+        }
+        double Y[4][3] = {{y[0], y[1], 0.5 * a_cm}, {y[1], a_cm, 0.0}, {qe[0], 0.0, 0.0},
+                          {qe[1], 0.0, 0.0}};
+        for (long r = 0; r < 4; ++r) {
+            for (long q = 1; q < 3; ++q) {
+                double acc = Ti[4 * r] * Y[0][q];
+                for (long j = 1; j < 4; ++j) acc = acc + Ti[4 * r + j] * Y[j][q];
+                Pk[3 * r + q] = acc;
+            }
+            double complex modal = 0.0;
+            for (long i = 0; i < mf; ++i) modal = i ? modal + Ck[r * M + i] : Ck[r * M];
+            Pk[3 * r] = z[r] - creal(modal); /* reproduces z0 exactly at s = 0 */
+        }
+        if (massive[g]) {
+            const double complex *pv = pV + g * 2 * mp, *pvi = pVinv + g * mp * 2;
+            for (long i = 0; i < mp; ++i) {
+                double complex gamma = pvi[i * 2] * z[4] + pvi[i * 2 + 1] * z[5];
+                Ck[4 * M + mf + i] = pv[i] * gamma;
+                Ck[5 * M + mf + i] = pv[mp + i] * gamma;
+                lk[mf + i] = plam[g * mp + i];
+            }
+        } else if (kappa[g] > 0.0) {
+            Ck[4 * M + mf] = z[4];
+            Ck[5 * M + mf] = z[5];
+            lk[mf] = -kappa[g];
+        } else {
+            Pk[3 * 4] = z[4];
+            Pk[3 * 5] = z[5];
+        }
     }
 }
 

@@ -42,11 +42,13 @@ Hops, apexes, statuses and the energy account: see :func:`simulate_robot`.
 from __future__ import annotations
 
 import copy
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
 
 from hasta_ctrl.model import CONTACT, FREE, RELEASED, RETRACTED, robot_terms, robot_theta
+from hasta_ctrl.sim._compiled import FlightArrays, StanceArrays, pointer, select
 from hasta_ctrl.sim.events import first_crossing, maximum_on_interval
 from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis, _eig, _mv, _per_run
 
@@ -64,6 +66,8 @@ __all__ = [
 ]
 
 N_STATES = 6
+#: Most modes a robot-physics phase has (free: leg 2 + plate 2; contact: 4).
+N_MAX_MODES = 4
 _PAD_LAM = -1.0 + 0.0j
 #: Event kinds of a planned phase.
 GUARD, TIMER, LIMIT = 0, 1, 2
@@ -205,6 +209,9 @@ class RobotBases:
         and modal columns that are zero in every run are dropped; a zero term changes no sum,
         so a run's numbers do not depend on the batch it is in."""
         n = len(idx)
+        kernel = select("auto", N_MAX_MODES)
+        if kernel is not None and kernel.robot_phase is not None:
+            return self._phase_compiled(kernel, idx, contact, tendon, z0)
         parts = []
         for c in (FREE, CONTACT):
             for s in (RETRACTED, RELEASED):
@@ -228,6 +235,70 @@ class RobotBases:
         if not used.all():
             used[0] |= not used.any()  # keep one column
             C, lam = C[:, :, used], lam[:, used]
+        return Phase(P=P, C=C, lam=lam)
+
+    def _kernel_arrays(self):
+        """The bases' arrays for the compiled phase kernel (contiguous, built once)."""
+        if getattr(self, "_karrays", None) is None:
+
+            def c(x, dtype=float):
+                return np.ascontiguousarray(x, dtype=dtype)
+
+            keep, fl, st = [], [], []
+            for fb in self.flight:
+                arrs = [c(fb.T), c(fb.Tinv), c(fb.q_eq), c(fb.a_cm)]
+                arrs += [c(fb.W, complex), c(fb.Vinv_rel, complex), c(fb.lam, complex)]
+                keep += arrs
+                fl.append(FlightArrays(*(pointer(a) for a in arrs)))
+            for sb in self.stance:
+                arrs = [c(sb.V, complex), c(sb.Vinv, complex), c(sb.lam, complex), c(sb.z_eq)]
+                keep += arrs
+                st.append(StanceArrays(*(pointer(a) for a in arrs)))
+            plate = [
+                self.massive.astype(np.uint8),
+                c(self.kappa),
+                c(self.plate_V, complex),
+                c(self.plate_Vinv, complex),
+                c(self.plate_lam, complex),
+            ]
+            keep += plate
+            self._karrays = (
+                keep,
+                (FlightArrays * 2)(*fl),
+                (StanceArrays * 2)(*st),
+                plate,
+                self.flight[0].lam.shape[1],
+                self.stance[0].lam.shape[1],
+                self.plate_lam.shape[1],
+            )
+        return self._karrays
+
+    def _phase_compiled(self, kernel, idx, contact, tendon, z0) -> Phase:
+        _keep, fl, st, plate, mf, ms, mp = self._kernel_arrays()
+        n = len(idx)
+        m_free = mf + (mp if self.massive.any() else 1)
+        M = max(m_free, ms)
+        P = np.empty((n, N_STATES, 3))
+        C = np.empty((n, N_STATES, M), dtype=complex)
+        lam = np.empty((n, M), dtype=complex)
+        idx_c = np.ascontiguousarray(idx, dtype=np.int64)
+        kernel.robot_phase(
+            n,
+            pointer(idx_c),
+            pointer(np.ascontiguousarray(z0)),
+            pointer(np.ascontiguousarray(contact, dtype=np.uint8)),
+            pointer(np.ascontiguousarray(tendon, dtype=np.int8)),
+            ctypes.addressof(fl),
+            mf,
+            ctypes.addressof(st),
+            ms,
+            *(pointer(a) for a in plate),
+            mp,
+            M,
+            pointer(P),
+            pointer(C),
+            pointer(lam),
+        )
         return Phase(P=P, C=C, lam=lam)
 
     def _free(self, ii, s, zz):
@@ -442,11 +513,17 @@ class Engine:
         return np.minimum(self.t_due[idx], self.t_limit[idx])
 
     def plan(self, idx: np.ndarray, s_max: np.ndarray) -> PhasePlan:
+        """Solve the current phases of runs ``idx`` and search their guards on ``(s0, s_max]``
+        (``s0`` is 0, or the certified separation start after a contact end). Uses the fused
+        compiled kernel when built (the same algorithm as the NumPy path below)."""
         b = self.bases
         z0 = self.z0[idx]
         contact, tendon = self.contact[idx], self.tendon[idx]
         phase = b.phase(idx, contact, tendon, z0)
         n = len(idx)
+        kernel = select("auto", phase.lam.shape[1])
+        if kernel is not None and kernel.robot_plan is not None:
+            return self._plan_compiled(kernel, idx, phase, z0, contact, tendon, s_max)
         bad = np.full(n, "", dtype=object)
         bad[_start_error(phase, z0)] = "closed-form phase lost precision (extreme parameters)"
         w, w0 = b.guard_weights(idx, contact, tendon)
@@ -470,12 +547,48 @@ class Engine:
         s_max = np.asarray(s_max, dtype=float)
         return PhasePlan(idx, phase, guard, s0, s_event, found, s_max, bad)
 
+    def _plan_compiled(self, kernel, idx, phase, z0, contact, tendon, s_max) -> PhasePlan:
+        n, m = len(idx), phase.lam.shape[1]
+        w, w0 = self.bases.guard_weights(idx, contact, tendon)
+        P = np.ascontiguousarray(phase.P)
+        C = np.ascontiguousarray(phase.C)
+        lam = np.ascontiguousarray(phase.lam)
+        args = [
+            P,
+            C,
+            lam,
+            np.ascontiguousarray(z0),
+            np.ascontiguousarray(w),
+            np.ascontiguousarray(w0),
+            np.ascontiguousarray(self.sep[idx]),
+            np.ascontiguousarray(contact.astype(np.uint8)),
+            np.array(np.broadcast_to(np.asarray(s_max, dtype=float), (n,))),
+        ]
+        gc, ga = np.empty((n, 3)), np.empty((n, m), dtype=complex)
+        s0, s_event = np.empty(n), np.empty(n)
+        found, code = np.empty(n, dtype=np.uint8), np.empty(n, dtype=np.uint8)
+        kernel.robot_plan(
+            n,
+            m,
+            *(pointer(x) for x in args),
+            1e-14,
+            2000,
+            *(pointer(x) for x in (gc, ga, s0, s_event, found, code)),
+        )
+        bad = _PLAN_CODES[code]
+        guard = Functional(c=gc, a=ga, lam=lam)
+        return PhasePlan(idx, phase, guard, s0, s_event, found.astype(bool), args[-1], bad)
+
     def finish(self, plan: PhasePlan, duration: np.ndarray):
         """The planned phases' summaries over ``[0, duration]``: ``(z_end, xb_max, xt_max,
-        e_leg, e_plate, stuck)`` (``xt_max`` NaN in contact or without toe clearance)."""
+        e_leg, e_plate, stuck)`` (``xt_max`` NaN in contact or without toe clearance). Uses
+        the fused compiled kernel when built (the same algorithms as the NumPy path below)."""
         b, idx, phase = self.bases, plan.idx, plan.phase
         n = len(idx)
         T = np.where(np.isfinite(duration), duration, 0.0)
+        kernel = select("auto", phase.lam.shape[1])
+        if kernel is not None and kernel.robot_finish is not None:
+            return self._finish_compiled(kernel, plan, T)
         free = ~self.contact[idx]
         pos, vel, durations = [_row(phase, 0)], [_row(phase, 1)], [T]
         fj = np.flatnonzero(free) if self.toe_clearance else np.zeros(0, dtype=int)
@@ -498,6 +611,37 @@ class Engine:
         stuck_any = stuck[:n].copy()
         stuck_any[fj] |= stuck[n:]
         return z_end, xb_max, xt_max, e_leg, e_plate, stuck_any
+
+    def _finish_compiled(self, kernel, plan: PhasePlan, T):
+        t, idx, phase = self.bases.terms, plan.idx, plan.phase
+        n, m = len(idx), phase.lam.shape[1]
+        toe = ~self.contact[idx] & self.toe_clearance
+        args = [
+            np.ascontiguousarray(phase.P),
+            np.ascontiguousarray(phase.C),
+            np.ascontiguousarray(phase.lam),
+            np.ascontiguousarray(T, dtype=float),
+            toe.astype(np.uint8),
+            np.ascontiguousarray(t["leg_rate_w"][idx]),
+            np.ascontiguousarray(t["plate_rate_w"][idx]),
+            np.ascontiguousarray(t["leg_damping"][idx]),
+            np.ascontiguousarray(t["plate_damping"][idx]),
+        ]
+        z_end = np.empty((n, N_STATES))
+        out = [np.empty(n) for _ in range(4)]
+        stuck = np.empty(n, dtype=np.uint8)
+        kernel.robot_finish(
+            n,
+            m,
+            *(pointer(x) for x in args),
+            1e-14,
+            2000,
+            pointer(z_end),
+            *(pointer(x) for x in out),
+            pointer(stuck),
+        )
+        xb_max, xt_max, e_leg, e_plate = out
+        return z_end, xb_max, xt_max, e_leg, e_plate, stuck.astype(bool)
 
     def end(self, plan: PhasePlan, T: np.ndarray, t_end: np.ndarray, guard: np.ndarray) -> Ended:
         """End the phases of ``plan`` after durations ``T`` (at absolute times ``t_end``);
@@ -574,6 +718,19 @@ class Engine:
                 t + self.stance_limit_s,
                 self.t_free_start[idx] + self.flight_limit_s,
             )
+
+
+#: Reasons for the codes of the compiled planning kernel (0: none).
+_PLAN_CODES = np.array(
+    [
+        "",
+        "closed-form phase lost precision (extreme parameters)",
+        "contact end tangent to the plate (separation undecidable)",
+        "toe at or below the plate at a free-phase start",
+        "contact search did not converge (tangency)",
+    ],
+    dtype=object,
+)
 
 
 def _functional(phase: Phase, w: np.ndarray, w0) -> Functional:
