@@ -281,3 +281,42 @@ def test_options_and_frames():
     hops = r.hop_frame()
     assert set(ROBOT_HOP_FIELDS) <= set(hops.columns)
     assert len(hops) == 2 * (r.hops[0] + 1)
+
+
+def test_paper_grid_with_robot_physics_has_no_numerical_failures():
+    """The 5616-run grid in one batch (large enough for the compiled kernels' temporaries to
+    matter): no numerical failures, and sampled runs are bit-identical to running alone."""
+    from hasta_ctrl.study.sweep import default_grid, grid_batch
+
+    batch = grid_batch(default_grid())
+    opts = SimOptions(physics="robot", toe_clearance=False)
+    r = simulate(batch, opts)
+    assert "numerical" not in set(r.status), set(r.reason)
+    assert (r.status == "ok").sum() > 5000
+    for i in np.random.default_rng(1).choice(len(batch), 3, replace=False):
+        _bitwise(r, int(i), simulate(batch.run(int(i)), opts), 0)
+
+
+def test_sweep_command_with_the_robot_physics(tmp_path, capsys):
+    import pandas as pd
+
+    from hasta_ctrl.cli import main
+
+    out = tmp_path / "robot.csv"
+    grid = ["--k-l", "3351,5341", "--k-g", "2401.7,4420", "--d-g", "17.1,71.4"]
+    args = ["sweep", *grid, "--d-l", "35", "--E-in", "0.97", "--no-progress"]
+    assert main([*args, "--physics", "robot", "--plate-mass", "0.2", "--out", str(out)]) == 0
+    table = pd.read_csv(out)
+    assert len(table) == 8 and set(table["status"]) <= {"ok", "no_liftoff"}
+    assert "last_E_tendon_release_J" in table.columns
+    hp = HopParams.from_values(k_l=3351.0, d_l=35.0, k_g=2401.7, d_g=17.1, E_in=0.97)
+    alone = simulate(hp, SimOptions(physics="robot", plate_mass_kg=0.2, toe_clearance=False))
+    assert table["apex_m"][0] == pytest.approx(alone.apex_m[0], abs=1e-15)
+    capsys.readouterr()
+    bad = tmp_path / "bad.csv"
+    assert main([*args, "--physics", "robot", "--robot-guards", "--out", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "robot_guards applies to the paper physics only" in err[0]
+    assert main([*args, "--plate-mass", "0.2", "--out", str(bad)]) == 2
+    assert "plate_mass_kg applies to the robot physics only" in capsys.readouterr().err
+    assert not bad.exists()

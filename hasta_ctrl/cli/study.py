@@ -32,9 +32,23 @@ def register(subparsers) -> None:
     sweep.add_argument("--out", metavar="FILE", help="write the table (.csv or .parquet)")
     sweep.add_argument("--best-out", metavar="FILE", help="write the best-leg table")
     sweep.add_argument(
+        "--physics",
+        choices=("paper", "robot"),
+        default="paper",
+        help="paper: the paper's model (default); robot: contact and actuation as separate "
+        "modes, a relaxing plate, the robot's touch sensor and 150 ms timer (docs/model.md)",
+    )
+    sweep.add_argument(
+        "--plate-mass",
+        type=float,
+        default=0.0,
+        metavar="KG",
+        help="robot physics: the ground plate's mass (default 0: massless)",
+    )
+    sweep.add_argument(
         "--robot-guards",
         action="store_true",
-        help="the robot's guards: touch sensor and a 150 ms lift-off timer",
+        help="paper physics with the robot's guards: touch sensor and a 150 ms lift-off timer",
     )
     sweep.add_argument(
         "--apex-tol",
@@ -81,7 +95,12 @@ def cmd_sweep(args) -> int:
         if path:
             check_writable(path)
     options = SimOptions(
-        apex_tol_m=args.apex_tol, max_hops=args.max_hops, robot_guards=args.robot_guards
+        apex_tol_m=args.apex_tol,
+        max_hops=args.max_hops,
+        robot_guards=args.robot_guards,
+        toe_clearance=args.toe_clearance,
+        physics=args.physics,
+        plate_mass_kg=args.plate_mass,
     )
     batch = grid_batch(_grid_from_args(args))
     from hasta_ctrl.sim.simulate import simulate

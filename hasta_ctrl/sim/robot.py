@@ -281,13 +281,17 @@ class RobotBases:
         P = np.empty((n, N_STATES, 3))
         C = np.empty((n, N_STATES, M), dtype=complex)
         lam = np.empty((n, M), dtype=complex)
+        # Every array handed to the kernel is held by a name until the call returns.
         idx_c = np.ascontiguousarray(idx, dtype=np.int64)
+        z0_c = np.ascontiguousarray(z0, dtype=float)
+        contact_c = np.ascontiguousarray(contact, dtype=np.uint8)
+        tendon_c = np.ascontiguousarray(tendon, dtype=np.int8)
         kernel.robot_phase(
             n,
             pointer(idx_c),
-            pointer(np.ascontiguousarray(z0)),
-            pointer(np.ascontiguousarray(contact, dtype=np.uint8)),
-            pointer(np.ascontiguousarray(tendon, dtype=np.int8)),
+            pointer(z0_c),
+            pointer(contact_c),
+            pointer(tendon_c),
             ctypes.addressof(fl),
             mf,
             ctypes.addressof(st),
