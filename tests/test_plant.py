@@ -222,3 +222,36 @@ def test_sample_views_match_the_sensor_log_names():
     assert s.touch.sum() > 50 and (s.touch == 0).sum() > 50
     # leg compression during the release drop is the pre-compression p
     assert s.leg_compression_m[0] == pytest.approx(plant.params.precompression_m, abs=1e-12)
+
+
+def test_trajectory_with_the_robot_physics_samples_the_plant():
+    from hasta_ctrl.sim.trajectory import trajectory
+
+    hp = _params(**HARDWARE)
+    tr = trajectory([hp], n_hops=3, rate_hz=240.0, options=SimOptions(physics="robot"))
+    assert list(tr.columns) == [
+        "run",
+        "t",
+        "x_b",
+        "v_b",
+        "x_t",
+        "v_t",
+        "r",
+        "mode",
+        "contact",
+        "hop",
+    ]
+    assert sorted(set(tr["hop"])) == [0, 1, 2, 3]
+    np.testing.assert_allclose(np.diff(tr["t"]), 1 / 240.0)
+    free = tr["contact"] == 0
+    assert (tr.loc[free, "x_t"] >= tr.loc[free, "r"]).all()
+    assert (tr.loc[~free, "x_t"] == tr.loc[~free, "r"]).all()
+    plant = Plant(hp)
+    step = plant.advance_to(float(tr["t"].iloc[-1]), sample_times=tr["t"].to_numpy())
+    np.testing.assert_array_equal(step.samples.z[:, 0], tr["x_b"])
+    # the sampled maximum of each hop is below its exact apex, and close at 240 Hz
+    apex = {h.index: h.apex_m for h in plant.hops}
+    for k, sub in tr.groupby("hop"):
+        if k in apex:
+            assert sub["x_b"].max() - 0.0975 <= apex[k] + 1e-15
+            assert sub["x_b"].max() - 0.0975 > apex[k] - 1e-3

@@ -24,6 +24,12 @@ def trajectory(
 
     Returns a pandas DataFrame with columns ``run, t, x_b, v_b, x_t, v_t, mode, hop``
     (``mode`` 0 flight, 1 stance; ``t`` [s] from release; positions [m], velocities [m/s]).
+
+    With ``options.physics == "robot"`` the columns are ``run, t, x_b, v_b, x_t, v_t, r, mode,
+    contact, hop``: ``r`` the plate height, ``mode`` ``2 * contact + tendon``
+    (:data:`hasta_ctrl.model.ROBOT_MODES`), ``hop`` 0 for the release interval and ``k`` from
+    touchdown ``k`` to touchdown ``k + 1``; a run is sampled up to the end of its last
+    completed hop (sampled with :class:`hasta_ctrl.sim.plant.Plant`, the same numbers).
     """
     import pandas as pd
 
@@ -32,6 +38,8 @@ def trajectory(
     if isinstance(n_hops, bool) or not isinstance(n_hops, int) or n_hops < 0:
         raise ValueError(f"n_hops must be a non-negative integer, got {n_hops!r}")
     base = options or SimOptions()
+    if base.physics == "robot":
+        return _robot_trajectory(params, n_hops, rate_hz, base)
     opts = SimOptions(**{**base.__dict__, "fixed_hops": max(n_hops, 1)})
     chunks = []
     phases_seen: dict[tuple[int, int], int] = {}  # (run, mode) -> phases of that mode so far
@@ -68,3 +76,48 @@ def trajectory(
     if not chunks:
         return pd.DataFrame(columns=["run", "t", "x_b", "v_b", "x_t", "v_t", "mode", "hop"])
     return pd.concat(chunks, ignore_index=True).sort_values(["run", "t"], ignore_index=True)
+
+
+def _robot_trajectory(params, n_hops: int, rate_hz: float, base: SimOptions):
+    import pandas as pd
+
+    from hasta_ctrl.params import ParamBatch
+    from hasta_ctrl.sim.plant import Plant
+
+    batch = params if isinstance(params, ParamBatch) else ParamBatch.from_params(params)
+    opts = SimOptions(**{**base.__dict__, "fixed_hops": max(n_hops, 1)})
+    result = simulate(batch, opts)
+    columns = ["run", "t", "x_b", "v_b", "x_t", "v_t", "r", "mode", "contact", "hop"]
+    chunks = []
+    for run in range(len(batch)):
+        touchdowns = result.hop["t_touchdown_s"][run, : n_hops + 1]
+        touchdowns = touchdowns[np.isfinite(touchdowns)]
+        if touchdowns.size == 0:
+            continue
+        t_end = float(touchdowns[-1])
+        t = np.arange(1, math.ceil(t_end * rate_hz - 1e-9)) / rate_hz  # samples at t < t_end
+        t = t[t < t_end]
+        if t.size == 0:
+            continue
+        step = Plant(batch.run(run), opts).advance_to(t_end, sample_times=t)
+        s = step.samples
+        hop = np.searchsorted(touchdowns, t, side="right")
+        chunks.append(
+            pd.DataFrame(
+                {
+                    "run": run,
+                    "t": t,
+                    "x_b": s.z[:, 0],
+                    "v_b": s.z[:, 1],
+                    "x_t": s.z[:, 2],
+                    "v_t": s.z[:, 3],
+                    "r": s.z[:, 4],
+                    "mode": 2 * s.contact.astype(int) + s.released.astype(int),
+                    "contact": s.contact.astype(int),
+                    "hop": hop,
+                }
+            )
+        )
+    if not chunks:
+        return pd.DataFrame(columns=columns)
+    return pd.concat(chunks, ignore_index=True)
