@@ -266,7 +266,7 @@ class RobotBases:
                 keep,
                 (FlightArrays * 2)(*fl),
                 (StanceArrays * 2)(*st),
-                plate,
+                [pointer(a) for a in plate],
                 self.flight[0].lam.shape[1],
                 self.stance[0].lam.shape[1],
                 self.plate_lam.shape[1],
@@ -274,7 +274,7 @@ class RobotBases:
         return self._karrays
 
     def _phase_compiled(self, kernel, idx, contact, tendon, z0) -> Phase:
-        _keep, fl, st, plate, mf, ms, mp = self._kernel_arrays()
+        _keep, fl, st, plate_ptrs, mf, ms, mp = self._kernel_arrays()
         n = len(idx)
         m_free = mf + (mp if self.massive.any() else 1)
         M = max(m_free, ms)
@@ -296,7 +296,7 @@ class RobotBases:
             mf,
             ctypes.addressof(st),
             ms,
-            *(pointer(a) for a in plate),
+            *plate_ptrs,
             mp,
             M,
             pointer(P),
@@ -904,7 +904,7 @@ ROBOT_LAST_FIELDS = (
 )
 
 
-def simulate_robot(params, options, *, progress=None, on_phase=None):
+def simulate_robot(params, options, *, progress=None, on_phase=None, plate_mass_kg=None):
     """Simulate every run of ``params`` (a :class:`~hasta_ctrl.params.ParamBatch`) with the
     robot physics (``options.physics == "robot"``); called by
     :func:`hasta_ctrl.sim.simulate.simulate`, which documents the result.
@@ -926,13 +926,18 @@ def simulate_robot(params, options, *, progress=None, on_phase=None):
     ``progress(finished_runs)`` is called after every phase round; ``on_phase(idx, mode, t0,
     phase, duration)`` for every phase solved (``mode`` ``2 * contact + tendon``, see
     :data:`hasta_ctrl.model.ROBOT_MODES`; ``phase`` a 6-state
-    :class:`~hasta_ctrl.sim.modal.Phase`).
+    :class:`~hasta_ctrl.sim.modal.Phase`). ``plate_mass_kg`` (an array, one per run) replaces
+    ``options.plate_mass_kg`` (for studies over the plate mass in one batch).
     """
     from hasta_ctrl.sim.simulate import BatchResult, _classify_unconverged
 
     n = len(params)
     H = options.hop_limit
-    bases = RobotBases(robot_theta(params, options.plate_mass_kg))
+    m_p = options.plate_mass_kg if plate_mass_kg is None else plate_mass_kg
+    m_p = np.broadcast_to(np.asarray(m_p, dtype=float), (n,))
+    if not (np.isfinite(m_p).all() and (m_p >= 0).all()):
+        raise ValueError("plate_mass_kg must be finite and non-negative")
+    bases = RobotBases(robot_theta(params, m_p))
     eng = Engine(
         bases,
         robot_release_state(params, bases),

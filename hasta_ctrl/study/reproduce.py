@@ -46,6 +46,7 @@ class ReproduceReport:
     calibration_summary: str = ""
     calibration_seconds: float = float("nan")
     errors: list = field(default_factory=list)  # (step, message)
+    experiments: object = None  # hasta_ctrl.study.experiments.ExperimentsReport
 
     @property
     def ok(self) -> bool:
@@ -71,6 +72,11 @@ class ReproduceReport:
 
             lines.append("emulator calibration (SYNTHETIC data set):")
             lines += ["  " + s for s in format_comparison(self.calibration).splitlines()]
+        if self.experiments is not None:
+            lines.append("hardware experiments (robot physics):")
+            lines += [
+                f"  {s.key}: {s.verdict.upper():13} {s.text}" for s in self.experiments.statements
+            ]
         for step, msg in self.errors:
             lines.append(f"ERROR in {step}: {msg}")
         lines.append("all steps ran" if self.ok else f"{len(self.errors)} step(s) FAILED")
@@ -82,7 +88,7 @@ def check_out_dir(out_dir) -> Path:
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"cannot use {out} as the output folder: it exists and is not a folder")
-    for sub in ("figures", "calibration"):
+    for sub in ("figures", "calibration", "experiments"):
         if (out / sub).exists() and not (out / sub).is_dir():
             raise ValueError(f"cannot use {out}: {out / sub} exists and is not a folder")
     try:
@@ -116,11 +122,14 @@ def reproduce(
     calibration: bool = True,
     calibration_figures: bool = True,
     options=None,
+    experiments: bool = True,
 ) -> ReproduceReport:
     """Run the study into ``out_dir`` (see the module doc) and return the report.
 
     ``grid`` replaces Table I's sweep grid (for tests); ``calibration=False`` skips the emulator
-    calibration; ``calibration_figures=False`` skips its per-trial figures (about 10 s).
+    calibration; ``calibration_figures=False`` skips its per-trial figures (about 10 s);
+    ``experiments=False`` skips the hardware experiments with the robot physics
+    (:mod:`hasta_ctrl.study.experiments`, written to ``experiments/``).
     Raises ``ValueError`` before any work if ``out_dir`` cannot be created or written.
     """
     from hasta_ctrl.progress import Progress
@@ -189,6 +198,18 @@ def reproduce(
         except Exception as exc:  # noqa: BLE001
             report.errors.append(("emulator calibration", _err(exc)))
         report.calibration_seconds = time.perf_counter() - t0
+
+    # -- The hardware experiments with the robot physics (hasta_ctrl/study/experiments.py).
+    if experiments:
+        try:
+            from hasta_ctrl.study.experiments import run_experiments
+
+            report.experiments = run_experiments(out, progress=progress)
+            report.files.update(
+                {f"experiments_{k}": v for k, v in report.experiments.files.items()}
+            )
+        except Exception as exc:  # noqa: BLE001
+            report.errors.append(("experiments", _err(exc)))
 
     report.total_seconds = time.perf_counter() - t_start
     report.files["report"] = _write_text(
@@ -339,6 +360,11 @@ def _markdown(report: ReproduceReport, frame, best, grid, portrait, calibration)
             f"Files: [`calibration/`](calibration/) (fits.csv, mapping.json, figures); "
             f"{report.calibration_seconds:.1f} s."
         )
+
+    if report.experiments is not None or any(step == "experiments" for step, _ in report.errors):
+        from hasta_ctrl.study.experiments import markdown_section
+
+        L += markdown_section(report.experiments, out)
 
     L += ["", "## Run", ""]
     L.append(f"Total time {report.total_seconds:.1f} s.")
