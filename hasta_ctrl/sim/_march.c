@@ -277,7 +277,9 @@ void hasta_robot_plan(long n, long m, const double *P, const double complex *C,
             if (h > smax[k]) h = smax[k];
             double hk = order == 3 ? h * h * h : h * h;
             double main = dk * hk / (2.0 * fact);
-            double noise = fabs(d0) + fabs(d1) * h + (order == 3 ? 0.5 * fabs(d2) * h * h : 0.0);
+            double n0 = d0 < 0.0 ? -d0 : 0.0, n1 = d1 < 0.0 ? -d1 : 0.0;
+            double n2 = d2 < 0.0 ? -d2 : 0.0; /* only the negative parts can spoil the bound */
+            double noise = n0 + n1 * h + (order == 3 ? 0.5 * n2 * h * h : 0.0);
             int ok = dk > 0.0 && isfinite(h) && main > noise;
             if (ok)
                 start = h;

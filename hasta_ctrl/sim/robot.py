@@ -402,10 +402,13 @@ def separation_start(fn: Functional, order: np.ndarray, s_max: np.ndarray):
 
     With ``d_j = g^(j)(0)`` and ``M = sum_i |a_i| |lam_i|^{k+1}`` (``>= |g^(k+1)(s)|`` for all
     ``s >= 0``; the polynomial part has degree 2 < k + 1), Taylor's theorem gives
-    ``g(s) >= d_k s^k / k! - M s^{k+1} / (k+1)! - sum_{j<k} |d_j| s^j / j!``. At
-    ``h = (k+1) d_k / (2 M)`` the first two terms are ``d_k h^k / (2 k!)``; the search starts
-    at ``min(h, s_max)``. Returns ``(s0, ok)``; ``ok`` is False where ``d_k <= 0`` (a tangent
-    contact end) or where the rounding terms ``d_j, j < k`` are not small against the bound.
+    ``g(s) >= d_k s^k / k! - M s^{k+1} / (k+1)! + sum_{j<k} d_j s^j / j!``. At
+    ``h = (k+1) d_k / (2 M)`` the first two terms are ``d_k h^k / (2 k!)`` (and positive on
+    ``(0, h]``); the search starts at ``min(h, s_max)``. Returns ``(s0, ok)``; ``ok`` is False
+    where ``d_k <= 0`` (a tangent contact end) or where the negative parts of the lower terms
+    ``d_j, j < k`` (rounding at a contact end) are not small against the bound. (The phase may
+    also start a little after the separation, e.g. at a timer inside the certified zone; its
+    positive ``d_0, d_1`` only help.)
     """
     c, a, lam = fn.c, fn.a, fn.lam
     k = np.asarray(order)
@@ -424,7 +427,8 @@ def separation_start(fn: Functional, order: np.ndarray, s_max: np.ndarray):
         h = np.where(M > 0, (k + 1) * dk / (2.0 * M), np.inf)
         h = np.minimum(h, s_max)
         main = dk * h**k / (2.0 * fact)
-        noise = np.abs(d0) + np.abs(d1) * h + np.where(k == 3, 0.5 * np.abs(d2) * h * h, 0.0)
+        neg0, neg1, neg2 = np.maximum(-d0, 0.0), np.maximum(-d1, 0.0), np.maximum(-d2, 0.0)
+        noise = neg0 + neg1 * h + np.where(k == 3, 0.5 * neg2 * h * h, 0.0)
     ok = (dk > 0) & np.isfinite(h) & (main > noise)
     return np.where(ok, h, 0.0), ok
 
