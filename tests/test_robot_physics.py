@@ -155,7 +155,9 @@ def test_the_toe_never_goes_below_the_plate_when_free(case):
     )
     assert r.status[0] in ("ok", "no_liftoff")
     assert n_free[0] >= 1
-    assert worst[0] > -1e-15
+    # A free phase ends at the contact start, located to ~1e-14 s: at ~0.1-1 m/s of relative
+    # speed the gap there is +-1e-15 m; a missed contact would be millimetres below the plate.
+    assert worst[0] > -1e-12
 
 
 def test_the_four_modes_come_from_the_one_casadi_model():
