@@ -393,17 +393,13 @@ def _ground_panel(ax, runs, best, legs, title, *, values=True, disc=520.0):
             runs["k_l"], runs["k_g"], runs["d_g"], runs["status"], runs["apex_m"], strict=True
         )
     }
+    groups: dict = {}  # (slices, slice, colour) -> points: one scatter call per wedge shape
     for ix, k_g in enumerate(kgs):
         for iy, d_g in enumerate(dgs):
             tied = tied_at.get((float(k_g), float(d_g)), [])
-            slices = [(k, colour[k]) for k in tied] or [(None, "#c8c8c8")]
-            for n, (_k, c) in enumerate(slices):  # a split disc: one wedge marker per leg
-                a = np.linspace(n, n + 1, 24) / len(slices) * 2 * np.pi + np.pi / 2
-                verts = np.column_stack([np.cos(a), np.sin(a)])
-                if len(slices) > 1:
-                    verts = np.vstack([[0.0, 0.0], verts, [0.0, 0.0]])
-                ax.scatter([ix], [iy], s=disc, marker=verts, color=c, edgecolors="white",
-                           linewidths=0.8, zorder=2)  # fmt: skip
+            colours = [colour[k] for k in tied] or ["#c8c8c8"]
+            for n, c in enumerate(colours):
+                groups.setdefault((len(colours), n, c), []).append((ix, iy))
             if not values:
                 continue
             for n, k in enumerate(legs):
@@ -418,6 +414,14 @@ def _ground_panel(ax, runs, best, legs, title, *, values=True, disc=520.0):
                     va="center",
                     ha="left",
                 )
+    for (count, n, c), points in groups.items():
+        a = np.linspace(n, n + 1, 24) / count * 2 * np.pi + np.pi / 2
+        verts = np.column_stack([np.cos(a), np.sin(a)])
+        if count > 1:
+            verts = np.vstack([[0.0, 0.0], verts, [0.0, 0.0]])
+        xy = np.asarray(points, float)
+        ax.scatter(xy[:, 0], xy[:, 1], s=disc, marker=verts, color=c, edgecolors="white",
+                   linewidths=0.8, zorder=2)  # fmt: skip
     ax.set_xlim(-0.5, len(kgs) - 0.05)
     ax.set_ylim(-0.55, len(dgs) - 0.45)
     ax.set_xticks(range(len(kgs)), [f"{k:g}" for k in kgs])
