@@ -138,11 +138,14 @@ def test_bad_out_dir_not_writable(tmp_path):
 
 def test_calibration_step_on_the_shipped_synthetic_set(tmp_path):
     grid = {k: v[:1] if k != "k_g" else v for k, v in TINY.items()}
-    report = reproduce(
-        tmp_path / "out", progress=False, grid=grid, calibration=True, calibration_figures=False
-    )
+    report = reproduce(tmp_path / "out", progress=False, grid=grid, calibration=True)
     assert report.ok, report.errors
-    assert (tmp_path / "out" / "calibration" / "mapping.json").is_file()
+    cal_dir = tmp_path / "out" / "calibration"
+    assert (cal_dir / "mapping.json").is_file()
+    w, h, n = png_size(cal_dir / "mapping.png")  # the mapping figure is always drawn ...
+    assert w > 600 and h > 300 and n > 20_000
+    assert not list(cal_dir.glob("trials_*.png"))  # ... the per-trial pages only when asked
+    assert {"calibration fits", "calibration figures"} <= set(report.stages)
     cal = report.calibration
     assert abs(cal["k_g"]["slope_rel_error"]) < 0.05
     assert abs(cal["d_g"]["slope_rel_error"]) < 0.05
@@ -161,3 +164,99 @@ def test_rerun_removes_stale_figures_only(tmp_path):
     report = reproduce(out, progress=False, grid=TINY, calibration=False)
     assert not stale.exists() and mine.exists()
     assert all(p.exists() for p in report.figures)
+
+
+def _pixels(path):
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB")).reshape(-1, 3)
+
+
+def _count(pixels, hex_colour):
+    rgb = np.array([int(hex_colour[i : i + 2], 16) for i in (1, 3, 5)])
+    return int((pixels == rgb).all(axis=1).sum())
+
+
+def test_figure_colours_mean_what_the_tables_say(tiny):
+    """The stiffest leg is red, the softest blue, exactly where best_leg.csv says they win;
+    failed runs are grey where sweep.csv has failures."""
+    import pandas as pd
+
+    from hasta_ctrl.study.figures import _FAIL, LEG_COLOURS
+
+    out, _ = tiny
+    best = pd.read_csv(out / "best_leg.csv")
+    sweep = pd.read_csv(out / "sweep.csv")
+    soft, stiff = LEG_COLOURS[0], LEG_COLOURS[2]  # two legs: blue and red
+    for d_l in (30, 40):
+        px = _pixels(out / "figures" / f"best_leg_dl{d_l}.png")
+        tied = best.loc[best["d_l"] == d_l, "tied_k_l"].fillna("").astype(str)
+        for colour, leg in ((soft, "3000"), (stiff, "5000")):
+            wins = tied.map(lambda s, leg=leg: leg in s.split(";")).any()
+            assert (_count(px, colour) > 2000) == wins, (d_l, leg, wins)
+        all_fail = bool((best.loc[best["d_l"] == d_l, "n_ok"] == 0).any())
+        assert (_count(px, _FAIL) > 500) == all_fail
+        failed = bool((sweep.loc[sweep["d_l"] == d_l, "status"] != "ok").any())
+        assert (_count(_pixels(out / "figures" / f"apex_dl{d_l}.png"), _FAIL) > 500) == failed
+    for name in FIGURES:  # every figure has real content, not a blank canvas
+        px = _pixels(out / "figures" / name)
+        assert len(np.unique(px[:: max(1, len(px) // 50_000)], axis=0)) > 20, name
+
+
+def test_ties_split_the_cell_softest_leg_left():
+    from hasta_ctrl.study.figures import _split_cells
+
+    legs = np.array([3000.0, 4000.0, 5000.0])
+    ke = np.array([0.0, 1.0, 3.0])  # two cells, the second twice as wide
+    tied = np.empty((1, 2), dtype=object)
+    tied[0, 0], tied[0, 1] = [3000.0, 5000.0], [3000.0, 4000.0, 5000.0]
+    xe, idx = _split_cells(tied, legs, ke)
+    assert idx.shape == (1, 12) and xe.shape == (13,)  # 6 sub-columns: halves and thirds
+    assert idx[0, :6].tolist() == [0, 0, 0, 2, 2, 2]
+    assert idx[0, 6:].tolist() == [0, 0, 1, 1, 2, 2]
+    assert np.allclose(xe[[0, 3, 6, 8, 10, 12]], [0.0, 0.5, 1.0, 5 / 3, 7 / 3, 3.0])
+    tied[0, 1] = []
+    assert (_split_cells(tied, legs, ke)[1][0, 6:] == -1).all()  # all fail: no colour
+
+
+def test_workers_and_in_process_draw_the_same_figures(tiny, tmp_path):
+    out, _ = tiny
+    report = reproduce(
+        tmp_path / "serial", progress=False, grid=TINY, calibration=False, figure_workers=0
+    )
+    assert report.ok, report.errors
+    for name in FIGURES:
+        assert (tmp_path / "serial" / "figures" / name).read_bytes() == (
+            out / "figures" / name
+        ).read_bytes(), name
+
+
+def test_stage_times_are_reported(tiny):
+    out, report = tiny
+    assert list(report.stages)[:4] == ["sweep", "phase portrait", "claims", "figures"]
+    assert list(report.stages)[-1] == "report"
+    for name, st in report.stages.items():
+        assert st.cpu_s >= 0 and (st.wall_s != st.wall_s or st.wall_s >= 0), name
+    assert report.stages["figures"].cpu_s > 0
+    text = (out / "report.md").read_text(encoding="utf-8")
+    assert "| figures |" in text and "| sweep |" in text
+    assert "stages [s]: sweep" in report.summary()
+
+
+def test_calibration_pages_only_when_asked():
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    from hasta_ctrl.cli import build_parser
+    from identification.calibration_figures import figure_jobs
+
+    parser = build_parser()
+    assert parser.parse_args(["reproduce", "--calibration-pages"]).calibration_pages
+    assert not parser.parse_args(["reproduce"]).calibration_pages
+    result = SimpleNamespace(fits=pd.DataFrame(index=range(31)))
+    assert [j.name for j in figure_jobs(result, "x", pages=False)] == ["mapping"]
+    jobs = figure_jobs(result, "x", pages=True)
+    assert [j.name for j in jobs] == ["mapping", "trials_01", "trials_02", "trials_03"]
+    assert {j.stage for j in jobs} == {"calibration figures"}

@@ -58,6 +58,12 @@ def register(subparsers) -> None:
     )
     rep.add_argument("--out", metavar="DIR", default="out", help="output folder (default out/)")
     rep.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rep.add_argument(
+        "--calibration-pages",
+        action="store_true",
+        help="also draw the calibration's 15 pages of per-trial fits (calibration/trials_*.png; "
+        "about 13 CPU seconds more)",
+    )
     rep.set_defaults(func=cmd_reproduce)
 
 
@@ -112,7 +118,9 @@ def cmd_sweep(args) -> int:
 def cmd_reproduce(args) -> int:
     from hasta_ctrl.study.reproduce import reproduce
 
-    report = reproduce(args.out, progress=not args.no_progress)
+    report = reproduce(
+        args.out, progress=not args.no_progress, calibration_pages=args.calibration_pages
+    )
     print(report.summary())
     return 0 if report.ok else 1
 

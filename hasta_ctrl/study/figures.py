@@ -10,11 +10,20 @@
 * :func:`phase_portrait`: body and toe phase portraits of the six release heights, with the
   apex per hop.
 
-matplotlib is imported inside the functions (``Agg`` backend).
+:func:`figure_jobs` lists them as independent :class:`hasta_ctrl.figure_pool.FigureJob` s (one
+per file) for drawing on every core; :func:`make_all` draws them one after the other.
+
+Drawing is kept cheap: every panel is one image (a ``pcolormesh``; a tie splits its cell into
+sub-columns of the same mesh), cell borders are one line collection, and the panels sit at fixed
+positions (inches, :class:`_Layout`) so no layout engine measures text at save time.
+matplotlib is imported inside the functions; figures are drawn on an explicit Agg canvas
+(no pyplot, the caller's backend and rcParams are left alone).
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +34,8 @@ __all__ = [
     "hopping_region_by_energy",
     "hopping_region_by_legs",
     "phase_portrait",
+    "figure_jobs",
+    "remove_stale",
     "make_all",
     "LEG_COLOURS",
 ]
@@ -38,30 +49,109 @@ _FONT = {
     "axes.labelsize": 11,
     "figure.titlesize": 13,
     "legend.fontsize": 10,
+    "axes.titley": 1.0,  # fixed, not re-measured against the tick labels at every draw
 }
+_DPI = 110
+#: PNG encoder options: fast zlib level (files about 10 % larger than the default level 6,
+#: encoding several times faster).
+PNG_OPTIONS = {"compress_level": 1}
 
 
-def _plt():
+def _mpl():
+    """matplotlib (figures are drawn on an explicit Agg canvas; pyplot is never imported)."""
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    plt.rcParams.update(_FONT)
-    return plt
+    return matplotlib
 
 
-def _panel_grid(plt, nrows: int, ncols: int, figsize):
-    """A grid of map panels sharing their (k_g, d_g) axes."""
-    return plt.subplots(
+def _styled(func):
+    """Run ``func`` with this module's font sizes (``_FONT``), restoring the caller's after."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with _mpl().rc_context(_FONT):
+            return func(*args, **kwargs)
+
+    return wrapper
+
+
+class _Layout:
+    """A grid of panels at fixed positions, all lengths in inches (no layout engine).
+
+    ``top`` holds the figure title and the first row's panel titles, ``bottom`` the x tick
+    labels, the x label and a legend; ``hgap`` the panel titles of the rows below; ``cbar``
+    reserves a column right of the grid for colour bars (gap, width, room for their labels).
+    """
+
+    def __init__(
+        self,
         nrows,
         ncols,
-        figsize=figsize,
-        squeeze=False,
-        sharex=True,
-        sharey=True,
-        constrained_layout=True,
-    )
+        *,
+        panel=(3.1, 2.45),
+        left=0.85,
+        right=0.2,
+        top=0.95,
+        bottom=1.0,
+        wgap=0.18,
+        hgap=0.72,
+        cbar=(0.15, 0.16, 1.05),
+    ):
+        self.nrows, self.ncols = nrows, ncols
+        self.pw, self.ph = panel
+        self.left, self.top, self.bottom = left, top, bottom
+        self.wgap, self.hgap = wgap, hgap
+        self.cbar = cbar
+        self.grid_w = ncols * self.pw + (ncols - 1) * wgap
+        self.grid_h = nrows * self.ph + (nrows - 1) * hgap
+        self.W = left + self.grid_w + (sum(cbar) if cbar else 0.0) + right
+        self.H = top + self.grid_h + bottom
+
+    def figure(self, *, share=True):
+        """A new Agg figure and its ``(nrows, ncols)`` axes (shared axes: outer tick labels)."""
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(self.W, self.H), dpi=_DPI)
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(
+            self.nrows,
+            self.ncols,
+            squeeze=False,
+            sharex=share,
+            sharey=share,
+            gridspec_kw={
+                "left": self.left / self.W,
+                "right": (self.left + self.grid_w) / self.W,
+                "bottom": self.bottom / self.H,
+                "top": 1 - self.top / self.H,
+                "wspace": self.wgap / self.pw,
+                "hspace": self.hgap / self.ph,
+            },
+        )
+        return fig, axes
+
+    def cbar_axes(self, fig, row0, row1, shrink=1.0):
+        """Colour-bar axes right of rows ``row0..row1`` (inclusive), ``shrink`` of their height."""
+        gap, width, _ = self.cbar
+        y_top = self.H - self.top - row0 * (self.ph + self.hgap)
+        y_bot = self.H - self.top - (row1 + 1) * self.ph - row1 * self.hgap
+        h = (y_top - y_bot) * shrink
+        y = y_bot + (y_top - y_bot - h) / 2
+        x = self.left + self.grid_w + gap
+        return fig.add_axes((x / self.W, y / self.H, width / self.W, h / self.H))
+
+    def title(self, fig, text):
+        fig.suptitle(text, y=1 - 0.12 / self.H, va="top")
+
+    def legend(self, fig, handles, ncol):
+        fig.legend(
+            handles=handles,
+            loc="lower center",
+            bbox_to_anchor=(0.5, 0.04 / self.H),
+            ncol=ncol,
+            frameon=False,
+        )
 
 
 def _edges(values) -> np.ndarray:
@@ -72,16 +162,27 @@ def _edges(values) -> np.ndarray:
     return np.concatenate([[v[0] - (mid[0] - v[0])], mid, [v[-1] + (v[-1] - mid[-1])]])
 
 
-def _grid(sub, value: str, k_values, d_values) -> np.ndarray:
-    """``sub`` pivoted to a (len(d_values), len(k_values)) array (rows d_g, columns k_g)."""
-    wide = sub.pivot_table(index="d_g", columns="k_g", values=value, aggfunc="first")
-    return wide.reindex(index=d_values, columns=k_values).to_numpy(float)
+def _dense(df, keys, axes, value, fill=np.nan) -> np.ndarray:
+    """``df[value]`` on the full grid ``axes`` (one sorted array per key): an array of shape
+    ``[len(a) for a in axes]``; cells without a row hold ``fill``; a repeated key keeps its
+    first row."""
+    shape = tuple(len(a) for a in axes)
+    out = np.full(shape, fill, dtype=float)
+    idx = []
+    for key, ax in zip(keys, axes, strict=True):
+        col = df[key].to_numpy(float)
+        i = np.searchsorted(ax, col)
+        idx.append(np.clip(i, 0, len(ax) - 1))
+    vals = np.asarray(df[value], dtype=float)
+    flat = np.ravel_multi_index(tuple(idx), shape)[::-1]  # reversed: the first row wins
+    out.reshape(-1)[flat] = vals[::-1]
+    return out
 
 
-def _background(ax, k_values, d_values, label="failed (no steady hopping)"):
+def _background(ax, ke, de, label="failed (no steady hopping)"):
+    """The hatched grey of 'no result' behind a panel's image; also fixes the panel limits."""
     from matplotlib.patches import Rectangle
 
-    ke, de = _edges(k_values), _edges(d_values)
     ax.add_patch(
         Rectangle(
             (ke[0], de[0]),
@@ -104,7 +205,6 @@ def _label_axes(ax, left=True, bottom=True):
         ax.set_xlabel("ground stiffness $k_g$ [N/m]")
     if left:
         ax.set_ylabel("ground damping $d_g$ [N s/m]")
-    ax.tick_params(axis="x", labelrotation=45)
 
 
 def _leg_colour(legs, k) -> str:
@@ -118,10 +218,7 @@ def _leg_colour(legs, k) -> str:
 
 def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
+    fig.savefig(path, dpi=_DPI, pil_kwargs=PNG_OPTIONS)
     return path
 
 
@@ -135,46 +232,65 @@ def _axes_values(frame):
     )
 
 
+def _cubes(frame):
+    """Axis values and the sweep as dense arrays indexed ``[k_l, d_l, E_in, d_g, k_g]``:
+    apex [mm] (NaN unless ``ok``) and ``ok`` (1.0 ok, 0.0 failed, NaN no run)."""
+    legs, dls, Es, kgs, dgs = ax = _axes_values(frame)
+    keys = ("k_l", "d_l", "E_in", "d_g", "k_g")
+    axes = (legs, dls, Es, dgs, kgs)
+    ok = (frame["status"] == "ok").to_numpy()
+    f = frame.assign(_ok=ok.astype(float), _apex=np.where(ok, 1e3 * frame["apex_m"], np.nan))
+    return ax, _dense(f, keys, axes, "_apex"), _dense(f, keys, axes, "_ok")
+
+
+def _tied_sets(best):
+    """``tied_k_l`` of each best-leg row as a sorted list of floats (empty: every leg failed)."""
+    return [sorted(float(x) for x in str(s).split(";") if x) for s in best["tied_k_l"]]
+
+
 # ---------------------------------------------------------------------------------------------
-def apex_maps(frame, best, out_dir) -> list[Path]:
-    """One figure per ``d_l``: rows ``E_in``, columns ``k_l``; apex [mm] heatmaps."""
-    plt = _plt()
+@_styled
+def apex_maps(frame, best, out_dir, d_ls=None) -> list[Path]:
+    """One figure per ``d_l`` (all, or those in ``d_ls``): rows ``E_in``, columns ``k_l``;
+    apex [mm] heatmaps."""
+    _mpl()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    legs, dls, Es, kgs, dgs = _axes_values(frame)
+    (legs, dls, Es, kgs, dgs), apex, okc = _cubes(frame)
     ke, de = _edges(kgs), _edges(dgs)
+    bkeys, baxes = ("d_l", "E_in", "d_g", "k_g"), (dls, Es, dgs, kgs)
+    tied = _tied_sets(best)
+    won = [  # [leg][d_l, E_in, d_g, k_g]: the leg is the best or tied
+        _dense(best.assign(_w=[float(k in t) for t in tied]), bkeys, baxes, "_w", fill=0.0) == 1
+        for k in legs
+    ]
     paths = []
-    for d_l in dls:
-        fig, axes = _panel_grid(
-            plt, len(Es), len(legs), (3.6 * len(legs) + 1.2, 3.2 * len(Es) + 0.8)
-        )
+    for d_l in dls if d_ls is None else d_ls:
+        i_dl = int(np.searchsorted(dls, d_l))
+        lay = _Layout(len(Es), len(legs))
+        fig, axes = lay.figure()
         for i, E in enumerate(Es):
-            row = frame[(frame["d_l"] == d_l) & (frame["E_in"] == E)]
-            okrow = row[row["status"] == "ok"]
-            vmin = 1e3 * okrow["apex_m"].min() if len(okrow) else 0.0
-            vmax = 1e3 * okrow["apex_m"].max() if len(okrow) else 1.0
-            b = best[(best["d_l"] == d_l) & (best["E_in"] == E)]
+            row = apex[:, i_dl, i]
+            vmin = float(np.nanmin(row)) if np.isfinite(row).any() else 0.0
+            vmax = float(np.nanmax(row)) if np.isfinite(row).any() else 1.0
             mesh = None
             for j, k in enumerate(legs):
                 ax = axes[i, j]
-                sub = row[row["k_l"] == k]
-                z = 1e3 * np.where(sub["status"] == "ok", sub["apex_m"], np.nan)
-                grid = _grid(sub.assign(z=z), "z", kgs, dgs)
-                _background(ax, kgs, dgs)
+                _background(ax, ke, de)
+                grid = apex[j, i_dl, i]
                 mesh = ax.pcolormesh(
                     ke, de, np.ma.masked_invalid(grid), cmap="viridis", vmin=vmin, vmax=vmax
                 )
-                tag = f"{k:g}"
-                win = b[b["tied_k_l"].astype(str).map(lambda s, t=tag: t in s.split(";"))]
-                ax.plot(win["k_g"], win["d_g"], "o", ms=2.6, color="white", mec="black", mew=0.5)
-                n_fail = int((sub["status"] != "ok").sum())
+                iy, ix = np.nonzero(won[j][i_dl, i])
+                ax.plot(kgs[ix], dgs[iy], "o", ms=2.6, color="white", mec="black", mew=0.5)
+                n_run = int(np.isfinite(okc[j, i_dl, i]).sum())
+                n_fail = int((okc[j, i_dl, i] == 0).sum())
                 ax.set_title(
-                    f"$k_l$ = {k:g} N/m, $E_{{in}}$ = {E:g} J\n"
-                    f"{n_fail} of {len(sub)} profiles failed"
+                    f"$k_l$ = {k:g} N/m, $E_{{in}}$ = {E:g} J\n{n_fail} of {n_run} profiles failed"
                 )
                 _label_axes(ax, left=j == 0, bottom=i == len(Es) - 1)
-            cb = fig.colorbar(mesh, ax=axes[i, :].tolist(), shrink=0.9, pad=0.01)
+            cb = fig.colorbar(mesh, cax=lay.cbar_axes(fig, i, i, shrink=0.9))
             cb.set_label(f"steady apex [mm]\n($E_{{in}}$ = {E:g} J)")
         handles = [
             Patch(facecolor=_FAIL, edgecolor="#8a8a8a", hatch="///", label="failed (no lift-off)"),
@@ -183,205 +299,219 @@ def apex_maps(frame, best, out_dir) -> list[Path]:
                 label="this leg is best (or tied within 1 mm)",
             ),
         ]  # fmt: skip
-        fig.legend(handles=handles, loc="outside lower center", ncol=2, frameon=False)
-        fig.suptitle(
+        lay.legend(fig, handles, ncol=2)
+        lay.title(
+            fig,
             f"Steady-state apex height per leg over the ground profiles, leg damping "
-            f"$d_l$ = {d_l:g} N s/m (colour scale shared within a row)"
+            f"$d_l$ = {d_l:g} N s/m (colour scale shared within a row)",
         )
         paths.append(_save(fig, Path(out_dir) / f"apex_dl{d_l:g}.png"))
     return paths
 
 
-def best_leg_maps(frame, best, out_dir) -> list[Path]:
-    """One figure per ``d_l``: top row the best leg per profile (ties split the cell, all-fail
-    hatched grey, a dot where only one leg hops), bottom row the margin over the runner-up."""
-    plt = _plt()
+def _split_cells(tied_grid, legs, ke):
+    """The best-leg image: each cell split into equal sub-columns, one per tied leg (softest
+    left). Returns the refined x edges and the leg index per sub-cell (-1: no leg hops)."""
+    n_sub = math.lcm(*range(1, max(2, max((len(t) for t in tied_grid.flat), default=1)) + 1))
+    ny, nx = tied_grid.shape
+    idx = np.full((ny, nx * n_sub), -1, dtype=int)
+    where = {float(k): n for n, k in enumerate(legs)}
+    for (iy, ix), t in np.ndenumerate(tied_grid):
+        for n, k in enumerate(t):
+            a, b = ix * n_sub + n * n_sub // len(t), ix * n_sub + (n + 1) * n_sub // len(t)
+            idx[iy, a:b] = where[k]
+    frac = np.arange(n_sub) / n_sub
+    xe = np.concatenate([(ke[:-1, None] + np.diff(ke)[:, None] * frac).ravel(), ke[-1:]])
+    return xe, idx
+
+
+def _cell_boxes(mask, ke, de):
+    """Segments outlining every cell where ``mask`` (rows d_g, columns k_g) is True."""
+    iy, ix = np.nonzero(mask)
+    x0, x1, y0, y1 = ke[ix], ke[ix + 1], de[iy], de[iy + 1]
+    corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)]
+    segs = [np.stack([np.stack(corners[n], -1), np.stack(corners[n + 1], -1)], 1) for n in range(4)]
+    return np.concatenate(segs) if len(ix) else np.empty((0, 2, 2))
+
+
+@_styled
+def best_leg_maps(frame, best, out_dir, d_ls=None) -> list[Path]:
+    """One figure per ``d_l`` (all, or those in ``d_ls``): top row the best leg per profile (ties
+    split the cell, all-fail hatched grey, a dot where only one leg hops), bottom row the margin
+    over the runner-up (one colour scale for every ``d_l``)."""
+    _mpl()
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import BoundaryNorm, ListedColormap
     from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch, Rectangle
+    from matplotlib.patches import Patch
 
     legs, dls, Es, kgs, dgs = _axes_values(frame)
     ke, de = _edges(kgs), _edges(dgs)
     margin_max = 1e3 * np.nanmax(best["margin_m"]) if best["margin_m"].notna().any() else 1.0
+    bkeys, baxes = ("d_l", "E_in", "d_g", "k_g"), (dls, Es, dgs, kgs)
+    margin = 1e3 * _dense(best, bkeys, baxes, "margin_m")
+    n_ok = _dense(best, bkeys, baxes, "n_ok")  # NaN: no such profile
+    best_k = _dense(best, bkeys, baxes, "best_k_l")
+    tied = np.empty(margin.shape, dtype=object)  # sorted tied legs per cell; [] all fail
+    tied.fill([])
+    cells = [np.searchsorted(a, best[k].to_numpy(float)) for k, a in zip(bkeys, baxes, strict=True)]
+    where = zip(*cells, strict=True)
+    for ii, t in reversed(list(zip(where, _tied_sets(best), strict=True))):
+        tied[ii] = t
+    leg_cmap = ListedColormap([_leg_colour(legs, k) for k in legs])
+    leg_norm = BoundaryNorm(np.arange(len(legs) + 1) - 0.5, len(legs))
     paths = []
-    for d_l in dls:
-        fig, axes = _panel_grid(plt, 2, len(Es), (4.0 * len(Es) + 1.0, 8.0))
+    for d_l in dls if d_ls is None else d_ls:
+        i_dl = int(np.searchsorted(dls, d_l))
+        lay = _Layout(2, len(Es), panel=(3.7, 2.75), hgap=0.8, wgap=0.4)
+        fig, axes = lay.figure()
         mesh = None
         for j, E in enumerate(Es):
-            b = best[(best["d_l"] == d_l) & (best["E_in"] == E)]
+            t_grid = tied[i_dl, j]
             ax = axes[0, j]
-            _background(ax, kgs, dgs)
-            for _, r in b.iterrows():
-                tied = [float(x) for x in str(r["tied_k_l"]).split(";") if x]
-                if not tied:
-                    continue
-                tied.sort()
-                ix, iy = np.searchsorted(kgs, r["k_g"]), np.searchsorted(dgs, r["d_g"])
-                x0, w = ke[ix], (ke[ix + 1] - ke[ix]) / len(tied)
-                for n, k in enumerate(tied):
-                    ax.add_patch(
-                        Rectangle(
-                            (x0 + n * w, de[iy]),
-                            w,
-                            de[iy + 1] - de[iy],
-                            facecolor=_leg_colour(legs, k),
-                            edgecolor="none",
-                            zorder=1,
-                        )
-                    )
-                ax.add_patch(
-                    Rectangle(
-                        (x0, de[iy]),
-                        ke[ix + 1] - ke[ix],
-                        de[iy + 1] - de[iy],
-                        facecolor="none",
-                        edgecolor="white",
-                        lw=0.6,
-                        zorder=1.5,
-                    )
-                )
-                if int(r["n_ok"]) == 1:
-                    ax.plot(r["k_g"], r["d_g"], "o", ms=3, color="black", zorder=2)
-            n_tie = int((b["tied_k_l"].astype(str).str.count(";") > 0).sum())
-            n_none = int((b["n_ok"] == 0).sum())
+            _background(ax, ke, de)
+            xe, idx = _split_cells(t_grid, legs, ke)
+            ax.pcolormesh(xe, de, np.ma.masked_less(idx, 0), cmap=leg_cmap, norm=leg_norm)
+            has = np.vectorize(len, otypes=[int])(t_grid) > 0
+            ax.add_collection(
+                LineCollection(_cell_boxes(has, ke, de), colors="white", linewidths=0.6)
+            )
+            iy, ix = np.nonzero(n_ok[i_dl, j] == 1)
+            ax.plot(kgs[ix], dgs[iy], "o", ms=3, color="black", zorder=2)
+            n_tie = int((np.vectorize(len, otypes=[int])(t_grid) > 1).sum())
+            n_none = int((n_ok[i_dl, j] == 0).sum())
             ax.set_title(
                 f"best leg, $E_{{in}}$ = {E:g} J\n{n_tie} ties, {n_none} profiles where all fail"
             )
             _label_axes(ax, left=j == 0, bottom=False)
             ax = axes[1, j]
-            _background(ax, kgs, dgs, label="fewer than two legs hop")
-            grid = 1e3 * _grid(b, "margin_m", kgs, dgs)
+            _background(ax, ke, de, label="fewer than two legs hop")
             mesh = ax.pcolormesh(
-                ke, de, np.ma.masked_invalid(grid), cmap="magma_r", vmin=0, vmax=margin_max
+                ke,
+                de,
+                np.ma.masked_invalid(margin[i_dl, j]),
+                cmap="magma_r",
+                vmin=0,
+                vmax=margin_max,
             )
-            bk = _grid(b, "best_k_l", kgs, dgs)
+            bk = best_k[i_dl, j]
             for k in legs:
-                mask = bk == k
+                iy, ix = np.nonzero(bk == k)
                 ax.plot(
-                    np.broadcast_to(kgs, mask.shape)[mask],
-                    np.broadcast_to(dgs[:, None], mask.shape)[mask],
-                    "s",
-                    ms=2.2,
-                    color=_leg_colour(legs, k),
-                    mec="white",
-                    mew=0.3,
+                    kgs[ix], dgs[iy], "s", ms=2.2, color=_leg_colour(legs, k), mec="white", mew=0.3
                 )
             ax.set_title(f"margin of the best leg over the runner-up,\n$E_{{in}}$ = {E:g} J")
             _label_axes(ax, left=j == 0, bottom=True)
-        cb = fig.colorbar(mesh, ax=axes[1, :].tolist(), shrink=0.9, pad=0.01)
+        cb = fig.colorbar(mesh, cax=lay.cbar_axes(fig, 1, 1, shrink=0.9))
         cb.ax.axhline(1.0, color="black", lw=1.5)
-        cb.set_label("margin [mm] (below the black line, 1 mm: a tie)")
+        cb.set_label("margin [mm]\n(below the black line, 1 mm: a tie)")
         handles = [
             Patch(facecolor=_leg_colour(legs, k), label=f"$k_l$ = {k:g} N/m") for k in legs
         ] + [
             Patch(facecolor=_FAIL, edgecolor="#8a8a8a", hatch="///", label="all legs fail"),
             Line2D([], [], ls="", marker="o", ms=4, color="black", label="only one leg hops"),
         ]
-        fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), frameon=False)
-        fig.suptitle(
+        lay.legend(fig, handles, ncol=len(handles))
+        lay.title(
+            fig,
             f"Best leg stiffness per ground profile, $d_l$ = {d_l:g} N s/m "
-            "(split cells: tie within 1 mm; small squares: best leg)"
+            "(split cells: tie within 1 mm; small squares: best leg)",
         )
         paths.append(_save(fig, Path(out_dir) / f"best_leg_dl{d_l:g}.png"))
     return paths
 
 
+@_styled
 def hopping_region_by_energy(frame, out_dir) -> Path:
     """Rows ``d_l``, columns ``k_l``: the lowest ``E_in`` at which the leg keeps hopping."""
-    plt = _plt()
+    mpl = _mpl()
     from matplotlib.colors import BoundaryNorm, ListedColormap
 
-    legs, dls, Es, kgs, dgs = _axes_values(frame)
+    (legs, dls, Es, kgs, dgs), _, okc = _cubes(frame)
     ke, de = _edges(kgs), _edges(dgs)
-    cmap = ListedColormap(plt.get_cmap("YlGnBu_r")(np.linspace(0.1, 0.8, len(Es))))
+    cmap = ListedColormap(mpl.colormaps["YlGnBu_r"](np.linspace(0.1, 0.8, len(Es))))
     norm = BoundaryNorm(np.arange(len(Es) + 1) - 0.5, len(Es))
-    fig, axes = _panel_grid(plt, len(dls), len(legs), (3.6 * len(legs) + 1.2, 3.2 * len(dls) + 0.6))
+    lay = _Layout(len(dls), len(legs), bottom=0.75)
+    fig, axes = lay.figure()
     mesh = None
     for i, d_l in enumerate(dls):
         for j, k in enumerate(legs):
-            sub = frame[(frame["d_l"] == d_l) & (frame["k_l"] == k)]
             first = np.full((len(dgs), len(kgs)), np.nan)
-            for n, E in reversed(list(enumerate(Es))):
-                s = sub[sub["E_in"] == E]
-                okg = _grid(s.assign(z=(s["status"] == "ok").astype(float)), "z", kgs, dgs)
-                first[okg == 1] = n
+            for n in reversed(range(len(Es))):
+                first[okc[j, i, n] == 1] = n
             ax = axes[i, j]
-            _background(ax, kgs, dgs)
+            _background(ax, ke, de)
             mesh = ax.pcolormesh(ke, de, np.ma.masked_invalid(first), cmap=cmap, norm=norm)
-            counts = [int(((sub["E_in"] == E) & (sub["status"] == "ok")).sum()) for E in Es]
+            counts = [int((okc[j, i, n] == 1).sum()) for n in range(len(Es))]
             ax.set_title(
                 f"$k_l$ = {k:g} N/m, $d_l$ = {d_l:g} N s/m\nhopping profiles: "
                 + " / ".join(map(str, counts))
             )
             _label_axes(ax, left=j == 0, bottom=i == len(dls) - 1)
-    cb = fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, ticks=range(len(Es)))
+    cax = lay.cbar_axes(fig, 0, len(dls) - 1, shrink=0.6)
+    cb = fig.colorbar(mesh, cax=cax, ticks=range(len(Es)))
     cb.ax.set_yticklabels([f"{E:g} J" for E in Es])
     cb.set_label(
         "lowest $E_{in}$ at which the leg keeps hopping\n(grey hatched: fails at every $E_{in}$)"
     )
-    fig.suptitle(
+    lay.title(
+        fig,
         "Successful-hopping region vs input energy (titles: hopping profiles at $E_{in}$ = "
         + " / ".join(f"{E:g}" for E in Es)
-        + " J)"
+        + " J)",
     )
     return _save(fig, Path(out_dir) / "hopping_region_by_energy.png")
 
 
-def _cell_edges(ax, mask, ke, de, colour, lw):
-    """Draw the borders between cells where ``mask`` (rows d_g, columns k_g) changes."""
-    segs = []
-    ny, nx = mask.shape
-    for iy in range(ny):
-        for ix in range(nx - 1):
-            if mask[iy, ix] != mask[iy, ix + 1]:
-                segs.append([(ke[ix + 1], de[iy]), (ke[ix + 1], de[iy + 1])])
-    for iy in range(ny - 1):
-        for ix in range(nx):
-            if mask[iy, ix] != mask[iy + 1, ix]:
-                segs.append([(ke[ix], de[iy + 1]), (ke[ix + 1], de[iy + 1])])
-    if segs:
-        from matplotlib.collections import LineCollection
-
-        ax.add_collection(LineCollection(segs, colors=colour, linewidths=lw, capstyle="round"))
+def _cell_edges(mask, ke, de):
+    """Segments of the borders between cells where ``mask`` (rows d_g, columns k_g) changes."""
+    iy, ix = np.nonzero(mask[:, :-1] != mask[:, 1:])
+    vert = np.stack([np.stack([ke[ix + 1], de[iy]], -1), np.stack([ke[ix + 1], de[iy + 1]], -1)], 1)
+    iy, ix = np.nonzero(mask[:-1, :] != mask[1:, :])
+    horiz = np.stack(
+        [np.stack([ke[ix], de[iy + 1]], -1), np.stack([ke[ix + 1], de[iy + 1]], -1)], 1
+    )
+    return np.concatenate([vert, horiz])
 
 
+@_styled
 def hopping_region_by_legs(frame, out_dir) -> Path:
     """Rows ``d_l``, columns ``E_in``: how many legs keep hopping on each ground profile."""
-    plt = _plt()
+    mpl = _mpl()
+    from matplotlib.collections import LineCollection
     from matplotlib.colors import BoundaryNorm, ListedColormap
+    from matplotlib.lines import Line2D
 
-    legs, dls, Es, kgs, dgs = _axes_values(frame)
+    (legs, dls, Es, kgs, dgs), _, okc = _cubes(frame)
     ke, de = _edges(kgs), _edges(dgs)
     n = len(legs)
-    colours = [_FAIL] + list(plt.get_cmap("YlOrBr")(np.linspace(0.08, 0.45, n)))
+    colours = [_FAIL] + list(mpl.colormaps["YlOrBr"](np.linspace(0.08, 0.45, n)))
     cmap = ListedColormap(colours)
     norm = BoundaryNorm(np.arange(n + 2) - 0.5, n + 1)
-    fig, axes = _panel_grid(plt, len(dls), len(Es), (3.6 * len(Es) + 1.2, 3.2 * len(dls) + 0.6))
+    lay = _Layout(len(dls), len(Es), hgap=0.5, top=0.85)
+    fig, axes = lay.figure()
     mesh = None
     for i, d_l in enumerate(dls):
         for j, E in enumerate(Es):
-            sub = frame[(frame["d_l"] == d_l) & (frame["E_in"] == E)]
-            cnt = (
-                sub.assign(z=(sub["status"] == "ok").astype(float))
-                .groupby(["k_g", "d_g"])["z"]
-                .sum()
-                .reset_index()
-            )
-            grid = _grid(cnt, "z", kgs, dgs)
+            ok = okc[:, i, j] == 1  # [leg, d_g, k_g]
+            grid = np.where(np.isfinite(okc[:, i, j]).any(axis=0), ok.sum(axis=0), np.nan)
             ax = axes[i, j]
-            _background(ax, kgs, dgs)
+            _background(ax, ke, de)
             mesh = ax.pcolormesh(ke, de, np.ma.masked_equal(grid, 0), cmap=cmap, norm=norm)
             for n_leg, k in enumerate(legs):  # each leg's region edge, along cell borders
-                s = sub[sub["k_l"] == k]
-                okg = _grid(s.assign(z=(s["status"] == "ok").astype(float)), "z", kgs, dgs) == 1
-                _cell_edges(ax, okg, ke, de, _leg_colour(legs, k), lw=4.2 - 3.0 * n_leg / n)
-            ax.set_xlim(ke[0], ke[-1])
-            ax.set_ylim(de[0], de[-1])
+                ax.add_collection(
+                    LineCollection(
+                        _cell_edges(ok[n_leg], ke, de),
+                        colors=_leg_colour(legs, k),
+                        linewidths=4.2 - 3.0 * n_leg / n,
+                        capstyle="round",
+                    )
+                )
             ax.set_title(f"$E_{{in}}$ = {E:g} J, $d_l$ = {d_l:g} N s/m")
             _label_axes(ax, left=j == 0, bottom=i == len(dls) - 1)
-    cb = fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.6, ticks=range(n + 1))
-    cb.set_label("number of legs that keep hopping (0: grey hatched)")
-    from matplotlib.lines import Line2D
-
+    cax = lay.cbar_axes(fig, 0, len(dls) - 1, shrink=0.6)
+    cb = fig.colorbar(mesh, cax=cax, ticks=range(n + 1))
+    cb.set_label("number of legs that keep hopping\n(0: grey hatched)")
     handles = [
         Line2D(
             [],
@@ -392,21 +522,26 @@ def hopping_region_by_legs(frame, out_dir) -> Path:
         )
         for k in legs
     ]
-    fig.legend(handles=handles, loc="outside lower center", ncol=n, frameon=False)
-    fig.suptitle("Successful-hopping region: how many of the legs keep hopping")
+    lay.legend(fig, handles, ncol=n)
+    lay.title(fig, "Successful-hopping region: how many of the legs keep hopping")
     return _save(fig, Path(out_dir) / "hopping_region_legs.png")
 
 
+@_styled
 def phase_portrait(traj, steady, out_dir, *, hop_frame=None) -> Path:
     """Body and toe phase portraits of the release heights in ``steady`` (rows in ``traj``'s
     ``run`` order), the last sampled hop emphasised, and the apex per hop."""
-    plt = _plt()
+    mpl = _mpl()
 
     l = float(steady["l"].iloc[0]) if "l" in steady else 0.0975
     heights = steady["h0"].to_numpy(float)
-    cmap = plt.get_cmap("plasma")
+    cmap = mpl.colormaps["plasma"]
     colours = [cmap(x) for x in np.linspace(0.0, 0.85, len(heights))]
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5.4), constrained_layout=True)
+    lay = _Layout(
+        1, 3, panel=(4.75, 4.1), left=0.8, wgap=0.85, top=0.75, bottom=0.65, right=0.15, cbar=None
+    )
+    fig, axes = lay.figure(share=False)
+    axes = axes[0]
     last = int(traj["hop"].max()) if len(traj) else 0
     for run, (h, c) in enumerate(zip(heights, colours, strict=True)):
         t = traj[traj["run"] == run]
@@ -438,10 +573,11 @@ def phase_portrait(traj, steady, out_dir, *, hop_frame=None) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
     r = steady.iloc[0]
-    fig.suptitle(
+    lay.title(
+        fig,
         f"Phase portrait: $k_g$ = {r['k_g']:g} N/m, $k_l$ = {r['k_l']:g} N/m, "
         f"$d_g$ = {r['d_g']:g} N s/m, $d_l$ = {r['d_l']:g} N s/m, $E_{{in}}$ = {r['E_in']:g} J; "
-        f"{len(heights)} release heights, {last} hops each"
+        f"{len(heights)} release heights, {last} hops each",
     )
     return _save(fig, Path(out_dir) / "phase_portrait.png")
 
@@ -450,20 +586,53 @@ def phase_portrait(traj, steady, out_dir, *, hop_frame=None) -> Path:
 _OWN_FIGURES = ("apex_dl*.png", "best_leg_dl*.png", "hopping_region_*.png", "phase_portrait.png")
 
 
-def make_all(frame, best, portrait_steady, portrait_traj, out_dir) -> list[Path]:
-    """Every figure into ``out_dir``; returns their paths. Figures of these kinds left in
-    ``out_dir`` by an earlier run (e.g. another grid's ``d_l`` values) are removed, so the folder
-    shows this run only; other files are not touched."""
+def figure_jobs(frame, best, portrait_steady, portrait_traj, out_dir) -> list:
+    """Every figure of the study as independent jobs (stage ``"figures"``), one per file, the
+    slowest first; the phase portrait only with its runs."""
+    from hasta_ctrl.figure_pool import FigureJob
+
     out = Path(out_dir)
-    paths = apex_maps(frame, best, out)
-    paths += best_leg_maps(frame, best, out)
-    paths.append(hopping_region_by_energy(frame, out))
-    paths.append(hopping_region_by_legs(frame, out))
+    dls = np.sort(np.unique(frame["d_l"].to_numpy(float)))
+    jobs = [
+        FigureJob("figures", f"best_leg_dl{d:g}", best_leg_maps, (frame, best), out, {"d_ls": [d]})
+        for d in dls
+    ]
+    jobs += [
+        FigureJob("figures", f"apex_dl{d:g}", apex_maps, (frame, best), out, {"d_ls": [d]})
+        for d in dls
+    ]
+    jobs.append(FigureJob("figures", "hopping_region_legs", hopping_region_by_legs, (frame,), out))
+    jobs.append(
+        FigureJob("figures", "hopping_region_by_energy", hopping_region_by_energy, (frame,), out)
+    )
     if portrait_traj is not None and len(portrait_traj):
-        paths.append(phase_portrait(portrait_traj, portrait_steady, out))
-    written = {p.resolve() for p in paths}
+        jobs.append(
+            FigureJob(
+                "figures", "phase_portrait", phase_portrait, (portrait_traj, portrait_steady), out
+            )
+        )
+    return jobs
+
+
+def remove_stale(out_dir, written) -> None:
+    """Remove figures of this module's kinds in ``out_dir`` that are not in ``written`` (e.g. an
+    earlier run's other ``d_l`` values), so the folder shows one run; other files stay."""
+    out = Path(out_dir)
+    keep = {Path(p).resolve() for p in written}
     for pattern in _OWN_FIGURES:
         for stale in out.glob(pattern):
-            if stale.resolve() not in written:
+            if stale.resolve() not in keep:
                 stale.unlink()
+
+
+def make_all(frame, best, portrait_steady, portrait_traj, out_dir) -> list[Path]:
+    """Every figure into ``out_dir``, one after the other in this process; returns their paths.
+    Figures of these kinds left in ``out_dir`` by an earlier run are removed
+    (:func:`remove_stale`)."""
+    from hasta_ctrl.figure_pool import run_job
+
+    paths = []
+    for job in figure_jobs(frame, best, portrait_steady, portrait_traj, out_dir):
+        paths += run_job(job).paths
+    remove_stale(out_dir, paths)
     return paths

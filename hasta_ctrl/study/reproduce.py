@@ -6,12 +6,17 @@
     best_leg.csv       best leg per ground profile (hasta_ctrl.study.sweep.best_leg_table)
     phase_portrait.csv the six release heights' steady-state runs
     figures/*.png      Fig. 5 (hasta_ctrl.study.figures)
-    calibration/       fits.csv, mapping.json and figures of the emulator calibration
+    calibration/       fits.csv, mapping.json and mapping.png of the emulator calibration
+                       (with calibration_pages also the per-trial pages trials_*.png)
     report.md          numbers, the six claims' verdicts with evidence, calibration vs truth
 
 The emulator calibration runs on the shipped data set ``data/emulator``, which is synthetic.
 A claim that does not hold is a finding, not an error: :attr:`ReproduceReport.ok` is False only
 if a step could not run.
+
+The figures are independent jobs (:mod:`hasta_ctrl.figure_pool`) drawn by worker processes, one
+per core, while the main process goes on (the calibration fits run beside the study figures).
+Every stage's wall and CPU seconds are in :attr:`ReproduceReport.stages` and the report.
 """
 
 from __future__ import annotations
@@ -27,7 +32,21 @@ import numpy as np
 
 from hasta_ctrl.atomic import atomic_path
 
-__all__ = ["ReproduceReport", "reproduce", "check_out_dir"]
+__all__ = ["ReproduceReport", "reproduce", "check_out_dir", "STAGES"]
+
+#: The stages of :func:`reproduce` in the order they start (more figure stages may follow
+#: "calibration figures"); "report" is timed after report.md is written, so only the returned
+#: :attr:`ReproduceReport.stages` has it.
+STAGES = (
+    "sweep",
+    "phase portrait",
+    "claims",
+    "figures",
+    "calibration fits",
+    "calibration figures",
+    "figure workers start-up",
+    "report",
+)
 
 
 @dataclass
@@ -46,6 +65,7 @@ class ReproduceReport:
     calibration_summary: str = ""
     calibration_seconds: float = float("nan")
     errors: list = field(default_factory=list)  # (step, message)
+    stages: dict = field(default_factory=dict)  # stage -> hasta_ctrl.figure_pool.StageTime
 
     @property
     def ok(self) -> bool:
@@ -57,6 +77,12 @@ class ReproduceReport:
         lines = [
             f"hasta reproduce: {self.n_runs} runs in {self.sweep_seconds:.2f} s ({counts}); "
             f"total {self.total_seconds:.1f} s",
+            "stages [s]: "
+            + ", ".join(
+                f"{name} {st.wall_s:.1f}"
+                for name, st in self.stages.items()
+                if st.wall_s == st.wall_s
+            ),
             f"report:   {self.files.get('report', self.out_dir / 'report.md')}",
         ]
         for key in ("sweep", "best_leg"):
@@ -115,14 +141,46 @@ def reproduce(
     grid: dict | None = None,
     calibration: bool = True,
     calibration_figures: bool = True,
+    calibration_pages: bool = False,
     options=None,
+    figure_workers: int | None = None,
 ) -> ReproduceReport:
     """Run the study into ``out_dir`` (see the module doc) and return the report.
 
     ``grid`` replaces Table I's sweep grid (for tests); ``calibration=False`` skips the emulator
-    calibration; ``calibration_figures=False`` skips its per-trial figures (about 10 s).
+    calibration; ``calibration_figures=False`` skips its figure (``mapping.png``);
+    ``calibration_pages=True`` adds the 15 pages of per-trial fits (``trials_*.png``, about
+    13 CPU seconds; ``hasta calibrate-emulator`` draws them by default). ``figure_workers``:
+    processes drawing figures (default one per core; 0 draws them in this process).
     Raises ``ValueError`` before any work if ``out_dir`` cannot be created or written.
     """
+    from hasta_ctrl.figure_pool import FigurePool
+
+    with FigurePool(figure_workers) as pool:  # an exception (Ctrl-C) stops the workers at once
+        return _reproduce(
+            out_dir,
+            pool,
+            progress=progress,
+            grid=grid,
+            calibration=calibration,
+            calibration_figures=calibration_figures,
+            calibration_pages=calibration_pages,
+            options=options,
+        )
+
+
+def _reproduce(
+    out_dir,
+    pool,
+    *,
+    progress,
+    grid,
+    calibration,
+    calibration_figures,
+    calibration_pages,
+    options,
+) -> ReproduceReport:
+    from hasta_ctrl.figure_pool import describe_error
     from hasta_ctrl.progress import Progress
     from hasta_ctrl.sim.simulate import simulate
     from hasta_ctrl.study import claims as claims_mod
@@ -133,7 +191,11 @@ def reproduce(
     report = ReproduceReport(out_dir=out)
     grid = default_grid() if grid is None else grid
     batch = grid_batch(grid)  # invalid grids raise here, before any output
+    import pandas  # noqa: F401 - loaded before the figure workers fork, so they share it
 
+    pool.start()  # the figure workers load matplotlib while the sweep runs
+
+    clock = _Clock(report.stages)
     t0 = time.perf_counter()
     with Progress(len(batch), "sweep", enabled=None if progress else False) as bar:
         result = simulate(batch, options, progress=bar.set)
@@ -144,6 +206,7 @@ def reproduce(
     best = best_leg_table(frame)
     report.files["sweep"] = write_table(frame, out / "sweep.csv")
     report.files["best_leg"] = write_table(best, out / "best_leg.csv")
+    clock.lap("sweep")
 
     portrait = traj = None
     try:
@@ -151,6 +214,7 @@ def reproduce(
         report.files["phase_portrait"] = write_table(portrait, out / "phase_portrait.csv")
     except Exception as exc:  # noqa: BLE001 - reported, the rest still runs
         report.errors.append(("phase portrait", _err(exc)))
+    clock.lap("phase portrait")
 
     try:
         if portrait is None:
@@ -162,39 +226,80 @@ def reproduce(
             report.claims = claims_mod.evaluate_claims(frame, best, _empty_portrait())[:5]
         except Exception:  # noqa: BLE001
             pass
+    clock.lap("claims")
 
+    # Figure jobs, drawn by the pool while this process goes on. More figure stages are added
+    # by appending their jobs (hasta_ctrl.figure_pool.FigureJob, own stage name) to this list.
+    from hasta_ctrl.study import figures
+
+    figure_jobs = []
     try:
-        from hasta_ctrl.study import figures
-
-        report.figures = figures.make_all(frame, best, portrait, traj, out / "figures")
+        figure_jobs += figures.figure_jobs(frame, best, portrait, traj, out / "figures")
     except Exception as exc:  # noqa: BLE001
         report.errors.append(("figures", _err(exc)))
+    pool.submit(figure_jobs)
 
     if calibration:
         t0 = time.perf_counter()
         try:
             from hasta_ctrl.params import data_dir
+            from identification import calibration_figures as cal_figures
             from identification.calibration import compare_to_truth, run_calibration
 
             emu = data_dir() / "emulator"
             cal = run_calibration(
-                emu / "manifest.csv",
-                out_dir=out / "calibration",
-                progress=progress,
-                figures=calibration_figures,
+                emu / "manifest.csv", out_dir=out / "calibration", progress=progress
             )
             report.calibration = compare_to_truth(cal, emu / "truth.json")
             report.calibration_summary = cal.summary()
             report.files["calibration"] = out / "calibration"
+            if calibration_figures:
+                pool.submit(
+                    cal_figures.figure_jobs(cal, out / "calibration", pages=calibration_pages)
+                )
         except Exception as exc:  # noqa: BLE001
             report.errors.append(("emulator calibration", _err(exc)))
         report.calibration_seconds = time.perf_counter() - t0
+        clock.lap("calibration fits")
+
+    for job, res in pool.results():
+        if isinstance(res, BaseException):
+            report.errors.append((job.stage, f"{job.name}: {describe_error(res)}"))
+        elif job.stage == "figures":
+            report.figures += res.paths
+    figures.remove_stale(out / "figures", report.figures)  # an earlier run's, or a failed one
+    clock.wait()
+    report.stages.update(pool.stage_times())
+    order = {name: n for n, name in enumerate(STAGES)}
+    ordered = sorted(report.stages.items(), key=lambda kv: order.get(kv[0], len(order)))
+    report.stages.clear()
+    report.stages.update(ordered)
 
     report.total_seconds = time.perf_counter() - t_start
     report.files["report"] = _write_text(
         out / "report.md", _markdown(report, frame, best, grid, portrait, calibration)
     )
+    clock.lap("report")
     return report
+
+
+class _Clock:
+    """Wall and CPU (this process) seconds of consecutive stages, into ``stages``."""
+
+    def __init__(self, stages: dict):
+        self.stages = stages
+        self.t, self.c = time.perf_counter(), time.process_time()
+
+    def lap(self, name: str) -> None:
+        from hasta_ctrl.figure_pool import StageTime
+
+        t, c = time.perf_counter(), time.process_time()
+        self.stages[name] = StageTime(t - self.t, c - self.c)
+        self.t, self.c = t, c
+
+    def wait(self) -> None:
+        """Restart without a stage (the time spent waiting for the figure workers)."""
+        self.t, self.c = time.perf_counter(), time.process_time()
 
 
 def _err(exc: BaseException) -> str:
@@ -342,6 +447,19 @@ def _markdown(report: ReproduceReport, frame, best, grid, portrait, calibration)
 
     L += ["", "## Run", ""]
     L.append(f"Total time {report.total_seconds:.1f} s.")
+    if report.stages:
+        L += [
+            "",
+            "Stages (figure stages run in worker processes beside the main process, so their "
+            "times overlap; CPU: seconds of CPU time summed over the processes):",
+            "",
+            "| stage | wall [s] | CPU [s] |",
+            "|---|---|---|",
+        ]
+        for name, st in report.stages.items():
+            wall = "" if st.wall_s != st.wall_s else f"{st.wall_s:.2f}"
+            L.append(f"| {name} | {wall} | {st.cpu_s:.2f} |")
+        L.append("")
     if report.errors:
         L += ["", "## Errors", ""]
         for step, msg in report.errors:
