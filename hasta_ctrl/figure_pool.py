@@ -7,7 +7,8 @@ one per core (at most :data:`MAX_WORKERS`), so matplotlib, which is single-threa
 whole machine; on one core (or with ``workers=0``) a job runs in this process when submitted.
 
 The workers are started early (:meth:`FigurePool.start`) and import matplotlib (``Agg``) while
-the main process computes. They ignore SIGINT: Ctrl-C reaches the main process, whose
+the main process computes; they run at a lower priority (:data:`WORKER_NICENESS`) so that the
+main process keeps a core. They ignore SIGINT: Ctrl-C reaches the main process, whose
 :class:`FigurePool` context cancels pending jobs and terminates the workers at once
 (:meth:`FigurePool.terminate`); a worker whose parent disappears exits by itself. A job may
 write only into its ``out_dir``: a returned path outside it is an error.
@@ -35,10 +36,14 @@ __all__ = [
     "run_job",
     "describe_error",
     "MAX_WORKERS",
+    "WORKER_NICENESS",
 ]
 
 #: Upper bound on worker processes (a study has about ten figure jobs).
 MAX_WORKERS = 4
+#: Workers run this much nicer than the main process: when every core is busy, the main
+#: process (whose work the others wait for) keeps its core and the workers share the rest.
+WORKER_NICENESS = 5
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,11 +82,11 @@ class StageTime:
 
 def run_job(job: FigureJob) -> JobResult:
     """Run ``job`` in this process; raises what the job raises, or ``RuntimeError`` if it
-    returns a path outside its ``out_dir``."""
+    returns a path outside its ``out_dir`` (created if missing; its parent must exist)."""
     global _STARTUP_CPU_S
     t0, c0 = time.perf_counter(), time.process_time()
     out = Path(job.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(exist_ok=True)  # not its parents: a folder removed meanwhile stays removed
     got = job.func(*job.args, out, **job.kwargs)
     paths = [Path(got)] if isinstance(got, str | os.PathLike) else [Path(p) for p in got]
     root = out.resolve()
@@ -135,6 +140,10 @@ def _worker_init(parent_pid: int) -> None:
     global _STARTUP_CPU_S
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a forked worker must not run the parent's
+    try:  # the main process's own work (e.g. fits) is on the critical path: it goes first
+        os.nice(WORKER_NICENESS)
+    except OSError:  # pragma: no cover - not permitted
+        pass
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
     import io
 

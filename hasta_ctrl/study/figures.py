@@ -217,7 +217,6 @@ def _leg_colour(legs, k) -> str:
 
 
 def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=_DPI, pil_kwargs=PNG_OPTIONS)
     return path
 
@@ -631,6 +630,7 @@ def make_all(frame, best, portrait_steady, portrait_traj, out_dir) -> list[Path]
     (:func:`remove_stale`)."""
     from hasta_ctrl.figure_pool import run_job
 
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
     paths = []
     for job in figure_jobs(frame, best, portrait_steady, portrait_traj, out_dir):
         paths += run_job(job).paths

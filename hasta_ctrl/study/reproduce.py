@@ -156,7 +156,9 @@ def reproduce(
     """
     from hasta_ctrl.figure_pool import FigurePool
 
-    with FigurePool(figure_workers) as pool:  # an exception (Ctrl-C) stops the workers at once
+    # Leaving this block by an exception (Ctrl-C) cancels the figure jobs and terminates the
+    # workers before the exception goes on; folders they write into are safe to remove after.
+    with FigurePool(figure_workers) as pool:
         return _reproduce(
             out_dir,
             pool,
