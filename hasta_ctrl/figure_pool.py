@@ -135,11 +135,12 @@ def _watch_parent(parent_pid: int) -> None:
             os._exit(1)
 
 
-def _worker_init(parent_pid: int) -> None:
+def _worker_init() -> None:
     """Runs once in each worker: signals, parent watch, and matplotlib loaded and warm."""
     global _STARTUP_CPU_S
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a forked worker must not run the parent's
+    parent_pid = os.getppid()
     try:  # the main process's own work (e.g. fits) is on the critical path: it goes first
         os.nice(WORKER_NICENESS)
     except OSError:  # pragma: no cover - not permitted
@@ -209,7 +210,7 @@ class FigurePool:
             methods = multiprocessing.get_all_start_methods()
             ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
             self._executor = ProcessPoolExecutor(
-                self.workers, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
+                self.workers, mp_context=ctx, initializer=_worker_init
             )
             self._executor.submit(_noop)  # with fork, every worker starts on the first submit
         return self

@@ -586,24 +586,24 @@ _OWN_FIGURES = ("apex_dl*.png", "best_leg_dl*.png", "hopping_region_*.png", "pha
 
 
 def figure_jobs(frame, best, portrait_steady, portrait_traj, out_dir) -> list:
-    """Every figure of the study as independent jobs (stage ``"figures"``), one per file, the
-    slowest first; the phase portrait only with its runs."""
+    """Every figure of the study as independent jobs (stage ``"figures"``), one per file; the
+    phase portrait only with its runs."""
     from hasta_ctrl.figure_pool import FigureJob
 
     out = Path(out_dir)
     dls = np.sort(np.unique(frame["d_l"].to_numpy(float)))
     jobs = [
-        FigureJob("figures", f"best_leg_dl{d:g}", best_leg_maps, (frame, best), out, {"d_ls": [d]})
-        for d in dls
-    ]
-    jobs += [
         FigureJob("figures", f"apex_dl{d:g}", apex_maps, (frame, best), out, {"d_ls": [d]})
         for d in dls
     ]
-    jobs.append(FigureJob("figures", "hopping_region_legs", hopping_region_by_legs, (frame,), out))
+    jobs += [
+        FigureJob("figures", f"best_leg_dl{d:g}", best_leg_maps, (frame, best), out, {"d_ls": [d]})
+        for d in dls
+    ]
     jobs.append(
         FigureJob("figures", "hopping_region_by_energy", hopping_region_by_energy, (frame,), out)
     )
+    jobs.append(FigureJob("figures", "hopping_region_legs", hopping_region_by_legs, (frame,), out))
     if portrait_traj is not None and len(portrait_traj):
         jobs.append(
             FigureJob(
