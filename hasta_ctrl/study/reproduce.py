@@ -6,12 +6,18 @@
     best_leg.csv       best leg per ground profile (hasta_ctrl.study.sweep.best_leg_table)
     phase_portrait.csv the six release heights' steady-state runs
     figures/*.png      Fig. 5 (hasta_ctrl.study.figures)
-    calibration/       fits.csv, mapping.json and figures of the emulator calibration
+    calibration/       fits.csv, mapping.json and mapping.png of the emulator calibration
+                       (with calibration_pages also the per-trial pages trials_*.png)
+    experiments/       the hardware grid with the robot physics (hasta_ctrl.study.experiments)
     report.md          numbers, the six claims' verdicts with evidence, calibration vs truth
 
 The emulator calibration runs on the shipped data set ``data/emulator``, which is synthetic.
 A claim that does not hold is a finding, not an error: :attr:`ReproduceReport.ok` is False only
 if a step could not run.
+
+The figures are independent jobs (:mod:`hasta_ctrl.figure_pool`) drawn by worker processes, one
+per core, while the main process goes on (the calibration fits run beside the study figures).
+Every stage's wall and CPU seconds are in :attr:`ReproduceReport.stages` and the report.
 """
 
 from __future__ import annotations
@@ -27,7 +33,22 @@ import numpy as np
 
 from hasta_ctrl.atomic import OutputError, Staging, atomic_path
 
-__all__ = ["ReproduceReport", "reproduce", "check_out_dir"]
+__all__ = ["ReproduceReport", "reproduce", "check_out_dir", "STAGES"]
+
+#: The stages of :func:`reproduce` in the order they start (more figure stages may follow
+#: "calibration figures"); "report" is timed after report.md is written, so only the returned
+#: :attr:`ReproduceReport.stages` has it.
+STAGES = (
+    "sweep",
+    "phase portrait",
+    "claims",
+    "figures",
+    "calibration fits",
+    "calibration figures",
+    "experiments",
+    "figure workers start-up",
+    "report",
+)
 
 
 @dataclass
@@ -47,6 +68,7 @@ class ReproduceReport:
     calibration_seconds: float = float("nan")
     errors: list = field(default_factory=list)  # (step, message)
     experiments: object = None  # hasta_ctrl.study.experiments.ExperimentsReport
+    stages: dict = field(default_factory=dict)  # stage -> hasta_ctrl.figure_pool.StageTime
 
     @property
     def ok(self) -> bool:
@@ -59,6 +81,12 @@ class ReproduceReport:
             f"hasta reproduce: {self.n_runs} runs in {self.sweep_seconds:.2f} s ({counts}); "
             f"total {self.total_seconds:.1f} s",
             f"report:   {self.files.get('report', self.out_dir / 'report.md')}",
+            "stages [s]: "
+            + ", ".join(
+                f"{name} {st.wall_s:.1f}"
+                for name, st in self.stages.items()
+                if st.wall_s == st.wall_s
+            ),
         ]
         for key in ("sweep", "best_leg"):
             if key in self.files:
@@ -123,13 +151,18 @@ def reproduce(
     grid: dict | None = None,
     calibration: bool = True,
     calibration_figures: bool = True,
+    calibration_pages: bool = False,
     experiments: bool = True,
     options=None,
+    figure_workers: int | None = None,
 ) -> ReproduceReport:
     """Run the study into ``out_dir`` (see the module doc) and return the report.
 
     ``grid`` replaces Table I's sweep grid (for tests); ``calibration=False`` skips the emulator
-    calibration; ``calibration_figures=False`` skips its per-trial figures (about 10 s);
+    calibration; ``calibration_figures=False`` skips its figure (``mapping.png``);
+    ``calibration_pages=True`` adds the 15 pages of per-trial fits (``trials_*.png``, about
+    13 CPU seconds; ``hasta calibrate-emulator`` draws them by default). ``figure_workers``:
+    processes drawing figures (default one per core; 0 draws them in this process);
     ``experiments=False`` skips the hardware experiments with the robot physics
     (:mod:`hasta_ctrl.study.experiments`, written to ``experiments/``).
     Raises ``ValueError`` before any work if ``out_dir`` cannot be created or written.
@@ -140,6 +173,38 @@ def reproduce(
     (e.g. a full disk) raises :class:`hasta_ctrl.atomic.OutputError` naming the path, and
     Ctrl-C or SIGTERM raise ``KeyboardInterrupt``; either way ``out_dir`` is left as it was.
     """
+    from hasta_ctrl.figure_pool import FigurePool
+
+    # Leaving this block by an exception (Ctrl-C, SIGTERM, a full disk) cancels the figure jobs
+    # and terminates the workers before the exception goes on, so the staging folder they write
+    # into is removed only once they have stopped.
+    with FigurePool(figure_workers) as pool:
+        return _reproduce(
+            out_dir,
+            pool,
+            progress=progress,
+            grid=grid,
+            calibration=calibration,
+            calibration_figures=calibration_figures,
+            calibration_pages=calibration_pages,
+            experiments=experiments,
+            options=options,
+        )
+
+
+def _reproduce(
+    out_dir,
+    pool,
+    *,
+    progress,
+    grid,
+    calibration,
+    calibration_figures,
+    calibration_pages,
+    experiments,
+    options,
+) -> ReproduceReport:
+    from hasta_ctrl.figure_pool import describe_error
     from hasta_ctrl.progress import Progress
     from hasta_ctrl.sim.simulate import simulate
     from hasta_ctrl.study import claims as claims_mod
@@ -150,6 +215,10 @@ def reproduce(
     report = ReproduceReport(out_dir=out)
     grid = default_grid() if grid is None else grid
     batch = grid_batch(grid)  # invalid grids raise here, before any output
+    import pandas  # noqa: F401 - loaded before the figure workers fork, so they share it
+
+    pool.start()  # the figure workers load matplotlib while the sweep runs
+    clock = _Clock(report.stages)
 
     # Everything is written into a staging folder and published at the end: a failure, a full
     # disk, Ctrl-C or SIGTERM leaves `out` as it was (hasta_ctrl.atomic.Staging).
@@ -165,6 +234,7 @@ def reproduce(
         best = best_leg_table(frame)
         report.files["sweep"] = write_table(frame, s / "sweep.csv")
         report.files["best_leg"] = write_table(best, s / "best_leg.csv")
+        clock.lap("sweep")
 
         portrait = traj = None
         try:
@@ -172,6 +242,7 @@ def reproduce(
             report.files["phase_portrait"] = write_table(portrait, s / "phase_portrait.csv")
         except Exception as exc:  # noqa: BLE001 - reported, the rest still runs
             _step_failed(report, stage, "phase portrait", exc, s / "phase_portrait.csv")
+        clock.lap("phase portrait")
 
         try:
             if portrait is None:
@@ -183,33 +254,41 @@ def reproduce(
                 report.claims = claims_mod.evaluate_claims(frame, best, _empty_portrait())[:5]
             except Exception:  # noqa: BLE001
                 pass
+        clock.lap("claims")
 
+        # Figure jobs, drawn by the pool while this process goes on. More figure stages are
+        # added by appending their jobs (hasta_ctrl.figure_pool.FigureJob, own stage name).
+        from hasta_ctrl.study import figures
+
+        figure_jobs = []
         try:
-            from hasta_ctrl.study import figures
-
-            report.figures = figures.make_all(frame, best, portrait, traj, s / "figures")
+            figure_jobs += figures.figure_jobs(frame, best, portrait, traj, s / "figures")
         except Exception as exc:  # noqa: BLE001
             _step_failed(report, stage, "figures", exc, s / "figures")
+        pool.submit(figure_jobs)
 
         if calibration:
             t0 = time.perf_counter()
             try:
                 from hasta_ctrl.params import data_dir
+                from identification import calibration_figures as cal_figures
                 from identification.calibration import compare_to_truth, run_calibration
 
                 emu = data_dir() / "emulator"
                 cal = run_calibration(
-                    emu / "manifest.csv",
-                    out_dir=s / "calibration",
-                    progress=progress,
-                    figures=calibration_figures,
+                    emu / "manifest.csv", out_dir=s / "calibration", progress=progress
                 )
                 report.calibration = compare_to_truth(cal, emu / "truth.json")
                 report.calibration_summary = cal.summary()
                 report.files["calibration"] = s / "calibration"
+                if calibration_figures:
+                    pool.submit(
+                        cal_figures.figure_jobs(cal, s / "calibration", pages=calibration_pages)
+                    )
             except Exception as exc:  # noqa: BLE001
                 _step_failed(report, stage, "emulator calibration", exc, s / "calibration")
             report.calibration_seconds = time.perf_counter() - t0
+            clock.lap("calibration fits")
 
         # The hardware experiments with the robot physics (hasta_ctrl/study/experiments.py).
         if experiments:
@@ -222,6 +301,21 @@ def reproduce(
                 )
             except Exception as exc:  # noqa: BLE001
                 _step_failed(report, stage, "experiments", exc, s / "experiments")
+            clock.lap("experiments")
+
+        for job, res in pool.results():
+            if isinstance(res, BaseException):
+                if stage.owns(res):  # a full disk: ends the run, naming the path
+                    _step_failed(report, stage, job.stage, res, s / "figures")
+                report.errors.append((job.stage, f"{job.name}: {describe_error(res)}"))
+            elif job.stage == "figures":
+                report.figures += res.paths
+        clock.wait()
+        report.stages.update(pool.stage_times())
+        order = {name: n for n, name in enumerate(STAGES)}
+        ordered = sorted(report.stages.items(), key=lambda kv: order.get(kv[0], len(order)))
+        report.stages.clear()
+        report.stages.update(ordered)
 
         # the report names the files where they will be once published
         report.files = {k: stage.final(v) for k, v in report.files.items()}
@@ -234,7 +328,27 @@ def reproduce(
         _write_text(s / "report.md", _markdown(report, frame, best, grid, portrait, calibration))
         report.files["report"] = out / "report.md"
         stage.publish(last=("report.md",))
+    clock.lap("report")
     return report
+
+
+class _Clock:
+    """Wall and CPU (this process) seconds of consecutive stages, into ``stages``."""
+
+    def __init__(self, stages: dict):
+        self.stages = stages
+        self.t, self.c = time.perf_counter(), time.process_time()
+
+    def lap(self, name: str) -> None:
+        from hasta_ctrl.figure_pool import StageTime
+
+        t, c = time.perf_counter(), time.process_time()
+        self.stages[name] = StageTime(t - self.t, c - self.c)
+        self.t, self.c = t, c
+
+    def wait(self) -> None:
+        """Restart without a stage (the time spent waiting for the figure workers)."""
+        self.t, self.c = time.perf_counter(), time.process_time()
 
 
 def _step_failed(report, stage: Staging, step: str, exc: Exception, into: Path) -> None:
@@ -403,6 +517,19 @@ def _markdown(report: ReproduceReport, frame, best, grid, portrait, calibration)
 
     L += ["", "## Run", ""]
     L.append(f"Total time {report.total_seconds:.1f} s.")
+    if report.stages:
+        L += [
+            "",
+            "Stages (figure stages run in worker processes beside the main process, so their "
+            "times overlap; CPU: seconds of CPU time summed over the processes):",
+            "",
+            "| stage | wall [s] | CPU [s] |",
+            "|---|---|---|",
+        ]
+        for name, st in report.stages.items():
+            wall = "" if st.wall_s != st.wall_s else f"{st.wall_s:.2f}"
+            L.append(f"| {name} | {wall} | {st.cpu_s:.2f} |")
+        L.append("")
     if report.errors:
         L += ["", "## Errors", ""]
         for step, msg in report.errors:
