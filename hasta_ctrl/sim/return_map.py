@@ -1,0 +1,678 @@
+"""One hop as a return map on the lift-off section, with exact Jacobians (``docs/return_map.md``).
+
+A hop (``docs/model.md``) is a flight from a lift-off state followed by a stance up to the next
+lift-off. As a map of the flight's start state ``z0 = [x_b, v_b, x_t, v_t]``::
+
+    z_td = Phi_f(T_f; z0)          x_t(T_f) = 0, first downward crossing  (touchdown)
+    P(z0) = Phi_s(T_s; z_td)       x_b - x_t - l = 0, first upward crossing (lift-off)
+
+with ``Phi_f``, ``Phi_s`` the closed-form phases of :mod:`hasta_ctrl.sim.modal` and the event
+times found by the certified search of :mod:`hasta_ctrl.sim.events`, called exactly as the
+simulator calls them (the map *is* the simulator's hop: iterating it from the release state
+gives the simulator's lift-off states). Lift-off states lie on the section ``x_b = x_t + l``,
+so the map is used in the reduced coordinates ``u = (x_t, v_b, v_t)`` (:data:`SECTION_NAMES`).
+
+Jacobian with respect to the start state (``Phi_z = e^{A s}`` from the modal bases; ``f_f``,
+``f_s`` the vector fields, ``w_td``, ``w_lo`` the guards' gradients)::
+
+    S_td = I + (f_s(z_td) - f_f(z_td)) w_td^T / (w_td^T f_f(z_td))     saltation at touchdown
+    Pi_lo = I - f_s(z_lo) w_lo^T / (w_lo^T f_s(z_lo))                   lift-off time projection
+    dP/dz0 = Pi_lo  Phi_s(T_s)  S_td  Phi_f(T_f)
+
+(The monodromy matrix of the whole cycle is ``S_lo Phi_s S_td Phi_f`` with the lift-off
+saltation ``S_lo = Pi_lo + f_f(z_lo) w_lo^T / (w_lo^T f_s(z_lo))``; it differs from ``dP/dz0``
+only along the flow direction ``f_f(z_lo)``, so both have the same Floquet multipliers.)
+
+Parameter Jacobians ``d/d theta`` (``theta`` as :data:`hasta_ctrl.model.PARAM_NAMES`) use the
+Frechet derivative of the matrix exponential in the modal basis (with ``A = V diag(lam) V^-1``,
+``X = V^-1 (dA/dtheta) V``, ``d e^{As} = V (X o F) V^-1``, ``F_ij = s e^{(lam_i + lam_j) s / 2}
+sinhc((lam_i - lam_j) s / 2)``), the equilibria's derivatives and the same event-time terms.
+The derivatives of ``A``, ``b``, the flight split and the guards with respect to ``theta`` are
+CasADi Jacobians of the model's own expressions (:func:`hasta_ctrl.model.hopper_model`).
+
+Only the paper's guards are supported (not ``robot_guards``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from functools import cache
+from types import SimpleNamespace
+
+import numpy as np
+
+from hasta_ctrl.model import PARAM_NAMES, hopper_model
+from hasta_ctrl.params import ParamBatch
+from hasta_ctrl.sim.events import first_crossing
+from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis
+from hasta_ctrl.sim.simulate import PHASE_START_TOL, SimOptions, release_state
+
+__all__ = ["SECTION_NAMES", "HopMap", "Hop", "Apex"]
+
+#: Reduced coordinates on the lift-off section ``x_b = x_t + l``.
+SECTION_NAMES = ("x_t", "v_b", "v_t")
+_SECTION_ROWS = [2, 1, 3]
+_L = PARAM_NAMES.index("l")
+_NUDGE_S = 1e-10
+
+
+#: Hop outcomes by code: 0 completed, then the simulator's failure statuses.
+HOP_STATUSES = np.array(["", "no_touchdown", "no_liftoff", "numerical"], dtype=object)
+_NO_TOUCHDOWN, _NO_LIFTOFF, _NUMERICAL = 1, 2, 3
+
+
+@dataclass(frozen=True)
+class Hop:
+    """One evaluation of the map for runs ``idx``: lift-off state ``z_lo``, touchdown state
+    ``z_td``, flight and stance durations ``T_f``, ``T_s``, an outcome ``code`` per run (index
+    into :data:`HOP_STATUSES`: the hop completed, or ``no_touchdown``, ``no_liftoff``,
+    ``numerical`` with a ``reason``) and, when asked, ``jac = dP/dz0`` ``(n, 4, 4)`` and the
+    event times' gradients ``dT_f``, ``dT_s`` ``(n, 4)``."""
+
+    idx: np.ndarray
+    z0: np.ndarray
+    z_td: np.ndarray
+    z_lo: np.ndarray
+    T_f: np.ndarray
+    T_s: np.ndarray
+    code: np.ndarray
+    reason: np.ndarray
+    flight: Phase
+    stance: Phase
+    jac: np.ndarray | None = None
+    dT_f: np.ndarray | None = None
+    dT_s: np.ndarray | None = None
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.code == 0
+
+    @property
+    def status(self) -> np.ndarray:
+        """The simulator's status of each run's hop (``""`` when it completed)."""
+        return HOP_STATUSES[self.code]
+
+    def take(self, sel) -> Hop:
+        """The hop of a subset of its runs (a mask or indices into this hop)."""
+        return Hop(
+            self.idx[sel],
+            self.z0[sel],
+            self.z_td[sel],
+            self.z_lo[sel],
+            self.T_f[sel],
+            self.T_s[sel],
+            self.code[sel],
+            self.reason[sel],
+            self.flight.subset(sel),
+            self.stance.subset(sel),
+            *(None if a is None else a[sel] for a in (self.jac, self.dT_f, self.dT_s)),
+        )
+
+
+@dataclass(frozen=True)
+class Apex:
+    """The apex of the flight starting at ``z0``: ``apex_m = max x_b - l``, reached at
+    ``t_s`` after the start (``0``, the touchdown time or a downward zero of ``v_b``), and its
+    gradients ``d_z0`` ``(n, 4)`` and ``d_theta`` ``(n, 9)`` (when asked)."""
+
+    apex_m: np.ndarray
+    t_s: np.ndarray
+    stuck: np.ndarray
+    d_z0: np.ndarray | None = None
+    d_theta: np.ndarray | None = None
+
+
+class HopMap:
+    """The return map of one hop for a batch of runs (the paper physics and guards).
+
+    Built once per batch: the model's numeric terms and the two modal bases, exactly as the
+    simulator builds them. ``ok`` flags the runs whose modes can be solved; ``reason`` says why
+    not (the simulator's ``numerical`` reasons).
+    """
+
+    def __init__(self, params: ParamBatch, options: SimOptions | None = None):
+        options = options or SimOptions()
+        if options.robot_guards:
+            raise ValueError("the return map is defined for the paper's guards, not robot_guards")
+        self.params = params
+        self.options = options
+        self.terms = t = _batch_terms(params.theta)
+        # Runs sharing a mode's matrices share its basis (the paper grid has 27 distinct flight
+        # modes for 5616 runs): each basis is built once per distinct (A, b) and indexed per run
+        # (fu, su). Each row of a basis depends on its own matrices only, so the numbers are
+        # those of a basis built for every run.
+        fu, first_f = _distinct(t["A_flight"], t["b_flight"], params["m_b"], params["m_t"])
+        su, first_s = _distinct(t["A_stance"], t["b_stance"])
+        self.flight = FlightBasis(
+            t["A_flight"][first_f], t["b_flight"][first_f],
+            params["m_b"][first_f], params["m_t"][first_f],
+        )  # fmt: skip
+        self.stance = StanceBasis(t["A_stance"][first_s], t["b_stance"][first_s])
+        self.fu, self.su = fu, su
+        f_ok, s_ok = self.flight.ok[fu], self.stance.ok[su]
+        self.ok = f_ok & s_ok
+        self.reason = np.where(f_ok, self.stance.reason[su], self.flight.reason[fu])
+        self._dterms = None
+
+    def __len__(self) -> int:
+        return len(self.params)
+
+    # -- section coordinates -------------------------------------------------------------
+    def release(self) -> np.ndarray:
+        """The simulator's release state per run (rest, toe at ``h0``, leg at ``l - p``)."""
+        fb = self.flight
+        return release_state(self.params, SimpleNamespace(ok=fb.ok[self.fu], q_eq=fb.q_eq[self.fu]))
+
+    def embed(self, idx: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Full state on the lift-off section from ``u = (x_t, v_b, v_t)``: ``x_b = x_t + l``."""
+        z = np.empty((len(idx), 4))
+        z[:, 0] = u[:, 0] + self.params["l"][idx]
+        z[:, 1], z[:, 2], z[:, 3] = u[:, 1], u[:, 0], u[:, 2]
+        return z
+
+    @staticmethod
+    def reduce(z: np.ndarray) -> np.ndarray:
+        """``u = (x_t, v_b, v_t)`` of states on the lift-off section."""
+        return z[..., _SECTION_ROWS]
+
+    @staticmethod
+    def reduce_jacobian(jac: np.ndarray) -> np.ndarray:
+        """``dP_u/du`` ``(n, 3, 3)`` from ``dP/dz0`` ``(n, 4, 4)`` (``dz0/du`` of :meth:`embed`)."""
+        cols = jac[:, :, [2, 1, 3]].copy()
+        cols[:, :, 0] += jac[:, :, 0]  # x_b = x_t + l moves with x_t
+        return cols[:, _SECTION_ROWS, :]
+
+    # -- the map -------------------------------------------------------------------------
+    def hop(self, idx: np.ndarray, z0: np.ndarray, *, jacobian: bool = False) -> Hop:
+        """``P(z0)`` for runs ``idx`` (global indices) from flight start states ``z0`` ``(n, 4)``:
+        the simulator's hop (the same phase solutions and certified event searches)."""
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return self._hop(np.asarray(idx), np.asarray(z0, dtype=float), jacobian)
+
+    def _hop(self, idx, z0, jacobian):
+        o, t = self.options, self.terms
+        n = idx.size
+        zeros = np.zeros(n)
+        code = np.where(self.ok[idx], 0, _NUMERICAL).astype(np.int8)
+        reason = np.where(self.ok[idx], "", self.reason[idx]).astype(object)
+
+        def fail(mask, why):
+            mask = mask & (code == 0)
+            code[mask], reason[mask] = _NUMERICAL, why
+
+        fl = self.flight.start(self.fu[idx], z0)
+        td = fl.functional(t["touchdown_w"][idx], t["touchdown_w0"][idx])
+        T_f, found, stuck = first_crossing(td, zeros, np.full(n, o.flight_limit_s), -1)
+        fail(_start_error(fl, z0), "closed-form flight lost precision (extreme parameters)")
+        fail(stuck, "touchdown search did not converge (tangency)")
+        code[~found & (code == 0)] = _NO_TOUCHDOWN
+        T_f = np.where(found, T_f, 0.0)
+        z_td = fl.state(T_f)
+
+        st = self.stance.start(self.su[idx], z_td)
+        lo = st.functional(t["liftoff_w"][idx], t["liftoff_w0"][idx])
+        T_s, lifted, stuck = first_crossing(lo, zeros, np.full(n, o.stance_limit_s), +1)
+        fail(stuck & found, "lift-off search did not converge (tangency)")
+        lost = _start_error(st, z_td) & found
+        fail(lost, "closed-form stance lost precision (extreme parameters)")
+        code[found & ~lifted & (code == 0)] = _NO_LIFTOFF
+        T_s = np.where(lifted, T_s, 0.0)
+        z_lo = st.state(T_s)
+        fail(~(np.isfinite(z_lo).all(axis=1)), "state not finite at lift-off (extreme parameters)")
+        hop = Hop(idx, z0, z_td, z_lo, T_f, T_s, code, reason, fl, st)
+        return self._with_jacobian(hop) if jacobian else hop
+
+    # -- state Jacobian -----------------------------------------------------------------------
+    def vector_field(self, mode: str, idx: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``f(z) = A z + b`` of ``mode`` (``"flight"`` or ``"stance"``) for runs ``idx``."""
+        A, b = self.terms["A_" + mode][idx], self.terms["b_" + mode][idx]
+        return np.einsum("nij,nj->ni", A, z) + b
+
+    def _operators(self):
+        """Per distinct basis, the flows' pieces as real arrays: ``e^{A s} = C0 + s C1 + sum_i
+        (Re e^{lam_i s} R_i - Im e^{lam_i s} I_i)`` with ``R_i + j I_i`` the outer product of
+        eigenvector ``i`` and row ``i`` of the inverse (folded conjugate pairs)."""
+        if getattr(self, "_ops", None) is None:
+            fb, sb = self.flight, self.stance
+            T, Tinv = fb.T, fb.Tinv
+            # Flight: centre of mass x_cm(s) = x_cm0 + s v_cm0 (rows 0, 1 of T); leg oscillator.
+            C0 = Tinv[:, :, 0, None] * T[:, 0, None, :] + Tinv[:, :, 1, None] * T[:, 1, None, :]
+            C1 = Tinv[:, :, 0, None] * T[:, 1, None, :]
+            VinvT = fb.Vinv_rel @ T[:, 2:, :].astype(complex)  # (n, m, 4)
+            Of = fb.W.transpose(0, 2, 1)[:, :, :, None] * VinvT[:, :, None, :]  # (n, m, 4, 4)
+            Os = sb.V.transpose(0, 2, 1)[:, :, :, None] * sb.Vinv[:, :, None, :]
+            self._ops = {
+                "f0": C0, "f1": C1, "fr": Of.real.copy(), "fi": Of.imag.copy(),
+                "sr": Os.real.copy(), "si": Os.imag.copy(),
+            }  # fmt: skip
+        return self._ops
+
+    def flight_flow(self, idx: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``dz(s)/dz0 = e^{A_f s} = T^-1 blockdiag([[1, s], [0, 1]], e^{A_rel s}) T`` (n, 4, 4)."""
+        ops, k = self._operators(), self.fu[idx]
+        e = np.exp(self.flight.lam[k] * s[:, None])
+        out = ops["f0"][k] + s[:, None, None] * ops["f1"][k]
+        return out + _modes(e, ops["fr"][k], ops["fi"][k])
+
+    def stance_flow(self, idx: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``dz(s)/dz0 = e^{A_s s} = Re(V diag(e^{lam s}) V^-1)`` ``(n, 4, 4)``."""
+        ops, k = self._operators(), self.su[idx]
+        e = np.exp(self.stance.lam[k] * s[:, None])
+        return _modes(e, ops["sr"][k], ops["si"][k])
+
+    def saltation_touchdown(self, idx, z_td):
+        """``S_td = I + (f_s - f_f) w_td^T / (w_td^T f_f)`` at the touchdown states."""
+        f_f = self.vector_field("flight", idx, z_td)
+        f_s = self.vector_field("stance", idx, z_td)
+        w = self.terms["touchdown_w"][idx]
+        rate = (w * f_f).sum(axis=1)
+        return np.eye(4) + (f_s - f_f)[:, :, None] * (w / rate[:, None])[:, None, :]
+
+    def liftoff_projection(self, idx, z_lo):
+        """``Pi_lo = I - f_s w_lo^T / (w_lo^T f_s)`` at the lift-off states."""
+        f_s = self.vector_field("stance", idx, z_lo)
+        w = self.terms["liftoff_w"][idx]
+        rate = (w * f_s).sum(axis=1)
+        return np.eye(4) - f_s[:, :, None] * (w / rate[:, None])[:, None, :]
+
+    def saltation_liftoff(self, idx, z_lo):
+        """``S_lo = I + (f_f - f_s) w_lo^T / (w_lo^T f_s)`` at the lift-off states."""
+        f_s = self.vector_field("stance", idx, z_lo)
+        f_f = self.vector_field("flight", idx, z_lo)
+        w = self.terms["liftoff_w"][idx]
+        rate = (w * f_s).sum(axis=1)
+        return np.eye(4) + (f_f - f_s)[:, :, None] * (w / rate[:, None])[:, None, :]
+
+    def _with_jacobian(self, hop: Hop) -> Hop:
+        """``hop`` with ``jac = Pi_lo Phi_s S_td Phi_f`` and the event times' gradients
+        ``dT_f/dz0 = -w_td^T Phi_f / (w_td^T f_f)``, ``dT_s/dz0 = -w_lo^T Phi_s dz_td/dz0 /
+        (w_lo^T f_s)`` with ``dz_td/dz0 = Phi_f + f_f dT_f/dz0``."""
+        idx, t = hop.idx, self.terms
+        phi_f = self.flight_flow(idx, hop.T_f)
+        phi_s = self.stance_flow(idx, hop.T_s)
+        w_td, w_lo = t["touchdown_w"][idx], t["liftoff_w"][idx]
+        f_f = self.vector_field("flight", idx, hop.z_td)
+        f_s_lo = self.vector_field("stance", idx, hop.z_lo)
+        dT_f = -np.einsum("ni,nij->nj", w_td, phi_f) / (w_td * f_f).sum(axis=1)[:, None]
+        dz_td = phi_f + f_f[:, :, None] * dT_f[:, None, :]
+        dz_lo = phi_s @ dz_td
+        dT_s = -np.einsum("ni,nij->nj", w_lo, dz_lo) / (w_lo * f_s_lo).sum(axis=1)[:, None]
+        jac = dz_lo + f_s_lo[:, :, None] * dT_s[:, None, :]
+        return replace(hop, jac=jac, dT_f=dT_f, dT_s=dT_s)
+
+    def monodromy(self, hop: Hop) -> np.ndarray:
+        """``S_lo Phi_s S_td Phi_f`` of a hop (the whole cycle's state-transition matrix)."""
+        idx = hop.idx
+        return (
+            self.saltation_liftoff(idx, hop.z_lo)
+            @ self.stance_flow(idx, hop.T_s)
+            @ self.saltation_touchdown(idx, hop.z_td)
+            @ self.flight_flow(idx, hop.T_f)
+        )
+
+    # -- apex ------------------------------------------------------------------------------
+    def apex(self, hop: Hop, *, gradient: bool = False, theta: bool = False) -> Apex:
+        """Apex of the flight of ``hop`` (the maximum of ``x_b`` over ``[0, T_f]`` minus ``l``:
+        endpoints and every downward zero of ``v_b``, as the simulator), with its gradient with
+        respect to the start state (``gradient``) and to the parameters (``theta``)."""
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return self._apex(hop, gradient or theta, theta)
+
+    def _apex(self, hop, gradient, theta):
+        fl, T = hop.flight, hop.T_f
+        n = T.size
+        unit = np.eye(4)
+        pos, vel = fl.functional(unit[0]), fl.functional(unit[1])
+        best = pos.value(np.zeros(n))
+        t_best = np.zeros(n)
+        end = pos.value(T)
+        at_end = end > best
+        best, t_best = np.where(at_end, end, best), np.where(at_end, T, t_best)
+        stuck = np.zeros(n, dtype=bool)
+        work = np.arange(n)
+        start = np.zeros(n)
+        while work.size:
+            sub = Functional(c=vel.c[work], a=vel.a[work], lam=vel.lam[work])
+            r, found, st = first_crossing(sub, start, T[work], -1)
+            stuck[work[st]] = True
+            work, r = work[found], r[found]
+            if not work.size:
+                break
+            val = Functional(c=pos.c[work], a=pos.a[work], lam=pos.lam[work]).value(r)
+            better = val > best[work]
+            best[work[better]], t_best[work[better]] = val[better], r[better]
+            start = r + _NUDGE_S
+        apex = best - self.params["l"][hop.idx]
+        if not gradient:
+            return Apex(apex, t_best, stuck)
+        idx = hop.idx
+        d_z0 = self.flight_flow(idx, t_best)[:, 0, :]
+        # At the touchdown end the apex moves with the touchdown time: + v_b dT_f.
+        f_f = self.vector_field("flight", idx, hop.z_td)
+        w = self.terms["touchdown_w"][idx]
+        dT_dz0 = -(w[:, None, :] @ self.flight_flow(idx, T))[:, 0, :] / (w * f_f).sum(1)[:, None]
+        end_flag = (t_best == T) & (T > 0)
+        d_z0 = d_z0 + np.where(end_flag, f_f[:, 0], 0.0)[:, None] * dT_dz0
+        d_theta = self._apex_theta(hop, t_best, end_flag) if theta else None
+        return Apex(apex, t_best, stuck, d_z0, d_theta)
+
+    # -- parameter Jacobians ---------------------------------------------------------------
+    def _derivatives(self) -> dict:
+        if self._dterms is None:
+            self._dterms = _derivative_terms(self.params.theta)
+        return self._dterms
+
+    def flight_param_flow(self, idx, z0, s) -> np.ndarray:
+        """``dz(s)/dtheta`` ``(n, 4, 9)`` of the flight from fixed ``z0``."""
+        d = self._derivatives()
+        T, Tinv, dT, dTinv = d["T"][idx], d["Tinv"][idx], d["dT"][idx], d["dTinv"][idx]
+        A_rel, b_rel = d["A_rel"][idx], d["b_rel"][idx]
+        dA_rel, db_rel = d["dA_rel"][idx], d["db_rel"][idx]
+        a_cm, da_cm = d["a_cm"][idx], d["da_cm"][idx]
+        n = idx.size
+        y0 = np.einsum("nij,nj->ni", T, z0)
+        dy0 = np.einsum("nijp,nj->nip", dT, z0)  # (n, 4, 9)
+        # y(s) at fixed y0 and its derivative with respect to y0 and theta.
+        q_eq = -np.linalg.solve(A_rel, b_rel[:, :, None])[:, :, 0]
+        E, L = _expm_and_frechet(A_rel, dA_rel, s)
+        y = np.empty((n, 4))
+        y[:, 0] = y0[:, 0] + y0[:, 1] * s + 0.5 * a_cm * s * s
+        y[:, 1] = y0[:, 1] + a_cm * s
+        y[:, 2:] = q_eq + np.einsum("nij,nj->ni", E, y0[:, 2:] - q_eq)
+        rhs = np.einsum("nijp,nj->npi", dA_rel, q_eq) + db_rel.transpose(0, 2, 1)
+        dq_eq = -np.linalg.solve(A_rel[:, None], rhs[..., None])[..., 0].transpose(0, 2, 1)
+        dy = np.empty((n, 4, len(PARAM_NAMES)))
+        dy[:, 0] = dy0[:, 0] + dy0[:, 1] * s[:, None] + 0.5 * da_cm * (s * s)[:, None]
+        dy[:, 1] = dy0[:, 1] + da_cm * s[:, None]
+        eye = np.eye(2)
+        dy[:, 2:] = (
+            np.einsum("nij,njp->nip", eye - E, dq_eq)
+            + np.einsum("nijp,nj->nip", L, y0[:, 2:] - q_eq)
+            + np.einsum("nij,njp->nip", E, dy0[:, 2:])
+        )
+        return np.einsum("nijp,nj->nip", dTinv, y) + np.einsum("nij,njp->nip", Tinv, dy)
+
+    def stance_param_flow(self, idx, z0, s) -> np.ndarray:
+        """``dz(s)/dtheta`` ``(n, 4, 9)`` of the stance from fixed ``z0``."""
+        d = self._derivatives()
+        A, b = self.terms["A_stance"][idx], self.terms["b_stance"][idx]
+        dA, db = d["dA_stance"][idx], d["db_stance"][idx]
+        z_eq = -np.linalg.solve(A, b[:, :, None])[:, :, 0]
+        rhs = np.einsum("nijp,nj->npi", dA, z_eq) + db.transpose(0, 2, 1)
+        dz_eq = -np.linalg.solve(A[:, None], rhs[..., None])[..., 0].transpose(0, 2, 1)
+        E, L = _expm_and_frechet(A, dA, s)
+        return np.einsum("nij,njp->nip", np.eye(4) - E, dz_eq) + np.einsum(
+            "nijp,nj->nip", L, z0 - z_eq
+        )
+
+    def param_jacobian(self, hop: Hop) -> np.ndarray:
+        """``dP/dtheta`` ``(n, 4, 9)`` at fixed ``z0``: the flows' parameter derivatives carried
+        through the touchdown and lift-off times (the guards' own ``theta`` terms included)."""
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return self._param_jacobian(hop)
+
+    def _param_jacobian(self, hop):
+        idx, d = hop.idx, self._derivatives()
+        # Touchdown: g_td(z_td; theta) = 0 moves the touchdown time.
+        f_f = self.vector_field("flight", idx, hop.z_td)
+        w_td = self.terms["touchdown_w"][idx]
+        dz = self.flight_param_flow(idx, hop.z0, hop.T_f)
+        dT = (
+            -(np.einsum("ni,nip->np", w_td, dz) + d["dtouchdown_w0"][idx])
+            / ((w_td * f_f).sum(1)[:, None])
+        )
+        dz_td = dz + f_f[:, :, None] * dT[:, None, :]
+        # Stance from z_td(theta), then the lift-off time.
+        dz = np.einsum("nij,njp->nip", self.stance_flow(idx, hop.T_s), dz_td)
+        dz = dz + self.stance_param_flow(idx, hop.z_td, hop.T_s)
+        f_s = self.vector_field("stance", idx, hop.z_lo)
+        w_lo = self.terms["liftoff_w"][idx]
+        dT = (
+            -(np.einsum("ni,nip->np", w_lo, dz) + d["dliftoff_w0"][idx])
+            / ((w_lo * f_s).sum(1)[:, None])
+        )
+        return dz + f_s[:, :, None] * dT[:, None, :]
+
+    def _apex_theta(self, hop, t_best, end_flag):
+        idx = hop.idx
+        d_theta = self.flight_param_flow(idx, hop.z0, t_best)[:, 0, :]
+        if end_flag.any():
+            f_f = self.vector_field("flight", idx, hop.z_td)
+            w = self.terms["touchdown_w"][idx]
+            dz = self.flight_param_flow(idx, hop.z0, hop.T_f)
+            dT = -(np.einsum("ni,nip->np", w, dz) + self._derivatives()["dtouchdown_w0"][idx])
+            dT = dT / (w * f_f).sum(1)[:, None]
+            d_theta = d_theta + np.where(end_flag, f_f[:, 0], 0.0)[:, None] * dT
+        d_theta[:, _L] -= 1.0  # apex = max x_b - l
+        return d_theta
+
+    def embed_theta(self, idx: np.ndarray) -> np.ndarray:
+        """``dz0/dtheta`` ``(n, 4, 9)`` of :meth:`embed` at fixed ``u`` (``x_b = x_t + l``)."""
+        out = np.zeros((idx.size, 4, len(PARAM_NAMES)))
+        out[:, 0, _L] = 1.0
+        return out
+
+
+#: Runs per block of the cached CasADi map in :func:`_batch_terms`.
+_TERMS_BLOCK = 256
+
+
+@cache
+def _terms_block():
+    """``terms_stacked`` mapped over :data:`_TERMS_BLOCK` runs, with its buffer (built once:
+    constructing a CasADi map costs about 10 us per mapped run)."""
+    mapped = hopper_model().terms_stacked.map(_TERMS_BLOCK, "serial")
+    return mapped, mapped.buffer()
+
+
+#: Runs per block of the cached CasADi map in :func:`_batch_terms`.
+_TERMS_BLOCK = 256
+
+
+@cache
+def _terms_block():
+    """``terms_stacked`` mapped over :data:`_TERMS_BLOCK` runs, with its buffer (built once:
+    constructing a CasADi map costs about 10 us per mapped run)."""
+    mapped = hopper_model().terms_stacked.map(_TERMS_BLOCK, "serial")
+    return mapped, mapped.buffer()
+
+
+def _crossing(fn: Functional, s_max, direction, guess):
+    """The certified first crossing (no ``guess``), or Newton's method from ``guess`` per run
+    with the certified search for the runs where it does not converge."""
+    n = s_max.size
+    if guess is None:
+        return first_crossing(fn, np.zeros(n), s_max, direction)
+    root, ok = _polish(fn, guess, s_max, direction)
+    found = ok.copy()
+    stuck = np.zeros(n, dtype=bool)
+    redo = np.flatnonzero(~ok)
+    if redo.size:
+        sub = Functional(c=fn.c[redo], a=fn.a[redo], lam=fn.lam[redo])
+        r, f, st = first_crossing(sub, np.zeros(redo.size), s_max[redo], direction)
+        root[redo], found[redo], stuck[redo] = r, f, st
+    return root, found, stuck
+
+
+def _polish(fn: Functional, s0, s_max, direction, iterations: int = 6, tol_s: float = 1e-14):
+    """Newton's method on ``g(s) = 0`` from ``s0``, each run until its step is below ``tol_s``;
+    ``ok`` where it converged to a root in ``(0, s_max]`` crossed in ``direction``."""
+    n = s0.size
+    root = np.full(n, np.nan)
+    ok = np.zeros(n, dtype=bool)
+    work = np.flatnonzero(np.isfinite(s0))
+    s = s0[work]
+    c, a, lam = fn.c[work], fn.a[work], fn.lam[work]
+    for _ in range(iterations):
+        if work.size == 0:
+            break
+        e = a * np.exp(lam * s[:, None])
+        g = c[:, 0] + s * (c[:, 1] + s * c[:, 2]) + e.real.sum(axis=1)
+        slope = c[:, 1] + 2.0 * c[:, 2] * s + (e * lam).real.sum(axis=1)
+        step = -g / slope
+        s = s + step
+        done = np.abs(step) <= tol_s
+        good = done & (s > 0) & (s <= s_max[work]) & (np.sign(slope) == direction)
+        root[work[good]], ok[work[good]] = s[good], True
+        keep = ~done & np.isfinite(s)
+        work, s, c, a, lam = work[keep], s[keep], c[keep], a[keep], lam[keep]
+    return root, ok
+
+
+def _batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
+    """:func:`hasta_ctrl.model.batch_terms` (the same Function, the same numbers bit for bit),
+    evaluated block by block through one cached map: ``batch_terms`` builds a new CasADi map of
+    ``N`` runs per call, whose construction (~10 us per run, 0.06 s for the paper grid) costs
+    more than the evaluation."""
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    n = theta.shape[0]
+    model = hopper_model()
+    f = model.terms
+    sizes = [f.size1_out(i) for i in range(f.n_out())]
+    B = _TERMS_BLOCK
+    blocks = -(-n // B)
+    padded = np.empty((blocks * B, theta.shape[1]))
+    padded[:n] = theta
+    padded[n:] = theta[-1] if n else 1.0  # a partial last block repeats a valid row
+    table = np.empty((blocks * B, sum(sizes)))
+    _, (buf, evaluate_now) = _terms_block()
+    for k in range(blocks):
+        buf.set_arg(0, memoryview(padded[k * B : (k + 1) * B]))
+        buf.set_res(0, memoryview(table[k * B : (k + 1) * B]))
+        evaluate_now()
+    out, start = {}, 0
+    for name, size in zip(f.name_out(), sizes, strict=True):
+        arr = table[:n, start : start + size]
+        start += size
+        if size == 16:
+            arr = arr.reshape(n, 4, 4).transpose(0, 2, 1)  # column-major vec -> (N, 4, 4)
+        elif size == 1:
+            arr = arr[:, 0]
+        out[name] = np.ascontiguousarray(arr)
+    return out
+
+
+def _modes(e: np.ndarray, R: np.ndarray, I: np.ndarray) -> np.ndarray:  # noqa: E741
+    """``sum_i Re(e_i (R_i + j I_i))`` for ``e`` ``(n, m)``, ``R, I`` ``(n, m, 4, 4)``."""
+    out = e[:, 0, None, None].real * R[:, 0] - e[:, 0, None, None].imag * I[:, 0]
+    for i in range(1, e.shape[1]):
+        out = out + e[:, i, None, None].real * R[:, i] - e[:, i, None, None].imag * I[:, i]
+    return out
+
+
+def _distinct(*arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows shared by runs, compared byte for byte over ``arrays`` (each ``(N, ...)``): returns
+    ``(inverse, first)`` with ``first`` the first run of each distinct row and ``inverse`` the
+    distinct row of every run."""
+    n = len(arrays[0])
+    key = np.ascontiguousarray(np.column_stack([np.reshape(a, (n, -1)) for a in arrays]))
+    rows = key.view(np.dtype((np.void, key.dtype.itemsize * key.shape[1])))[:, 0]
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    return inverse.reshape(n), first
+
+
+def _start_error(phase: Phase, z0: np.ndarray) -> np.ndarray:
+    """Runs whose closed-form phase does not reproduce its start state (the simulator's check)."""
+    err = np.abs(phase.state(np.zeros(len(z0))) - z0)
+    return ~(err <= PHASE_START_TOL + 1e-12 * np.abs(z0)).all(axis=1)
+
+
+def _sinhc(x: np.ndarray) -> np.ndarray:
+    """``sinh(x) / x`` (complex), 1 at 0, by its series near 0."""
+    small = np.abs(x) < 1e-4
+    safe = np.where(small, 1.0, x)
+    return np.where(small, 1.0 + x * x / 6.0, np.sinh(safe) / safe)
+
+
+def _expm_and_frechet(A: np.ndarray, dA: np.ndarray, s: np.ndarray):
+    """``e^{A s}`` ``(n, k, k)`` and its derivatives ``L[..., p] = d e^{A s} / d theta_p`` for
+    ``dA[..., p] = dA / d theta_p``, from the eigendecomposition of ``A`` (diagonalizable: the
+    modal bases have checked its conditioning): ``L = V ((V^-1 dA V) o F) V^-1`` with
+    ``F_ij = s e^{(lam_i + lam_j) s / 2} sinhc((lam_i - lam_j) s / 2)``."""
+    lam, V = np.linalg.eig(A)
+    V = V.astype(complex)
+    Vinv = np.linalg.inv(V)
+    sl = lam * s[:, None]
+    E = ((V * np.exp(sl)[:, None, :]) @ Vinv).real
+    mid = 0.5 * (sl[:, :, None] + sl[:, None, :])
+    half = 0.5 * (sl[:, :, None] - sl[:, None, :])
+    F = s[:, None, None] * np.exp(mid) * _sinhc(half)
+    X = np.einsum("nij,njkp,nkl->nilp", Vinv, dA, V)
+    L = np.einsum("nij,njkp,nkl->nilp", V, X * F[..., None], Vinv).real
+    return E, L
+
+
+@cache
+def _derivative_functions():
+    """CasADi Functions ``theta -> terms`` for the parameter Jacobians, from the model's own
+    expressions: ``dA/dtheta`` and ``db/dtheta`` of stance; the flight split ``y = T z`` (centre
+    of mass and leg length) with ``A_rel``, ``b_rel``, ``a_cm`` and their Jacobians; the guards'
+    offsets' Jacobians."""
+    import casadi as ca
+
+    m = hopper_model()
+    z, th = m.z, m.theta
+    zero = ca.SX.zeros(4)
+    A_s = ca.jacobian(m.f_stance_expr, z)
+    b_s = ca.substitute(m.f_stance_expr, z, zero)
+    A_f = ca.jacobian(m.f_flight_expr, z)
+    b_f = ca.substitute(m.f_flight_expr, z, zero)
+    m_b, m_t = th[PARAM_NAMES.index("m_b")], th[PARAM_NAMES.index("m_t")]
+    M = m_b + m_t
+    T = ca.SX(4, 4)
+    T[0, 0], T[0, 2], T[1, 1], T[1, 3] = m_b / M, m_t / M, m_b / M, m_t / M
+    T[2, 0], T[2, 2], T[3, 1], T[3, 3] = 1, -1, 1, -1
+    Tinv = ca.SX(4, 4)
+    Tinv[0, 0], Tinv[0, 2], Tinv[1, 1], Tinv[1, 3] = 1, m_t / M, 1, m_t / M
+    Tinv[2, 0], Tinv[2, 2], Tinv[3, 1], Tinv[3, 3] = 1, -m_b / M, 1, -m_b / M
+    Ay = ca.mtimes([T, A_f, Tinv])
+    by = ca.mtimes(T, b_f)
+    A_rel, b_rel, a_cm = Ay[2:, 2:], by[2:], by[1]
+    g_td = ca.substitute(m.guard_touchdown(z, th), z, zero)
+    g_lo = ca.substitute(m.guard_liftoff(z, th), z, zero)
+
+    def shape(expr):
+        return () if expr.numel() == 1 else (expr.size1(),) if expr.size2() == 1 else expr.shape
+
+    out = {}
+    for name, expr in (
+        ("stance", None),
+        ("T", T),
+        ("Tinv", Tinv),
+        ("A_rel", A_rel),
+        ("b_rel", b_rel),
+        ("a_cm", a_cm),
+        ("touchdown_w0", g_td),
+        ("liftoff_w0", g_lo),
+    ):
+        if expr is None:
+            for key, e in (("A_stance", A_s), ("b_stance", b_s)):
+                out["d" + key] = (ca.densify(ca.jacobian(ca.vec(e), th)), shape(e))
+            continue
+        if not name.endswith("_w0"):
+            out[name] = (ca.densify(ca.vec(expr)), shape(expr))
+        out["d" + name] = (ca.densify(ca.jacobian(ca.vec(expr), th)), shape(expr))
+    return {k: (ca.Function(k, [th], [e]), s) for k, (e, s) in out.items()}
+
+
+def _derivative_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
+    """Numeric parameter-derivative terms for a batch ``theta`` ``(N, 9)`` (see
+    :func:`_derivative_functions`): square matrices ``(N, k, k)``, their Jacobians
+    ``(N, k, k, 9)``, vectors ``(N, k)`` and theirs ``(N, k, 9)``, scalars ``(N,)`` and theirs
+    ``(N, 9)``."""
+    theta = np.atleast_2d(theta)
+    n, p = theta.shape
+    out = {}
+    for name, (fn, shape) in _derivative_functions().items():
+        rows, cols = fn.size1_out(0), fn.size2_out(0)
+        # map(n) concatenates the n outputs horizontally: (rows, n * cols).
+        arr = np.asarray(fn.map(n)(theta.T)).reshape(rows, n, cols).transpose(1, 0, 2)
+        if cols == 1:
+            arr = arr[:, :, 0]
+        # Rows are vec(expr), column-major: (k, k) matrices are transposed back.
+        if len(shape) == 2:
+            arr = arr.reshape((n, *shape) + arr.shape[2:]).swapaxes(1, 2)
+        elif shape == ():
+            arr = arr[:, 0]
+        out[name] = np.ascontiguousarray(arr)
+    return out

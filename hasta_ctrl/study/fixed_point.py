@@ -1,0 +1,614 @@
+"""Periodic hopping as fixed points of the return map: Newton, Floquet multipliers, statuses.
+
+The steady hop of ``docs/model.md`` is a fixed point ``u* = P(u*)`` of the lift-off return map
+(:class:`hasta_ctrl.sim.return_map.HopMap`, reduced coordinates ``u = (x_t, v_b, v_t)``). Instead of
+hopping until ten apexes agree, :func:`find_orbits`:
+
+1. hops ``warmup_hops`` times from the release (the simulator's own hops: a run that fails
+   there fails exactly as in the simulation);
+2. solves ``P(u) = u`` by Newton, ``u <- u - (DP - I)^-1 (P(u) - u)``, with the exact Jacobian
+   ``DP`` (saltation terms included); the eigenvalues of ``DP`` at ``u*`` are the Floquet
+   multipliers ``mu``;
+3. classifies the orbit (``orbit``): ``stable`` (every ``|mu| < 1``), ``unstable`` (a
+   ``|mu| > 1``: the simulation can never settle there), ``period_k`` (no stable fixed point of
+   ``P``, but one of ``P^k``, ``k = 2..max_period``, of least period ``k``), ``none``;
+4. decides the run's ``status`` in the simulation's vocabulary (``ok``, ``no_liftoff``, ...):
+   ``ok`` when the orbit is stable, the last hops obey its linearisation (``|e_w - DP e_{w-1}|
+   <= linear_tol |e_w|``, ``e = u - u*``: the run is inside the orbit's linear neighbourhood, so
+   the simulated hops converge to it) and the linearised apex sequence settles (ten apexes
+   within ``apex_tol_m``) within the hop limit; ``hops`` is that predicted hop count.
+   A run the analysis cannot decide this way hops on (``extra_hops`` more, in rounds of
+   ``round_hops``, failures decided on the way) and is finally simulated (``decided_by =
+   "simulation"``), so that ``status`` always means what ``hasta sweep`` means by it.
+
+``apex_m`` of an ``ok`` run is the apex of the exact orbit (the simulation reports the mean of
+its last ten apexes, within ``apex_tol_m`` of it); ``apex_std_m`` is 0 (an orbit has no spread).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from hasta_ctrl.params import ParamBatch
+from hasta_ctrl.sim.return_map import Hop, HopMap
+from hasta_ctrl.sim.simulate import SimOptions, simulate
+
+__all__ = ["FixedPointOptions", "Orbits", "NewtonResult", "find_orbits", "newton", "ORBIT_COLUMNS"]
+
+#: Largest scaled final Newton correction accepted at a fixed point (with the certified map).
+_RESIDUAL = 1e-7
+#: Scaled distance above which two points of a cycle are distinct (least period).
+_DISTINCT = 1e-6
+#: Scale of the section coordinates (x_t [m], v_b, v_t [m/s]) in Newton's convergence test.
+_SCALE = np.array([1e-2, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class FixedPointOptions:
+    """Settings of the fixed-point analysis (see the module docstring)."""
+
+    warmup_hops: int = 0
+    newton_iterations: int = 12
+    newton_tol: float = 1e-4
+    linear_tol: float = 0.1
+    round_hops: int = 3
+    extra_hops: int = 12
+    fallback: bool = True
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "fallback":
+                if not isinstance(v, bool):
+                    raise ValueError(f"FixedPointOptions.fallback must be True or False, got {v!r}")
+                continue
+            integer = f.type in ("int", int)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not np.isfinite(v)
+                or v < (0 if f.name in ("extra_hops", "warmup_hops") else 1e-300)
+                or (integer and int(v) != v)
+            ):
+                kind = "a non-negative integer" if integer else "a positive number"
+                raise ValueError(f"FixedPointOptions.{f.name} must be {kind}, got {v!r}")
+
+
+#: Columns the fixed-point method adds to a sweep table (after the simulation's columns).
+ORBIT_COLUMNS = (
+    "orbit",
+    "orbit_period",
+    "orbit_cycle_apexes_m",
+    "orbit_mu_abs_max",
+    "fixed_point_apex_m",
+    "fixed_point_x_t_m",
+    "fixed_point_v_b_m_s",
+    "fixed_point_v_t_m_s",
+    "fixed_point_flight_duration_s",
+    "fixed_point_stance_duration_s",
+    "mu1_re",
+    "mu1_im",
+    "mu2_re",
+    "mu2_im",
+    "mu3_re",
+    "mu3_im",
+    "newton_iterations",
+    "decided_by",
+)
+
+
+@dataclass(frozen=True)
+class Orbits:
+    """Per-run results of :func:`find_orbits` (arrays of length ``N``).
+
+    ``status``, ``apex_m``, ``apex_std_m``, ``hops``, ``reason``, ``cycle_apexes`` mean what the
+    simulation's do (``apex_m`` is the exact orbit's apex, ``apex_std_m`` 0, ``hops`` the
+    predicted hop of the simulation's steady state). ``orbit``: ``stable``, ``unstable``,
+    ``period_<k>`` or ``none``; ``orbit_period``, ``orbit_cycle_apexes`` and ``orbit_mu_abs_max``
+    (the spectral radius of ``DP^k`` there) describe that orbit. The period-1 fixed point,
+    whenever one was found (stable or unstable): ``u`` ``(N, 3)`` (NaN if none), its apex
+    ``fixed_point_apex_m``, flight and stance durations, and ``multipliers`` ``(N, 3)`` (the
+    eigenvalues of ``DP`` by decreasing modulus). ``sensitivity`` ``(N, 9)``: ``d
+    fixed_point_apex / d theta`` when asked for. ``decided_by``: ``fixed_point`` or
+    ``simulation`` (the run was simulated to learn its status).
+    """
+
+    params: ParamBatch
+    options: SimOptions
+    status: np.ndarray
+    apex_m: np.ndarray
+    apex_std_m: np.ndarray
+    hops: np.ndarray
+    reason: np.ndarray
+    cycle_apexes: list
+    orbit: np.ndarray
+    orbit_period: np.ndarray
+    orbit_cycle_apexes: list
+    orbit_mu_abs_max: np.ndarray
+    u: np.ndarray
+    fixed_point_apex_m: np.ndarray
+    flight_duration_s: np.ndarray
+    stance_duration_s: np.ndarray
+    multipliers: np.ndarray
+    iterations: np.ndarray
+    decided_by: np.ndarray
+    sensitivity: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.status)
+
+    def to_frame(self):
+        """The sweep table: :data:`hasta_ctrl.study.sweep.SWEEP_COLUMNS` first (meaning what the
+        simulation's do), the robot parameters, ``h0``, ``cycle_apexes_m``, ``reason``, then
+        :data:`ORBIT_COLUMNS` and, when computed, the sensitivities ``dapex_d<name>``."""
+        import pandas as pd
+
+        p = self.params
+        data = {k: p[k] for k in ("k_l", "d_l", "E_in", "k_g", "d_g")}
+        data.update(apex_m=self.apex_m, apex_std_m=self.apex_std_m, hops=self.hops)
+        data["status"] = self.status
+        for k in ("m_b", "m_t", "l", "g", "h0"):
+            data[k] = p[k]
+        data["cycle_apexes_m"] = _joined(self.cycle_apexes)
+        data["reason"] = self.reason
+        data.update(
+            orbit=self.orbit,
+            orbit_period=self.orbit_period,
+            orbit_cycle_apexes_m=_joined(self.orbit_cycle_apexes),
+            orbit_mu_abs_max=self.orbit_mu_abs_max,
+            fixed_point_apex_m=self.fixed_point_apex_m,
+            fixed_point_x_t_m=self.u[:, 0],
+            fixed_point_v_b_m_s=self.u[:, 1],
+            fixed_point_v_t_m_s=self.u[:, 2],
+            fixed_point_flight_duration_s=self.flight_duration_s,
+            fixed_point_stance_duration_s=self.stance_duration_s,
+        )
+        mu = self.multipliers
+        for j in range(3):
+            data[f"mu{j + 1}_re"], data[f"mu{j + 1}_im"] = mu[:, j].real, mu[:, j].imag
+        data.update(newton_iterations=self.iterations, decided_by=self.decided_by)
+        if self.sensitivity is not None:
+            from hasta_ctrl.study.sensitivity import SENSITIVITY_COLUMNS
+
+            for j, name in enumerate(SENSITIVITY_COLUMNS):
+                data[name] = self.sensitivity[:, j]
+        return pd.DataFrame(data)
+
+
+def _joined(cycles) -> list[str]:
+    """``;``-joined apexes per run (the simulation's ``cycle_apexes_m`` format)."""
+    return [";".join(f"{a:.12g}" for a in c) for c in cycles]
+
+
+def _power(m: HopMap, idx: np.ndarray, u: np.ndarray, k: int, jacobian: bool = True):
+    """``P^k(u)`` in section coordinates, its Jacobian ``(n, 3, 3)``, which runs completed all
+    ``k`` hops, and the hops (certified)."""
+    z = m.embed(idx, u)
+    ok = np.ones(idx.size, dtype=bool)
+    jac = np.broadcast_to(np.eye(3), (idx.size, 3, 3)).copy() if jacobian else None
+    hops = []
+    for _ in range(k):
+        h = m.hop(idx, z, jacobian=jacobian)
+        ok &= h.ok
+        if jacobian:
+            jac = m.reduce_jacobian(h.jac) @ jac
+        z = np.where(h.ok[:, None], h.z_lo, z)
+        hops.append(h)
+    return m.reduce(z), jac, ok, hops
+
+
+@dataclass(frozen=True)
+class NewtonResult:
+    """``u`` ``(n, 3)`` (the point after the last step), ``converged``, Newton steps taken, and
+    for period 1 the certified hop from the start point (``first``; ``P(u0)``)."""
+
+    u: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    first: Hop | None
+
+
+def newton(
+    m: HopMap,
+    idx: np.ndarray,
+    u0: np.ndarray,
+    *,
+    period: int = 1,
+    iterations: int = 12,
+    tol: float = 1e-4,
+) -> NewtonResult:
+    """Newton on ``P^period(u) = u`` from ``u0`` ``(n, 3)`` for runs ``idx``.
+
+    A run converges when its scaled Newton step (``x_t`` in 1 cm, velocities in 1 m/s) falls
+    below ``tol``; ``u`` is then the point after that step (quadratic convergence: its error is
+    of the order of the step squared). A run whose iterate leaves the map's domain (a hop fails)
+    or whose step is not finite stops unconverged. For period 1 the first evaluation, the hop
+    from ``u0``, is returned as ``first``.
+    """
+    n = idx.size
+    u = np.array(u0, dtype=float)
+    converged = np.zeros(n, dtype=bool)
+    used = np.zeros(n, dtype=int)
+    work = np.arange(n)
+    eye = np.eye(3)
+    first = None
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for _ in range(iterations):
+            if work.size == 0:
+                break
+            if period == 1:
+                h = m.hop(idx[work], m.embed(idx[work], u[work]), jacobian=True)
+                if first is None:
+                    first = h
+                Pu, J, ok = m.reduce(h.z_lo), m.reduce_jacobian(h.jac), h.ok
+            else:
+                Pu, J, ok, _ = _power(m, idx[work], u[work], period)
+            F = Pu - u[work]
+            good = ok & np.isfinite(J).all(axis=(1, 2)) & np.isfinite(F).all(axis=1)
+            step = np.full_like(F, np.nan)
+            if good.any():
+                step[good] = _solve(J[good] - eye, -F[good])
+            good &= np.isfinite(step).all(axis=1)
+            used[work] += 1
+            u[work[good]] += step[good]
+            size = np.abs(step / _SCALE).max(axis=1)
+            done = good & (size <= tol)
+            converged[work[done]] = True
+            keep = good & ~done
+            work = work[keep]
+    return NewtonResult(u, converged, used, first)
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``A x = b`` with singular systems answered by NaN (not an exception)."""
+    out = np.full_like(b, np.nan)
+    try:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        for i in range(A.shape[0]):
+            try:
+                out[i] = np.linalg.solve(A[i], b[i])
+            except np.linalg.LinAlgError:
+                pass
+    return out
+
+
+def _multipliers(jac: np.ndarray) -> np.ndarray:
+    """Eigenvalues ``(n, 3)`` sorted by decreasing modulus (NaN rows where not finite)."""
+    out = np.full(jac.shape[:2], np.nan, dtype=complex)
+    good = np.isfinite(jac).all(axis=(1, 2))
+    if good.any():
+        mu = np.linalg.eigvals(jac[good])
+        order = np.argsort(-np.abs(mu), axis=1, kind="stable")
+        out[good] = np.take_along_axis(mu, order, axis=1)
+    return out
+
+
+def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block: int = 16):
+    """Hop at which the simulation's rule (``n_converge`` apexes within ``apex_tol_m``) first
+    holds on the linearised sequence ``e_{j+1} = DP e_j``, ``apex = apex* + grad . e``, where
+    ``e_w`` is the start state of hop ``hop_w + 1``; 0 where it does not hold within the hop
+    limit. Also flags runs whose first predicted window already agrees: the simulation may have
+    settled earlier, among hops not predicted."""
+    n = e_w.shape[0]
+    nc, H = int(options.n_converge), int(options.max_hops)
+    K = np.zeros(n, dtype=int)
+    early = np.zeros(n, dtype=bool)
+    if n == 0:
+        return K, early
+    horizon = H - hop_w  # predicted hops available per run
+    early[horizon < nc] = True
+    pending = np.flatnonzero(horizon >= nc)
+    e = e_w[pending].copy()
+    tail = np.empty((pending.size, 0))  # the last nc - 1 predicted apexes
+    done_hops = 0
+    while pending.size and done_hops < horizon[pending].max():
+        J, g = jac[pending], grad[pending]
+        block_apex = np.empty((pending.size, block))
+        for j in range(block):
+            block_apex[:, j] = apex_star[pending] + (g * e).sum(axis=1)
+            e = np.einsum("nij,nj->ni", J, e)
+        seq = np.concatenate([tail, block_apex], axis=1)
+        if seq.shape[1] >= nc:
+            win = np.lib.stride_tricks.sliding_window_view(seq, nc, axis=1)
+            settled = (win.max(axis=2) - win.min(axis=2)) <= options.apex_tol_m
+            # Window w ends at predicted hop done_hops - tail + w + nc (1-based).
+            end = done_hops - tail.shape[1] + np.arange(settled.shape[1]) + nc
+            settled &= end[None, :] <= horizon[pending][:, None]
+            hit = settled.any(axis=1)
+            first = settled.argmax(axis=1)
+            runs = pending[hit]
+            K[runs] = hop_w[runs] + end[first[hit]]
+            early[runs] = end[first[hit]] == nc
+            keep = ~hit
+        else:
+            keep = np.ones(pending.size, dtype=bool)
+        done_hops += block
+        keep &= done_hops < horizon[pending]
+        pending, e = pending[keep], e[keep]
+        tail = seq[keep, -(nc - 1) :]
+    return K, early
+
+
+def find_orbits(
+    params,
+    options: SimOptions | None = None,
+    fp: FixedPointOptions | None = None,
+    *,
+    sensitivities: bool = False,
+) -> Orbits:
+    """The fixed-point analysis of every run (see the module docstring).
+
+    ``options`` are the simulation's (steady-state tolerance, hop limit, time limits,
+    ``max_period``; ``robot_guards`` is not supported). With ``sensitivities=True`` the result's
+    ``sensitivity`` holds ``d apex / d theta`` ``(N, 9)`` at every period-1 fixed point
+    (:mod:`hasta_ctrl.study.sensitivity`).
+    """
+    options = options or SimOptions()
+    fp = fp or FixedPointOptions()
+    if options.fixed_hops is not None:
+        raise ValueError("the fixed-point method finds steady states; fixed_hops does not apply")
+    if not isinstance(params, ParamBatch):
+        params = ParamBatch.from_params(params)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _find_orbits(params, options, fp, sensitivities)
+
+
+def _find_orbits(params, options, fp, sensitivities):
+    m = HopMap(params, options)
+    n = len(params)
+    nan = np.full(n, np.nan)
+    status = np.full(n, "", dtype=object)
+    reason = m.reason.astype(object).copy()
+    status[~m.ok] = "numerical"
+    hops = np.zeros(n, dtype=int)
+    apex = nan.copy()
+    apex_std = nan.copy()
+    decided = np.full(n, "fixed_point", dtype=object)
+    orbit = np.full(n, "none", dtype=object)
+    orbit_period = np.zeros(n, dtype=int)
+    u_star = np.full((n, 3), np.nan)
+    mu = np.full((n, 3), np.nan, dtype=complex)
+    orbit_apex = nan.copy()
+    T_f_star, T_s_star = nan.copy(), nan.copy()
+    iterations = np.zeros(n, dtype=int)
+    grad_star = np.full((n, 3), np.nan)
+    jac_star = np.full((n, 3, 3), np.nan)
+    cycle = [[] for _ in range(n)]
+    orbit_cycle = [[] for _ in range(n)]
+    orbit_rho = nan.copy()
+
+    # Hop from the release (hop 0) and warm up: the simulator's own hops.
+    active = np.flatnonzero(m.ok)
+    z = m.release()
+    u_prev = np.full((n, 3), np.nan)
+    u_now = np.full((n, 3), np.nan)
+    hop_count = np.zeros(n, dtype=int)  # hops completed (0 = the release hop done)
+
+    def apply(idx, h):
+        """Take the certified hop ``h`` of runs ``idx`` as their next simulated hop (failures
+        get the simulation's status); returns the runs still hopping."""
+        failed = ~h.ok
+        status[idx[failed]] = h.status[failed]
+        reason[idx[failed]] = h.reason[failed]
+        idx = idx[h.ok]
+        z[idx] = h.z_lo[h.ok]
+        u_prev[idx] = u_now[idx]
+        u_now[idx] = m.reduce(h.z_lo[h.ok])
+        hop_count[idx] += 1
+        return idx
+
+    def advance(idx, k_hops):
+        for _ in range(k_hops):
+            if idx.size == 0:
+                break
+            idx = apply(idx, m.hop(idx, z[idx]))
+        return idx
+
+    def solve(todo):
+        """Newton on P(u) = u from each run's current state; a stable fixed point replaces
+        anything found before, an unstable one only fills a blank."""
+        res = newton(m, todo, u_now[todo], iterations=fp.newton_iterations, tol=fp.newton_tol)
+        iterations[todo] += res.iterations
+        found = _orbit_at(m, todo[res.converged], res.u[res.converged])
+        stable = np.abs(found["mu"][:, 0]) < 1.0
+        take = stable | (orbit[found["idx"]] == "none")
+        for key, arr in (
+            ("u", u_star),
+            ("mu", mu),
+            ("apex", orbit_apex),
+            ("T_f", T_f_star),
+            ("T_s", T_s_star),
+            ("grad", grad_star),
+            ("jac", jac_star),
+        ):
+            arr[found["idx"][take]] = found[key][take]
+        orbit[found["idx"][take]] = np.where(stable[take], "stable", "unstable")
+        return res
+
+    # The release hop and the warm-up hops (hop_count counts them all; counted = hop_count - 1).
+    pending = advance(active, 1 + fp.warmup_hops)
+    to_sim = np.zeros(n, dtype=bool)
+    budget = fp.extra_hops
+    while True:
+        # Newton from the current state where no stable fixed point is known yet; its first
+        # evaluation is the certified hop from that state, i.e. the next simulated hop.
+        todo = pending[orbit[pending] != "stable"]
+        others = np.setdiff1d(pending, todo)
+        if todo.size:
+            todo = apply(todo, solve(todo).first)
+        pending = np.union1d(todo, advance(others, 1)) if others.size else todo
+        # Runs inside a stable orbit's linear neighbourhood are decided here.
+        cand = pending[orbit[pending] == "stable"]
+        if cand.size:
+            e_w = u_now[cand] - u_star[cand]
+            e_p = u_prev[cand] - u_star[cand]
+            pred = np.einsum("nij,nj->ni", jac_star[cand], e_p)
+            size = np.abs(e_w / _SCALE).max(axis=1)
+            miss = np.abs((e_w - pred) / _SCALE).max(axis=1)
+            lin = cand[(miss <= fp.linear_tol * size) | (size <= 1e-12)]
+            K, early = _predicted_hops(
+                jac_star[lin],
+                grad_star[lin],
+                u_now[lin] - u_star[lin],
+                hop_count[lin] - 1,
+                options,
+                orbit_apex[lin],
+            )
+            good = (K > 0) & ~early
+            done = lin[good]
+            status[done] = "ok"
+            hops[done] = K[good]
+            apex[done] = orbit_apex[done]
+            apex_std[done] = 0.0
+            for i in done:
+                cycle[i] = [orbit_apex[i]]
+            # Settling too slow for the hop limit, or possibly before the predicted hops: the
+            # simulation's own answer is needed.
+            to_sim[lin[~good]] = True
+            pending = pending[(status[pending] == "") & ~to_sim[pending]]
+        if pending.size == 0 or budget <= 0:
+            break
+        step = min(fp.round_hops, budget)
+        budget -= step
+        pending = advance(pending, step - 1)  # the round's last hop is the next Newton's first
+
+    # Whatever is still open is simulated (the simulation's own status, apex and hops).
+    rest = np.flatnonzero(status == "")
+    if rest.size and fp.fallback:
+        decided[rest] = "simulation"
+        last = np.full((rest.size, 4), np.nan)
+
+        def on_phase(sub, mode, t0, phase, duration):  # keep each run's last lift-off state
+            if mode == 1:
+                last[sub] = phase.state(duration)
+
+        r = simulate(_subset(params, rest), options, on_phase=on_phase)
+        lifted = r.status != "no_liftoff"
+        u_now[rest[lifted]] = m.reduce(last[lifted])
+        status[rest] = r.status
+        reason[rest] = r.reason
+        hops[rest] = r.hops
+        apex[rest] = r.apex_m
+        apex_std[rest] = r.apex_std_m
+        for j, i in enumerate(rest):
+            cycle[i] = list(r.cycle_apexes(j))
+        # A run the simulation settled without a known stable orbit: Newton from its last state.
+        settled = rest[(status[rest] == "ok") & (orbit[rest] != "stable")]
+        if settled.size:
+            solve(settled)
+    elif rest.size:
+        status[rest] = "undecided"
+        decided[rest] = "none"
+
+    # Periodic orbits of P^k where no stable fixed point of P was found.
+    periodic = np.array([s.startswith("period_") or s == "not_converged" for s in status])
+    want = np.flatnonzero(m.ok & (orbit != "stable") & periodic)
+    _periodic_orbits(
+        m, options, fp, want, u_now, orbit, orbit_period, orbit_cycle, orbit_rho, iterations
+    )
+    p1 = np.flatnonzero(orbit == "stable")
+    orbit_period[p1] = 1
+    orbit_rho[p1] = np.abs(mu[p1, 0])
+    for i in p1:
+        orbit_cycle[i] = [orbit_apex[i]]
+    unstable = np.flatnonzero(orbit == "unstable")
+    orbit_rho[unstable] = np.abs(mu[unstable, 0])
+    orbit_period[unstable] = 1
+    for i in unstable:
+        orbit_cycle[i] = [orbit_apex[i]]
+
+    sens = None
+    if sensitivities:
+        from hasta_ctrl.study.sensitivity import apex_sensitivities
+
+        sens = np.full((n, params.theta.shape[1]), np.nan)
+        have = np.flatnonzero(np.isfinite(orbit_apex))
+        if have.size:
+            sens[have] = apex_sensitivities(m, have, u_star[have])
+    return Orbits(
+        params=params,
+        options=options,
+        status=status.astype(str),
+        apex_m=apex,
+        apex_std_m=apex_std,
+        hops=hops,
+        reason=reason.astype(str),
+        cycle_apexes=cycle,
+        orbit=orbit.astype(str),
+        orbit_period=orbit_period,
+        orbit_cycle_apexes=orbit_cycle,
+        orbit_mu_abs_max=orbit_rho,
+        u=u_star,
+        fixed_point_apex_m=orbit_apex,
+        flight_duration_s=T_f_star,
+        stance_duration_s=T_s_star,
+        multipliers=mu,
+        iterations=iterations,
+        decided_by=decided.astype(str),
+        sensitivity=sens,
+    )
+
+
+def _orbit_at(m: HopMap, idx: np.ndarray, u: np.ndarray) -> dict:
+    """Finish Newton at ``u`` (runs ``idx``) with the certified map: one more Newton correction
+    ``delta = -(DP - I)^-1 (P(u) - u)`` (accepted when its scaled size is below
+    :data:`_RESIDUAL`; the point's error is then of order ``delta^2``), ``u* = u + delta``, and
+    the apex, the phase durations (first-order corrected by ``delta``), the multipliers and the
+    reduced Jacobian at it. Only runs whose hop and apex are sound are returned."""
+    h = m.hop(idx, m.embed(idx, u), jacobian=True)
+    ap = m.apex(h, gradient=True)
+    J = m.reduce_jacobian(h.jac)
+    delta = _solve(J - np.eye(3), u - m.reduce(h.z_lo))
+    good = h.ok & ~ap.stuck & np.isfinite(ap.apex_m) & np.isfinite(delta).all(axis=1)
+    good &= np.abs(delta / _SCALE).max(axis=1) <= _RESIDUAL
+    dz = ap.d_z0[good]
+    grad = np.column_stack([dz[:, 0] + dz[:, 2], dz[:, 1], dz[:, 3]])
+    d = delta[good]
+    dz0 = np.column_stack([d[:, 0], d[:, 1], d[:, 0], d[:, 2]])  # x_b = x_t + l
+    return {
+        "idx": idx[good],
+        "u": u[good] + d,
+        "mu": _multipliers(J[good]),
+        "jac": J[good],
+        "apex": ap.apex_m[good] + (grad * d).sum(axis=1),
+        "T_f": h.T_f[good] + (h.dT_f[good] * dz0).sum(axis=1),
+        "T_s": h.T_s[good] + (h.dT_s[good] * dz0).sum(axis=1),
+        "grad": grad,
+    }
+
+
+def _subset(params: ParamBatch, idx: np.ndarray) -> ParamBatch:
+    return ParamBatch(values={k: v[idx] for k, v in params.values.items()})
+
+
+def _periodic_orbits(m, options, fp, idx, u_now, orbit, period, cycle, rho, iterations):
+    """Newton on ``P^k(u) = u`` (``k = 2..max_period``) from each run's last hop state, for runs
+    without a stable fixed point of ``P``; a stable solution of least period ``k`` gives
+    ``orbit = period_k`` (unless the run already has an unstable period-1 orbit and none is
+    found, which keeps ``unstable``)."""
+    idx = idx[np.isfinite(u_now[idx]).all(axis=1)]
+    for k in range(2, int(options.max_period) + 1):
+        if idx.size == 0:
+            return
+        res = newton(m, idx, u_now[idx], period=k, iterations=fp.newton_iterations + 4, tol=1e-10)
+        iterations[idx] += res.iterations
+        got, ug = idx[res.converged], res.u[res.converged]
+        if got.size:
+            _, J, ok, hops = _power(m, got, ug, k)
+            mu = _multipliers(J)
+            pts = np.stack([m.reduce(h.z0) for h in hops], axis=1)  # (n, k, 3)
+            dist = np.abs((pts - pts[:, :1]) / _SCALE).max(axis=2)  # each point vs the first
+            # Least period k: no earlier point of the cycle returns to the first.
+            least = (dist[:, 1:] > _DISTINCT).all(axis=1)
+            stable = ok & least & (np.abs(mu[:, 0]) < 1.0)
+            found = got[stable]
+            orbit[found] = f"period_{k}"
+            period[found] = k
+            rho[found] = np.abs(mu[stable, 0])
+            apexes = np.column_stack([m.apex(h).apex_m for h in hops])
+            for j in np.flatnonzero(stable):
+                cycle[got[j]] = [float(a) for a in apexes[j]]
+            idx = np.setdiff1d(idx, found)
