@@ -50,6 +50,7 @@ def register(subparsers) -> None:
         help="also report the last hop's toe clearance (slower)",
     )
     sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _register_scale_out(sweep)
     sweep.set_defaults(func=cmd_sweep)
 
     rep = subparsers.add_parser(
@@ -72,7 +73,132 @@ def _grid_from_args(args):
     return grid
 
 
+def _register_scale_out(sweep) -> None:
+    """The fixed-point method, sensitivities, chunks and Dask (``docs/return_map.md``)."""
+    sweep.add_argument(
+        "--method",
+        choices=("simulate", "fixed-point"),
+        default="simulate",
+        help="simulate to the steady state (default) or solve for the orbit (return-map fixed "
+        "points: the same statuses and apexes, much faster, multipliers and unstable orbits too)",
+    )
+    sweep.add_argument(
+        "--sensitivities",
+        action="store_true",
+        help="with --method fixed-point: add d apex / d theta columns for every parameter",
+    )
+    sweep.add_argument(
+        "--dask",
+        nargs="?",
+        const="local",
+        metavar="SCHEDULER_ADDRESS",
+        help="run the chunks on Dask: a local cluster of --workers processes, or the scheduler "
+        "at SCHEDULER_ADDRESS (tcp://host:port)",
+    )
+    sweep.add_argument(
+        "--workers", type=int, default=2, metavar="N", help="local Dask workers (default 2)"
+    )
+    sweep.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        metavar="RUNS",
+        help="runs per chunk (default 20000; grids larger than one chunk always run in chunks)",
+    )
+    sweep.add_argument(
+        "--partitioned",
+        action="store_true",
+        help="write --out as a partitioned Parquet dataset: a folder, one file per chunk",
+    )
+
+
+def _chunked(args, grid) -> bool:
+    """Whether ``hasta sweep`` runs through the chunked engine (any scale-out option, or a grid
+    larger than one chunk)."""
+    from hasta_ctrl.study.chunked import DEFAULT_CHUNK_RUNS, Grid
+
+    asked = args.method != "simulate" or args.sensitivities or args.dask is not None
+    asked = asked or args.chunk_size is not None or args.partitioned
+    return asked or Grid.from_mapping(grid).n_runs > DEFAULT_CHUNK_RUNS
+
+
+def _sweep_in_chunks(args, grid) -> int:
+    """``hasta sweep`` through :mod:`hasta_ctrl.study.chunked` (serial or on Dask)."""
+    from pathlib import Path
+
+    from hasta_ctrl.progress import Progress
+    from hasta_ctrl.sim.simulate import SimOptions
+    from hasta_ctrl.study.chunked import (
+        DEFAULT_CHUNK_RUNS,
+        Grid,
+        SweepJob,
+        output_kind,
+        plan,
+        run_serial,
+    )
+    from hasta_ctrl.study.sweep import check_writable, write_table
+
+    if args.robot_guards and args.method == "fixed-point":
+        raise ValueError("--method fixed-point needs the paper's guards (not --robot-guards)")
+    if args.partitioned and not args.out:
+        raise ValueError("--partitioned needs --out (the dataset folder)")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    if args.out and args.best_out and Path(args.out).resolve() == Path(args.best_out).resolve():
+        raise ValueError(f"--out and --best-out are the same file: {args.out}")
+    fmt = kind = None
+    if args.out:
+        fmt, kind = output_kind(args.out, args.partitioned)
+    if args.best_out:
+        check_writable(args.best_out)
+    options = SimOptions(
+        apex_tol_m=args.apex_tol,
+        max_hops=args.max_hops,
+        robot_guards=args.robot_guards,
+        toe_clearance=args.toe_clearance,
+    )
+    job = SweepJob(
+        Grid.from_mapping(grid),
+        method=args.method,
+        options=options,
+        sensitivities=args.sensitivities,
+        fmt=fmt,
+        best=bool(args.best_out),
+    )
+    chunk_runs = DEFAULT_CHUNK_RUNS if args.chunk_size is None else args.chunk_size
+    checked = plan(job.grid, job, args.out, chunk_runs=chunk_runs)
+    where = "serially" if args.dask is None else f"on Dask ({args.dask})"
+    print(f"{checked.describe()}, {where}", file=sys.stderr)
+    start = time.perf_counter()
+    with Progress(checked.n_runs, "sweep", enabled=False if args.no_progress else None) as bar:
+        if args.dask is None:
+            summary = run_serial(checked, args.out, kind, progress=bar.update)
+        else:
+            from hasta_ctrl.study.dask_sweep import run_dask
+
+            address = None if args.dask == "local" else args.dask
+            summary = run_dask(
+                checked, args.out, kind, bar.update, address=address, n_workers=args.workers
+            )
+    elapsed = time.perf_counter() - start
+    print(f"{summary.n_runs} runs in {elapsed:.2f} s: {summary.counts_text()}")
+    if summary.path is not None:
+        print(f"wrote {summary.path}")
+    if args.best_out:
+        print(f"wrote {write_table(summary.best_leg_table(), args.best_out)}")
+    if not args.out and not args.best_out and len(summary.preview):
+        print(summary.preview.to_string(index=False))
+    return 0
+
+
 def cmd_sweep(args) -> int:
+    grid = _grid_from_args(args)
+    if _chunked(args, grid):
+        return _sweep_in_chunks(args, grid)
+    return _cmd_sweep_in_memory(args)
+
+
+def _cmd_sweep_in_memory(args) -> int:
     from hasta_ctrl.progress import Progress
     from hasta_ctrl.sim.simulate import SimOptions
     from hasta_ctrl.study.sweep import best_leg_table, check_writable, grid_batch, write_table

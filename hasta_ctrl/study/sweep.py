@@ -8,6 +8,7 @@ a MATLAB-style range string ``"start:step:stop"`` (stop included, as in Table I)
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import numpy as np
 from hasta_ctrl.atomic import atomic_path
 from hasta_ctrl.params import RUN_FIELDS, ParamBatch, ParameterError, load_toml, table1
 from hasta_ctrl.sim.simulate import SimOptions, simulate
+from hasta_ctrl.study.chunked import MAX_BATCH_RUNS, GridSizeError, check_axis_count
 
 __all__ = [
     "SWEEP_COLUMNS",
@@ -91,7 +93,8 @@ def _range(name, start, step, stop) -> np.ndarray:
             f"grid key {name!r}: range start:step:stop = {start:g}:{step:g}:{stop:g} needs a "
             "positive step and stop >= start"
         )
-    count = int(np.floor((stop - start) / step + 1e-9)) + 1
+    # Counted before anything is allocated: 1:1e-9:1e6 would be 1e15 values (8 PB).
+    count = check_axis_count(name, np.floor((stop - start) / step + 1e-9) + 1)
     return start + step * np.arange(count)
 
 
@@ -115,6 +118,13 @@ def grid_batch(grid: dict[str, np.ndarray]) -> ParamBatch:
     for k in names:
         if k not in RUN_FIELDS:
             raise ParameterError(f"unknown grid key {k!r}; known: {', '.join(RUN_FIELDS)}")
+    runs = math.prod(len(np.atleast_1d(grid[k])) for k in names)
+    if runs > MAX_BATCH_RUNS:  # checked before the mesh is allocated
+        raise GridSizeError(
+            f"the grid has {runs:.3g} runs; one batch holds at most {MAX_BATCH_RUNS:.0e} (a "
+            "simulated run needs up to 33 kB); run it in chunks (hasta sweep does: "
+            "hasta_ctrl.study.chunked)"
+        )
     mesh = np.meshgrid(*(np.asarray(grid[k], dtype=float) for k in names), indexing="ij")
     return ParamBatch.from_arrays(**{k: m.ravel() for k, m in zip(names, mesh, strict=True)})
 
