@@ -338,13 +338,15 @@ def find_orbits(
     fp: FixedPointOptions | None = None,
     *,
     sensitivities: bool = False,
+    periodic: bool = True,
 ) -> Orbits:
     """The fixed-point analysis of every run (see the module docstring).
 
     ``options`` are the simulation's (steady-state tolerance, hop limit, time limits,
     ``max_period``; ``robot_guards`` is not supported). With ``sensitivities=True`` the result's
     ``sensitivity`` holds ``d apex / d theta`` ``(N, 9)`` at every period-1 fixed point
-    (:mod:`hasta_ctrl.study.sensitivity`).
+    (:mod:`hasta_ctrl.study.sensitivity`). ``periodic=False`` skips the search for period-k
+    orbits (``orbit`` is then never ``period_k``; statuses are unchanged).
     """
     options = options or SimOptions()
     fp = fp or FixedPointOptions()
@@ -353,10 +355,10 @@ def find_orbits(
     if not isinstance(params, ParamBatch):
         params = ParamBatch.from_params(params)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _find_orbits(params, options, fp, sensitivities)
+        return _find_orbits(params, options, fp, sensitivities, periodic)
 
 
-def _find_orbits(params, options, fp, sensitivities):
+def _find_orbits(params, options, fp, sensitivities, periodic):
     m = HopMap(params, options)
     n = len(params)
     nan = np.full(n, np.nan)
@@ -504,8 +506,8 @@ def _find_orbits(params, options, fp, sensitivities):
         decided[rest] = "none"
 
     # Periodic orbits of P^k where no stable fixed point of P was found.
-    periodic = np.array([s.startswith("period_") or s == "not_converged" for s in status])
-    want = np.flatnonzero(m.ok & (orbit != "stable") & periodic)
+    periodic_status = np.array([s.startswith("period_") or s == "not_converged" for s in status])
+    want = np.flatnonzero(m.ok & (orbit != "stable") & periodic_status & periodic)
     _periodic_orbits(
         m, options, fp, want, u_now, orbit, orbit_period, orbit_cycle, orbit_rho, iterations
     )

@@ -10,8 +10,10 @@ where ``dP/dtheta`` and ``d apex/dtheta`` are taken at fixed ``u`` (the section'
 ``x_b = x_t + l`` included) from :class:`hasta_ctrl.sim.return_map.HopMap`. The release height
 ``h0`` does not enter (it only selects which orbit is reached).
 
-:func:`elasticities` turns them into ``theta_k / apex* . d apex*/d theta_k`` (the relative change
-of the apex per relative change of a parameter), which compares parameters of different units.
+:func:`percent_effects` turns them into ``theta_k / 100 . d apex*/d theta_k``, the apex change
+[m] for a 1 % change of each parameter, which compares parameters of different units (and,
+unlike the elasticities ``theta_k / apex* . d apex*/d theta_k`` of :func:`elasticities`, stays
+meaningful where the apex is near 0: it is measured from the leg's rest length).
 """
 
 from __future__ import annotations
@@ -21,7 +23,13 @@ import numpy as np
 from hasta_ctrl.model import PARAM_NAMES
 from hasta_ctrl.sim.return_map import HopMap
 
-__all__ = ["apex_sensitivities", "elasticities", "SENSITIVITY_COLUMNS", "sensitivity_column"]
+__all__ = [
+    "apex_sensitivities",
+    "elasticities",
+    "percent_effects",
+    "SENSITIVITY_COLUMNS",
+    "sensitivity_column",
+]
 
 
 def sensitivity_column(name: str) -> str:
@@ -69,13 +77,25 @@ def apex_sensitivities(m: HopMap, idx: np.ndarray, u_star: np.ndarray) -> np.nda
         return out
 
 
+def percent_effects(frame, names=None):
+    """``theta_k / 100 . d apex / d theta_k``: the apex change [m] for a 1 % change of each
+    parameter in ``names`` (default all nine), from a sweep table with sensitivity columns; a
+    DataFrame with one column per name."""
+    import pandas as pd
+
+    names = list(PARAM_NAMES if names is None else names)
+    return pd.DataFrame(
+        {k: frame[k] * frame[sensitivity_column(k)] / 100.0 for k in names}, index=frame.index
+    )
+
+
 def elasticities(frame, names=None):
     """``theta_k / apex . d apex / d theta_k`` for the parameters ``names`` (default all nine) of a
     sweep table with sensitivity columns; a DataFrame with one column per name."""
     import pandas as pd
 
     names = list(PARAM_NAMES if names is None else names)
-    apex = frame["orbit_apex_m"] if "orbit_apex_m" in frame else frame["apex_m"]
+    apex = frame["fixed_point_apex_m"] if "fixed_point_apex_m" in frame else frame["apex_m"]
     return pd.DataFrame(
         {k: frame[k] * frame[sensitivity_column(k)] / apex for k in names}, index=frame.index
     )
