@@ -207,8 +207,9 @@ class SweepJob:
 @dataclass
 class ChunkResult:
     """One chunk's outcome: its encoded table (``payload``), status counts, up to 20 ``ok``
-    rows (``preview``), the best-leg columns (``best``), and its compute time and the worker
-    process's peak memory (``peak_rss_bytes``, 0 where unknown)."""
+    rows (``preview``), the best-leg columns (``best``), its compute time, and the process that
+    ran it (``pid``) with that process's peak memory so far (``peak_rss_bytes``, 0 if unknown)
+    and the CPU seconds the chunk took there (``cpu_seconds``)."""
 
     start: int
     stop: int
@@ -218,6 +219,8 @@ class ChunkResult:
     best: object
     seconds: float
     peak_rss_bytes: int = 0
+    pid: int = 0
+    cpu_seconds: float = 0.0
 
 
 def _peak_rss() -> int:
@@ -240,7 +243,7 @@ def encode(frame, fmt: str, header: bool) -> bytes:
 
 def run_chunk(job: SweepJob, start: int, stop: int) -> ChunkResult:
     """Run and encode one chunk (what a Dask task does; also the serial loop's body)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     frame = job.frame(start, stop)
     payload = None if job.fmt is None else encode(frame, job.fmt, header=start == 0)
     ok = frame[frame["status"] == "ok"]
@@ -250,8 +253,9 @@ def run_chunk(job: SweepJob, start: int, stop: int) -> ChunkResult:
         best = frame.loc[:, list(_BEST_KEYS) + ["apex_m", "status"]]
         best = best.astype({"status": "category"})
     counts = dict(Counter(frame["status"]))
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     return ChunkResult(
-        start, stop, payload, counts, preview, best, time.perf_counter() - t0, _peak_rss()
+        start, stop, payload, counts, preview, best, seconds, _peak_rss(), os.getpid(), cpu
     )
 
 
@@ -425,7 +429,8 @@ def check_target(path: Path, kind: str) -> None:
 @dataclass
 class SweepSummary:
     """What a chunked sweep reports: status counts, up to 20 ``ok`` rows, the best-leg input
-    (when asked), the output path, seconds, chunks and the largest worker memory seen."""
+    (when asked), the output path, seconds, chunks, the largest peak memory of a process that
+    ran chunks, and per such process (pid) its peak memory and the chunks it ran."""
 
     n_runs: int
     counts: Counter
@@ -435,6 +440,8 @@ class SweepSummary:
     seconds: float
     chunks: int
     peak_rss_bytes: int = 0
+    workers: dict = field(default_factory=dict)
+    cpu_seconds: float = 0.0
 
     def counts_text(self) -> str:
         return ", ".join(f"{k} {v}" for k, v in self.counts.most_common())
@@ -456,6 +463,8 @@ def collect(results, plan_: Plan, out=None, kind=None, progress=None) -> SweepSu
     previews, bests = [], []
     have_preview = 0
     peak = 0
+    cpu = 0.0
+    workers: dict = {}
     sink = TableSink(out, kind) if out is not None else None
     try:
         for res in results:
@@ -468,6 +477,10 @@ def collect(results, plan_: Plan, out=None, kind=None, progress=None) -> SweepSu
             if sink is not None:
                 sink.write(res.payload)
             peak = max(peak, res.peak_rss_bytes)
+            cpu += res.cpu_seconds
+            seen = workers.setdefault(res.pid, [0, 0])
+            seen[0] = max(seen[0], res.peak_rss_bytes)
+            seen[1] += 1
             if progress is not None:
                 progress(res.stop - res.start)
         path = None
@@ -491,6 +504,8 @@ def collect(results, plan_: Plan, out=None, kind=None, progress=None) -> SweepSu
         time.perf_counter() - t0,
         len(plan_.chunks),
         peak,
+        {pid: tuple(v) for pid, v in workers.items()},
+        cpu,
     )
 
 

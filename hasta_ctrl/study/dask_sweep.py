@@ -12,6 +12,9 @@ Without an address, a ``distributed.LocalCluster`` of ``n_workers`` worker proce
 127.0.0.1 (one thread each, no dashboard) is started and closed afterwards. With an address
 (``tcp://host:8786``), the running cluster is used; its workers must have hasta-ctrl installed
 (``pip install -e .`` of the same version), and the output is written here, not on the workers.
+Start such workers without Dask's default ``MALLOC_TRIM_THRESHOLD_=65536`` (Dask config
+``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``): with it this code runs
+about 30 % slower; the local cluster is started that way.
 ``dask``/``distributed`` are imported only when this runs.
 """
 
@@ -48,15 +51,21 @@ def dask_client(address: str | None = None, n_workers: int = 2, memory_limit: st
         finally:
             client.close()
         return
-    cluster = LocalCluster(
-        n_workers=n_workers,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-        memory_limit=memory_limit,
-        silence_logs=logging.ERROR,
-    )
+    import dask
+
+    # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which makes glibc return
+    # freed memory at once; this NumPy-heavy code (many medium temporaries) then runs about 30 %
+    # slower. Unset it for our workers (their memory stays bounded by the chunk size).
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            memory_limit=memory_limit,
+            silence_logs=logging.ERROR,
+        )
     try:
         with Client(cluster) as client:
             yield client

@@ -37,8 +37,6 @@ from hasta_ctrl.sim.simulate import SimOptions, simulate
 
 __all__ = ["FixedPointOptions", "Orbits", "NewtonResult", "find_orbits", "newton", "ORBIT_COLUMNS"]
 
-#: Largest scaled final Newton correction accepted at a fixed point (with the certified map).
-_RESIDUAL = 1e-7
 #: Scaled distance above which two points of a cycle are distinct (least period).
 _DISTINCT = 1e-6
 #: Scale of the section coordinates (x_t [m], v_b, v_t [m/s]) in Newton's convergence test.
@@ -51,7 +49,7 @@ class FixedPointOptions:
 
     warmup_hops: int = 0
     newton_iterations: int = 12
-    newton_tol: float = 1e-4
+    newton_tol: float = 1e-7
     linear_tol: float = 0.1
     round_hops: int = 3
     extra_hops: int = 12
@@ -201,13 +199,16 @@ def _power(m: HopMap, idx: np.ndarray, u: np.ndarray, k: int, jacobian: bool = T
 
 @dataclass(frozen=True)
 class NewtonResult:
-    """``u`` ``(n, 3)`` (the point after the last step), ``converged``, Newton steps taken, and
-    for period 1 the certified hop from the start point (``first``; ``P(u0)``)."""
+    """``u`` ``(n, 3)`` (the point after the last step), ``converged``, Newton steps taken; for
+    period 1 the hop from the start point (``first``, ``P(u0)``) and, per converged run, the
+    hop of its last iterate and the last step (``last``: a list of ``(runs, hop, step)`` with
+    ``runs`` indices into ``idx``)."""
 
     u: np.ndarray
     converged: np.ndarray
     iterations: np.ndarray
     first: Hop | None
+    last: list
 
 
 def newton(
@@ -217,7 +218,7 @@ def newton(
     *,
     period: int = 1,
     iterations: int = 12,
-    tol: float = 1e-4,
+    tol: float = 1e-7,
 ) -> NewtonResult:
     """Newton on ``P^period(u) = u`` from ``u0`` ``(n, 3)`` for runs ``idx``.
 
@@ -234,6 +235,7 @@ def newton(
     work = np.arange(n)
     eye = np.eye(3)
     first = None
+    last = []
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         for _ in range(iterations):
             if work.size == 0:
@@ -256,9 +258,11 @@ def newton(
             size = np.abs(step / _SCALE).max(axis=1)
             done = good & (size <= tol)
             converged[work[done]] = True
+            if period == 1 and done.any():
+                last.append((work[done], h.take(done), step[done]))
             keep = good & ~done
             work = work[keep]
-    return NewtonResult(u, converged, used, first)
+    return NewtonResult(u, converged, used, first, last)
 
 
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -286,7 +290,7 @@ def _multipliers(jac: np.ndarray) -> np.ndarray:
     return out
 
 
-def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block: int = 16):
+def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block: int = 24):
     """Hop at which the simulation's rule (``n_converge`` apexes within ``apex_tol_m``) first
     holds on the linearised sequence ``e_{j+1} = DP e_j``, ``apex = apex* + grad . e``, where
     ``e_w`` is the start state of hop ``hop_w + 1``; 0 where it does not hold within the hop
@@ -305,15 +309,19 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
     tail = np.empty((pending.size, 0))  # the last nc - 1 predicted apexes
     done_hops = 0
     while pending.size and done_hops < horizon[pending].max():
-        J, g = jac[pending], grad[pending]
+        J, g, a0 = jac[pending], grad[pending], apex_star[pending]
         block_apex = np.empty((pending.size, block))
         for j in range(block):
-            block_apex[:, j] = apex_star[pending] + (g * e).sum(axis=1)
-            e = np.einsum("nij,nj->ni", J, e)
+            block_apex[:, j] = a0 + g[:, 0] * e[:, 0] + g[:, 1] * e[:, 1] + g[:, 2] * e[:, 2]
+            e = (J @ e[:, :, None])[:, :, 0]
         seq = np.concatenate([tail, block_apex], axis=1)
         if seq.shape[1] >= nc:
-            win = np.lib.stride_tricks.sliding_window_view(seq, nc, axis=1)
-            settled = (win.max(axis=2) - win.min(axis=2)) <= options.apex_tol_m
+            width = seq.shape[1] - nc + 1  # windows seq[:, w : w + nc]
+            hi, lo = seq[:, :width].copy(), seq[:, :width].copy()
+            for shift in range(1, nc):
+                np.maximum(hi, seq[:, shift : shift + width], out=hi)
+                np.minimum(lo, seq[:, shift : shift + width], out=lo)
+            settled = (hi - lo) <= options.apex_tol_m
             # Window w ends at predicted hop done_hops - tail + w + nc (1-based).
             end = done_hops - tail.shape[1] + np.arange(settled.shape[1]) + nc
             settled &= end[None, :] <= horizon[pending][:, None]
@@ -414,7 +422,7 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
         anything found before, an unstable one only fills a blank."""
         res = newton(m, todo, u_now[todo], iterations=fp.newton_iterations, tol=fp.newton_tol)
         iterations[todo] += res.iterations
-        found = _orbit_at(m, todo[res.converged], res.u[res.converged])
+        found = _orbit_at(m, todo, res.last)
         stable = np.abs(found["mu"][:, 0]) < 1.0
         take = stable | (orbit[found["idx"]] == "none")
         for key, arr in (
@@ -554,32 +562,40 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
     )
 
 
-def _orbit_at(m: HopMap, idx: np.ndarray, u: np.ndarray) -> dict:
-    """Finish Newton at ``u`` (runs ``idx``) with the certified map: one more Newton correction
-    ``delta = -(DP - I)^-1 (P(u) - u)`` (accepted when its scaled size is below
-    :data:`_RESIDUAL`; the point's error is then of order ``delta^2``), ``u* = u + delta``, and
-    the apex, the phase durations (first-order corrected by ``delta``), the multipliers and the
-    reduced Jacobian at it. Only runs whose hop and apex are sound are returned."""
-    h = m.hop(idx, m.embed(idx, u), jacobian=True)
-    ap = m.apex(h, gradient=True)
-    J = m.reduce_jacobian(h.jac)
-    delta = _solve(J - np.eye(3), u - m.reduce(h.z_lo))
-    good = h.ok & ~ap.stuck & np.isfinite(ap.apex_m) & np.isfinite(delta).all(axis=1)
-    good &= np.abs(delta / _SCALE).max(axis=1) <= _RESIDUAL
-    dz = ap.d_z0[good]
-    grad = np.column_stack([dz[:, 0] + dz[:, 2], dz[:, 1], dz[:, 3]])
-    d = delta[good]
-    dz0 = np.column_stack([d[:, 0], d[:, 1], d[:, 0], d[:, 2]])  # x_b = x_t + l
-    return {
-        "idx": idx[good],
-        "u": u[good] + d,
-        "mu": _multipliers(J[good]),
-        "jac": J[good],
-        "apex": ap.apex_m[good] + (grad * d).sum(axis=1),
-        "T_f": h.T_f[good] + (h.dT_f[good] * dz0).sum(axis=1),
-        "T_s": h.T_s[good] + (h.dT_s[good] * dz0).sum(axis=1),
-        "grad": grad,
-    }
+def _orbit_at(m: HopMap, todo: np.ndarray, last: list) -> dict:
+    """The fixed points Newton converged to, from each run's last (certified) iterate ``u_i``
+    and last step ``delta`` (``u* = u_i + delta``, error of order ``delta^2``, below
+    ``newton_tol^2``): multipliers and reduced Jacobian at ``u_i`` (relative error of order
+    ``delta``), apex and phase durations first-order corrected by ``delta`` (exact to rounding).
+    Only runs whose apex is sound are returned."""
+    parts = []
+    for runs, h, delta in last:
+        ap = m.apex(h, gradient=True)
+        good = ~ap.stuck & np.isfinite(ap.apex_m)
+        dz = ap.d_z0[good]
+        grad = np.column_stack([dz[:, 0] + dz[:, 2], dz[:, 1], dz[:, 3]])
+        d = delta[good]
+        dz0 = np.column_stack([d[:, 0], d[:, 1], d[:, 0], d[:, 2]])  # x_b = x_t + l
+        J = m.reduce_jacobian(h.jac[good])
+        parts.append(
+            {
+                "idx": todo[runs[good]],
+                "u": m.reduce(h.z0[good]) + d,
+                "jac": J,
+                "apex": ap.apex_m[good] + (grad * d).sum(axis=1),
+                "T_f": h.T_f[good] + (h.dT_f[good] * dz0).sum(axis=1),
+                "T_s": h.T_s[good] + (h.dT_s[good] * dz0).sum(axis=1),
+                "grad": grad,
+            }
+        )
+    if not parts:
+        empty = np.empty((0, 3))
+        out = {"idx": np.empty(0, dtype=int), "u": empty, "jac": np.empty((0, 3, 3))}
+        out.update(apex=np.empty(0), T_f=np.empty(0), T_s=np.empty(0), grad=empty)
+    else:
+        out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    out["mu"] = _multipliers(out["jac"])
+    return out
 
 
 def _subset(params: ParamBatch, idx: np.ndarray) -> ParamBatch:
