@@ -106,6 +106,18 @@ def test_saltation_maps_the_flight_field_onto_the_stance_field(section):
     f_f = m.vector_field("flight", idx, h.z_td)
     f_s = m.vector_field("stance", idx, h.z_td)
     np.testing.assert_allclose(np.einsum("nij,nj->ni", S, f_f), f_s, rtol=1e-12, atol=1e-12)
+    # The jumps written out in docs/return_map.md (typed by hand here).
+    b = {k: section[0][k][idx] for k in ("k_l", "E_in", "m_b", "m_t", "k_g", "d_g")}
+    p = np.sqrt(2 * b["E_in"] / b["k_l"])
+    jump = np.zeros_like(f_f)
+    jump[:, 1] = b["k_l"] * p / b["m_b"]
+    jump[:, 3] = (-b["k_l"] * p - b["d_g"] * h.z_td[:, 3]) / b["m_t"]
+    np.testing.assert_allclose(f_s - f_f, jump, rtol=1e-12, atol=1e-12)
+    f_f_lo = m.vector_field("flight", idx, h.z_lo)
+    f_s_lo = m.vector_field("stance", idx, h.z_lo)
+    jump[:, 1] = -b["k_l"] * p / b["m_b"]
+    jump[:, 3] = (b["k_l"] * p + b["k_g"] * h.z_lo[:, 2] + b["d_g"] * h.z_lo[:, 3]) / b["m_t"]
+    np.testing.assert_allclose(f_f_lo - f_s_lo, jump, rtol=1e-12, atol=1e-12)
     # dP/dz0 has the flow direction in its kernel after the lift-off projection.
     Pi = m.liftoff_projection(idx, h.z_lo)
     np.testing.assert_allclose(
