@@ -17,7 +17,7 @@ around Table I's) in chunks of ``--chunk-size`` with the chunked engine
 The last lines are ``serial_runs_per_s``, ``dask_runs_per_s``, ``scaling_efficiency`` (Dask rate
 over workers x serial rate) and ``worker_peak_rss_mb`` (the largest worker's peak).
 
-    python benchmarks/dask_sweep.py [--runs 1e6] [--workers 2] [--chunk-size 20000]
+    python benchmarks/dask_sweep.py [--runs 1e6] [--workers 2] [--chunk-size 5000]
                                     [--method simulate] [--serial-fraction 0.2]
 """
 
@@ -55,7 +55,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=float, default=1e6)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--chunk-size", type=int, default=20_000)
+    ap.add_argument("--chunk-size", type=int, default=5_000)
     ap.add_argument("--method", choices=("simulate", "fixed-point"), default="simulate")
     ap.add_argument("--serial-fraction", type=float, default=0.2)
     ap.add_argument("--memory-limit", default="4GiB", help="per Dask worker")

@@ -77,10 +77,10 @@ def test_a_table_that_does_not_fit_on_disk_is_refused(tmp_path):
         GridSizeError, match=r"1e\+07 runs\) would take about 3.68 GB in .*; only 1 MB free"
     ):
         plan(grid, job, tmp_path / "t.csv", free_bytes=lambda folder: 10**6)
-    # With room enough it is planned (not run): 500 chunks of 20000 runs.
+    # With room enough it is planned (not run): 2000 chunks of 5000 runs.
     ok = plan(grid, job, tmp_path / "t.csv", free_bytes=lambda folder: 10**13)
-    assert len(ok.chunks) == 500 and ok.chunks[-1] == (9_980_000, 10_000_000)
-    assert "1e+07" not in ok.describe() and "10000000 runs in 500 chunks" in ok.describe()
+    assert len(ok.chunks) == 2000 and ok.chunks[-1] == (9_995_000, 10_000_000)
+    assert "10000000 runs in 2000 chunks of up to 5000" in ok.describe()
     # A best-leg table has its own (memory) limit.
     with pytest.raises(GridSizeError, match=r"best-leg table of 1e\+07 runs needs about 4 GB"):
         plan(grid, SweepJob(grid, best=True), best_memory_bytes=2**30)
@@ -89,14 +89,14 @@ def test_a_table_that_does_not_fit_on_disk_is_refused(tmp_path):
 
 
 def test_values_are_checked_without_building_the_grid():
-    grid = Grid.from_mapping({"k_l": [3000.0, -1.0], "k_g": np.arange(1e3, 1e7)})
-    with pytest.raises(
-        ParameterError, match=r"grid key 'k_l': k_l must be positive, got -1.0 \(value 1\)"
-    ):
+    grid = Grid.from_mapping({"k_l": [3000.0, -1.0], "k_g": np.arange(1e3, 1e6)})
+    with pytest.raises(ParameterError, match=r"grid key 'k_l': k_l must be positive, got -1.0$"):
         plan(grid, SweepJob(grid))
     # The coupled rule p = sqrt(2 E_in / k_l) < l at its worst corner.
     grid = Grid.from_mapping({"k_l": [300.0, 3000.0], "E_in": [1.0, 2.25]})
-    with pytest.raises(ParameterError, match="pre-compression"):
+    with pytest.raises(
+        ParameterError, match=r"smallest k_l with its largest E_in: pre-comp.*k_l = 300"
+    ):
         plan(grid, SweepJob(grid))
 
 

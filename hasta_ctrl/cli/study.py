@@ -103,7 +103,7 @@ def _register_scale_out(sweep) -> None:
         type=int,
         default=None,
         metavar="RUNS",
-        help="runs per chunk (default 20000; grids larger than one chunk always run in chunks)",
+        help="runs per chunk (default 5000; grids over 50000 runs always run in chunks)",
     )
     sweep.add_argument(
         "--partitioned",
@@ -114,12 +114,12 @@ def _register_scale_out(sweep) -> None:
 
 def _chunked(args, grid) -> bool:
     """Whether ``hasta sweep`` runs through the chunked engine (any scale-out option, or a grid
-    larger than one chunk)."""
-    from hasta_ctrl.study.chunked import DEFAULT_CHUNK_RUNS, Grid
+    too large for one in-memory batch)."""
+    from hasta_ctrl.study.chunked import IN_MEMORY_MAX_RUNS, Grid
 
     asked = args.method != "simulate" or args.sensitivities or args.dask is not None
     asked = asked or args.chunk_size is not None or args.partitioned
-    return asked or Grid.from_mapping(grid).n_runs > DEFAULT_CHUNK_RUNS
+    return asked or Grid.from_mapping(grid).n_runs > IN_MEMORY_MAX_RUNS
 
 
 def _sweep_in_chunks(args, grid) -> int:

@@ -35,6 +35,7 @@ Only the paper's guards are supported (not ``robot_guards``).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, replace
 from functools import cache
 from types import SimpleNamespace
@@ -453,70 +454,41 @@ class HopMap:
         return out
 
 
-#: Runs per block of the cached CasADi map in :func:`_batch_terms`.
+#: Runs per block of the cached CasADi maps (:func:`_evaluate_blocks`).
 _TERMS_BLOCK = 256
+_maps = threading.local()
 
 
-@cache
-def _terms_block():
-    """``terms_stacked`` mapped over :data:`_TERMS_BLOCK` runs, with its buffer (built once:
-    constructing a CasADi map costs about 10 us per mapped run)."""
-    mapped = hopper_model().terms_stacked.map(_TERMS_BLOCK, "serial")
-    return mapped, mapped.buffer()
+def _block_map(fn):
+    """``fn`` mapped over :data:`_TERMS_BLOCK` runs, with its buffer: built once per function
+    and thread (constructing a CasADi map costs about 10 us per mapped run, and a buffer must
+    not be shared between threads)."""
+    cache = getattr(_maps, "cache", None)
+    if cache is None:
+        cache = _maps.cache = {}
+    if id(fn) not in cache:
+        mapped = fn.map(_TERMS_BLOCK, "serial")
+        cache[id(fn)] = (fn, mapped, mapped.buffer())
+    return cache[id(fn)][2]
 
 
-#: Runs per block of the cached CasADi map in :func:`_batch_terms`.
-_TERMS_BLOCK = 256
-
-
-@cache
-def _terms_block():
-    """``terms_stacked`` mapped over :data:`_TERMS_BLOCK` runs, with its buffer (built once:
-    constructing a CasADi map costs about 10 us per mapped run)."""
-    mapped = hopper_model().terms_stacked.map(_TERMS_BLOCK, "serial")
-    return mapped, mapped.buffer()
-
-
-def _crossing(fn: Functional, s_max, direction, guess):
-    """The certified first crossing (no ``guess``), or Newton's method from ``guess`` per run
-    with the certified search for the runs where it does not converge."""
-    n = s_max.size
-    if guess is None:
-        return first_crossing(fn, np.zeros(n), s_max, direction)
-    root, ok = _polish(fn, guess, s_max, direction)
-    found = ok.copy()
-    stuck = np.zeros(n, dtype=bool)
-    redo = np.flatnonzero(~ok)
-    if redo.size:
-        sub = Functional(c=fn.c[redo], a=fn.a[redo], lam=fn.lam[redo])
-        r, f, st = first_crossing(sub, np.zeros(redo.size), s_max[redo], direction)
-        root[redo], found[redo], stuck[redo] = r, f, st
-    return root, found, stuck
-
-
-def _polish(fn: Functional, s0, s_max, direction, iterations: int = 6, tol_s: float = 1e-14):
-    """Newton's method on ``g(s) = 0`` from ``s0``, each run until its step is below ``tol_s``;
-    ``ok`` where it converged to a root in ``(0, s_max]`` crossed in ``direction``."""
-    n = s0.size
-    root = np.full(n, np.nan)
-    ok = np.zeros(n, dtype=bool)
-    work = np.flatnonzero(np.isfinite(s0))
-    s = s0[work]
-    c, a, lam = fn.c[work], fn.a[work], fn.lam[work]
-    for _ in range(iterations):
-        if work.size == 0:
-            break
-        e = a * np.exp(lam * s[:, None])
-        g = c[:, 0] + s * (c[:, 1] + s * c[:, 2]) + e.real.sum(axis=1)
-        slope = c[:, 1] + 2.0 * c[:, 2] * s + (e * lam).real.sum(axis=1)
-        step = -g / slope
-        s = s + step
-        done = np.abs(step) <= tol_s
-        good = done & (s > 0) & (s <= s_max[work]) & (np.sign(slope) == direction)
-        root[work[good]], ok[work[good]] = s[good], True
-        keep = ~done & np.isfinite(s)
-        work, s, c, a, lam = work[keep], s[keep], c[keep], a[keep], lam[keep]
-    return root, ok
+def _evaluate_blocks(fn, theta: np.ndarray) -> np.ndarray:
+    """``fn(theta_i)`` (one dense column output) for every row of ``theta``: ``(N, rows)``,
+    evaluated block by block through the cached map (a partial last block repeats a row)."""
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    n = theta.shape[0]
+    B = _TERMS_BLOCK
+    blocks = -(-n // B)
+    padded = np.empty((blocks * B, theta.shape[1]))
+    padded[:n] = theta
+    padded[n:] = theta[-1] if n else 1.0
+    table = np.empty((blocks * B, fn.size1_out(0)))
+    buf, evaluate_now = _block_map(fn)
+    for k in range(blocks):
+        buf.set_arg(0, memoryview(padded[k * B : (k + 1) * B]))
+        buf.set_res(0, memoryview(table[k * B : (k + 1) * B]))
+        evaluate_now()
+    return table[:n]
 
 
 def _batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
@@ -524,25 +496,14 @@ def _batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     evaluated block by block through one cached map: ``batch_terms`` builds a new CasADi map of
     ``N`` runs per call, whose construction (~10 us per run, 0.06 s for the paper grid) costs
     more than the evaluation."""
-    theta = np.atleast_2d(np.asarray(theta, dtype=float))
-    n = theta.shape[0]
     model = hopper_model()
     f = model.terms
     sizes = [f.size1_out(i) for i in range(f.n_out())]
-    B = _TERMS_BLOCK
-    blocks = -(-n // B)
-    padded = np.empty((blocks * B, theta.shape[1]))
-    padded[:n] = theta
-    padded[n:] = theta[-1] if n else 1.0  # a partial last block repeats a valid row
-    table = np.empty((blocks * B, sum(sizes)))
-    _, (buf, evaluate_now) = _terms_block()
-    for k in range(blocks):
-        buf.set_arg(0, memoryview(padded[k * B : (k + 1) * B]))
-        buf.set_res(0, memoryview(table[k * B : (k + 1) * B]))
-        evaluate_now()
+    table = _evaluate_blocks(model.terms_stacked, theta)
+    n = table.shape[0]
     out, start = {}, 0
     for name, size in zip(f.name_out(), sizes, strict=True):
-        arr = table[:n, start : start + size]
+        arr = table[:, start : start + size]
         start += size
         if size == 16:
             arr = arr.reshape(n, 4, 4).transpose(0, 2, 1)  # column-major vec -> (N, 4, 4)
@@ -634,9 +595,10 @@ def _derivative_functions():
     def shape(expr):
         return () if expr.numel() == 1 else (expr.size1(),) if expr.size2() == 1 else expr.shape
 
-    out = {}
+    parts = []  # (name, expression, shape of the term, whether it is a Jacobian)
     for name, expr in (
-        ("stance", None),
+        ("A_stance", A_s),
+        ("b_stance", b_s),
         ("T", T),
         ("Tinv", Tinv),
         ("A_rel", A_rel),
@@ -645,14 +607,14 @@ def _derivative_functions():
         ("touchdown_w0", g_td),
         ("liftoff_w0", g_lo),
     ):
-        if expr is None:
-            for key, e in (("A_stance", A_s), ("b_stance", b_s)):
-                out["d" + key] = (ca.densify(ca.jacobian(ca.vec(e), th)), shape(e))
-            continue
-        if not name.endswith("_w0"):
-            out[name] = (ca.densify(ca.vec(expr)), shape(expr))
-        out["d" + name] = (ca.densify(ca.jacobian(ca.vec(expr), th)), shape(expr))
-    return {k: (ca.Function(k, [th], [e]), s) for k, (e, s) in out.items()}
+        if name in ("T", "Tinv", "A_rel", "b_rel", "a_cm"):
+            parts.append((name, ca.vec(expr), shape(expr), False))
+        parts.append(("d" + name, ca.vec(ca.jacobian(ca.vec(expr), th)), shape(expr), True))
+    stacked = ca.Function(
+        "derivative_terms", [th], [ca.densify(ca.vertcat(*(e for _, e, _, _ in parts)))]
+    )
+    layout = [(name, e.numel(), shp, jac) for name, e, shp, jac in parts]
+    return stacked, layout
 
 
 def _derivative_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
@@ -660,18 +622,22 @@ def _derivative_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     :func:`_derivative_functions`): square matrices ``(N, k, k)``, their Jacobians
     ``(N, k, k, 9)``, vectors ``(N, k)`` and theirs ``(N, k, 9)``, scalars ``(N,)`` and theirs
     ``(N, 9)``."""
-    theta = np.atleast_2d(theta)
+    fn, layout = _derivative_functions()
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
     n, p = theta.shape
-    out = {}
-    for name, (fn, shape) in _derivative_functions().items():
-        rows, cols = fn.size1_out(0), fn.size2_out(0)
-        # map(n) concatenates the n outputs horizontally: (rows, n * cols).
-        arr = np.asarray(fn.map(n)(theta.T)).reshape(rows, n, cols).transpose(1, 0, 2)
-        if cols == 1:
-            arr = arr[:, :, 0]
-        # Rows are vec(expr), column-major: (k, k) matrices are transposed back.
-        if len(shape) == 2:
-            arr = arr.reshape((n, *shape) + arr.shape[2:]).swapaxes(1, 2)
+    table = _evaluate_blocks(fn, theta)
+    out, start = {}, 0
+    for name, size, shape, jac in layout:
+        arr = table[:, start : start + size]
+        start += size
+        if jac:  # vec of an (entries, p) Jacobian, column-major: (n, p, entries) -> (n, entries, p)
+            arr = arr.reshape(n, p, size // p).transpose(0, 2, 1)
+            if len(shape) == 2:  # entries are vec(matrix), column-major
+                arr = arr.reshape(n, shape[1], shape[0], p).transpose(0, 2, 1, 3)
+            elif shape == ():
+                arr = arr[:, 0, :]
+        elif len(shape) == 2:
+            arr = arr.reshape(n, shape[1], shape[0]).transpose(0, 2, 1)
         elif shape == ():
             arr = arr[:, 0]
         out[name] = np.ascontiguousarray(arr)

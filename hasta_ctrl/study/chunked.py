@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -53,6 +54,7 @@ __all__ = [
     "MAX_BATCH_RUNS",
     "check_axis_count",
     "DEFAULT_CHUNK_RUNS",
+    "IN_MEMORY_MAX_RUNS",
     "BEST_MEMORY_BYTES",
     "METHODS",
 ]
@@ -63,9 +65,13 @@ MAX_AXIS_VALUES = 100_000_000
 MAX_RUNS = 2**62
 #: Most runs one in-memory batch may have (:func:`hasta_ctrl.study.sweep.grid_batch`).
 MAX_BATCH_RUNS = 1_000_000
-#: Runs per chunk by default (about 0.6 GB at most in flight per chunk: the per-hop records of
-#: a run that hops to the 300-hop limit take 31 kB).
-DEFAULT_CHUNK_RUNS = 20_000
+#: Runs per chunk by default. A simulated chunk keeps per-hop records for all its runs up to the
+#: longest run's hop (13 x 8 bytes per hop and run, to 301 hops): about 0.45 GB peak per process
+#: at 5000 runs (measured), 1.7 GB at 20000.
+DEFAULT_CHUNK_RUNS = 5_000
+#: Grids up to this many runs may run as one in-memory batch (``hasta sweep``'s plain path);
+#: larger ones always run in chunks.
+IN_MEMORY_MAX_RUNS = 50_000
 #: Memory the best-leg table of a chunked sweep may use (its input: 12 numbers per run).
 BEST_MEMORY_BYTES = 4 * 2**30
 #: Bytes per run the best-leg computation needs (its columns and pandas' group-by working set).
@@ -154,20 +160,28 @@ class Grid:
         return [(s, min(s + chunk_runs, n)) for s in range(0, n, chunk_runs)]
 
     def validate(self) -> None:
-        """Check every value without building the grid: each axis on its own (the runs' own
-        rules), then the coupled rule ``p = sqrt(2 E_in / k_l) < l`` at its worst corner."""
+        """Check every value without building the grid. The per-field rules (finite, positive,
+        non-negative) hold for an axis when they hold for its extremes and its first value that
+        is not finite; the coupled rule ``p = sqrt(2 E_in / k_l) < l`` at its worst corner."""
         for name, axis in zip(self.names, self.axes, strict=True):
+            bad = np.flatnonzero(~np.isfinite(axis))
+            pick = bad[:1] if bad.size else np.unique([np.argmin(axis), np.argmax(axis)])
             try:
-                ParamBatch.from_arrays(**{name: axis})
+                ParamBatch.from_arrays(**{name: axis[pick]})
             except ParameterError as exc:
-                text = str(exc).replace("(run ", "(value ")
-                if name not in ("k_l", "E_in", "l") or "pre-compression" not in text:
-                    raise ParameterError(f"grid key {name!r}: {text}") from None
+                if name in ("k_l", "E_in", "l") and "pre-compression" in str(exc):
+                    continue  # the corner check below decides, with the grid's own values
+                text = re.sub(r" \(run \d+\)", "", str(exc))
+                raise ParameterError(f"grid key {name!r}: {text}") from None
         corner = {}
-        for name, pick in (("k_l", np.min), ("E_in", np.max), ("l", np.min)):
+        for name, choose in (("k_l", np.min), ("E_in", np.max), ("l", np.min)):
             if name in self.names:
-                corner[name] = float(pick(self.axes[self.names.index(name)]))
-        ParamBatch.from_arrays(**corner)
+                corner[name] = float(choose(self.axes[self.names.index(name)]))
+        try:
+            ParamBatch.from_arrays(**corner)
+        except ParameterError as exc:
+            text = re.sub(r", run \d+\)", ")", str(exc))
+            raise ParameterError(f"the grid's smallest k_l with its largest E_in: {text}") from None
 
 
 @dataclass(frozen=True)
