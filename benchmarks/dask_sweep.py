@@ -4,9 +4,11 @@ Plans a grid of ``--runs`` runs (default 1e6: k_l 10 x d_l 5 x E_in 5 x k_g 80 x
 around Table I's) in chunks of ``--chunk-size`` with the chunked engine
 (:mod:`hasta_ctrl.study.chunked`), then, in one process:
 
-* serial: every ``1/--serial-fraction``-th chunk run here, one after the other (the serial rate
-  is measured on that strided sample of the same chunks, not on the whole grid, to keep the run
-  short; the chunks are spread over the grid, so the sample's runs are representative);
+* serial: every ``1/--serial-fraction``-th chunk run here, one after the other, before the Dask
+  run, and another half as many chunks after it (the serial rate is measured on these strided
+  samples of the same chunks, not on the whole grid, to keep the run short; the chunks are
+  spread over the grid, so their runs are representative; the second sample shows how much the
+  machine's load changed meanwhile, and the rate used is that of both samples);
 * Dask: all chunks on a ``distributed.LocalCluster`` (``--workers`` processes, one thread each,
   127.0.0.1, no dashboard; started before the clock starts), written as a partitioned Parquet
   dataset into a temporary folder by this process;
@@ -88,12 +90,26 @@ def main() -> None:
 
         with dask_client(n_workers=args.workers, memory_limit=args.memory_limit) as client:
             threads = sum(client.nthreads().values())
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             done = [0]
             summary = run_dask(checked, out, "dataset", done.append, client=client)
-            t_dask = time.perf_counter() - t0
+            t_dask, c_client = time.perf_counter() - t0, time.process_time() - c0
         dask_rate = n / t_dask
         dask_cpu = summary.cpu_seconds / n
+        print(f"this process during the Dask run (receives and writes): {c_client:.1f} s CPU")
+        # The serial rate once more, on other chunks: the machine's load may have changed.
+        later = list(range(stride // 2, len(chunks), 2 * stride))
+        t0 = time.perf_counter()
+        for i in later:
+            run_chunk(job, *chunks[i])
+        t_later = time.perf_counter() - t0
+        later_runs = sum(chunks[i][1] - chunks[i][0] for i in later)
+        later_rate = later_runs / t_later
+        print(
+            f"serial again after Dask: {len(later)} chunks, {later_runs} runs in {t_later:.1f} s "
+            f"-> {later_rate:.0f} runs/s"
+        )
+        serial_rate = (serial_runs + later_runs) / (t_serial + t_later)
         print(
             f"dask: {args.workers} workers x 1 thread ({threads} threads), {n} runs in "
             f"{t_dask:.1f} s -> {dask_rate:.0f} runs/s; statuses {dict(summary.counts)}"
@@ -131,7 +147,7 @@ def main() -> None:
     print(f"load average at the end: {load[0]:.1f} {load[1]:.1f} {load[2]:.1f} on {cores} cores")
     efficiency = dask_rate / (args.workers * serial_rate)
     print("(the machine may be shared: rates are noisy; serial and Dask ran in the same process)")
-    print(f"serial_runs_per_s: {serial_rate:.0f}")
+    print(f"serial_runs_per_s: {serial_rate:.0f}  (both serial samples)")
     print(f"dask_runs_per_s: {dask_rate:.0f}")
     print(f"scaling_efficiency: {efficiency:.2f}")
     print(f"worker_peak_rss_mb: {max(peaks.values()) / 1e6 if peaks else math.nan:.0f}")

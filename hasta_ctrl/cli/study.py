@@ -182,6 +182,11 @@ def _sweep_in_chunks(args, grid) -> int:
             )
     elapsed = time.perf_counter() - start
     print(f"{summary.n_runs} runs in {elapsed:.2f} s: {summary.counts_text()}")
+    if args.dask is not None and summary.workers:
+        peaks = ", ".join(
+            f"{peak / 1e6:.0f} MB ({count} chunks)" for peak, count in summary.workers.values()
+        )
+        print(f"peak memory per worker: {peaks}")
     if summary.path is not None:
         print(f"wrote {summary.path}")
     if args.best_out:

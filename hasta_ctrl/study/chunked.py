@@ -66,7 +66,7 @@ MAX_RUNS = 2**62
 #: Most runs one in-memory batch may have (:func:`hasta_ctrl.study.sweep.grid_batch`).
 MAX_BATCH_RUNS = 1_000_000
 #: Runs per chunk by default. A simulated chunk keeps per-hop records for all its runs up to the
-#: longest run's hop (13 x 8 bytes per hop and run, to 301 hops): about 0.45 GB peak per process
+#: longest run's hop (13 x 8 bytes per hop and run, to 301 hops): about 0.6 GB peak per process
 #: at 5000 runs (measured), 1.7 GB at 20000.
 DEFAULT_CHUNK_RUNS = 5_000
 #: Grids up to this many runs may run as one in-memory batch (``hasta sweep``'s plain path);
