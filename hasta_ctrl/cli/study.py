@@ -80,7 +80,8 @@ def _register_scale_out(sweep) -> None:
         choices=("simulate", "fixed-point"),
         default="simulate",
         help="simulate to the steady state (default) or solve for the orbit (return-map fixed "
-        "points: the same statuses and apexes, much faster, multipliers and unstable orbits too)",
+        "points: the same statuses and apexes, several times faster, with Floquet multipliers and "
+        "unstable orbits)",
     )
     sweep.add_argument(
         "--sensitivities",
