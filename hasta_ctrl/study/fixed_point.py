@@ -4,11 +4,13 @@ The steady hop of ``docs/model.md`` is a fixed point ``u* = P(u*)`` of the lift-
 (:class:`hasta_ctrl.sim.return_map.HopMap`, reduced coordinates ``u = (x_t, v_b, v_t)``). Instead of
 hopping until ten apexes agree, :func:`find_orbits`:
 
-1. hops ``warmup_hops`` times from the release (the simulator's own hops: a run that fails
-   there fails exactly as in the simulation);
+1. hops from the release (the release hop and ``warmup_hops`` more, 0 by default: the
+   simulator's own hops, so a run that fails there fails exactly as in the simulation);
 2. solves ``P(u) = u`` by Newton, ``u <- u - (DP - I)^-1 (P(u) - u)``, with the exact Jacobian
-   ``DP`` (saltation terms included); the eigenvalues of ``DP`` at ``u*`` are the Floquet
-   multipliers ``mu``;
+   ``DP`` (saltation terms included), from the last lift-off state: its first evaluation is the
+   simulation's next hop; a run converges when its scaled step is below ``newton_tol`` and the
+   step is then applied (error of the order of its square); the eigenvalues of ``DP`` at
+   ``u*`` are the Floquet multipliers ``mu``;
 3. classifies the orbit (``orbit``): ``stable`` (every ``|mu| < 1``), ``unstable`` (a
    ``|mu| > 1``: the simulation can never settle there), ``period_k`` (no stable fixed point of
    ``P``, but one of ``P^k``, ``k = 2..max_period``, of least period ``k``), ``none``;
