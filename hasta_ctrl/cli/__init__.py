@@ -35,12 +35,13 @@ class HastaParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import bridge, calibration, estimate, study
+    from hasta_ctrl.cli import bridge, calibration, estimate, orbits, study
 
     parser = HastaParser(prog="hasta", description="Model, simulate and identify the HASTA hopper.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     study.register(sub)
     calibration.register(sub)
+    orbits.register(sub)
     estimate.register(sub)
     bridge.register(sub)
     return parser

@@ -72,6 +72,7 @@ def register(subparsers) -> None:
         help="also report the last hop's toe clearance, column last_toe_clearance_m (slower)",
     )
     sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _register_scale_out(sweep)
     sweep.set_defaults(func=cmd_sweep)
 
     rep = subparsers.add_parser(
@@ -100,7 +101,146 @@ def _grid_from_args(args):
     return grid
 
 
+def _register_scale_out(sweep) -> None:
+    """The fixed-point method, sensitivities, chunks and Dask (``docs/return_map.md``)."""
+    sweep.add_argument(
+        "--method",
+        choices=("simulate", "fixed-point"),
+        default="simulate",
+        help="simulate to the steady state (default) or solve for the orbit (return-map fixed "
+        "points: the same statuses and apexes, several times faster, with Floquet multipliers and "
+        "unstable orbits)",
+    )
+    sweep.add_argument(
+        "--sensitivities",
+        action="store_true",
+        help="with --method fixed-point: add d apex / d theta columns for every parameter",
+    )
+    sweep.add_argument(
+        "--dask",
+        nargs="?",
+        const="local",
+        metavar="SCHEDULER_ADDRESS",
+        help="run the chunks on Dask: a local cluster of --workers processes, or the scheduler "
+        "at SCHEDULER_ADDRESS (tcp://host:port)",
+    )
+    sweep.add_argument(
+        "--workers", type=int, default=2, metavar="N", help="local Dask workers (default 2)"
+    )
+    sweep.add_argument(
+        "--chunk-size",
+        type=int,
+        default=None,
+        metavar="RUNS",
+        help="runs per chunk (default 5000; grids over 50000 runs always run in chunks)",
+    )
+    sweep.add_argument(
+        "--partitioned",
+        action="store_true",
+        help="write --out as a partitioned Parquet dataset: a folder, one file per chunk",
+    )
+
+
+def _chunked(args, grid) -> bool:
+    """Whether ``hasta sweep`` runs through the chunked engine (any scale-out option, or a grid
+    too large for one in-memory batch)."""
+    from hasta_ctrl.study.chunked import IN_MEMORY_MAX_RUNS, Grid
+
+    asked = args.method != "simulate" or args.sensitivities or args.dask is not None
+    asked = asked or args.chunk_size is not None or args.partitioned
+    return asked or Grid.from_mapping(grid).n_runs > IN_MEMORY_MAX_RUNS
+
+
+def _sweep_in_chunks(args, grid) -> int:
+    """``hasta sweep`` through :mod:`hasta_ctrl.study.chunked` (serial or on Dask)."""
+
+    from hasta_ctrl.atomic import same_file
+    from hasta_ctrl.progress import Progress
+    from hasta_ctrl.sim.simulate import SimOptions
+    from hasta_ctrl.study.chunked import (
+        DEFAULT_CHUNK_RUNS,
+        Grid,
+        SweepJob,
+        output_kind,
+        plan,
+        run_serial,
+    )
+    from hasta_ctrl.study.sweep import check_writable, write_table
+
+    if args.method == "fixed-point" and (args.robot_guards or args.physics != "paper"):
+        raise ValueError(
+            "--method fixed-point needs the paper physics with its own guards "
+            "(not --robot-guards or --physics robot)"
+        )
+    if args.partitioned and not args.out:
+        raise ValueError("--partitioned needs --out (the dataset folder)")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    if args.out and args.best_out and same_file(args.out, args.best_out):
+        raise ValueError(
+            f"--out {args.out} and --best-out {args.best_out} are the same file; "
+            "give the two tables different names"
+        )
+    fmt = kind = None
+    if args.out:
+        fmt, kind = output_kind(args.out, args.partitioned)
+    if args.best_out:
+        check_writable(args.best_out)
+    options = SimOptions(
+        apex_tol_m=args.apex_tol,
+        max_hops=args.max_hops,
+        robot_guards=args.robot_guards,
+        toe_clearance=args.toe_clearance,
+        physics=args.physics,
+        plate_mass_kg=args.plate_mass,
+    )
+    job = SweepJob(
+        Grid.from_mapping(grid),
+        method=args.method,
+        options=options,
+        sensitivities=args.sensitivities,
+        fmt=fmt,
+        best=bool(args.best_out),
+    )
+    chunk_runs = DEFAULT_CHUNK_RUNS if args.chunk_size is None else args.chunk_size
+    checked = plan(job.grid, job, args.out, chunk_runs=chunk_runs)
+    where = "serially" if args.dask is None else f"on Dask ({args.dask})"
+    print(f"{checked.describe()}, {where}", file=sys.stderr)
+    start = time.perf_counter()
+    with Progress(checked.n_runs, "sweep", enabled=False if args.no_progress else None) as bar:
+        if args.dask is None:
+            summary = run_serial(checked, args.out, kind, progress=bar.update)
+        else:
+            from hasta_ctrl.study.dask_sweep import run_dask
+
+            address = None if args.dask == "local" else args.dask
+            summary = run_dask(
+                checked, args.out, kind, bar.update, address=address, n_workers=args.workers
+            )
+    elapsed = time.perf_counter() - start
+    print(f"{summary.n_runs} runs in {elapsed:.2f} s: {summary.counts_text()}")
+    if args.dask is not None and summary.workers:
+        peaks = ", ".join(
+            f"{peak / 1e6:.0f} MB ({count} chunks)" for peak, count in summary.workers.values()
+        )
+        print(f"peak memory per worker: {peaks}")
+    if summary.path is not None:
+        print(f"wrote {summary.path}")
+    if args.best_out:
+        print(f"wrote {write_table(summary.best_leg_table(), args.best_out)}")
+    if not args.out and not args.best_out and len(summary.preview):
+        print(summary.preview.to_string(index=False))
+    return 0
+
+
 def cmd_sweep(args) -> int:
+    grid = _grid_from_args(args)
+    if _chunked(args, grid):
+        return _sweep_in_chunks(args, grid)
+    return _cmd_sweep_in_memory(args, grid)
+
+
+def _cmd_sweep_in_memory(args, grid) -> int:
     from hasta_ctrl.atomic import same_file
     from hasta_ctrl.progress import Progress
     from hasta_ctrl.sim.simulate import SimOptions
@@ -122,7 +262,7 @@ def cmd_sweep(args) -> int:
         physics=args.physics,
         plate_mass_kg=args.plate_mass,
     )
-    batch = grid_batch(_grid_from_args(args))
+    batch = grid_batch(grid)
     from hasta_ctrl.sim.simulate import simulate
 
     start = time.perf_counter()
