@@ -234,7 +234,8 @@ def test_sweep_by_fixed_points_on_the_command_line(tmp_path, capsys):
         (["--k-l", "1:1e-9:1e6"], "the range has 1e+15 values (8 PB as float64); an axis may"),
         (["--chunk-size", "0"], "chunk size must be a positive number of runs, got 0"),
         (["--sensitivities"], "sensitivities need the fixed-point method"),
-        (["--method", "fixed-point", "--robot-guards"], "needs the paper's guards"),
+        (["--method", "fixed-point", "--robot-guards"], "needs the paper physics with its own"),
+        (["--method", "fixed-point", "--physics", "robot"], "needs the paper physics with its"),
         (["--partitioned"], "--partitioned needs --out"),
         (["--dask", "--workers", "0"], "--workers must be at least 1, got 0"),
         (["--out", "t.txt", "--chunk-size", "4"], "unknown table format '.txt'"),
@@ -246,3 +247,24 @@ def test_sweep_scale_out_errors_are_one_line(extra, message, capsys, tmp_path, m
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def test_chunked_sweep_honours_the_physics(tmp_path):
+    """The chunked path simulates with the physics asked for (it used to drop --physics)."""
+    import pandas as pd
+
+    from hasta_ctrl.cli import main
+
+    grid = ["--k-l", "3351,5341", "--k-g", "2401.7", "--d-g", "71.4", "--d-l", "35"]
+    grid += ["--E-in", "0.97", "--no-progress"]
+    tables = {}
+    for physics in ("paper", "robot"):
+        for chunk in ([], ["--chunk-size", "1"]):
+            out = tmp_path / f"{physics}{len(chunk)}.csv"
+            assert main(["sweep", *grid, "--physics", physics, *chunk, "--out", str(out)]) == 0
+            tables[physics, bool(chunk)] = pd.read_csv(out)
+    for physics in ("paper", "robot"):
+        a, b = tables[physics, False], tables[physics, True]
+        assert list(a["status"]) == list(b["status"])
+        pd.testing.assert_series_equal(a["apex_m"], b["apex_m"])
+    assert list(tables["paper", True]["status"]) != list(tables["robot", True]["status"])
