@@ -27,8 +27,9 @@ frame), and :func:`state_step` the series applied to a state
 (``z + sum_k h^k / k! A^(k-1) (A z + b)``, :data:`VECTOR_TERMS` terms, ``n_sub`` sub-steps)
 for a step that is an unknown (to or from a switch). ``s`` and ``n_sub`` are chosen from the
 largest eigenvalue modulus ``rho`` the parameters' bounds allow (:func:`taylor_plan`), so that
-``rho h`` stays below 0.5 (matrix) and 1.0 (state steps), where the remainders are below 1e-15
-of the state; :func:`check_transitions` compares both with ``scipy.linalg.expm``.
+``rho h`` stays below 1 (matrix; remainder below 1e-17) and 2 (state steps; below 4e-10 at the
+bounds' corners, ~1e-15 at typical parameters); :func:`check_transitions` compares both with
+``scipy.linalg.expm`` at the solution.
 """
 
 from __future__ import annotations
@@ -59,8 +60,8 @@ __all__ = [
 
 MATRIX_TERMS = 18
 VECTOR_TERMS = 16
-_MATRIX_RHO_H = 0.5
-_VECTOR_RHO_H = 1.0
+_MATRIX_RHO_H = 1.0
+_VECTOR_RHO_H = 2.0
 
 
 @dataclass(frozen=True)
@@ -173,29 +174,36 @@ def affine_sym(theta) -> dict[int, tuple]:
 
 @dataclass(frozen=True)
 class TaylorPlan:
-    """Squarings ``s`` for the frame transition and sub-steps ``n_sub`` for state steps, for
-    steps up to ``h_max`` [s] with eigenvalues up to ``rho`` [1/s]."""
+    """How the transitions are evaluated for frame steps up to ``dt`` [s] and eigenvalues up to
+    ``rho`` [1/s]: ``squarings`` of the frame transition; sub-steps of a state step of up to
+    one frame (``n_short``) and up to two frames (``n_long``)."""
 
-    h_max: float
+    dt: float
     rho: float
     squarings: int
-    n_sub: int
+    n_short: int
+    n_long: int
 
 
-def taylor_plan(theta_corners: np.ndarray, h_max: float) -> TaylorPlan:
-    """The plan for every ``theta`` (rows of ``theta_corners``, e.g. the corners of the bounds)
-    and steps up to ``h_max``: ``rho`` is the largest eigenvalue modulus of both modes."""
+def taylor_plan(theta_corners: np.ndarray, dt: float) -> TaylorPlan:
+    """The plan for every ``theta`` (rows of ``theta_corners``, e.g. the corners of the
+    parameters' bounds) and frame steps up to ``dt``: ``rho`` is the largest eigenvalue
+    modulus of either mode. ``rho`` is rounded up to a power of 2^(1/4) so that nearby trials
+    share a plan (and its compiled functions)."""
     from hasta_ctrl.model import affine_matrices
 
     A_f, _, A_s, _ = affine_matrices(np.atleast_2d(theta_corners))
     rho = float(max(np.abs(np.linalg.eigvals(A)).max() for A in (A_f, A_s)))
-    s = max(0, math.ceil(math.log2(max(rho * h_max / _MATRIX_RHO_H, 1e-300))))
-    n_sub = max(1, math.ceil(rho * h_max / _VECTOR_RHO_H))
-    return TaylorPlan(h_max=float(h_max), rho=rho, squarings=s, n_sub=n_sub)
+    rho = float(2.0 ** (math.ceil(4.0 * math.log2(rho)) / 4.0))
+    s = max(0, math.ceil(math.log2(max(rho * dt / _MATRIX_RHO_H, 1e-300))))
+    n_short = max(1, math.ceil(rho * dt / _VECTOR_RHO_H))
+    n_long = max(1, math.ceil(2.0 * rho * dt / _VECTOR_RHO_H))
+    return TaylorPlan(dt=float(dt), rho=rho, squarings=s, n_short=n_short, n_long=n_long)
 
 
-def frame_transition(A, b, h: float, plan: TaylorPlan):
-    """``(Phi, c)`` with ``z(t + h) = Phi z(t) + c`` (symbolic in ``A``, ``b``; ``h`` fixed)."""
+def frame_transition(A, b, h, plan: TaylorPlan):
+    """``(Phi, c)`` with ``z(t + h) = Phi z(t) + c`` for a step ``0 < h <= plan.dt``
+    (``A``, ``b`` and ``h`` may be symbolic)."""
     n = A.shape[0]
     scale = h / 2**plan.squarings
     M = ca.vertcat(ca.horzcat(A * scale, b * scale), ca.SX.zeros(1, n + 1))
@@ -208,11 +216,11 @@ def frame_transition(A, b, h: float, plan: TaylorPlan):
     return E[:n, :n], E[:n, n]
 
 
-def state_step(A, b, z, h, plan: TaylorPlan):
-    """``z(t + h)`` from ``z(t)`` in the affine mode ``(A, b)``; ``h`` may be symbolic, with
-    ``|h| <= plan.h_max``."""
-    h_sub = h / plan.n_sub
-    for _ in range(plan.n_sub):
+def state_step(A, b, z, h, n_sub: int):
+    """``z(t + h)`` from ``z(t)`` in the affine mode ``(A, b)`` in ``n_sub`` Taylor sub-steps
+    (``h`` may be symbolic and negative; see :class:`TaylorPlan` for ``n_sub``)."""
+    h_sub = h / n_sub
+    for _ in range(n_sub):
         v = ca.mtimes(A, z) + b
         out = z
         coef = 1.0
@@ -225,29 +233,33 @@ def state_step(A, b, z, h, plan: TaylorPlan):
     return z
 
 
-def check_transitions(theta: np.ndarray, plan: TaylorPlan, frame_h: float | None) -> float:
-    """Largest relative error of the Taylor transitions against ``scipy.linalg.expm`` at
-    ``theta`` (both modes; the frame step and state steps of ``h_max`` and ``h_max / 3``)."""
+def check_transitions(theta: np.ndarray, plan: TaylorPlan) -> float:
+    """Largest error of the Taylor transitions against ``scipy.linalg.expm`` at ``theta``
+    (both modes; the frame transition at ``plan.dt``, state steps of ``dt`` and ``2 dt``),
+    relative to the largest entry (at least 1)."""
     import scipy.linalg
 
     th = ca.DM(np.asarray(theta, float))
     modes = affine_sym(th)
     worst = 0.0
+    z0 = np.array([0.1, 0.5, -0.01, -0.5])
     for mode in (FLIGHT, STANCE):
         A = np.array(modes[mode][0])
         b = np.array(modes[mode][1]).ravel()
         M = np.zeros((5, 5))
         M[:4, :4], M[:4, 4] = A, b
         Asx, bsx = ca.SX(A), ca.SX(b)
-        z0 = np.array([0.1, 0.5, -0.01, -0.5])
-        for h in [x for x in (frame_h, plan.h_max, plan.h_max / 3) if x]:
+        ref = scipy.linalg.expm(M * plan.dt)
+        Phi, c = frame_transition(Asx, bsx, plan.dt, plan)
+        got = np.array(ca.evalf(ca.horzcat(Phi, c)))
+        worst = max(worst, np.abs(got - ref[:4, :]).max() / max(np.abs(ref[:4, :]).max(), 1.0))
+        for h, n_sub in (
+            (plan.dt, plan.n_short),
+            (2 * plan.dt, plan.n_long),
+            (-plan.dt, plan.n_short),
+        ):
             ref = scipy.linalg.expm(M * h)
-            if h == frame_h:
-                Phi, c = frame_transition(Asx, bsx, h, plan)
-                got = np.array(ca.evalf(ca.horzcat(Phi, c)))
-                err = np.abs(got - ref[:4, :]).max() / max(np.abs(ref[:4, :]).max(), 1.0)
-                worst = max(worst, err)
-            zz = np.array(ca.evalf(state_step(Asx, bsx, ca.SX(z0), h, plan))).ravel()
+            zz = np.array(ca.evalf(state_step(Asx, bsx, ca.SX(z0), h, n_sub))).ravel()
             want = ref[:4, :4] @ z0 + ref[:4, 4]
             worst = max(worst, np.abs(zz - want).max() / max(np.abs(want).max(), 1.0))
     return worst

@@ -51,21 +51,23 @@ def _fill(y: np.ndarray) -> np.ndarray:
 
 
 def _local_fit(t: np.ndarray, y: np.ndarray, at: np.ndarray, half: int = 3):
-    """Value and slope of a quadratic fitted to the nearest ``2 half + 1`` samples, at each
-    time of ``at`` (samples of one phase)."""
+    """Value and slope of a quadratic fitted to the ``2 half + 1`` samples nearest to each time
+    of ``at`` (samples of one phase, ``t`` increasing), all windows at once."""
     n = len(t)
-    val = np.empty(len(at))
-    slope = np.empty(len(at))
-    for i, ti in enumerate(at):
-        k = int(np.clip(np.searchsorted(t, ti), 0, n - 1))
-        lo, hi = max(0, k - half), min(n, k + half + 1)
-        if hi - lo < 3:
-            val[i], slope[i] = y[k], 0.0
-            continue
-        deg = 2 if hi - lo >= 5 else 1
-        c = np.polyfit(t[lo:hi] - ti, y[lo:hi], deg)
-        val[i], slope[i] = c[-1], c[-2]
-    return val, slope
+    at = np.asarray(at, float)
+    if n < 3:
+        k = np.clip(np.searchsorted(t, at), 0, n - 1)
+        return y[k].astype(float), np.zeros(len(at))
+    width = min(2 * half + 1, n)
+    k = np.clip(np.searchsorted(t, at), 0, n - 1)
+    lo = np.clip(k - width // 2, 0, n - width)
+    idx = lo[:, None] + np.arange(width)[None, :]
+    s = t[idx] - at[:, None]
+    V = np.stack([np.ones_like(s), s, s * s], axis=2)  # (m, width, 3)
+    VtV = np.einsum("mwi,mwj->mij", V, V)
+    Vty = np.einsum("mwi,mw->mi", V, y[idx])
+    c = np.linalg.solve(VtV + 1e-18 * np.eye(3), Vty[:, :, None])[:, :, 0]
+    return c[:, 0], c[:, 1]
 
 
 def initial_values(

@@ -103,7 +103,7 @@ class ParamEntry:
         return f"{self.name}[{self.group}]"
 
 
-@dataclass
+@dataclass(eq=False)
 class TrialSetup:
     """A trial, its segmentation, its fixed model values (``m_b, m_t, l, g, k_l, E_in``), the
     index of the :class:`ParamEntry` each identified parameter of this trial uses, its noise
@@ -165,11 +165,11 @@ class _Layout:
 
 
 @cache
-def _mode_functions(spec: HybridSpec, plan: TaylorPlan, dt: float | None):
-    """SX Functions per mode name: ``frame`` (theta -> [Phi, c]) for a uniform step ``dt``,
-    ``step`` ((z, theta, h) -> z(h)); per guard name: ``guard`` ((z, theta) -> g) and ``rate``
-    ((z, theta) -> direction dg/dt in the guard's source mode); ``plate_rate``
-    (theta -> k_g/d_g)."""
+def _mode_functions(spec: HybridSpec, plan: TaylorPlan):
+    """SX Functions per mode name: ``frame`` ((theta, dt) -> [Phi, c]), ``short`` and ``long``
+    ((z, theta, h) -> z(h) for ``|h|`` up to one and two frames); per guard name: ``guard``
+    ((z, theta) -> g) and ``rate`` ((z, theta) -> direction dg/dt in the guard's source mode);
+    ``plate_rate`` (theta -> k_g/d_g)."""
     theta = ca.SX.sym("theta", len(PARAM_NAMES))
     z = ca.SX.sym("z", 4)
     h = ca.SX.sym("h")
@@ -177,12 +177,12 @@ def _mode_functions(spec: HybridSpec, plan: TaylorPlan, dt: float | None):
     out = {"plate_rate": ca.Function("plate_rate", [theta], [modes["plate_rate"]])}
     for m in spec.modes:
         A, b = modes[m.model_mode]
-        if dt is not None:
-            Phi, c = frame_transition(A, b, dt, plan)
-            out[("frame", m.name)] = ca.Function(f"frame_{m.name}", [theta], [Phi, c])
-        out[("step", m.name)] = ca.Function(
-            f"step_{m.name}", [z, theta, h], [state_step(A, b, z, h, plan)]
-        )
+        Phi, c = frame_transition(A, b, h, plan)
+        out[("frame", m.name)] = ca.Function(f"frame_{m.name}", [theta, h], [Phi, c])
+        for kind, n_sub in (("short", plan.n_short), ("long", plan.n_long)):
+            out[(kind, m.name)] = ca.Function(
+                f"{kind}_{m.name}", [z, theta, h], [state_step(A, b, z, h, n_sub)]
+            )
     for gd in spec.guards:
         if gd.kind != "state":
             continue
@@ -224,6 +224,13 @@ class Problem:
         self.lbw = np.concatenate(alloc.lower)
         self.ubw = np.concatenate(alloc.upper)
         self.w = ca.MX.sym("w", self.n_w)
+        # Numeric parameters of the NLP (changed without rebuilding): per trial the inverse noise
+        # levels of the three tracks, per entry a prior mean and inverse prior sd (0: none).
+        n_tr = len(self.setups)
+        self.par = ca.MX.sym("par", 3 * n_tr + 2 * len(self.entries))
+        self._inv_sigma = [self.par[3 * i : 3 * i + 3] for i in range(n_tr)]
+        self._prior_mean = self.par[3 * n_tr :: 2]
+        self._prior_weight = self.par[3 * n_tr + 1 :: 2]
         self._build()
 
     def _allocate(self, alloc: _Alloc, st: TrialSetup, offset0) -> _Layout:
@@ -260,15 +267,13 @@ class Problem:
                 e = self.entries[st.param_index[name]]
                 th[name] = e.upper if (choice >> bit) & 1 else max(e.lower, 1e-9)
             corners.append([th[name] for name in PARAM_NAMES])
-        # Steps to and from a switch span up to two frames (the straddle frame between).
-        h_max = 2.0 * float(np.diff(st.trial.t).max())
-        return taylor_plan(np.array(corners), h_max)
+        return taylor_plan(np.array(corners), float(np.diff(st.trial.t).max()))
 
     def _build(self):
         res, g, lbg, ubg = [], [], [], []
         n_res = 0
-        for st, lay in zip(self.setups, self.layouts, strict=True):
-            r, gi, lo, hi = self._build_trial(st, lay)
+        for i, (st, lay) in enumerate(zip(self.setups, self.layouts, strict=True)):
+            r, gi, lo, hi = self._build_trial(st, lay, self._inv_sigma[i])
             lay.res_rows = slice(n_res, n_res + r.shape[0])
             n_res += r.shape[0]
             res.append(r)
@@ -276,12 +281,8 @@ class Problem:
             lbg += lo
             ubg += hi
         self.residuals = ca.vertcat(*res)
-        prior = []
-        for k, e in enumerate(self.entries):
-            if e.prior is not None:
-                mu, sd = e.prior
-                prior.append((self.w[self.p_slice][k] * self.p_scale[k] - mu) / sd)
-        self.prior_residuals = ca.vertcat(*prior) if prior else ca.MX(0, 1)
+        params = self.w[self.p_slice] * self.p_scale
+        self.prior_residuals = (params - self._prior_mean) * self._prior_weight
         self.all_residuals = ca.vertcat(self.residuals, self.prior_residuals)
         self.g = ca.vertcat(*[ca.vec(x) for x in g])
         self.lbg = np.concatenate([np.ravel(x) for x in lbg])
@@ -290,12 +291,12 @@ class Problem:
         self.f = 0.5 * ca.sumsqr(self.all_residuals)
         self.n_res = n_res
 
-    def _build_trial(self, st: TrialSetup, lay: _Layout):
+    def _build_trial(self, st: TrialSetup, lay: _Layout, inv_sigma):
         w, spec, seg, trial = self.w, self.spec, st.seg, st.trial
         t, n, P = trial.t, trial.n, st.seg.n_phases
         theta = self._theta(st)
         plan = self._plan(st)
-        fns = _mode_functions(spec, plan, float(trial.dt) if trial.uniform else None)
+        fns = _mode_functions(spec, plan)
         scale = ca.DM(STATE_SCALE)
         X = ca.reshape(w[lay.nodes], 4, n) * ca.repmat(scale, 1, n)
         Z = ca.reshape(w[lay.switch], 4, P - 1) * ca.repmat(scale, 1, P - 1)
@@ -323,11 +324,11 @@ class Problem:
                 continue
             Xa, Xb = X[:, list(k)], X[:, list(k + 1)]
             if trial.uniform:
-                Phi, c = fns[("frame", m.name)](theta)
+                Phi, c = fns[("frame", m.name)](theta, trial.dt)
                 pred = ca.mtimes(Phi, Xa) + ca.repmat(c, 1, k.size)
             else:
                 h = ca.DM(np.diff(t)[k]).T
-                pred = fns[("step", m.name)].map(k.size)(Xa, ca.repmat(theta, 1, k.size), h)
+                pred = fns[("short", m.name)].map(k.size)(Xa, ca.repmat(theta, 1, k.size), h)
             equal(unscale(Xb - pred, k.size), 4 * k.size)
         # The plate's relaxation: per phase its start height and time.
         lam = fns["plate_rate"](theta)
@@ -369,15 +370,15 @@ class Problem:
             thetas = ca.repmat(theta, 1, cnt)
             Zs = Z[:, idx]
             taus = tau[idx].T
-            step_src = fns[("step", src)].map(cnt)
-            step_nxt = fns[("step", nxt)].map(cnt)
-            into = step_src(X[:, list(last)], thetas, taus - ca.DM(t[last]).T)
+            long_src = fns[("long", src)].map(cnt)
+            long_nxt = fns[("long", nxt)].map(cnt)
+            into = long_src(X[:, list(last)], thetas, taus - ca.DM(t[last]).T)
             equal(unscale(Zs - into, cnt), 4 * cnt)
-            out = step_nxt(Zs, thetas, ca.DM(t[first]).T - taus)
+            out = long_nxt(Zs, thetas, ca.DM(t[first]).T - taus)
             equal(unscale(X[:, list(first)] - out, cnt), 4 * cnt)
             after = taus <= ca.DM(t[mid]).T  # the straddle frame is in the next mode
-            x_after = step_nxt(Zs, thetas, ca.DM(t[mid]).T - taus)
-            x_before = step_src(Zs, thetas, ca.DM(t[mid]).T - taus)
+            x_after = fns[("short", nxt)].map(cnt)(Zs, thetas, ca.DM(t[mid]).T - taus)
+            x_before = fns[("short", src)].map(cnt)(Zs, thetas, ca.DM(t[mid]).T - taus)
             x_mid = ca.if_else(ca.repmat(after, 4, 1), x_after, x_before)
             equal(unscale(X[:, list(mid)] - x_mid, cnt), 4 * cnt)
             r_b, rd_b = plate_in(p_list, mid)
@@ -408,7 +409,7 @@ class Problem:
         }
         for j, key in enumerate(TRACK_KEYS):
             k = np.flatnonzero(np.isfinite(trial.y[key]))
-            res.append((preds[key][list(k)] + offsets[j] - ca.DM(trial.y[key][k])) / st.sigma[key])
+            res.append((preds[key][list(k)] + offsets[j] - ca.DM(trial.y[key][k])) * inv_sigma[j])
             tracks.append(np.full(k.size, j))
             frames.append(k)
         lay.res_track = np.concatenate(tracks)
@@ -456,15 +457,29 @@ class Problem:
             res.append(d)
         return res
 
+    def parameters(self, sigmas: list | None = None, priors: list | None = None) -> np.ndarray:
+        """The NLP's parameter vector: ``sigmas`` per trial ``{track: sigma [m]}`` (default: the
+        setups'), ``priors`` per entry ``(mean, sd)`` or None (default: the entries')."""
+        sigmas = sigmas if sigmas is not None else [st.sigma for st in self.setups]
+        priors = priors if priors is not None else [e.prior for e in self.entries]
+        out = []
+        for sig in sigmas:
+            out += [1.0 / float(sig[k]) for k in TRACK_KEYS]
+        for prior in priors:
+            out += [0.0, 0.0] if prior is None else [float(prior[0]), 1.0 / float(prior[1])]
+        return np.array(out)
+
     def constraint_values(self, w: np.ndarray) -> np.ndarray:
         if not hasattr(self, "_gfn"):
             self._gfn = ca.Function("g", [self.w], [self.g])
         return np.array(self._gfn(np.asarray(w, float))).ravel()
 
-    def residual_values(self, w: np.ndarray) -> np.ndarray:
+    def residual_values(self, w: np.ndarray, par: np.ndarray | None = None) -> np.ndarray:
+        """Weighted data residuals then prior residuals at ``w``."""
         if not hasattr(self, "_rfn"):
-            self._rfn = ca.Function("r", [self.w], [self.all_residuals])
-        return np.array(self._rfn(np.asarray(w, float))).ravel()
+            self._rfn = ca.Function("r", [self.w, self.par], [self.all_residuals])
+        par = self.parameters() if par is None else par
+        return np.array(self._rfn(np.asarray(w, float), par)).ravel()
 
     def params_of(self, w: np.ndarray) -> np.ndarray:
         return np.asarray(w, float)[self.p_slice] * self.p_scale
@@ -529,6 +544,7 @@ class SolveResult:
 
     problem: Problem
     solver: NLPSolver
+    sigmas: list
     w: np.ndarray
     values: Values
     status: str
@@ -549,23 +565,27 @@ class NLPSolver:
         self.problem = problem
         self.options = dict(options or {})
         w = problem.w
+        par = problem.par
         J = ca.jacobian(problem.all_residuals, w)
-        self.jac_res = ca.Function("jac_res", [w], [problem.all_residuals, J])
+        self.jac_res = ca.Function("jac_res", [w, par], [problem.all_residuals, J])
         sigma = ca.MX.sym("sigma")
         lam = ca.MX.sym("lam", problem.g.shape[0])
         hess = ca.Function(
             "nlp_hess_l",
-            [w, ca.MX.sym("p", 0), sigma, lam],
+            [w, par, sigma, lam],
             [sigma * ca.triu(ca.mtimes(J.T, J))],
             ["x", "p", "lam_f", "lam_g"],
             ["hess_gamma_x_x"],
         )
         opts = _ipopt_options(self.options)
         opts["hess_lag"] = hess
-        nlp = {"x": w, "f": problem.f, "g": problem.g}
+        nlp = {"x": w, "p": par, "f": problem.f, "g": problem.g}
         self.nlp = ca.nlpsol("identify", "ipopt", nlp, opts)
+        self.par = problem.parameters()
 
-    def __call__(self, w0: np.ndarray, *, guards: bool = True, lbx=None, ubx=None):
+    def __call__(self, w0: np.ndarray, *, guards: bool = True, lbx=None, ubx=None, par=None):
+        """Solve from ``w0``; ``par`` the NLP parameters (default: :attr:`par`, the setups'
+        noise levels and the entries' priors); ``lbx``/``ubx`` to fix some unknowns."""
         pb = self.problem
         lbg, ubg = pb.lbg.copy(), pb.ubg.copy()
         if not guards:
@@ -573,6 +593,7 @@ class NLPSolver:
             lbg[off], ubg[off] = -np.inf, np.inf
         sol = self.nlp(
             x0=w0,
+            p=self.par if par is None else par,
             lbx=pb.lbw if lbx is None else lbx,
             ubx=pb.ubw if ubx is None else ubx,
             lbg=lbg,
@@ -604,25 +625,26 @@ class NLPSolver:
         A = sp.vstack([J[:, free], weight * G[eq][:, free]]).tocsc()
         b = np.concatenate([r, weight * (g[eq] - pb.lbg[eq])])
         H = (A.T @ A).tocsc() + 1e-10 * sp.identity(int(free.sum()), format="csc")
-        dw = spl.spsolve(H, -(A.T @ b))
+        dw = spl.spsolve(H, -(A.T @ b), permc_spec="MMD_AT_PLUS_A")
         w = np.array(w0, float)
         w[free] += dw
         return w
 
-    def jacobians(self, w: np.ndarray):
-        """Residuals ``r``, their Jacobian ``J`` and the constraint Jacobian ``G`` at ``w``
-        (scipy CSC matrices)."""
-        r, J = self.jac_res(np.asarray(w, float))
+    def jacobians(self, w: np.ndarray, par=None):
+        """Residuals ``r`` (data then priors), their Jacobian ``J`` and the constraint Jacobian
+        ``G`` at ``w`` (scipy CSC matrices)."""
+        par = self.par if par is None else par
+        r, J = self.jac_res(np.asarray(w, float), par)
         if not hasattr(self, "_jac_g"):
             self._jac_g = self.nlp.get_function("nlp_jac_g")
-        out = self._jac_g(np.asarray(w, float), np.zeros(0))
+        out = self._jac_g(np.asarray(w, float), par)
         G = out[1] if isinstance(out, list | tuple) else out
         return np.array(r).ravel(), J.sparse(), ca.DM(G).sparse()
 
 
 def _ipopt_options(options: dict) -> dict:
     return {
-        "print_time": False,
+        "print_time": bool(options.get("print_time", False)),
         "ipopt.print_level": int(options.get("print_level", 0)),
         "ipopt.sb": "yes",
         "ipopt.tol": float(options.get("tol", 1e-10)),
@@ -652,6 +674,9 @@ def solve(
     rebuild,
     options: dict | None = None,
     max_moves: int = 6,
+    sigmas: list | None = None,
+    priors: list | None = None,
+    solver: NLPSolver | None = None,
 ) -> SolveResult:
     """Solve in two stages (``rebuild(setups) -> Problem`` makes the problem of a new
     assignment; :class:`ConvergenceError` when IPOPT fails):
@@ -663,12 +688,25 @@ def solve(
     2. With the guards, from that solution. A switch time that still ends on a window edge means
        the guard lies beyond it: the window moves one frame that way and the NLP is solved again
        (at most ``max_moves`` times).
+
+    ``options["two_stage"] = False`` skips stage 1 (a start that already fits, e.g. to re-weight);
+    ``sigmas`` and ``priors`` set the NLP's parameters (:meth:`Problem.parameters`); ``solver``
+    an existing :class:`NLPSolver` of ``problem`` to reuse.
     """
     options = dict(options or {})
     start = time.perf_counter()
-    solver = NLPSolver(problem, options)
+
+    def new_solver(pb):
+        sv = NLPSolver(pb, options)
+        sv.par = pb.parameters(sigmas, priors)
+        return sv
+
+    if solver is None or solver.problem is not problem:
+        solver = new_solver(problem)
+    else:
+        solver.par = problem.parameters(sigmas, priors)
     w0 = problem.pack(values)
-    if options.get("smooth", True):
+    if options.get("smooth", True) and options.get("two_stage", True):
         w0 = solver.smooth(w0)
     iterations = nlps = 0
     if options.get("two_stage", True):
@@ -684,7 +722,7 @@ def solve(
             values.tau[i] = np.where(np.isfinite(crossing), crossing, values.tau[i])
         if _key(moved) != _key(problem.setups):
             problem = rebuild(moved)
-            solver = NLPSolver(problem, options)
+            solver = new_solver(problem)
         w0 = problem.pack(values)
     seen = set()
     for attempt in range(max_moves + 1):
@@ -701,11 +739,12 @@ def solve(
         if _key(new) in seen:  # a switch exactly on a window edge: either side is optimal
             break
         problem = rebuild(new)
-        solver = NLPSolver(problem, options)
+        solver = new_solver(problem)
         w0 = problem.pack(values)
     return SolveResult(
         problem=problem,
         solver=solver,
+        sigmas=sigmas or [st.sigma for st in problem.setups],
         w=w,
         values=values,
         status=status,
@@ -732,9 +771,15 @@ def guard_crossings(problem: Problem, w: np.ndarray, i: int, values: Values, win
     A_f, b_f, A_s, b_s = affine_matrices(theta[None, :])
     mats = {0: (A_f[0], b_f[0]), 1: (A_s[0], b_s[0])}
     dt = float(np.median(np.diff(t)))
+    sub = 8
+    h = dt / sub
+    steps = {}
+    for mode, (A, b) in mats.items():  # one step forward and back per mode
+        M = np.zeros((5, 5))
+        M[:4, :4], M[:4, 4] = A, b
+        steps[mode] = (scipy.linalg.expm(M * h), scipy.linalg.expm(-M * h))
     states = values.states[i]
     out = np.full(seg.n_phases - 1, np.nan)
-    sub = 8
     for p in range(seg.n_phases - 1):
         gd = spec.guard_from(seg.modes[p])
         if gd.kind == "timer":
@@ -742,18 +787,21 @@ def guard_crossings(problem: Problem, w: np.ndarray, i: int, values: Values, win
                 base = out[p - 1] if np.isfinite(out[p - 1]) else values.tau[i][p - 1]
                 out[p] = base + gd.delay_s
             continue
-        A, b = mats[spec.mode(seg.modes[p]).model_mode]
-        M = np.zeros((5, 5))
-        M[:4, :4], M[:4, 4] = A, b
+        fwd, bwd = steps[spec.mode(seg.modes[p]).model_mode]
         k = int(seg.last[p])
-        back = min(window, k - int(seg.first[p]))
-        s = np.linspace(-back * dt, window * dt, sub * (back + window) + 1)
-        step = scipy.linalg.expm(M * (s[1] - s[0]))
-        cur = scipy.linalg.expm(M * s[0]) @ np.append(states[k], 1.0)
-        zs = np.empty((len(s), 4))
-        for j in range(len(s)):
-            zs[j] = cur[:4]
-            cur = step @ cur
+        back = min(window, k - int(seg.first[p])) * sub
+        ahead = window * sub
+        zs = np.empty((back + ahead + 1, 4))
+        cur = np.append(states[k], 1.0)
+        zs[back] = cur[:4]
+        for j in range(1, back + 1):
+            cur = bwd @ cur
+            zs[back - j] = cur[:4]
+        cur = np.append(states[k], 1.0)
+        for j in range(1, ahead + 1):
+            cur = fwd @ cur
+            zs[back + j] = cur[:4]
+        s = (np.arange(len(zs)) - back) * h
         gv = (
             gd.direction
             * np.array(gd.function.map(len(s))(zs.T, np.tile(theta[:, None], len(s)))).ravel()
@@ -762,7 +810,7 @@ def guard_crossings(problem: Problem, w: np.ndarray, i: int, values: Values, win
         if cross.size:
             j = int(cross[0])
             frac = -gv[j] / (gv[j + 1] - gv[j])
-            out[p] = t[k] + s[j] + frac * (s[1] - s[0])
+            out[p] = t[k] + s[j] + frac * h
     return out
 
 
