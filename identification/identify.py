@@ -11,7 +11,8 @@ Steps of :func:`identify`:
 1. read and segment every trial (:mod:`identification.segment`), start values from the data
    (:mod:`identification.initial`);
 2. solve (video only), re-estimate each track's noise level from its residuals and re-solve
-   while a level changes by more than 10 % (at most twice);
+   while a level changes by more than 30 % (at most twice); the intervals use the re-estimated
+   levels;
 3. 95 % intervals from the Gauss-Newton covariance (:mod:`identification.intervals`), and on
    request profile-likelihood intervals for ``d_l`` and ``d_g``;
 4. with an emulator calibration (``mapping.json`` and the trial's gains): priors on ``k_g`` and
@@ -54,6 +55,8 @@ __all__ = [
 SCHEMA = "hasta-identified/1"
 #: Start values when none are given and no prior is used (Table I's defaults).
 DEFAULT_GUESS = {"d_l": 35.0, "k_g": 4400.0, "d_g": 35.0}
+#: Re-solve after re-estimating the noise levels only if one changed by more than this.
+REWEIGHT_TOL = 0.30
 #: Search range of each parameter, as factors of its start value (E_in: of its nominal value).
 SEARCH = {"d_l": (0.0, 3.0), "k_g": (0.25, 3.0), "d_g": (0.25, 3.0), "E_in": (0.8, 1.2)}
 _UNITS = {"d_l": "N s/m", "k_g": "N/m", "d_g": "N s/m", "E_in": "J"}
@@ -556,7 +559,8 @@ def identify(
                 abs(new[i][k] / sigmas[i][k] - 1) for i in range(len(new)) for k in TRACK_KEYS
             )
             sigmas = new
-            if change <= 0.10:
+            res.solver.par = res.problem.parameters(sigmas, no_priors)
+            if change <= REWEIGHT_TOL:
                 break
             res = solve(
                 res.problem,

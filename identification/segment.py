@@ -190,6 +190,38 @@ def _noise(y: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
 
 
+def _mad_sd(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    if x.size < 10:
+        return float("nan")
+    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+
+
+def _noise_levels(trial: TrialData, runs, d: np.ndarray) -> dict:
+    """Per-track white-noise levels [m] that the fast toe does not inflate: the plate from its
+    scatter at rest (second halves of the flights, each about its median); the toe from the
+    scatter of toe-minus-plate in the middle of each stance (``sigma_t^2 = sigma_d^2 -
+    sigma_g^2``); the body from its second differences. Fallback: second differences."""
+    y_g = trial.y["ground"]
+    rest, stance = [], []
+    for value, a, b in runs:
+        if value:
+            m = (b - a) // 5
+            seg = d[a + m : b - m]
+            stance.append(seg - np.nanmedian(seg) if np.isfinite(seg).any() else seg)
+        else:
+            seg = y_g[(a + b) // 2 : b]
+            rest.append(seg - np.nanmedian(seg) if np.isfinite(seg).any() else seg)
+    s_g = _mad_sd(np.concatenate(rest)) if rest else float("nan")
+    s_d = _mad_sd(np.concatenate(stance)) if stance else float("nan")
+    if not math.isfinite(s_g):
+        s_g = _noise(y_g)
+    s_t = math.sqrt(max(s_d**2 - s_g**2, (0.3 * s_d) ** 2)) if math.isfinite(s_d) else float("nan")
+    if not math.isfinite(s_t):
+        s_t = _noise(trial.y["toe"])
+    return {"body": _noise(trial.y["body"]), "toe": s_t, "ground": s_g}
+
+
 def _runs(mask: np.ndarray):
     """``(value, start, stop)`` runs of a boolean array (stop exclusive)."""
     edges = np.flatnonzero(np.diff(mask.astype(np.int8))) + 1
@@ -262,7 +294,6 @@ def segment(
 ) -> Segmentation:
     """The first segmentation of ``trial`` into flight and stance (module docstring)."""
     y_b, y_t, y_g = (trial.y[k] for k in TRACK_KEYS)
-    noise = {k: _noise(trial.y[k]) for k in TRACK_KEYS}
     d = y_t - y_g
     finite = np.isfinite(d)
     if finite.sum() < 30:
@@ -298,6 +329,7 @@ def segment(
         value, a, b = min(short, key=lambda r: r[2] - r[1])
         contact[a:b] = not value
     runs = _runs(contact)
+    noise = _noise_levels(trial, runs, d)
     if not any(v for v, _, _ in runs):
         raise TrialError(
             f"{trial.name}: no contact found (the toe marker never sits level with the plate "

@@ -577,21 +577,56 @@ class NLPSolver:
             ["x", "p", "lam_f", "lam_g"],
             ["hess_gamma_x_x"],
         )
-        opts = _ipopt_options(self.options)
-        opts["hess_lag"] = hess
-        nlp = {"x": w, "p": par, "f": problem.f, "g": problem.g}
-        self.nlp = ca.nlpsol("identify", "ipopt", nlp, opts)
+        self._hess = hess
+        self._nlp = {"x": w, "p": par, "f": problem.f, "g": problem.g}
+        self._solvers = {}
+        self.nlp = self._solver("tight")
         self.par = problem.parameters()
 
-    def __call__(self, w0: np.ndarray, *, guards: bool = True, lbx=None, ubx=None, par=None):
+    def _solver(self, kind: str):
+        """IPOPT instances (created on first use): ``tight`` (the default) and ``loose`` (the
+        first stage, where only the switches' places are needed)."""
+        if kind not in self._solvers:
+            opts = _ipopt_options(self.options)
+            opts["hess_lag"] = self._hess
+            if kind == "loose":
+                opts.update(
+                    {"ipopt.tol": 1e-6, "ipopt.acceptable_tol": 1e-4, "ipopt.acceptable_iter": 3}
+                )
+            elif kind == "warm":
+                opts.update(
+                    {
+                        "ipopt.warm_start_init_point": "yes",
+                        "ipopt.mu_init": 1e-6,
+                        "ipopt.warm_start_bound_push": 1e-9,
+                        "ipopt.warm_start_bound_frac": 1e-9,
+                        "ipopt.warm_start_slack_bound_push": 1e-9,
+                        "ipopt.warm_start_slack_bound_frac": 1e-9,
+                        "ipopt.warm_start_mult_bound_push": 1e-9,
+                    }
+                )
+            self._solvers[kind] = ca.nlpsol(f"identify_{kind}", "ipopt", self._nlp, opts)
+        return self._solvers[kind]
+
+    def __call__(
+        self,
+        w0: np.ndarray,
+        *,
+        guards: bool = True,
+        lbx=None,
+        ubx=None,
+        par=None,
+        kind: str = "tight",
+    ):
         """Solve from ``w0``; ``par`` the NLP parameters (default: :attr:`par`, the setups'
-        noise levels and the entries' priors); ``lbx``/``ubx`` to fix some unknowns."""
+        noise levels and the entries' priors); ``lbx``/``ubx`` to fix some unknowns; ``kind``
+        ``"tight"`` or ``"loose"``."""
         pb = self.problem
         lbg, ubg = pb.lbg.copy(), pb.ubg.copy()
         if not guards:
             off = np.isin(pb.row_kind, ("guard", "direction"))
             lbg[off], ubg[off] = -np.inf, np.inf
-        sol = self.nlp(
+        args = dict(
             x0=w0,
             p=self.par if par is None else par,
             lbx=pb.lbw if lbx is None else lbx,
@@ -599,7 +634,9 @@ class NLPSolver:
             lbg=lbg,
             ubg=ubg,
         )
-        stats = self.nlp.stats()
+        nlp = self._solver(kind)
+        sol = nlp(**args)
+        stats = nlp.stats()
         return np.array(sol["x"]).ravel(), float(sol["f"]), np.array(sol["lam_g"]).ravel(), stats
 
     def smooth(self, w0: np.ndarray, *, process_sd: float = 0.1) -> np.ndarray:
@@ -710,7 +747,7 @@ def solve(
         w0 = solver.smooth(w0)
     iterations = nlps = 0
     if options.get("two_stage", True):
-        w, fval, lam, stats = solver(w0, guards=False)
+        w, fval, lam, stats = solver(w0, guards=False, kind="loose")
         _, it = _check(stats, "fit without guards")
         iterations += it
         nlps += 1

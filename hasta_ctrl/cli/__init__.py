@@ -14,7 +14,7 @@ __all__ = ["main", "build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import calibration, study
+    from hasta_ctrl.cli import calibration, identify, study
 
     parser = argparse.ArgumentParser(
         prog="hasta", description="Model, simulate and identify the HASTA hopper."
@@ -22,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     study.register(sub)
     calibration.register(sub)
+    identify.register(sub)
     return parser
 
 
