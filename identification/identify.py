@@ -11,7 +11,7 @@ Steps of :func:`identify`:
 1. read and segment every trial (:mod:`identification.segment`), start values from the data
    (:mod:`identification.initial`);
 2. solve (video only), re-estimate each track's noise level from its residuals and re-solve
-   while a level changes by more than 30 % (at most twice); the intervals use the re-estimated
+   while a level changes by more than 2 % (at most twice); the intervals use the re-estimated
    levels;
 3. 95 % intervals from the Gauss-Newton covariance (:mod:`identification.intervals`), and on
    request profile-likelihood intervals for ``d_l`` and ``d_g``;
@@ -55,8 +55,11 @@ __all__ = [
 SCHEMA = "hasta-identified/1"
 #: Start values when none are given and no prior is used (Table I's defaults).
 DEFAULT_GUESS = {"d_l": 35.0, "k_g": 4400.0, "d_g": 35.0}
+#: Smallest noise level used to weight a track [m] (10 um: below any video's resolution; keeps
+#: noise-free synthetic data well scaled).
+SIGMA_FLOOR = 1e-5
 #: Re-solve after re-estimating the noise levels only if one changed by more than this.
-REWEIGHT_TOL = 0.30
+REWEIGHT_TOL = 0.02
 #: Search range of each parameter, as factors of its start value (E_in: of its nominal value).
 SEARCH = {"d_l": (0.0, 3.0), "k_g": (0.25, 3.0), "d_g": (0.25, 3.0), "E_in": (0.8, 1.2)}
 _UNITS = {"d_l": "N s/m", "k_g": "N/m", "d_g": "N s/m", "E_in": "J"}
@@ -507,7 +510,7 @@ def identify(
             "E_in": float(tr.E_in),
         }
         sigma = {
-            k: max(float(seg.noise[k]) if math.isfinite(seg.noise[k]) else 1e-3, 1e-6)
+            k: max(float(seg.noise[k]) if math.isfinite(seg.noise[k]) else 1e-3, SIGMA_FLOOR)
             for k in TRACK_KEYS
         }
         setups.append(TrialSetup(data, seg, fixed, param_index, sigma, options.time_offsets))
@@ -627,7 +630,9 @@ def identify(
     estimates = _estimates(entries, params, cov_final, single)
     video_estimates = _estimates(entries, problem.params_of(res_video.w), cov_video, single)
     if options.profile:
-        f_opt = res_final.objective
+        # the objective at the optimum under the noise levels in use (re-weighting may have
+        # changed them after the solve)
+        f_opt = 0.5 * float(np.sum(problem.residual_values(res_final.w, res_final.solver.par) ** 2))
         out = []
         for k, e in enumerate(estimates):
             if e.name in ("d_l", "d_g"):
@@ -708,7 +713,8 @@ def _noise_levels(pb, w, sigmas: list) -> list:
             sel = lay.res_track == j
             rm = rr[sel] * sigmas[i][key]
             new[key] = max(
-                float(np.sqrt(np.mean(rm**2) * inflate)) if sel.any() else sigmas[i][key], 1e-7
+                float(np.sqrt(np.mean(rm**2) * inflate)) if sel.any() else sigmas[i][key],
+                SIGMA_FLOOR,
             )
         out.append(new)
     return out

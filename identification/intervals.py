@@ -15,8 +15,8 @@ from the residuals (priors count as information, not as data). The 95 % interval
 
 **Profile likelihood** for one parameter ``theta_i``: the objective minimized over everything else
 with ``theta_i`` held, ``f_i(v)``; the interval is where ``2 (f_i(v) - f*) / s^2`` stays below
-``chi2_1(0.95) = 3.841``. Each side is bracketed from the Wald interval's end and found by
-bisection on warm-started re-solves.
+``chi2_1(0.95) = 3.841``. Each end is found by the secant method from the Wald interval's end
+(a few re-solves, each started from the one before).
 """
 
 from __future__ import annotations
@@ -110,68 +110,56 @@ def profile_interval(
     s2: float,
     *,
     par: np.ndarray | None = None,
-    rel_tol: float = 2e-3,
-    max_expand: int = 6,
+    rel_tol: float = 0.01,
+    max_steps: int = 8,
 ) -> tuple[float, float]:
-    """The 95 % profile-likelihood interval of entry ``k`` (original units). ``w_opt``, ``f_opt``
-    the optimum and its objective; ``se`` the Gauss-Newton standard error (the first bracket);
-    ``s2`` the residual variance factor. An end that cannot be bracketed (the search range's
-    bound, or a re-solve that fails) is returned as NaN."""
+    """The 95 % profile-likelihood interval of entry ``k`` (original units).
+
+    ``w_opt``, ``f_opt``: the optimum and its objective (under ``par``); ``se``: the
+    Gauss-Newton standard error; ``s2``: the residual variance factor. The end on each side is
+    the root of ``h(v) = sqrt(f_k(v) - f*) - sqrt(chi2_1(0.95) s2 / 2)`` (linear in ``v`` for an
+    exactly quadratic profile), found by the secant method from the Wald end, each step a
+    re-solve started from the previous one, to ``rel_tol`` of ``se``. An end that cannot be
+    found (a re-solve fails, or the search range's bound comes first) is NaN."""
     pb = solver.problem
     i = np.arange(pb.n_w)[pb.p_slice][k]
     scale = pb.p_scale[k]
     u_opt = w_opt[i]
-    target = 0.5 * CHI2_95 * s2
+    root_target = math.sqrt(0.5 * CHI2_95 * s2)
     lbx0, ubx0 = pb.lbw.copy(), pb.ubw.copy()
-    cache = {}
 
-    def excess(u: float, start: np.ndarray) -> tuple[float, np.ndarray]:
-        if u in cache:
-            return cache[u]
+    def h(u: float, start: np.ndarray):
         lbx, ubx = lbx0.copy(), ubx0.copy()
         lbx[i] = ubx[i] = u
         w0 = start.copy()
         w0[i] = u
         w, f, _, stats = solver(w0, lbx=lbx, ubx=ubx, par=par)
-        ok = (
-            bool(stats.get("success")) or stats.get("return_status") == "Solved_To_Acceptable_Level"
-        )
-        out = ((f - f_opt) - target if ok else math.nan), w
-        cache[u] = out
-        return out
+        ok = stats.get("success") or stats.get("return_status") == "Solved_To_Acceptable_Level"
+        if not ok:
+            return math.nan, w
+        return math.sqrt(max(f - f_opt, 0.0)) - root_target, w
 
     ends = []
+    tol = rel_tol * se / scale
     for side in (-1.0, 1.0):
-        step = max(1.96 * se / scale, 1e-6 * abs(u_opt))
-        inner, w_in = u_opt, w_opt
-        outer = None
-        for _ in range(max_expand):
-            cand = u_opt + side * step
-            if not (lbx0[i] <= cand <= ubx0[i]):
+        # (u, h) pairs: the optimum (h = -root_target) and the Wald end
+        u0, h0, w_prev = u_opt, -root_target, w_opt
+        u1 = u_opt + side * 1.96 * math.sqrt(max(s2, 1e-300)) * se / scale / math.sqrt(s2)
+        end = math.nan
+        for _ in range(max_steps):
+            if not (lbx0[i] <= u1 <= ubx0[i]):
                 break
-            val, w_c = excess(cand, w_in)
-            if not math.isfinite(val):
+            h1, w1 = h(u1, w_prev)
+            if not math.isfinite(h1):
                 break
-            if val > 0:
-                outer = cand
+            if abs(h1) <= 1e-3 * root_target or abs(u1 - u0) <= tol:
+                end = u1 * scale
                 break
-            inner, w_in = cand, w_c
-            step *= 1.6
-        if outer is None:
-            ends.append(math.nan)
-            continue
-        lo_u, hi_u = inner, outer
-        tol_u = rel_tol * max(se / scale, 1e-9 * abs(u_opt))
-        for _ in range(40):
-            if abs(hi_u - lo_u) <= tol_u:
-                break
-            mid = 0.5 * (lo_u + hi_u)
-            val, w_m = excess(mid, w_in)
-            if not math.isfinite(val):
-                break
-            if val > 0:
-                hi_u = mid
-            else:
-                lo_u, w_in = mid, w_m
-        ends.append(0.5 * (lo_u + hi_u) * scale)
+            slope = (h1 - h0) / (u1 - u0)
+            if slope * side <= 0:  # not rising away from the optimum: step on
+                u0, h0, w_prev, u1 = u1, h1, w1, u1 + side * abs(u1 - u_opt)
+                continue
+            u0, h0, w_prev = u1, h1, w1
+            u1 = u1 - h1 / slope
+        ends.append(end)
     return ends[0], ends[1]

@@ -330,7 +330,14 @@ def segment(
         contact[a:b] = not value
     runs = _runs(contact)
     noise = _noise_levels(trial, runs, d)
-    if not any(v for v, _, _ in runs):
+    # In contact the toe sits on the plate: toe-minus-plate stays level to within the noise.
+    spread = [
+        float(np.nanstd(d[a + (b - a) // 5 : b - (b - a) // 5]))
+        for v, a, b in runs
+        if v and b - a >= 5
+    ]
+    level_ok = bool(spread) and np.median(spread) <= max(4.0 * noise["ground"], 3e-4)
+    if not any(v for v, _, _ in runs) or not level_ok:
         raise TrialError(
             f"{trial.name}: no contact found (the toe marker never sits level with the plate "
             "marker; check the --tracks mapping)"

@@ -684,18 +684,31 @@ def _ipopt_options(options: dict) -> dict:
         "print_time": bool(options.get("print_time", False)),
         "ipopt.print_level": int(options.get("print_level", 0)),
         "ipopt.sb": "yes",
-        "ipopt.tol": float(options.get("tol", 1e-10)),
-        "ipopt.acceptable_tol": float(options.get("acceptable_tol", 1e-8)),
-        "ipopt.acceptable_iter": 15,
+        "ipopt.tol": float(options.get("tol", 1e-9)),
+        "ipopt.acceptable_tol": float(options.get("acceptable_tol", 1e-7)),
+        "ipopt.acceptable_iter": 5,
         "ipopt.max_iter": int(options.get("max_iter", 150)),
         "ipopt.mu_strategy": "adaptive",
         "ipopt.constr_viol_tol": 1e-10,
     }
 
 
-def _check(stats, stage: str) -> tuple[str, int]:
+def _check(stats, stage: str, problem=None, w=None, fval=None, guards=True) -> tuple[str, int]:
+    """IPOPT's status and iterations; raises :class:`ConvergenceError` unless it converged. A
+    point IPOPT cannot improve further but that satisfies every constraint to 1e-9 with a
+    vanishing objective (below 1e-12 per sample: noise-free data) is a global minimum of the
+    sum of squares and is accepted (status ``Zero_Residual``)."""
     status = str(stats.get("return_status", "?"))
     iters = int(stats.get("iter_count", 0))
+    if not (stats.get("success") or status == "Solved_To_Acceptable_Level") and w is not None:
+        g = problem.constraint_values(w)
+        lbg, ubg = problem.lbg, problem.ubg
+        check = np.ones(len(g), dtype=bool)
+        if not guards:
+            check = ~np.isin(problem.row_kind, ("guard", "direction"))
+        viol = np.maximum(lbg - g, 0) + np.maximum(g - ubg, 0)
+        if viol[check].max(initial=0.0) < 1e-9 and fval < 1e-12 * max(problem.n_res, 1):
+            return "Zero_Residual", iters
     if not (stats.get("success") or status == "Solved_To_Acceptable_Level"):
         raise ConvergenceError(
             f"the optimizer did not converge ({stage}: {status.replace('_', ' ').lower()} "
@@ -748,7 +761,7 @@ def solve(
     iterations = nlps = 0
     if options.get("two_stage", True):
         w, fval, lam, stats = solver(w0, guards=False, kind="loose")
-        _, it = _check(stats, "fit without guards")
+        _, it = _check(stats, "fit without guards", problem, w, fval, guards=False)
         iterations += it
         nlps += 1
         values = problem.unpack(w)
@@ -764,7 +777,7 @@ def solve(
     seen = set()
     for attempt in range(max_moves + 1):
         w, fval, lam, stats = solver(w0)
-        status, it = _check(stats, "fit")
+        status, it = _check(stats, "fit", problem, w, fval)
         iterations += it
         nlps += 1
         values = problem.unpack(w)
