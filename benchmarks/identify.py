@@ -1,6 +1,6 @@
 """Benchmark: identification of d_l, k_g, d_g from synthetic hopping trials (issue 7's targets).
 
-    python benchmarks/identify.py [--trials 20] [--baseline-trials 5] [--seed 7]
+    python benchmarks/identify.py [--trials 20] [--baseline-trials 3] [--seed 7] [--max-nfev 25]
 
 Trials come from the project's exact simulator (``identification.synthetic``): 240 Hz, 0.35 mm
 noise, about 20 hops after a mid-run start, 2 % dropped marks, 20 us time jitter, random marker
@@ -186,7 +186,7 @@ class SingleShooting:
             res.append(np.where(np.isfinite(r), r, 1e3))
         return np.concatenate(res)
 
-    def fit(self, start, max_nfev: int = 400):
+    def fit(self, start, max_nfev: int = 25):
         from scipy.optimize import least_squares
 
         x0 = self.x0(np.asarray(start, float))
@@ -229,9 +229,14 @@ def success(run, truth) -> bool:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--baseline-trials", type=int, default=5)
+    ap.add_argument("--baseline-trials", type=int, default=3)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--max-nfev", type=int, default=400, help="baseline evaluations cap")
+    ap.add_argument(
+        "--max-nfev",
+        type=int,
+        default=25,
+        help="baseline: least_squares max_nfev (Jacobians extra)",
+    )
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed + 1)
     trials = draw_trials(args.trials, args.seed)

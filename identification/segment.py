@@ -252,16 +252,20 @@ def _liftoff_time(t, q, gap, a, b, dt) -> float:
     k = k[np.isfinite(gap[k])]
     if k.size >= 4:
         tk, gk = t[k], gap[k]
-        best = (np.inf, None)
-        for t_lo in np.linspace(t[max(a, b - 3)], t[min(len(t) - 1, b + 1)], 81):
-            s_ = np.clip(tk - t_lo, 0.0, None)
-            M = np.column_stack([0.5 * s_**2, s_])
-            coef, *_ = np.linalg.lstsq(M, gk, rcond=None)
-            sse = float(np.sum((M @ coef - gk) ** 2))
-            if sse < best[0] and coef[0] > 0:
-                best = (sse, t_lo)
-        if best[1] is not None:
-            return float(best[1])
+        grid = np.linspace(t[max(a, b - 3)], t[min(len(t) - 1, b + 1)], 81)
+        s_ = np.clip(tk[None, :] - grid[:, None], 0.0, None)  # (grid, samples)
+        u, v = 0.5 * s_**2, s_
+        # normal equations of gap ~ A u + B v, solved for every grid point at once
+        uu, uv, vv = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
+        ug, vg = (u * gk).sum(1), (v * gk).sum(1)
+        det = uu * vv - uv**2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            A = (vv * ug - uv * vg) / det
+            B = (uu * vg - uv * ug) / det
+            sse = ((A[:, None] * u + B[:, None] * v - gk) ** 2).sum(1)
+        sse[~(np.isfinite(sse) & (A > 0) & (np.abs(det) > 0))] = np.inf
+        if np.isfinite(sse).any():
+            return float(grid[int(np.argmin(sse))])
     return _leg_peak_time(t, q, a, b, dt)
 
 

@@ -226,11 +226,16 @@ class Problem:
         self.w = ca.MX.sym("w", self.n_w)
         # Numeric parameters of the NLP (changed without rebuilding): per trial the inverse noise
         # levels of the three tracks, per entry a prior mean and inverse prior sd (0: none).
+        # ... and a weight per residual (1, or 0 to leave a sample out for a stage).
         n_tr = len(self.setups)
-        self.par = ca.MX.sym("par", 3 * n_tr + 2 * len(self.entries))
+        self._frames = [self._residual_frames(st) for st in self.setups]
+        n_res = sum(sum(len(k) for k in fr.values()) for fr in self._frames)
+        n_head = 3 * n_tr + 2 * len(self.entries)
+        self.par = ca.MX.sym("par", n_head + n_res)
         self._inv_sigma = [self.par[3 * i : 3 * i + 3] for i in range(n_tr)]
-        self._prior_mean = self.par[3 * n_tr :: 2]
-        self._prior_weight = self.par[3 * n_tr + 1 :: 2]
+        self._prior_mean = self.par[3 * n_tr : n_head : 2]
+        self._prior_weight = self.par[3 * n_tr + 1 : n_head : 2]
+        self._weights = self.par[n_head:]
         self._build()
 
     def _allocate(self, alloc: _Alloc, st: TrialSetup, offset0) -> _Layout:
@@ -273,7 +278,9 @@ class Problem:
         res, g, lbg, ubg = [], [], [], []
         n_res = 0
         for i, (st, lay) in enumerate(zip(self.setups, self.layouts, strict=True)):
-            r, gi, lo, hi = self._build_trial(st, lay, self._inv_sigma[i])
+            size = sum(len(k) for k in self._frames[i].values())
+            weights = self._weights[n_res : n_res + size]
+            r, gi, lo, hi = self._build_trial(st, lay, self._inv_sigma[i], weights, self._frames[i])
             lay.res_rows = slice(n_res, n_res + r.shape[0])
             n_res += r.shape[0]
             res.append(r)
@@ -291,7 +298,25 @@ class Problem:
         self.f = 0.5 * ca.sumsqr(self.all_residuals)
         self.n_res = n_res
 
-    def _build_trial(self, st: TrialSetup, lay: _Layout, inv_sigma):
+    @staticmethod
+    def _residual_frames(st: TrialSetup) -> dict:
+        """Per track the frames whose marks enter the objective. The straddle frames' plate
+        mark (and, with time offsets, toe mark) is left out: the massless plate's velocity jumps
+        at a switch (as does v_t), so that sample would make the objective kinked in tau where
+        tau crosses the frame time (the body's and toe's positions are continuously
+        differentiable there), and IPOPT can cycle on a kink."""
+        n = st.trial.n
+        straddle = np.zeros(n, dtype=bool)
+        straddle[st.seg.last[:-1] + 1] = True
+        out = {}
+        for key in TRACK_KEYS:
+            marked = np.isfinite(st.trial.y[key])
+            if key == "ground" or (key == "toe" and st.time_offsets):
+                marked &= ~straddle
+            out[key] = np.flatnonzero(marked)
+        return out
+
+    def _build_trial(self, st: TrialSetup, lay: _Layout, inv_sigma, weights, frames_of):
         w, spec, seg, trial = self.w, self.spec, st.seg, st.trial
         t, n, P = trial.t, trial.n, st.seg.n_phases
         theta = self._theta(st)
@@ -407,9 +432,13 @@ class Problem:
             "toe": X[2, :].T + (deltas[0] * X[3, :].T if deltas is not None else 0),
             "ground": plate + (deltas[1] * plate_rate if deltas is not None else 0),
         }
+        start = 0
         for j, key in enumerate(TRACK_KEYS):
-            k = np.flatnonzero(np.isfinite(trial.y[key]))
-            res.append((preds[key][list(k)] + offsets[j] - ca.DM(trial.y[key][k])) * inv_sigma[j])
+            k = frames_of[key]
+            wk = weights[start : start + k.size]
+            start += k.size
+            raw = preds[key][list(k)] + offsets[j] - ca.DM(trial.y[key][k])
+            res.append(raw * inv_sigma[j] * wk)
             tracks.append(np.full(k.size, j))
             frames.append(k)
         lay.res_track = np.concatenate(tracks)
@@ -457,9 +486,12 @@ class Problem:
             res.append(d)
         return res
 
-    def parameters(self, sigmas: list | None = None, priors: list | None = None) -> np.ndarray:
+    def parameters(
+        self, sigmas: list | None = None, priors: list | None = None, weights=None
+    ) -> np.ndarray:
         """The NLP's parameter vector: ``sigmas`` per trial ``{track: sigma [m]}`` (default: the
-        setups'), ``priors`` per entry ``(mean, sd)`` or None (default: the entries')."""
+        setups'), ``priors`` per entry ``(mean, sd)`` or None (default: the entries'),
+        ``weights`` one per residual (default 1)."""
         sigmas = sigmas if sigmas is not None else [st.sigma for st in self.setups]
         priors = priors if priors is not None else [e.prior for e in self.entries]
         out = []
@@ -467,7 +499,19 @@ class Problem:
             out += [1.0 / float(sig[k]) for k in TRACK_KEYS]
         for prior in priors:
             out += [0.0, 0.0] if prior is None else [float(prior[0]), 1.0 / float(prior[1])]
-        return np.array(out)
+        w = np.ones(self.n_res) if weights is None else np.asarray(weights, float)
+        return np.concatenate([np.array(out), w])
+
+    def near_switch_weights(self, margin: int = 2) -> np.ndarray:
+        """Residual weights that leave out every mark within ``margin`` frames of a switch
+        window (its straddle frame and the frames around it), 1 elsewhere."""
+        out = []
+        for st, lay in zip(self.setups, self.layouts, strict=True):
+            near = np.zeros(st.trial.n, dtype=bool)
+            for mid in st.seg.last[:-1] + 1:
+                near[max(0, mid - 1 - margin) : mid + 2 + margin] = True
+            out.append(np.where(near[lay.res_frame], 0.0, 1.0))
+        return np.concatenate(out)
 
     def constraint_values(self, w: np.ndarray) -> np.ndarray:
         if not hasattr(self, "_gfn"):
@@ -573,15 +617,26 @@ class NLPSolver:
         hess = ca.Function(
             "nlp_hess_l",
             [w, par, sigma, lam],
-            [sigma * ca.triu(ca.mtimes(J.T, J))],
+            [sigma * (ca.triu(ca.mtimes(J.T, J)) + self._damping(problem))],
             ["x", "p", "lam_f", "lam_g"],
             ["hess_gamma_x_x"],
         )
         self._hess = hess
         self._nlp = {"x": w, "p": par, "f": problem.f, "g": problem.g}
         self._solvers = {}
-        self.nlp = self._solver("tight")
         self.par = problem.parameters()
+
+    def _damping(self, problem: Problem):
+        """A small Levenberg-Marquardt term on the parameters (scaled units), from the option
+        ``damping`` (default 0): it shortens the first steps from a poor start."""
+        eps = float(self.options.get("damping", 0.0))
+        if eps <= 0:
+            return ca.DM(problem.n_w, problem.n_w)
+        idx = np.arange(problem.n_w)[problem.p_slice]
+        out = ca.DM(problem.n_w, problem.n_w)
+        for i in idx:
+            out[int(i), int(i)] = eps
+        return out
 
     def _solver(self, kind: str):
         """IPOPT instances (created on first use): ``tight`` (the default) and ``loose`` (the
@@ -673,7 +728,8 @@ class NLPSolver:
         par = self.par if par is None else par
         r, J = self.jac_res(np.asarray(w, float), par)
         if not hasattr(self, "_jac_g"):
-            self._jac_g = self.nlp.get_function("nlp_jac_g")
+            any_solver = next(iter(self._solvers.values()), None) or self._solver("tight")
+            self._jac_g = any_solver.get_function("nlp_jac_g")
         out = self._jac_g(np.asarray(w, float), par)
         G = out[1] if isinstance(out, list | tuple) else out
         return np.array(r).ravel(), J.sparse(), ca.DM(G).sparse()
@@ -731,10 +787,11 @@ def solve(
     """Solve in two stages (``rebuild(setups) -> Problem`` makes the problem of a new
     assignment; :class:`ConvergenceError` when IPOPT fails):
 
-    1. From the smoothed start (:meth:`NLPSolver.smooth`), with the guards relaxed: the switch
-       times fit the data within their windows and nothing forces them, so a window that misses
-       its switch costs a little misfit, not a distorted trajectory. Each switch's window is
-       then centred on where the fitted trajectory crosses its guard (:func:`guard_crossings`).
+    1. From the smoothed start (:meth:`NLPSolver.smooth`), with the guards relaxed and the marks
+       within two frames of each switch window left out: nothing forces the switch times and
+       the frames a window may put in the wrong mode do not pull the fit. Each switch's window
+       is then centred on where the fitted trajectory crosses its guard
+       (:func:`guard_crossings`); repeated (at most ``stage1_passes``, 3) until no window moves.
     2. With the guards, from that solution. A switch time that still ends on a window edge means
        the guard lies beyond it: the window moves one frame that way and the NLP is solved again
        (at most ``max_moves`` times).
@@ -760,20 +817,29 @@ def solve(
         w0 = solver.smooth(w0)
     iterations = nlps = 0
     if options.get("two_stage", True):
-        w, fval, lam, stats = solver(w0, guards=False, kind="loose")
-        _, it = _check(stats, "fit without guards", problem, w, fval, guards=False)
-        iterations += it
-        nlps += 1
-        values = problem.unpack(w)
-        moved = []
-        for i, st in enumerate(problem.setups):
-            crossing = guard_crossings(problem, w, i, values)
-            moved.append(_recentred(st, crossing))
-            values.tau[i] = np.where(np.isfinite(crossing), crossing, values.tau[i])
-        if _key(moved) != _key(problem.setups):
-            problem = rebuild(moved)
-            solver = new_solver(problem)
-        w0 = problem.pack(values)
+        stage1_seen = {_key(problem.setups)}
+        for _ in range(int(options.get("stage1_passes", 3))):
+            # the marks near the switches are left out: a window that misses its switch puts a
+            # frame or two in the wrong mode, which would otherwise pull the whole fit
+            stage1 = problem.parameters(sigmas, priors, problem.near_switch_weights())
+            w, fval, lam, stats = solver(w0, guards=False, kind="loose", par=stage1)
+            _, it = _check(stats, "fit without guards", problem, w, fval, guards=False)
+            iterations += it
+            nlps += 1
+            values = problem.unpack(w)
+            moved = []
+            for i, st in enumerate(problem.setups):
+                crossing = guard_crossings(problem, w, i, values)
+                moved.append(_recentred(st, crossing))
+                values.tau[i] = np.where(np.isfinite(crossing), crossing, values.tau[i])
+            key = _key(moved)
+            if key != _key(problem.setups):
+                problem = rebuild(moved)
+                solver = new_solver(problem)
+            w0 = problem.pack(values)
+            if key in stage1_seen:  # the windows stay (or return) where they were
+                break
+            stage1_seen.add(key)
     seen = set()
     for attempt in range(max_moves + 1):
         w, fval, lam, stats = solver(w0)
@@ -872,13 +938,18 @@ def _theta_values(problem: Problem, w: np.ndarray, st: TrialSetup) -> np.ndarray
 
 
 def _recentred(st: TrialSetup, crossings: np.ndarray) -> TrialSetup:
-    """The setup with each switch's straddle frame the frame nearest to its guard crossing
+    """The setup with each switch's straddle frame moved to the frame nearest to its guard
+    crossing, unless the crossing is within 3/4 of a frame of the current straddle frame
     (phases keep at least one frame; NaN keeps the window)."""
     t = st.trial.t
     first, last = st.seg.first.copy(), st.seg.last.copy()
     tau = st.seg.tau.copy()
     for p, tc in enumerate(crossings):
         if not np.isfinite(tc):
+            continue
+        here = int(last[p]) + 1
+        if abs(tc - t[here]) <= 0.75 * (t[here + 1] - t[here - 1]) / 2:
+            tau[p] = tc  # well inside its window already: keep it (no flip-flopping)
             continue
         mid = int(np.argmin(np.abs(t - tc)))
         mid = int(np.clip(mid, first[p] + 1, last[p + 1] - 1))

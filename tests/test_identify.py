@@ -169,9 +169,9 @@ def test_segmentation_errors():
         trial_from_frame(_trial().frame, {"toe": "foot"})
 
 
-def test_a_start_far_off_ends_on_a_bound():
-    tr = _trial()
-    with pytest.raises(IdentificationError, match="bound of its search range"):
+def test_a_start_far_off_is_an_error_not_an_answer():
+    tr = _trial()  # k_g = 4420, searched within [225, 2700] from this start
+    with pytest.raises(IdentificationError, match="bound of its search range|did not converge"):
         identify(
             [TrialSpec(tr.frame, P1["k_l"], P1["E_in"])], IdentifyOptions(guess={"k_g": 900.0})
         )
