@@ -1,6 +1,6 @@
 """Benchmark: identification of d_l, k_g, d_g from synthetic hopping trials (issue 7's targets).
 
-    python benchmarks/identify.py [--trials 20] [--baseline-trials 3] [--seed 7] [--max-nfev 25]
+    python benchmarks/identify.py [--trials 20] [--baseline-trials 2] [--seed 7] [--max-nfev 40]
 
 Trials come from the project's exact simulator (``identification.synthetic``): 240 Hz, 0.35 mm
 noise, about 20 hops after a mid-run start, 2 % dropped marks, 20 us time jitter, random marker
@@ -19,7 +19,11 @@ Side by side, in the same process and from the same starting guesses (the segmen
 offsets and first-frame state, the same parameter starts), on the first ``--baseline-trials``
 trials: what a user would write instead, scipy ``least_squares`` single shooting through
 ``solve_ivp`` (RK45, rtol 1e-8) with touchdown and lift-off events, the model's matrices from
-``hasta_ctrl.model``, finite-difference Jacobians. The last lines are the summary figures.
+``hasta_ctrl.model``, finite-difference Jacobians, at most ``--max-nfev`` least-squares
+iterations' evaluations (each finite-difference Jacobian costs one simulation per unknown
+more). Its success uses the same 5 % rule; "equal accuracy" pairs are the runs where it
+converged to the multiple-shooting optimum (all three parameters within 1e-3). The last lines
+are the summary figures.
 
 Timings are wall-clock on whatever machine runs this; compare the ratio, not the seconds.
 """
@@ -186,7 +190,7 @@ class SingleShooting:
             res.append(np.where(np.isfinite(r), r, 1e3))
         return np.concatenate(res)
 
-    def fit(self, start, max_nfev: int = 25):
+    def fit(self, start, max_nfev: int = 40):
         from scipy.optimize import least_squares
 
         x0 = self.x0(np.asarray(start, float))
@@ -208,7 +212,7 @@ class SingleShooting:
                 max_nfev=max_nfev,
                 method="trf",
             )
-            ok = sol.status > 0
+            ok = sol.status >= 0  # an answer, converged (status > 0) or out of budget (0)
             value = sol.x[:3]
         except (ValueError, FloatingPointError) as exc:  # pragma: no cover
             return {"ok": False, "seconds": time.perf_counter() - t0, "error": str(exc)}
@@ -229,7 +233,7 @@ def success(run, truth) -> bool:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--baseline-trials", type=int, default=3)
+    ap.add_argument("--baseline-trials", type=int, default=2)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument(
         "--max-nfev",
@@ -280,12 +284,14 @@ def main(argv=None) -> None:
         ss = SingleShooting(hp, trials[i][1].frame)
         for j, (kind, s) in enumerate(used):
             r = ss.fit(s, max_nfev=args.max_nfev)
+            r["status"] = r.get("status", -1)
             ms_run = m if j == 0 else p_runs[j - 1]
             base.append((kind, truth, r, ms_run))
             all_ss.append((kind, success(r, truth)))
             err = (r["value"] / truth - 1) if r.get("ok") else np.full(3, np.nan)
             print(
-                f"  {i:2d} {kind:9s}: {'ok  ' if success(r, truth) else 'FAIL'} err "
+                f"  {i:2d} {kind:9s}: {'ok  ' if success(r, truth) else 'FAIL'} "
+                f"(status {r['status']}) err "
                 + " ".join(f"{n} {100 * e:+.2f}%" for n, e in zip(NAMES, err, strict=True))
                 + f"  {r['seconds']:.1f} s, {r.get('nfev', 0)} simulations"
                 + f" (multiple shooting {ms_run['seconds']:.2f} s)",
@@ -309,31 +315,33 @@ def main(argv=None) -> None:
         f"time per trial (multiple shooting, moderate start): median {np.median(ms_times):.2f} s, "
         f"max {ms_times.max():.2f} s"
     )
-    both = [(b, m) for _, truth, b, m in base if success(b, truth) and success(m, truth)]
-    if both:
-        tb = np.array([b["seconds"] for b, _ in both])
-        tm = np.array([m["seconds"] for _, m in both])
-        eb = np.median(
-            [
-                np.abs(b["value"] / t - 1).max()
-                for (_, t, b, m) in base
-                if success(b, t) and success(m, t)
-            ]
-        )
-        em = np.median(
-            [
-                np.abs(m["value"] / t - 1).max()
-                for (_, t, b, m) in base
-                if success(b, t) and success(m, t)
-            ]
-        )
+    # equal accuracy: the baseline converged to the multiple-shooting optimum (1e-3 relative)
+    same = [
+        (b, m)
+        for _, truth, b, m in base
+        if b.get("ok")
+        and m["ok"]
+        and b.get("status", 0) > 0
+        and np.all(np.abs(b["value"] / m["value"] - 1) < 1e-3)
+    ]
+    if same:
+        tb = np.array([b["seconds"] for b, _ in same])
+        tm = np.array([m["seconds"] for _, m in same])
         print(
-            f"where both succeed ({len(both)} runs): single shooting median {np.median(tb):.1f} s, "
-            f"multiple shooting {np.median(tm):.2f} s, ratio {np.median(tb / tm):.1f}x "
-            f"(median worst |error| {100 * eb:.2f} % vs {100 * em:.2f} %)"
+            f"same optimum reached by both ({len(same)} runs): single shooting median "
+            f"{np.median(tb):.1f} s, multiple shooting {np.median(tm):.2f} s, ratio "
+            f"{np.median(tb / tm):.0f}x"
         )
     else:
-        print("no run where both methods succeeded: no speed ratio at equal accuracy")
+        print("the baseline reached the multiple-shooting optimum in no run")
+    tb_all = np.array([b["seconds"] for _, _, b, _ in base])
+    tm_all = np.array([m["seconds"] for _, _, _, m in base])
+    if tb_all.size:
+        print(
+            f"all baseline runs: median {np.median(tb_all):.1f} s vs multiple shooting "
+            f"{np.median(tm_all):.2f} s on the same trials and starts, ratio "
+            f"{np.median(tb_all / tm_all):.0f}x"
+        )
     print("(wall-clock on this machine; run the baseline and this side by side, compare ratios)")
 
 
