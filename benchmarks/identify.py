@@ -10,7 +10,8 @@ that stop hopping are redrawn).
 
 Per trial the multiple-shooting identification (``identification.identify``) runs from a
 moderate start (each parameter off by a random factor in [0.85, 1.15]) and from two poor starts
-(``k_g`` off by a factor 1.4 or 0.6, ``d_g`` and ``d_l`` by 1.5 or 0.5, random signs). Printed:
+(``k_g`` off by a factor 1.4 or 0.6, ``d_g`` and ``d_l`` by 1.5 or 0.5, random signs); on the
+baseline's trials also from the true parameters (the baseline's best case). Printed:
 the median |relative error| per parameter and the 95 % coverage (moderate starts), the wall
 time per trial, and the success rate from all starts. A run succeeds when it returns an answer
 with every parameter within 5 % of the truth (a wrong local minimum is a failure).
@@ -68,11 +69,11 @@ def draw_trials(n: int, seed: int):
     return out
 
 
-def starts(hp: HopParams, rng):
+def starts(hp: HopParams, rng, n_poor: int = 2):
     truth = np.array([hp.leg.d_l, hp.ground.k_g, hp.ground.d_g])
     moderate = truth * rng.uniform(0.85, 1.15, 3)
     poor = []
-    for _ in range(2):
+    for _ in range(n_poor):
         s = rng.choice([-1.0, 1.0], 3)
         poor.append(truth * (1 + s * np.array([0.5, 0.4, 0.5])))
     return moderate, poor
@@ -235,6 +236,7 @@ def main(argv=None) -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--baseline-trials", type=int, default=2)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--poor-starts", type=int, default=2, help="poor starts per trial")
     ap.add_argument(
         "--max-nfev",
         type=int,
@@ -249,18 +251,11 @@ def main(argv=None) -> None:
     all_ms, all_ss = [], []
     for i, (hp, tr) in enumerate(trials):
         truth = np.array([hp.leg.d_l, hp.ground.k_g, hp.ground.d_g])
-        moderate, poor = starts(hp, rng)
+        moderate, poor = starts(hp, rng, args.poor_starts)
         m = run_ms(hp, tr, moderate)
         p_runs = [run_ms(hp, tr, s) for s in poor]
-        rows.append(
-            (
-                hp,
-                truth,
-                m,
-                p_runs,
-                [("moderate", moderate), ("poor 1", poor[0]), ("poor 2", poor[1])],
-            )
-        )
+        used = [("moderate", moderate)] + [(f"poor {j + 1}", s) for j, s in enumerate(poor)]
+        rows.append((hp, truth, m, p_runs, used))
         all_ms += [("moderate", success(m, truth))] + [("poor", success(r, truth)) for r in p_runs]
         err = (m["value"] / truth - 1) if m["ok"] else np.full(3, np.nan)
         print(
@@ -282,10 +277,12 @@ def main(argv=None) -> None:
     base = []
     for i, (hp, truth, m, p_runs, used) in enumerate(rows[: args.baseline_trials]):
         ss = SingleShooting(hp, trials[i][1].frame)
-        for j, (kind, s) in enumerate(used):
+        # also from the true parameters: the baseline's best case (multiple shooting too)
+        at_truth = run_ms(hp, trials[i][1], truth)
+        for j, (kind, s) in enumerate([*used, ("at truth", truth)]):
             r = ss.fit(s, max_nfev=args.max_nfev)
             r["status"] = r.get("status", -1)
-            ms_run = m if j == 0 else p_runs[j - 1]
+            ms_run = at_truth if kind == "at truth" else (m if j == 0 else p_runs[j - 1])
             base.append((kind, truth, r, ms_run))
             all_ss.append((kind, success(r, truth)))
             err = (r["value"] / truth - 1) if r.get("ok") else np.full(3, np.nan)
@@ -309,7 +306,7 @@ def main(argv=None) -> None:
     )
     for label, runs in (("multiple shooting", all_ms), ("single shooting:  ", all_ss)):
         mod = [s for k, s in runs if k == "moderate"]
-        poor = [s for k, s in runs if k != "moderate"]
+        poor = [s for k, s in runs if k.startswith("poor")]
         print(f"{label} success: moderate starts {_rate(mod)}, poor starts {_rate(poor)}")
     print(
         f"time per trial (multiple shooting, moderate start): median {np.median(ms_times):.2f} s, "
