@@ -35,7 +35,7 @@ class HastaParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import bridge, calibration, estimate, orbits, study
+    from hasta_ctrl.cli import bridge, calibration, estimate, identify, orbits, study
 
     parser = HastaParser(prog="hasta", description="Model, simulate and identify the HASTA hopper.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -43,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibration.register(sub)
     orbits.register(sub)
     estimate.register(sub)
+    identify.register(sub)
     bridge.register(sub)
     return parser
 
@@ -51,7 +52,6 @@ def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentP
     for action in parser._actions:  # noqa: SLF001 - argparse keeps subparsers only here
         if isinstance(action, argparse._SubParsersAction) and name in action.choices:  # noqa: SLF001
             return action.choices[name]
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
