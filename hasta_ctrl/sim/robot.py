@@ -75,6 +75,10 @@ GUARD, TIMER, LIMIT = 0, 1, 2
 PHASE_START_TOL = 1e-9
 #: Most phases in one hop before a run is called numerical (chattering contacts).
 MAX_PHASES_PER_HOP = 400
+#: A free phase cut (by a command or a parameter change) inside its certified separation start
+#: whose toe is this far above the plate [m] starts the next phase with a plain search: far
+#: above the rounding of a separation (~1e-18 m), where ``g = x_t - r`` starts at a root.
+SEPARATED_M = 1e-12
 
 #: Per-hop records of the robot physics (arrays ``(N, max_hops + 1)``; column 0 is the release
 #: interval, from release to the first touchdown, which is not a hop).
@@ -663,8 +667,15 @@ class Engine:
         broken = ~(np.isfinite(z_end).all(axis=1) & np.isfinite(t_end))
         self.z0[idx] = z_end
         self.t0[idx] = t_end
-        # A phase cut short inside its certified separation start: the next one starts there.
+        # A phase cut short inside its certified separation start: the next one starts there,
+        # as at a root of order 2, unless the toe is clearly above the plate by then (a cut by
+        # a command or a new parameter well after the separation: the next phase's own
+        # Taylor bound need not hold there, and a plain search from its start is sound).
         cut = ~guard & ~contact & (self.sep[idx] > 0) & (T < plan.s0)
+        if cut.any():
+            with np.errstate(over="ignore", invalid="ignore"):
+                clear = plan.guard.value(np.where(cut, T, 0.0)) > SEPARATED_M
+            cut &= ~clear
         self.sep[idx] = np.where(cut, 2, 0)
         closed = np.full(len(idx), -1)
 
