@@ -2,38 +2,41 @@
 compression, with the leg (``k_l``, ``d_l``, ``E_in``) known. The filter, its bounds and the
 observability result are described in ``docs/estimator.md``.
 
-State ``w = [x_b, v_b, x_t, v_t, log k_g, log d_g]``: the robot's state at a known sample time
-and the ground in log space (positive by construction; a relative random walk).
+State ``w = [x_b, v_b, x_t, v_t, (r), log k_g, log d_g]``: the robot's state at a known sample
+time, for the robot physics the plate height ``r`` (at the end of the last episode), and the
+ground in log space (positive by construction; a relative random walk).
 
 The filter: an iterated extended Kalman filter (filterpy 2.x ``predict``/``update``), processed
-phase by phase.
+phase by phase, on the exact process model of :mod:`hasta_ctrl.process_model` (every matrix from
+the CasADi model, every phase in closed form).
 
-* **Flight** is linear and does not depend on the ground: the samples of one flight are one
-  linear measurement of the state at the flight's first sample, ``c_j = l - e_q^T (Phi(s_j) z +
-  gamma(s_j))``, with ``Phi, gamma`` the exact closed-form flight solution
-  (:mod:`hasta_ctrl.sim.modal`, matrices from the CasADi model). The stacked, whitened rows are
-  compressed by a thin SVD into at most 4 rows (an exact sufficient statistic of a linear
-  Gaussian measurement) and applied with one filterpy ``update``: the same posterior as one update
-  per sample (``tests/test_estimator.py`` checks both this and the Riccati solution), at a small
-  fraction of the cost. Then filterpy ``predict`` with the exact flight transition carries the
-  state to the last sample before touchdown, adding the ground's random walk
+* **Flight** (the toe off the ground, the tendon retracted) is linear and does not depend on
+  the ground: the samples of one flight are one linear measurement of the state at the flight's
+  first sample, ``c_j = l - e_q^T (Phi(s_j) z + gamma(s_j))``, with ``Phi, gamma`` the exact
+  flight solution (chained over the leg's changes when the bellows move). The stacked, whitened
+  rows are compressed by a thin SVD into at most 4 rows (an exact sufficient statistic of a
+  linear Gaussian measurement) and applied with one filterpy ``update``: the same posterior as
+  one update per sample (``tests/test_estimator.py`` checks both this and the Riccati solution),
+  at a small fraction of the cost. Then filterpy ``predict`` with the exact flight transition
+  carries the state to the last sample before the touch onset, adding the ground's random walk
   ``Q = diag(walk_k^2, walk_d^2) * elapsed`` (and a small velocity noise per hop, the model's
-  error).
-* **Stance** (a touch onset to the end of the tendon/contact episode) is nonlinear in the ground:
-  the exact hybrid map from the state at the last flight sample ``t_a`` to every stance sample:
-  flight to the touchdown (``x_t = 0``, solved), stance (the CasADi model's stance matrices at
-  ``(k_g, d_g)``, closed form) to the end of the episode (the leg-length guard, or the tendon
-  timer with the robot's guards), flight after it. Its measurements are the compression samples
-  (noise ``noise_m``) and the touch sensor's two edges, which place the touchdown and (paper
-  schedule) the lift-off within one sample interval: pseudo-measurements of those times, with
-  the standard deviation of a uniform over the interval. The update is an iterated EKF
-  (Gauss-Newton on the stance's MAP problem, Bell and Cathey 1993), each iterate one filterpy
-  ``update`` relinearized at the current estimate, with a step-halving safeguard; a step inside
-  the map's linear range ends it without another evaluation. Jacobians are forward differences
-  of the exact closed-form map (analytic in ``w``; one batched evaluation of 7 points per
-  iteration). A fit whose data misfit is 6 standard deviations above its chi-square mean is a
-  wrong minimum and is fitted again from several starts. The posterior is then carried to the
-  first sample after the episode by the same map (EKF propagation).
+  error). The plate (robot physics) is not seen in flight; it stays given at the last episode's
+  end and relaxes inside the episode map.
+* **An episode** (a touch onset to the sample that ends it) is nonlinear in the ground: its
+  measurement function is the exact hybrid map from the state at the last flight sample
+  ``t_a`` to every sample of the episode and to its end (:func:`hasta_ctrl.process_model.
+  evaluate`): the physics' modes chained in the order the data fix (touch edges, the tendon's
+  release and retraction, the leg's changes), each guard event solved on the closed form.
+  Its measurements are the compression samples (noise ``noise_m``) and the touch sensor's edges,
+  which place each contact start and end within one sample interval: pseudo-measurements of
+  those times, with the standard deviation of a uniform over the interval. The update is an
+  iterated EKF (Gauss-Newton on the episode's MAP problem, Bell and Cathey 1993), each iterate
+  one filterpy ``update`` relinearized at the current estimate, with a step-halving safeguard;
+  a step inside the map's linear range ends it without another evaluation. Jacobians are
+  forward differences of the exact closed-form map (one batched evaluation per iteration). A
+  fit whose data misfit is 6 standard deviations above its chi-square mean is a wrong minimum
+  and is fitted again from several starts. The posterior is then carried to the episode's end
+  by the same map (EKF propagation).
 
 Why this filter: the stance data are far more informative than any prior after a terrain
 change (one stance pins ``k_g`` to ~1 %), so a single linearization (EKF) or a single unscented
@@ -43,22 +46,31 @@ model to run this iterated update; the innovation test below gives the same fast
 one filter. Processing a phase at its end (not sample by sample) keeps :meth:`update` to a few
 list appends, which is what makes the filter much faster than real time.
 
-Change detector: the normalized innovation squared of the stance's compressed measurement,
+Change detector: the normalized innovation squared of the episode's compressed measurement,
 linearized at the predicted prior, ``NIS = nu^T S^-1 nu`` (``chi^2`` with as many degrees of
 freedom as rows under "same ground"). Above ``change_quantile`` of that ``chi^2`` the ground is
 declared changed: its block of the prior is reset to the population prior (``prior_*``), its
-cross-covariances dropped, and the stance is fitted from there.
+cross-covariances dropped, and the episode is fitted from there.
 
-Tendon schedules (``robot_guards``):
+Physics and tendon schedules (``physics``, ``robot_guards``):
 
-* paper (``False``): the leg's rest length is ``l`` while the touch sensor is on (the stance mode)
-  and ``l - p`` in flight; the stance ends at the leg-length guard, which the touch-off edge
-  brackets.
-* robot (``True``): the tendon is released at the touch onset and retracted ``liftoff_delay_s``
-  later, whatever the contact does. With the paper's physics the contact ends with the
-  retraction (the simulator's ``robot_guards``); a touch-off edge that does not bracket the
-  retraction means a physics with contact and tendon as separate modes, which this estimator
-  does not model yet: it reports the stance as skipped rather than fit the wrong model.
+* ``physics="paper"`` (the default), ``robot_guards=False``: the paper's model; the leg's rest
+  length is ``l`` while the touch sensor is on (the sticky stance) and ``l - p`` in flight; the
+  stance ends at the leg-length guard, which the touch-off edge brackets.
+* ``physics="paper"``, ``robot_guards=True``: the paper's sticky stance with the robot's timer:
+  the tendon is released at the touchdown and the stance ends with the retraction
+  ``liftoff_delay_s`` later (the simulator's ``SimOptions(robot_guards=True)``); a touch-off
+  edge that does not bracket the retraction is reported as a skipped stance.
+* ``physics="robot"``: the robot physics (``docs/model.md``; the plant of
+  :mod:`hasta_ctrl.sim.plant` with its controller on the sample grid, as the robot's own
+  controller and ``hasta adapt`` run it): the touch sensor is the contact; the tendon is
+  released at the touch-onset sample and retracted at the first sample ``liftoff_delay_s``
+  later, whatever the contact does; in contact the toe feels ``F_g = -k_g x_t - d_g v_t`` and
+  the contact ends when ``F_g`` falls through 0; a free massless plate relaxes,
+  ``k_g r + d_g r' = 0``, and the next contact starts where the toe meets it; there may be
+  several contacts (bounces) before the retraction. An episode runs from a touch onset (the
+  release) to the first touch-off sample at or after the retraction. The robot's tendon
+  schedule is part of this physics: ``robot_guards`` applies to the paper physics only.
 """
 
 from __future__ import annotations
@@ -69,6 +81,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hasta_ctrl.params import LegParams, RobotParams
+from hasta_ctrl.process_model import LegKey, episode_program, evaluate, leg_models
 
 __all__ = [
     "EstimatorConfig",
@@ -77,7 +90,11 @@ __all__ = [
     "GroundEstimator",
     "estimate",
     "ESTIMATE_COLUMNS",
+    "PHYSICS",
 ]
+
+#: The physics the estimator models.
+PHYSICS = ("paper", "robot")
 
 #: The columns of :meth:`EstimateResult.to_frame` (one row per stance), in this order.
 ESTIMATE_COLUMNS = (
@@ -105,14 +122,18 @@ _SQRT12 = math.sqrt(12.0)
 class EstimatorConfig:
     """Settings of :class:`GroundEstimator` (SI units).
 
-    ``k_l, d_l, E_in``: the known leg. ``robot_guards``: the robot's tendon schedule (see the
-    module docstring). ``noise_m``: standard deviation of ``leg_compression_m``.
-    ``prior_k_g, prior_d_g`` and ``prior_log_sd_k, prior_log_sd_d``: the population prior of the
-    ground (median and standard deviation of its log), used at the start and after a detected
-    change; the defaults cover the paper's grid (2400-5400 N/m, 15-75 N s/m) within about two
-    standard deviations. ``walk_k, walk_d``: random-walk intensity of ``log k_g``, ``log d_g``
-    [1/sqrt(s)]. ``velocity_noise_mps``: process noise added to ``v_b`` and ``v_t`` once per hop.
-    ``change_quantile``: the innovation test's quantile (1 - false-alarm rate per stance).
+    ``k_l, d_l, E_in``: the known leg. ``physics``: ``"paper"`` or ``"robot"``;
+    ``robot_guards``: the robot's tendon timer with the paper physics (see the module
+    docstring; the robot physics always has it). ``noise_m``: standard deviation of
+    ``leg_compression_m``. ``prior_k_g, prior_d_g`` and ``prior_log_sd_k, prior_log_sd_d``: the
+    population prior of the ground (median and standard deviation of its log), used at the start
+    and after a detected change; the defaults cover the paper's grid (2400-5400 N/m, 15-75 N s/m)
+    within about two standard deviations. ``walk_k, walk_d``: random-walk intensity of
+    ``log k_g``, ``log d_g`` [1/sqrt(s)]. ``velocity_noise_mps``: process noise added to ``v_b``
+    and ``v_t`` once per hop. ``change_quantile``: the innovation test's quantile (1 - false-alarm
+    rate per stance). ``plate_sd_m`` (robot physics): prior standard deviation of the plate's
+    height when the filter (re)starts; ``stance_limit_s`` (robot physics): an episode whose toe
+    is still on the plate this long after the retraction is given up (``no_liftoff``).
     """
 
     k_l: float
@@ -131,6 +152,9 @@ class EstimatorConfig:
     velocity_noise_mps: float = 1e-5
     change_quantile: float = 0.999
     max_iterations: int = 10
+    physics: str = "paper"
+    plate_sd_m: float = 2e-3
+    stance_limit_s: float = 1.0
 
     def __post_init__(self):
         LegParams(k_l=self.k_l, d_l=self.d_l)  # validates k_l > 0, d_l >= 0
@@ -142,6 +166,8 @@ class EstimatorConfig:
             "prior_d_g",
             "prior_log_sd_k",
             "prior_log_sd_d",
+            "plate_sd_m",
+            "stance_limit_s",
         ):
             v = getattr(self, name)
             if (
@@ -164,6 +190,15 @@ class EstimatorConfig:
             raise ValueError(
                 f"EstimatorConfig.robot_guards must be True or False, got {self.robot_guards!r}"
             )
+        if self.physics not in PHYSICS:
+            raise ValueError(
+                f"EstimatorConfig.physics must be one of {', '.join(PHYSICS)}, got {self.physics!r}"
+            )
+        if self.physics == "robot" and self.robot_guards:
+            raise ValueError(
+                "EstimatorConfig.robot_guards applies to the paper physics only (the robot "
+                "physics always has the robot's touch sensor and tendon timer)"
+            )
         if not (0.5 < self.change_quantile < 1.0):
             raise ValueError(
                 f"EstimatorConfig.change_quantile must be in (0.5, 1), got {self.change_quantile!r}"
@@ -179,6 +214,10 @@ class EstimatorConfig:
     def precompression_m(self) -> float:
         return math.sqrt(2.0 * self.E_in / self.k_l)
 
+    @property
+    def leg(self) -> LegKey:
+        return LegKey(float(self.k_l), float(self.d_l), float(self.E_in))
+
 
 @dataclass(frozen=True)
 class StanceEstimate:
@@ -189,10 +228,11 @@ class StanceEstimate:
     posterior medians ``exp(mean of log)``; ``k_g_sd, d_g_sd``: standard deviations in the same
     units (delta method, ``value * sd of log``); ``log_mean``, ``log_cov``: the Gaussian posterior
     of ``(log k_g, log d_g)``; ``t_touchdown_s``, ``t_stance_end_s``: the estimated touchdown
-    and end of the episode; ``samples``: compression samples used; ``residual_rms_m``: RMS of
-    the compression residuals at the estimate (about ``noise_m`` when the model fits; much more
-    means a wrong leg, schedule or physics); ``nis``: the innovation statistic, ``change``:
-    whether the test declared a new ground; ``status``: ``ok``, or why the stance was skipped.
+    and end of the episode's last contact; ``samples``: compression samples used;
+    ``residual_rms_m``: RMS of the compression residuals at the estimate (about ``noise_m`` when
+    the model fits; much more means a wrong leg, schedule or physics); ``nis``: the innovation
+    statistic, ``change``: whether the test declared a new ground; ``status``: ``ok``, or why
+    the stance was skipped.
     """
 
     hop: int
@@ -237,180 +277,6 @@ class EstimateResult:
         return pd.DataFrame([s.row() for s in self.stances], columns=list(ESTIMATE_COLUMNS))
 
 
-class _Model:
-    """The exact mode solutions the filter needs, from the CasADi model (built once)."""
-
-    def __init__(self, cfg: EstimatorConfig):
-        from hasta_ctrl.model import affine_matrices
-        from hasta_ctrl.sim.modal import FlightBasis
-
-        r = cfg.robot
-        self.l = r.l
-        self.p = cfg.precompression_m
-        self.noise_m = cfg.noise_m
-
-        def theta(k_g, d_g, l=r.l, e_in=cfg.E_in):
-            return [r.m_b, r.m_t, l, r.g, cfg.k_l, cfg.d_l, k_g, d_g, e_in]
-
-        # The stance matrix is affine in (k_g, d_g): A = A0 + k_g A_k + d_g A_d (checked).
-        th = np.array([theta(0.0, 0.0), theta(1.0, 0.0), theta(0.0, 1.0), theta(3e3, 40.0)])
-        A_f, b_f, A_s, b_s = affine_matrices(th)
-        self.A0, self.Ak, self.Ad = A_s[0], A_s[1] - A_s[0], A_s[2] - A_s[0]
-        self.b_s = b_s[0]
-        if not (
-            np.allclose(A_s[3], self.A0 + 3e3 * self.Ak + 40.0 * self.Ad, rtol=1e-12, atol=1e-9)
-            and np.allclose(b_s, b_s[0], rtol=0, atol=0)
-        ):  # pragma: no cover - a guard on future model edits
-            raise AssertionError("the stance mode is not affine in (k_g, d_g) with a fixed b")
-        self.basis = FlightBasis(A_f[:1], b_f[:1], np.array([r.m_b]), np.array([r.m_t]))
-        if not self.basis.ok[0]:
-            raise ValueError(f"the flight mode cannot be solved: {self.basis.reason[0]}")
-        self._flight_cache: dict = {}
-        fb = self.basis  # the lean flight form's constants (see _FlightPhase)
-        self.fl_T, self.fl_Tinv = fb.T[0], fb.Tinv[0]
-        self.fl_a, self.fl_q_eq = float(fb.a_cm[0]), fb.q_eq[0]
-        self.fl_lam, self.fl_W, self.fl_Vinv = fb.lam[0], fb.W[0], fb.Vinv_rel[0]
-
-    def stance(self, log_k, log_d, z0) -> _StancePhase:
-        """The exact stance from ``z0`` (n, 4) on the grounds ``exp(log_k), exp(log_d)``."""
-        # rows on the first row's ground (the state perturbations of a Jacobian) share its
-        # eigendecomposition
-        same = (log_k == log_k[0]) & (log_d == log_d[0])
-        rows = np.where(same, 0, np.cumsum(~same))
-        pick = np.concatenate([[0], np.flatnonzero(~same)])
-        kg = np.exp(log_k[pick])[:, None, None]
-        dg = np.exp(log_d[pick])[:, None, None]
-        A = self.A0[None] + kg * self.Ak[None] + dg * self.Ad[None]
-        return _StancePhase(A, self.b_s, z0, rows)
-
-    def flight(self, z: np.ndarray) -> _FlightPhase:
-        """The exact flight from states ``z`` (n, 4), in a lean form of the same closed form."""
-        return _FlightPhase(self, z)
-
-    def flight_start(self, z: np.ndarray):
-        return self.basis.start(np.zeros(len(z), dtype=int), z)
-
-    def uniform_flight(self, s: np.ndarray):
-        """For offsets ``s = 0, dt, 2 dt, ...`` (no gap): the leg length's affine part and the
-        SVD compression ``(U, S V^T)`` of the whitened flight rows, cached per ``(dt, N)``;
-        ``None`` for any other offsets."""
-        n = len(s)
-        if n < 2 or s[0] != 0.0:
-            return None
-        dt = float(s[1])
-        if not dt > 0 or np.max(np.abs(s - dt * np.arange(n))) > 1e-9:
-            return None
-        key = (round(dt, 12), n)
-        hit = self._flight_cache.get(key)
-        if hit is None:
-            if len(self._flight_cache) > 256:
-                self._flight_cache.clear()
-            Phi, gamma = self.flight_linear(dt * np.arange(n))
-            H = -(Phi[:, 0, :] - Phi[:, 2, :]) / self.noise_m
-            U, S, Vt = np.linalg.svd(H, full_matrices=False)
-            keep = S > S[0] * 1e-10
-            hit = (gamma[:, 0] - gamma[:, 2], U[:, keep], S[keep, None] * Vt[keep])
-            self._flight_cache[key] = hit
-        return hit
-
-    def flight_linear(self, s: np.ndarray):
-        """``(Phi, gamma)`` of the flight over offsets ``s`` (N,): ``z(s) = Phi z0 + gamma``,
-        shapes ``(N, 4, 4)`` and ``(N, 4)``."""
-        s = np.asarray(s, dtype=float)
-        # gamma(s) = z(s) from z0 = 0; column j of Phi(s) = z(s) from e_j minus gamma(s); the
-        # lean form is linear in z0, so both come from its terms evaluated once
-        T, Tinv, a = self.fl_T, self.fl_Tinv, self.fl_a
-        gamma_modes = -self.fl_q_eq @ self.fl_Vinv.T  # modes of z0 = 0 (y0 = 0)
-        e = np.expm1(self.fl_lam[None, :] * s[:, None])  # (N, modes)
-        poly = (0.5 * a * s * s)[:, None] * Tinv[:, 0] + (a * s)[:, None] * Tinv[:, 1]
-        gamma = poly + ((gamma_modes[None, :] * e) @ self.fl_W.T).real
-        # d z(s) / d z0 = I + Tinv_0 (d v_cm / d z0) s + Re W diag(e) Vinv T[2:]
-        G = self.fl_Vinv @ T[2:]  # (modes, 4): d gamma / d z0
-        Phi = np.eye(4)[None] + s[:, None, None] * (Tinv[:, 0][:, None] * T[1][None, :])[None]
-        Phi = Phi + np.einsum("im,nm,mj->nij", self.fl_W, e, G).real
-        return Phi, gamma
-
-
-class _FlightPhase:
-    """The flight solution of :class:`hasta_ctrl.sim.modal.FlightBasis` written from its start
-    state: with ``y = T z`` (centre of mass and leg) and the leg modes ``gamma = V^-1 (q - q_eq)``,
-    ``z(s) = z0 + Tinv_0 (v_cm s + a s^2 / 2) + Tinv_1 a s + Re W (gamma (exp(lam s) - 1))``,
-    exact at ``s = 0`` and a handful of array operations per evaluation."""
-
-    def __init__(self, m: _Model, z0: np.ndarray):
-        self.m = m
-        self.z0 = z0
-        y0 = z0 @ m.fl_T.T
-        self.v_cm = y0[:, 1]
-        self.gamma = (y0[:, 2:] - m.fl_q_eq) @ m.fl_Vinv.T  # (n, modes)
-
-    def state(self, s: np.ndarray) -> np.ndarray:
-        m = self.m
-        poly = (self.v_cm * s + 0.5 * m.fl_a * s * s)[:, None] * m.fl_Tinv[:, 0]
-        poly = poly + (m.fl_a * s)[:, None] * m.fl_Tinv[:, 1]
-        modal = ((self.gamma * np.expm1(m.fl_lam * s[:, None])) @ m.fl_W.T).real
-        return self.z0 + poly + modal
-
-    def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
-        """``w . z(s) + offset`` at times ``s`` (n, k)."""
-        m = self.m
-        w0, w1 = w @ m.fl_Tinv[:, 0], w @ m.fl_Tinv[:, 1]
-        a = self.gamma * (w @ m.fl_W)[None, :]  # (n, modes)
-        e = np.expm1(m.fl_lam[None, None, :] * s[:, :, None])
-        poly = (self.v_cm[:, None] * s + 0.5 * m.fl_a * s * s) * w0 + m.fl_a * s * w1
-        return (self.z0 @ w + offset)[:, None] + poly + (e * a[:, None, :]).real.sum(axis=2)
-
-
-class _StancePhase:
-    """``z(s) = z_eq + Re V diag(exp(lam s)) V^-1 (z0 - z_eq)`` for a batch of stance matrices
-    (the same closed form as :class:`hasta_ctrl.sim.modal.StanceBasis`, without its batch
-    bookkeeping: the filter evaluates a handful of nearby grounds many times per stance).
-    ``ok`` flags rows that are finite and decaying."""
-
-    def __init__(self, A: np.ndarray, b: np.ndarray, z0: np.ndarray, rows: np.ndarray):
-        """``A`` (g, 4, 4) distinct stance matrices, ``rows`` (n,) the matrix of each start
-        state ``z0`` (n, 4)."""
-        n = len(z0)
-        with np.errstate(all="ignore"):
-            try:
-                lam, V = np.linalg.eig(A)
-                z_eq = -np.linalg.solve(A, np.broadcast_to(b, (len(A), 4))[..., None])[..., 0]
-                Vinv = np.linalg.inv(V)
-                self.lam, self.z_eq = lam[rows], z_eq[rows]
-                gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
-                V = V[rows]
-            except np.linalg.LinAlgError:
-                self.lam = np.full((n, 4), np.nan + 0j)
-                self.z_eq = np.full((n, 4), np.nan)
-                V = np.full((n, 4, 4), np.nan + 0j)
-                gamma = np.full((n, 4), np.nan + 0j)
-            self.C = V * gamma[:, None, :]  # column i: V_i gamma_i
-        self.ok = (
-            np.isfinite(self.C).all(axis=(1, 2))
-            & np.isfinite(self.z_eq).all(axis=1)
-            & (self.lam.real < 0).all(axis=1)
-        )
-        # A conjugate pair contributes 2 Re(a e^{lam s}) of its upper member: fold the pairs
-        # (half the exponentials in values()).
-        weight = np.where(self.lam.imag > 0, 2.0, np.where(self.lam.imag < 0, 0.0, 1.0))
-        order = np.argsort(weight == 0, axis=1, kind="stable")
-        m = max(int((weight > 0).sum(axis=1).max()), 1)
-        rows = np.arange(len(weight))[:, None]
-        self._order, self._w = order[:, :m], weight[rows, order[:, :m]]
-        self._lam = self.lam[rows, self._order]
-
-    def state(self, s: np.ndarray) -> np.ndarray:
-        e = np.exp(self.lam * s[:, None])
-        return self.z_eq + np.einsum("nij,nj->ni", self.C, e).real
-
-    def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
-        """``w . z(s) + offset`` at times ``s`` (n, k)."""
-        a = w @ self.C  # (n, 4): the functional's modal coefficients
-        a = a[np.arange(len(a))[:, None], self._order] * self._w
-        e = np.exp(self._lam[:, None, :] * s[:, :, None])
-        return (self.z_eq @ w + offset)[:, None] + (e * a[:, None, :]).real.sum(axis=2)
-
-
 @dataclass
 class _Episode:
     t_a: float  # last flight sample before the touch onset
@@ -419,6 +285,22 @@ class _Episode:
     c: list = field(default_factory=list)
     t_last_touch: float = math.nan
     t_off: float = math.nan  # first sample with touch off
+    times: list = field(default_factory=list)  # every sample of the episode (robot physics)
+    touch: list = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _MapSpec:
+    """An episode's measurement function: ``fn(W) -> (c, ev, z_c, ok, t_td, t_end)``, the
+    compression samples ``ts, cs``, the edges' intervals (pseudo-measurements of the events'
+    times, the touchdown first), the edge that ends the last contact (-1: the end is the
+    touchdown plus the delay)."""
+
+    fn: object
+    ts: np.ndarray
+    cs: np.ndarray
+    edges: tuple
+    end_edge: int
 
 
 class GroundEstimator:
@@ -434,7 +316,11 @@ class GroundEstimator:
 
     def __init__(self, config: EstimatorConfig):
         self.config = config
-        self._m = _Model(config)
+        self._robot = config.physics == "robot"
+        self._nz = 5 if self._robot else 4  # [x_b, v_b, x_t, v_t, (r)]
+        self._nw = self._nz + 2
+        self._models: dict = {}  # LegKey -> LegModel
+        self._legs: list = [(-math.inf, config.leg)]  # the leg schedule: (t_from, LegKey)
         self._phase = "wait"  # "wait" (no flight sample yet), "flight", "contact", "tail"
         self._t_prev = -math.inf
         self._flight_t: list = []
@@ -444,24 +330,104 @@ class GroundEstimator:
         self._x: np.ndarray | None = None  # belief at self._t_ref
         self._P: np.ndarray | None = None
         self._t_ref = math.nan
+        self._t_plate = math.nan  # robot physics: the time the state's plate height is given at
         self._t_walk = math.nan
         self._hop = 0
         self._keep_ground = None
         self._thresholds: dict = {}
         self.estimates: list = []
+        self._model_for([config.leg])
 
-    # ----------------------------------------------------------------- streaming
-    def set_leg(self, *, k_l: float | None = None, d_l: float | None = None, E_in=None) -> None:
-        """Change the known leg (the selector moved the bellows). It applies to every phase
-        processed from now on, including the flight in progress: call it while the toe is in the
-        air, after the :meth:`update` that returned the last stance's summary (that stance was
-        processed with the old leg); the stiffness is taken constant over a hop."""
+    # ----------------------------------------------------------------- the leg
+    @property
+    def _m(self):
+        """The mode solutions of the current leg."""
+        return self._model_for([self.config.leg])[0]
+
+    def _model_for(self, keys) -> list:
+        """The :class:`~hasta_ctrl.process_model.LegModel` of each leg, the new ones built in
+        one batch."""
+        new = list(dict.fromkeys(k for k in keys if k not in self._models))
+        if new:
+            if len(self._models) + len(new) > 4096:
+                current = self.config.leg
+                self._models = {k: v for k, v in self._models.items() if k == current}
+            built = leg_models(self.config.robot, new, self.config.physics)
+            for k, m in zip(new, built, strict=True):
+                self._models[k] = m
+        return [self._models[k] for k in keys]
+
+    def set_leg(
+        self,
+        *,
+        k_l: float | None = None,
+        d_l: float | None = None,
+        E_in=None,
+        t_s: float | None = None,
+    ) -> None:
+        """Change the known leg (the selector moved the bellows).
+
+        Without ``t_s`` the new leg applies to every phase processed from now on, including the
+        flight in progress: call it while the toe is in the air, after the :meth:`update` that
+        returned the last stance's summary (that stance was processed with the old leg); the
+        stiffness is then taken constant over a hop. With ``t_s`` [s] the leg changes at that
+        time, inside a flight or a stance alike (the bellows moving during a hop: call it at
+        every change, e.g. every control tick); ``t_s`` may not lie before the end of the last
+        processed episode. The pre-compression ``p = sqrt(2 E_in / k_l)`` follows."""
         import dataclasses
 
         changes = {k: v for k, v in (("k_l", k_l), ("d_l", d_l), ("E_in", E_in)) if v is not None}
-        self.config = dataclasses.replace(self.config, **changes)
-        self._m = _Model(self.config)
+        new = dataclasses.replace(self.config, **changes)  # validates the leg
+        if t_s is None:
+            t_from = self._t_ref if math.isfinite(self._t_ref) else -math.inf
+        else:
+            if isinstance(t_s, bool) or not isinstance(t_s, int | float) or not math.isfinite(t_s):
+                raise ValueError(f"set_leg: t_s must be a finite time, got {t_s!r}")
+            t_from = float(t_s)
+            if math.isfinite(self._t_ref) and t_from < self._t_ref:
+                raise ValueError(
+                    f"set_leg: t_s = {t_from!r} s is before the end of the last processed "
+                    f"episode ({self._t_ref!r} s)"
+                )
+        self.config = new
+        legs = self._legs
+        if legs[-1][0] >= t_from:  # changes from t_from on are replaced
+            legs = [(t, k) for t, k in legs if t < t_from]
+        if not legs or legs[-1][1] != new.leg:
+            legs.append((t_from, new.leg))
+        if legs[0][0] > -math.inf:
+            legs[0] = (-math.inf, legs[0][1])
+        self._legs = legs
 
+    def _pieces(self, t0: float, t1: float):
+        """The leg schedule over ``[t0, t1]``: ``(start, end, LegModel)`` in time order (the
+        first starts at ``t0``, the last ends at ``t1``)."""
+        legs = self._legs
+        i = 0
+        while i + 1 < len(legs) and legs[i + 1][0] <= t0:
+            i += 1
+        out = []
+        start = t0
+        while True:
+            nxt = legs[i + 1][0] if i + 1 < len(legs) else math.inf
+            end = min(nxt, t1)
+            out.append((start, end, legs[i][1]))
+            if nxt >= t1:
+                break
+            start, i = nxt, i + 1
+        models = self._model_for([k for _, _, k in out])
+        return [(a, b, m) for (a, b, _), m in zip(out, models, strict=True)]
+
+    def _prune_legs(self, t: float) -> None:
+        """Forget the legs that ended before ``t`` (already processed)."""
+        legs = self._legs
+        i = 0
+        while i + 1 < len(legs) and legs[i + 1][0] <= t:
+            i += 1
+        if i:
+            self._legs = [(-math.inf, legs[i][1])] + legs[i + 1 :]
+
+    # ----------------------------------------------------------------- streaming
     def update(self, sample) -> StanceEstimate | None:
         """Consume one sample; returns the stance summary when this sample ended a stance."""
         if isinstance(sample, tuple):
@@ -491,6 +457,8 @@ class GroundEstimator:
             self._phase = "contact"
             return None
         ep = self._episode
+        if self._robot:
+            return self._update_robot(ep, t, touch, c)
         if phase == "contact":
             if touch:
                 self._episode_add(t, c, touch)
@@ -508,6 +476,29 @@ class GroundEstimator:
             self._phase = "contact"
         return None
 
+    def _update_robot(self, ep: _Episode, t: float, touch: bool, c: float):
+        """Robot physics: the episode ends at the first touch-off sample at or after the
+        retraction (the first sample ``liftoff_delay_s`` after the touch onset)."""
+        cfg = self.config
+        due = ep.t_b + cfg.liftoff_delay_s - 1e-9
+        if not touch and t >= due:
+            ep.t_off = t
+            return self._close_episode(t, c)
+        if touch and t > due + cfg.stance_limit_s:
+            # the toe stays on the plate: give the episode up, start again at the next flight
+            self._episode = None
+            self._phase = "wait"
+            self._flight_t, self._flight_c = [], []
+            x, P = self._x, self._P
+            if x is None:
+                nz = self._nz
+                x, P = np.zeros(self._nw), np.eye(self._nw)
+                x[nz:], P[nz:, nz:] = self._keep_ground or self._population_prior()
+            why = "the toe stayed on the plate after the retraction (no_liftoff)"
+            return self._record(self._skip(ep, t, why, x, P))
+        self._episode_add(t, c, touch)
+        return None
+
     def _flight_add(self, t, c):
         self._t_last_flight = t
         if c == c:
@@ -518,6 +509,9 @@ class GroundEstimator:
         ep = self._episode
         if touch:
             ep.t_last_touch = t
+        if self._robot:
+            ep.times.append(t)
+            ep.touch.append(touch)
         if c == c:
             ep.t.append(t)
             ep.c.append(c)
@@ -530,6 +524,9 @@ class GroundEstimator:
         self._phase = "flight"
         result = self._process(ep, flight_t, flight_c, t)
         self._flight_add(t, c)
+        return self._record(result)
+
+    def _record(self, result):
         if result is not None:
             self.estimates.append(result)
             self._hop += 1
@@ -543,42 +540,73 @@ class GroundEstimator:
             x, P = self._flight_update(self._x, self._P, self._t_ref, flight_t, flight_c)
             x, P = self._flight_predict(x, P, self._t_ref, ep.t_a)
         status = self._check_episode(ep)
+        spec = None
+        if status == "ok":
+            spec = self._map_spec(ep, t_close)
+            if isinstance(spec, str):
+                status = spec
         if status != "ok":
             return self._skip(ep, t_close, status, x, P)
         with np.errstate(all="ignore"):  # wild trial points are rejected, not reported
-            fit = self._stance_update(x, P, ep, t_close)
+            fit = self._stance_update(x, P, ep, t_close, spec)
         if fit is None:
             return self._skip(ep, t_close, "the stance fit did not converge", x, P)
         (x_post, P_post, z_c, J_c, nis, change, iters, t_td, t_end, rms_m) = fit
         # propagate the posterior to the first sample after the episode (EKF)
-        self._x = np.concatenate([z_c, x_post[4:]])
+        nz = self._nz
+        self._x = np.concatenate([z_c, x_post[nz:]])
         self._P = J_c @ P_post @ J_c.T
         self._P = 0.5 * (self._P + self._P.T)
         self._t_ref = t_close
+        self._t_plate = t_close
+        self._prune_legs(t_close)
         return self._summary(
             ep, t_close, x_post, P_post, nis, change, iters, t_td, t_end, "ok", rms_m
         )
+
+    def _flight_affine(self, t_ref: float, times: np.ndarray, pieces=None):
+        """``(Phi, gamma)`` with ``z(times) = Phi z(t_ref) + gamma`` in flight, chained over
+        the leg's pieces."""
+        times = np.asarray(times, dtype=float)
+        pieces = pieces or self._pieces(t_ref, float(times[-1]))
+        if len(pieces) == 1:
+            return pieces[0][2].flight_linear(times - t_ref)
+        Phi = np.empty((len(times), 4, 4))
+        gamma = np.empty((len(times), 4))
+        F, u = np.eye(4), np.zeros(4)
+        for k, (a, b, m) in enumerate(pieces):
+            last = k == len(pieces) - 1
+            sel = (times >= a) & ((times < b) | last)
+            if sel.any():
+                Ps, gs = m.flight_linear(times[sel] - a)
+                Phi[sel] = Ps @ F
+                gamma[sel] = np.einsum("nij,j->ni", Ps, u) + gs
+            if not last:
+                Pe, ge = m.flight_linear(np.array([b - a]))
+                F, u = Pe[0] @ F, Pe[0] @ u + ge[0]
+        return Phi, gamma
 
     def _flight_predict(self, x, P, t_from: float, t_to: float):
         """filterpy ``predict`` with the exact flight transition from ``t_from`` to ``t_to``,
         plus the process noise (:meth:`_walk`)."""
         from filterpy.kalman import predict
 
-        Phi, gamma = self._m.flight_linear(np.array([t_to - t_from]))
-        F = np.eye(6)
+        Phi, gamma = self._flight_affine(t_from, np.array([t_to]))
+        F = np.eye(self._nw)
         F[:4, :4] = Phi[0]
-        u = np.zeros(6)
+        u = np.zeros(self._nw)
         u[:4] = gamma[0]
-        return predict(x, P, F=F, Q=self._walk(t_to), u=u, B=np.eye(6))
+        return predict(x, P, F=F, Q=self._walk(t_to), u=u, B=np.eye(self._nw))
 
     def _walk(self, t: float) -> np.ndarray:
         cfg = self.config
+        nz = self._nz
         elapsed = 0.0 if not math.isfinite(self._t_walk) else max(t - self._t_walk, 0.0)
         self._t_walk = t
-        Q = np.zeros((6, 6))
+        Q = np.zeros((self._nw, self._nw))
         Q[1, 1] = Q[3, 3] = cfg.velocity_noise_mps**2
-        Q[4, 4] = cfg.walk_k**2 * elapsed
-        Q[5, 5] = cfg.walk_d**2 * elapsed
+        Q[nz, nz] = cfg.walk_k**2 * elapsed
+        Q[nz + 1, nz + 1] = cfg.walk_d**2 * elapsed
         return Q
 
     def _population_prior(self):
@@ -590,20 +618,29 @@ class GroundEstimator:
     def _initial_belief(self, ep: _Episode, flight_c):
         """A broad prior at the last flight sample ``t_a`` before the first touchdown: toe near
         the ground (touchdown inside the touch interval for the prior touchdown speed), falling
-        at 0.6 +- 0.4 m/s, leg length from the last flight sample, leg nearly at rest."""
+        at 0.6 +- 0.4 m/s, leg length from the last flight sample, leg nearly at rest; for the
+        robot physics the plate near rest (``plate_sd_m``), the toe just above it."""
         cfg = self.config
         dt = ep.t_b - ep.t_a if math.isfinite(ep.t_a) else 1e-3
         c_a = flight_c[-1] if flight_c else self._m.p
         v0, v_sd = -0.6, 0.4
-        # independent components u = [x_t, v_t, q, q'] -> z = [x_t + q, v_t + q', x_t, v_t]
-        mu_u = np.array([-v0 * dt / 2, v0, self._m.l - c_a, 0.0])
-        sd_u = np.array([abs(v0) * dt, v_sd, cfg.noise_m, 0.05])
+        nz = self._nz
+        # independent components u = [h, v_t, q, q', (r)] (h the toe's height above the plate)
+        # -> z = [h + r + q, v_t + q', h + r, v_t, (r)]
+        mu_u = [-v0 * dt / 2, v0, self._m.l - c_a, 0.0]
+        sd_u = [abs(v0) * dt, v_sd, cfg.noise_m, 0.05]
         T = np.array([[1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 0, 0], [0, 1, 0, 0]], dtype=float)
-        x = np.zeros(6)
-        P = np.zeros((6, 6))
-        x[:4] = T @ mu_u
-        P[:4, :4] = T @ np.diag(sd_u**2) @ T.T
-        x[4:], P[4:, 4:] = self._keep_ground or self._population_prior()
+        if self._robot:
+            mu_u.append(0.0)
+            sd_u.append(cfg.plate_sd_m)
+            T = np.pad(T, ((0, 1), (0, 1)))
+            T[0, 4] = T[2, 4] = T[4, 4] = 1.0
+            self._t_plate = ep.t_a
+        x = np.zeros(self._nw)
+        P = np.zeros((self._nw, self._nw))
+        x[:nz] = T @ np.array(mu_u)
+        P[:nz, :nz] = T @ np.diag(np.array(sd_u) ** 2) @ T.T
+        x[nz:], P[nz:, nz:] = self._keep_ground or self._population_prior()
         self._t_walk = ep.t_a
         return x, P
 
@@ -614,21 +651,22 @@ class GroundEstimator:
 
         if not flight_t:
             return x, P
-        m = self._m
         s = np.asarray(flight_t) - t_ref
         sigma = self.config.noise_m
-        uniform = m.uniform_flight(s)
+        pieces = self._pieces(t_ref, float(flight_t[-1]))
+        m = pieces[0][2]
+        uniform = m.uniform_flight(s, sigma) if len(pieces) == 1 else None
         if uniform is not None:  # the usual case: no gap; the compression is cached per length
             q_gamma, U, Hc = uniform
             z = U.T @ ((np.asarray(flight_c) - (m.l - q_gamma)) / sigma)
         else:
-            Phi, gamma = m.flight_linear(s)
+            Phi, gamma = self._flight_affine(t_ref, np.asarray(flight_t), pieces)
             H = -(Phi[:, 0, :] - Phi[:, 2, :]) / sigma  # leg length rows
             y = (np.asarray(flight_c) - (m.l - (gamma[:, 0] - gamma[:, 2]))) / sigma
             z, Hc = _compress(y, H)
         if z.size == 0:
             return x, P
-        H6 = np.zeros((len(z), 6))
+        H6 = np.zeros((len(z), self._nw))
         H6[:, :4] = Hc
         return update(x, P, z, np.eye(len(z)), H6)
 
@@ -649,13 +687,15 @@ class GroundEstimator:
 
     def _skip(self, ep, t_close, status, x, P) -> StanceEstimate:
         # the state is lost track of: start again at the next touchdown, keeping the ground
+        nz = self._nz
         self._x, self._P = None, None
-        self._keep_ground = (x[4:].copy(), P[4:, 4:].copy())
+        self._keep_ground = (x[nz:].copy(), P[nz:, nz:].copy())
         return self._summary(ep, t_close, x, P, math.nan, False, 0, math.nan, math.nan, status)
 
     def _summary(self, ep, t_close, x, P, nis, change, iters, t_td, t_end, status, rms_m=math.nan):
-        lm = (float(x[4]), float(x[5]))
-        lc = ((float(P[4, 4]), float(P[4, 5])), (float(P[5, 4]), float(P[5, 5])))
+        i, j = self._nz, self._nz + 1
+        lm = (float(x[i]), float(x[j]))
+        lc = ((float(P[i, i]), float(P[i, j])), (float(P[j, i]), float(P[j, j])))
         k_g, d_g = math.exp(lm[0]), math.exp(lm[1])
         return StanceEstimate(
             hop=self._hop,
@@ -676,15 +716,66 @@ class GroundEstimator:
             status=status,
         )
 
-    # ----------------------------------------------------------------- the stance map
-    def _stance_map(self, W: np.ndarray, ep: _Episode, ts: np.ndarray, t_close: float):
-        """The exact hybrid map for each row of ``W`` (m, 6): predicted compressions at ``ts``,
-        touchdown time, episode end time, and the state at ``t_close``."""
-        with np.errstate(all="ignore"):  # a wild trial point gives NaN, rejected by `ok`
-            return self._stance_map_unchecked(W, ep, ts, t_close)
+    # ----------------------------------------------------------------- the episode map
+    def _map_spec(self, ep: _Episode, t_close: float):
+        """The episode's measurement function (:class:`_MapSpec`), or why it has none."""
+        cfg = self.config
+        ts, cs = np.asarray(ep.t), np.asarray(ep.c)
+        pieces = self._pieces(ep.t_a, t_close)
+        if not self._robot and len(pieces) == 1:  # the paper physics on one leg: fast path
+            m = pieces[0][2]
+            edges = ((ep.t_a, ep.t_b),)
+            if not cfg.robot_guards:
+                edges += ((ep.t_last_touch, ep.t_off),)
 
-    def _stance_map_unchecked(self, W, ep, ts, t_close):
-        m = self._m
+            def fn(W, m=m):
+                return self._paper_map(W, m, ep, ts, t_close)
+
+            return _MapSpec(fn, ts, cs, edges, -1 if cfg.robot_guards else 1)
+        delay = cfg.liftoff_delay_s
+        if self._robot:
+            times, touch = ep.times, ep.touch
+            due = ep.t_b + delay
+            later = [t for t in times + [t_close] if t >= due - 1e-9]
+            t_retract = later[0] if later and later[0] <= due + 1e-6 else due
+        else:
+            times = ep.times or ep.t
+            touch = ep.touch or [True] * len(times)
+            t_retract = math.nan
+            if not cfg.robot_guards:  # the stance: from the onset to the last touch sample
+                times, touch = [ep.t_b, ep.t_last_touch], [True, True]
+        prog = episode_program(
+            physics=cfg.physics,
+            robot_guards=cfg.robot_guards,
+            delay_s=delay,
+            t_a=ep.t_a,
+            t_b=ep.t_b,
+            times=times,
+            touch=touch,
+            ts=ts,
+            t_close=t_close,
+            t_retract=t_retract,
+            legs=[(a, m) for a, _, m in pieces],
+            t_plate=self._t_plate,
+        )
+        if isinstance(prog, str):
+            return prog
+
+        def fn(W, prog=prog):
+            return evaluate(prog, W)
+
+        return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge)
+
+    def _paper_map(self, W: np.ndarray, m, ep: _Episode, ts: np.ndarray, t_close: float):
+        """The paper physics' exact hybrid map on one leg ``m`` for each row of ``W`` (n, 6):
+        compressions at ``ts``, the edges' event times, the state at ``t_close``, validity,
+        touchdown and stance end (the fast path of :func:`hasta_ctrl.process_model.evaluate`)."""
+        with np.errstate(all="ignore"):  # a wild trial point gives NaN, rejected by `ok`
+            c, tau_td, tau_end, z_c, ok = self._paper_map_unchecked(W, m, ep, ts, t_close)
+        ev = tau_td[:, None] if self.config.robot_guards else np.column_stack([tau_td, tau_end])
+        return c, ev, z_c, ok, tau_td, tau_end
+
+    def _paper_map_unchecked(self, W, m, ep, ts, t_close):
         cfg = self.config
         n = W.shape[0]
         z_a = W[:, :4]
@@ -730,46 +821,41 @@ class GroundEstimator:
             self._thresholds[dof] = float(chi2.ppf(self.config.change_quantile, dof))
         return self._thresholds[dof]
 
-    def _stance_update(self, x0, P0, ep: _Episode, t_close):
+    def _stance_update(self, x0, P0, ep: _Episode, t_close, spec: _MapSpec):
         cfg = self.config
-        ts = np.asarray(ep.t)
-        cs = np.asarray(ep.c)
-        sig_td = max(ep.t_b - ep.t_a, 1e-9) / _SQRT12
-        y = [cs / cfg.noise_m, np.array([0.5 * (ep.t_a + ep.t_b) / sig_td])]
-        scale = [np.full(len(cs), 1.0 / cfg.noise_m), np.array([1.0 / sig_td])]
-        paper = not cfg.robot_guards
-        if paper:
-            sig_lo = max(ep.t_off - ep.t_last_touch, 1e-9) / _SQRT12
-            y.append(np.array([0.5 * (ep.t_last_touch + ep.t_off) / sig_lo]))
-            scale.append(np.array([1.0 / sig_lo]))
-        y = np.concatenate(y)
-        scale = np.concatenate(scale)
-        steps = np.array([1e-7, 1e-6, 1e-7, 1e-6, 1e-6, 1e-6])
-        linear = np.array([1e-4, 1e-3, 1e-4, 1e-3, 1e-3, 1e-3])  # m, m/s, m, m/s, log, log
-
+        nz, nw = self._nz, self._nw
+        cs = spec.cs
         n_c = len(cs)
+        sig = np.array([max(hi - lo, 1e-9) / _SQRT12 for lo, hi in spec.edges])
+        mid = np.array([0.5 * (lo + hi) for lo, hi in spec.edges])
+        y = np.concatenate([cs / cfg.noise_m, mid / sig])
+        scale = np.concatenate([np.full(n_c, 1.0 / cfg.noise_m), 1.0 / sig])
+        plate = [1e-7] if self._robot else []
+        steps = np.array([1e-7, 1e-6, 1e-7, 1e-6] + plate + [1e-6, 1e-6])
+        linear = np.array([1e-4, 1e-3, 1e-4, 1e-3] + [x * 1e3 for x in plate] + [1e-3, 1e-3])
+        end_edge = spec.end_edge
 
         def extrapolate(ev, step):
             """The map at ``x + step`` from its linearization at ``x``."""
             h, Hj, z_c, G, tau_td, tau_end = ev
             dh = Hj @ step
             tau_td = tau_td + dh[n_c] / scale[n_c]
-            tau_end = (
-                tau_end + dh[n_c + 1] / scale[n_c + 1] if paper else tau_td + (tau_end - ev[4])
-            )
-            return h + dh, Hj, z_c + G[:4] @ step, G, tau_td, tau_end
+            if end_edge >= 0:
+                tau_end = tau_end + dh[n_c + end_edge] / scale[n_c + end_edge]
+            else:
+                tau_end = tau_td + (tau_end - ev[4])
+            return h + dh, Hj, z_c + G[:nz] @ step, G, tau_td, tau_end
 
-        def evaluate(xi):
+        def evaluate_at(xi):
             """The map at ``xi`` and its Jacobians (forward differences, one batch)."""
             W = np.vstack([xi, xi + np.diag(steps)])
-            c, tau_td, tau_end, z_c, ok = self._stance_map(W, ep, ts, t_close)
-            pred = [c, tau_td[:, None]] + ([tau_end[:, None]] if paper else [])
-            h = np.concatenate(pred, axis=1) * scale[None, :]
+            c, evt, z_c, ok, tau_td, tau_end = spec.fn(W)
+            h = np.concatenate([c, evt], axis=1) * scale[None, :]
             if not ok.all():
                 return None
-            Hj = ((h[1:7] - h[0]) / steps[:, None]).T
-            G = np.eye(6)  # d[z_c, log k_g, log d_g] / dw
-            G[:4, :] = ((z_c[1:7] - z_c[0]) / steps[:, None]).T
+            Hj = ((h[1:] - h[0]) / steps[:, None]).T
+            G = np.eye(nw)  # d[z_c, log k_g, log d_g] / dw
+            G[:nz, :] = ((z_c[1:] - z_c[0]) / steps[:, None]).T
             return h[0], Hj, z_c[0], G, tau_td[0], tau_end[0]
 
         def cost(xi, hi, x0_, P0inv):
@@ -786,7 +872,7 @@ class GroundEstimator:
 
             P0inv = _Lazy(lambda: np.linalg.pinv(P0_, hermitian=True))
             xi = start.copy()
-            ev = evaluate(xi)
+            ev = evaluate_at(xi)
             if ev is None:
                 return None
             J = _Lazy(lambda x=xi, h=ev[0]: cost(x, h, x0_, P0inv))  # only to halve a step
@@ -816,7 +902,7 @@ class GroundEstimator:
                     break
                 accepted = False
                 for _ in range(6):  # step halving until the MAP cost falls
-                    ev_new = evaluate(xi + step)
+                    ev_new = evaluate_at(xi + step)
                     if ev_new is not None:
                         J_new = cost(xi + step, ev_new[0], x0_, P0inv)
                         if J_new <= J() + 1e-9 * abs(J()):
@@ -854,21 +940,24 @@ class GroundEstimator:
             sd = np.sqrt(np.diag(P0_))
             out = [x0_]
             for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-                out.append(x0_ + np.array([0, 0, 0, 0, a * sd[4], b * sd[5]]))
+                d = np.zeros(nw)
+                d[nz], d[nz + 1] = a * sd[nz], b * sd[nz + 1]
+                out.append(x0_ + d)
             speeds = (-1.0, 0.0, 1.0) if sd[3] > 0.1 else (0.0,)
             if len(speeds) > 1:  # the first stance: the touchdown speed is barely known
+                v = np.zeros(nw)
+                v[1] = v[3] = 1.0
                 for a in (-1, 1):
-                    out.append(x0_ + a * sd[3] * np.array([0, 1, 0, 1, 0, 0]))
+                    out.append(x0_ + a * sd[3] * v)
             g = np.linspace(-2.0, 2.0, 5)
             grid = np.array([(a, b, v) for a in g for b in g for v in speeds])
             W = np.repeat(x0_[None, :], len(grid), axis=0)
-            W[:, 4] += grid[:, 0] * sd[4]
-            W[:, 5] += grid[:, 1] * sd[5]
+            W[:, nz] += grid[:, 0] * sd[nz]
+            W[:, nz + 1] += grid[:, 1] * sd[nz + 1]
             W[:, 1] += grid[:, 2] * sd[3]
             W[:, 3] += grid[:, 2] * sd[3]
-            c, tau_td, tau_end, _, ok = self._stance_map(W, ep, ts, t_close)
-            pred = [c, tau_td[:, None]] + ([tau_end[:, None]] if paper else [])
-            r = y[None, :] - np.concatenate(pred, axis=1) * scale[None, :]
+            c, evt, _, ok, _, _ = spec.fn(W)
+            r = y[None, :] - np.concatenate([c, evt], axis=1) * scale[None, :]
             d = W - x0_[None, :]
             Pinv = np.linalg.pinv(P0_, hermitian=True)
             J = np.where(ok, np.einsum("ni,ij,nj->n", d, Pinv, d) + (r * r).sum(axis=1), np.inf)
@@ -877,15 +966,16 @@ class GroundEstimator:
             return out
 
         # a broad prior (the first stance, or after a skipped one): grid start, no change test
-        first = P0[4, 4] >= self._population_prior()[1][0, 0] * 0.99 or P0[3, 3] > 0.01
+        pop = self._population_prior()
+        first = P0[nz, nz] >= pop[1][0, 0] * 0.99 or P0[3, 3] > 0.01
         res = best_of(x0, P0, starts_for(x0, P0)) if first else run(x0, P0, x0, test=True)
         change = res is not None and isinstance(res[0], str)
         nis = res[1] if change else (res[3] if res is not None else math.nan)
         if (res is None and not first) or change:
             x1, P1 = x0.copy(), P0.copy()
-            x1[4:], P1[4:, 4:] = self._population_prior()
-            P1[4:, :4] = 0.0
-            P1[:4, 4:] = 0.0
+            x1[nz:], P1[nz:, nz:] = pop
+            P1[nz:, :nz] = 0.0
+            P1[:nz, nz:] = 0.0
             res = best_of(x1, P1, starts_for(x1, P1))
             change = True
         if res is None:

@@ -82,9 +82,10 @@ def observability_report(
     import casadi as ca
     import control
 
-    from hasta_ctrl.estimator import EstimatorConfig, _Model
+    from hasta_ctrl.estimator import EstimatorConfig
     from hasta_ctrl.model import hopper_model
     from hasta_ctrl.params import HopParams
+    from hasta_ctrl.process_model import leg_models
     from hasta_ctrl.synthlog import PaperPhysics
 
     hp = HopParams.from_values(k_l=k_l, d_l=d_l, E_in=E_in, k_g=k_g, d_g=d_g)
@@ -121,7 +122,7 @@ def observability_report(
     # along the stance: sensitivities of the samples to (z_td, log k_g, log d_g), central
     # differences of the exact closed form (the estimator's own stance solution)
     cfg = EstimatorConfig(k_l=k_l, d_l=d_l, E_in=E_in)
-    m = _Model(cfg)
+    m = leg_models(hp.robot, [cfg.leg], "paper")[0]
     s = np.arange(1, math.floor(T * rate_hz) + 1) / rate_hz
     s = s[s < T]
     w0 = np.concatenate([z_td, [math.log(k_g), math.log(d_g)]])

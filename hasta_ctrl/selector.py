@@ -14,9 +14,12 @@ The rule (:func:`choose`): settings with ``failure_prob > max_failure_prob`` (de
 never chosen (if none qualifies, the least likely to fail is taken and the choice says so);
 among the rest, those within ``tie_m`` (1 mm, the paper's tie rule) of the best expected apex
 are ties, resolved towards the current setting (kept if tied, else the tie nearest to it).
-:class:`StiffnessSelector` adds the slow bellows: a change needs ``min_dwell_s`` since the last
-one, a gain over the current setting above ``tie_m + hysteresis_m``, and the same winner for
-``confirm`` decisions in a row; a current setting that breaks the failure bound is left at once.
+:class:`StiffnessSelector` adds the slow bellows: the current setting is kept while it is best or
+tied (within ``tie_m`` of the best); a setting outside the tie band is left for the one nearest to
+it among those well inside the band (within ``tie_m - hysteresis_m`` of the best), so that the new
+setting has to drift by more than ``hysteresis_m`` before it is left in turn; a change also needs
+``min_dwell_s`` since the last one and the same destination for ``confirm`` decisions in a row; a
+current setting that breaks the failure bound is left at once.
 
 Apex models: :class:`SimulatedApex` runs the exact batched simulator at every point (exact; the
 points of all settings in one batch: ~0.5 s for 3 settings x 256 points, right for one-off
@@ -51,6 +54,8 @@ __all__ = [
     "StiffnessSelector",
 ]
 
+#: The physics an apex model can use (the order of ``ApexTable``'s saved code).
+PHYSICS = ("paper", "robot")
 #: The robot's leg-stiffness settings [N/m] (the paper's experiments).
 HARDWARE_SETTINGS = tuple(float(k) for k in table1()["experiment"]["k_l"])
 
@@ -85,20 +90,30 @@ def _normal_cloud(n: int) -> np.ndarray:
     return _CLOUDS[n]
 
 
+def _sim_options(physics: str, robot_guards: bool):
+    from hasta_ctrl.sim.simulate import SimOptions
+
+    return SimOptions(toe_clearance=False, robot_guards=robot_guards, physics=physics)
+
+
 @dataclass(frozen=True)
 class SimulatedApex:
     """Steady apex and status from the exact simulator (``hasta_ctrl.sim.simulate``) for the
-    leg ``d_l``, ``E_in`` and guards given; ``evaluate`` runs all (setting, point) pairs in one
-    batch."""
+    leg ``d_l``, ``E_in``, the physics (``"paper"`` or ``"robot"``) and, for the paper physics,
+    the guards given; ``evaluate`` runs all (setting, point) pairs in one batch."""
 
     d_l: float
     E_in: float
     robot_guards: bool = False
+    physics: str = "paper"
+
+    def __post_init__(self):
+        _sim_options(self.physics, self.robot_guards)  # validates the pair
 
     def evaluate(self, settings, log_k_g, log_d_g):
         """``(apex_m, ok)`` arrays of shape ``(len(settings), len(points))``."""
         from hasta_ctrl.params import ParamBatch
-        from hasta_ctrl.sim.simulate import SimOptions, simulate
+        from hasta_ctrl.sim.simulate import simulate
 
         k = np.asarray(settings, dtype=float)
         n = len(log_k_g)
@@ -109,7 +124,7 @@ class SimulatedApex:
             k_g=np.tile(np.exp(log_k_g), len(k)),
             d_g=np.tile(np.exp(log_d_g), len(k)),
         )
-        r = simulate(batch, SimOptions(toe_clearance=False, robot_guards=self.robot_guards))
+        r = simulate(batch, _sim_options(self.physics, self.robot_guards))
         ok = (r.status == "ok").reshape(len(k), n).astype(float)
         return r.apex_m.reshape(len(k), n), ok
 
@@ -130,6 +145,7 @@ class ApexTable:
     d_l: float
     E_in: float
     robot_guards: bool
+    physics: str = "paper"
 
     @classmethod
     def build(
@@ -142,11 +158,14 @@ class ApexTable:
         k_g_range=(1500.0, 8000.0),
         d_g_range=(5.0, 150.0),
         n: int = 49,
+        physics: str = "paper",
     ) -> ApexTable:
         """Sweep ``n x n`` log-spaced grounds for every setting (``n = 49``, 3 settings: 7203
-        runs, about 2 s)."""
+        runs, a few seconds) with the physics given."""
         from hasta_ctrl.params import ParamBatch
-        from hasta_ctrl.sim.simulate import SimOptions, simulate
+        from hasta_ctrl.sim.simulate import simulate
+
+        options = _sim_options(physics, robot_guards)
 
         k = np.asarray(settings, dtype=float)
         u = np.linspace(math.log(k_g_range[0]), math.log(k_g_range[1]), n)
@@ -159,10 +178,10 @@ class ApexTable:
             k_g=np.tile(np.exp(U.ravel()), len(k)),
             d_g=np.tile(np.exp(V.ravel()), len(k)),
         )
-        r = simulate(batch, SimOptions(toe_clearance=False, robot_guards=robot_guards))
+        r = simulate(batch, options)
         ok = (r.status == "ok").reshape(len(k), n, n).astype(float)
         apex = np.where(ok > 0, r.apex_m.reshape(len(k), n, n), np.nan)
-        return cls(k, u, v, apex, ok, float(d_l), float(E_in), bool(robot_guards))
+        return cls(k, u, v, apex, ok, float(d_l), float(E_in), bool(robot_guards), physics)
 
     def save(self, path) -> None:
         from hasta_ctrl.atomic import atomic_path
@@ -176,15 +195,27 @@ class ApexTable:
                     log_d_g=self.log_d_g,
                     apex_m=self.apex_m,
                     ok=self.ok,
-                    meta=np.array([self.d_l, self.E_in, float(self.robot_guards)]),
+                    meta=np.array(
+                        [self.d_l, self.E_in, float(self.robot_guards), PHYSICS.index(self.physics)]
+                    ),
                 )
 
     @classmethod
     def load(cls, path) -> ApexTable:
         with np.load(path) as f:
-            d_l, e_in, rg = f["meta"].tolist()
+            meta = f["meta"].tolist()
+            d_l, e_in, rg = meta[:3]
+            physics = PHYSICS[int(meta[3])] if len(meta) > 3 else "paper"  # older tables: paper
             return cls(
-                f["settings"], f["log_k_g"], f["log_d_g"], f["apex_m"], f["ok"], d_l, e_in, rg > 0
+                f["settings"],
+                f["log_k_g"],
+                f["log_d_g"],
+                f["apex_m"],
+                f["ok"],
+                d_l,
+                e_in,
+                rg > 0,
+                physics,
             )
 
     def evaluate(self, settings, log_k_g, log_d_g):
@@ -291,8 +322,9 @@ def choose(
 class SelectorConfig:
     """Settings of :class:`StiffnessSelector` (SI units): the candidate ``settings`` [N/m]
     (hardware settings by default; pass a fine list for a continuous range), the rule's
-    ``tie_m`` and ``max_failure_prob``, the bellows' ``min_dwell_s``, ``hysteresis_m`` and
-    ``confirm``, and ``n_points`` of the posterior cloud."""
+    ``tie_m`` and ``max_failure_prob``, the bellows' ``min_dwell_s``, ``hysteresis_m`` (how far
+    inside the tie band a new setting must be) and ``confirm``, and ``n_points`` of the
+    posterior cloud."""
 
     settings: tuple = HARDWARE_SETTINGS
     tie_m: float = 1e-3
@@ -363,22 +395,28 @@ class StiffnessSelector:
         if ch.k_l == self.current:
             self._streak_k, self._streak = None, 0
             return Decision(t_s, self.current, False, "current setting is best or tied", ch)
+        # the current setting is outside the tie band (or not allowed): go to the setting
+        # nearest to it among those well inside the band (the hysteresis)
+        inner = choose(
+            scores,
+            current=self.current,
+            tie_m=max(cfg.tie_m - cfg.hysteresis_m, 0.0),
+            max_failure_prob=cfg.max_failure_prob,
+        )
+        dest = Choice(inner.k_l, ch.best_k_l, ch.ties, ch.admissible, ch.scores)
         if cur is None or cur.failure_prob > cfg.max_failure_prob:
             return self._change(
-                t_s, ch, "current setting not a candidate or breaks the failure bound"
+                t_s, dest, "current setting not a candidate or breaks the failure bound"
             )
-        if self._streak_k == ch.k_l:
+        if self._streak_k == dest.k_l:
             self._streak += 1
         else:
-            self._streak_k, self._streak = ch.k_l, 1
-        gain = ch.score(ch.best_k_l).expected_apex_m - cur.expected_apex_m
-        if gain <= cfg.tie_m + cfg.hysteresis_m:
-            return Decision(t_s, self.current, False, "gain within the hysteresis", ch)
+            self._streak_k, self._streak = dest.k_l, 1
         if t_s - self.t_changed_s < cfg.min_dwell_s:
             return Decision(t_s, self.current, False, "minimum dwell not over", ch)
         if self._streak < cfg.confirm:
             return Decision(t_s, self.current, False, "waiting for confirmation", ch)
-        return self._change(t_s, ch, "better setting")
+        return self._change(t_s, dest, "current setting not tied with the best")
 
     def _known(self, k: float) -> bool:
         return any(abs(k - s) <= 1e-9 * max(abs(k), 1.0) for s in self.config.settings)

@@ -1,0 +1,681 @@
+"""The ground estimator's process model: the exact solution of every mode for one leg (from the
+CasADi models) and the exact hybrid map of one episode, the sensors' view of a hop
+(``docs/estimator.md``).
+
+Per leg (:class:`LegModel`, built in batches by :func:`leg_models`), the affine modes
+``z' = A z + b`` of ``z = [x_b, v_b, x_t, v_t]``, with all matrices from
+:mod:`hasta_ctrl.model` (``hopper_model`` for the paper physics, ``robot_model`` for the robot
+physics, massless plate):
+
+* free (the toe off the ground; the paper's flight): a centre-of-mass parabola and a damped leg
+  oscillator about the tendon's rest length (``l - p`` retracted, ``l`` released),
+  ``z(s) = z0 + Tinv_0 (v_cm s + a s^2 / 2) + Tinv_1 a s + Re W (gamma (exp(lam s) - 1))``;
+* contact (the paper's stance): ``A = A0 + k_g A_k + d_g A_d`` (checked affine in the ground),
+  ``z(s) = z_eq + Re V diag(exp(lam s)) V^-1 (z0 - z_eq)``, ``z_eq = -A^-1 b``;
+* the massless plate (robot physics) while the toe is free: ``k_g r + d_g r' = 0``, so
+  ``r(s) = r0 exp(-kappa s)`` with ``kappa = k_g / d_g`` (checked against the model's free-mode
+  row); in contact ``r = x_t``, and the plate's force on the toe is ``F_g = -k_g x_t - d_g v_t``
+  (checked against the model's contact force).
+
+The episode map (:class:`EpisodeProgram`, :func:`episode_program`, :func:`evaluate`): from the
+state at the last airborne sample ``t_a`` before a touch onset to the sample ``t_close`` that
+ends the episode, a chain of phases in an order fixed by the data (the touch sensor's edges, the
+tendon's release and retraction at sample times, the leg's changes at given times). Each guard
+event (a contact start ``x_t - r = 0``, a contact end ``F_g = 0``, the paper's lift-off
+``x_b - x_t = l``) is solved by Newton's method on the closed form, started inside the sensor's
+edge interval; each known-time event ends its phase there. The map is exact where its events
+keep the data's order (a contact too short for the sensor to see is not in the data and not in
+the map).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "RETRACTED",
+    "RELEASED",
+    "LegModel",
+    "leg_models",
+    "EpisodeProgram",
+    "episode_program",
+    "evaluate",
+]
+
+RETRACTED, RELEASED = 0, 1
+#: Newton iterations for a guard event (from inside the edge interval it needs 3-4).
+NEWTON_ITERATIONS = 8
+#: A guard event is accepted when Newton's last step is below this [s].
+NEWTON_TOL_S = 1e-11
+#: A guard event further than this from the middle of its sensor interval is not the data's [s].
+MAX_EVENT_OFFSET_S = 0.05
+_W_C = np.array([-1.0, 0.0, 1.0, 0.0])  # c = l - (x_b - x_t) = l + w_c . z
+
+
+@dataclass(frozen=True)
+class LegKey:
+    """A leg: stiffness ``k_l`` [N/m], damping ``d_l`` [N s/m], energy input ``E_in`` [J]."""
+
+    k_l: float
+    d_l: float
+    E_in: float
+
+
+class LegModel:
+    """The exact mode solutions for one leg (see the module docstring); build with
+    :func:`leg_models`. ``physics`` is ``"paper"`` or ``"robot"``."""
+
+    def __init__(self, *, physics, l, p, key, flight, i, A0, Ak, Ad, b_contact, q_eq_released):
+        self.physics = physics
+        self.key = key
+        self.l = l
+        self.p = p
+        self.fl_T, self.fl_Tinv = flight.T[i], flight.Tinv[i]
+        self.fl_a, self.fl_q_eq = float(flight.a_cm[i]), flight.q_eq[i]
+        self.fl_lam, self.fl_W, self.fl_Vinv = flight.lam[i], flight.W[i], flight.Vinv_rel[i]
+        self.fl_q_eq_released = q_eq_released
+        self.A0, self.Ak, self.Ad = A0, Ak, Ad
+        self.b_contact = b_contact  # (RETRACTED, RELEASED) offsets of the contact mode
+        self.b_s = b_contact[RELEASED]  # the paper's stance offset
+        self._basis_view = FlightBasisView(flight, i)
+        self._flight_cache: dict = {}
+
+    # -- free (flight) --------------------------------------------------------------------
+    def flight(self, z: np.ndarray, tendon: int = RETRACTED) -> FlightPhase:
+        """The exact free phase from states ``z`` (n, 4), in a lean closed form."""
+        q_eq = self.fl_q_eq if tendon == RETRACTED else self.fl_q_eq_released
+        return FlightPhase(self, z, q_eq)
+
+    def flight_start(self, z: np.ndarray):
+        """The same phase with the simulator's own :class:`~hasta_ctrl.sim.modal.FlightBasis`
+        (a reference for tests)."""
+        return self._basis_view.start(z)
+
+    def flight_linear(self, s: np.ndarray):
+        """``(Phi, gamma)`` of the retracted free phase over offsets ``s`` (N,):
+        ``z(s) = Phi z0 + gamma``, shapes ``(N, 4, 4)`` and ``(N, 4)``."""
+        s = np.asarray(s, dtype=float)
+        # gamma(s) = z(s) from z0 = 0; column j of Phi(s) = z(s) from e_j minus gamma(s); the
+        # lean form is linear in z0, so both come from its terms evaluated once
+        T, Tinv, a = self.fl_T, self.fl_Tinv, self.fl_a
+        gamma_modes = -self.fl_q_eq @ self.fl_Vinv.T  # modes of z0 = 0 (y0 = 0)
+        e = np.expm1(self.fl_lam[None, :] * s[:, None])  # (N, modes)
+        poly = (0.5 * a * s * s)[:, None] * Tinv[:, 0] + (a * s)[:, None] * Tinv[:, 1]
+        gamma = poly + ((gamma_modes[None, :] * e) @ self.fl_W.T).real
+        # d z(s) / d z0 = I + Tinv_0 (d v_cm / d z0) s + Re W diag(e) Vinv T[2:]
+        G = self.fl_Vinv @ T[2:]  # (modes, 4): d gamma / d z0
+        Phi = np.eye(4)[None] + s[:, None, None] * (Tinv[:, 0][:, None] * T[1][None, :])[None]
+        Phi = Phi + np.einsum("im,nm,mj->nij", self.fl_W, e, G).real
+        return Phi, gamma
+
+    def uniform_flight(self, s: np.ndarray, noise_m: float):
+        """For offsets ``s = 0, dt, 2 dt, ...`` (no gap): the leg length's affine part and the
+        SVD compression ``(U, S V^T)`` of the whitened flight rows, cached per ``(dt, N)``;
+        ``None`` for any other offsets."""
+        n = len(s)
+        if n < 2 or s[0] != 0.0:
+            return None
+        dt = float(s[1])
+        if not dt > 0 or np.max(np.abs(s - dt * np.arange(n))) > 1e-9:
+            return None
+        key = (round(dt, 12), n, noise_m)
+        hit = self._flight_cache.get(key)
+        if hit is None:
+            if len(self._flight_cache) > 256:
+                self._flight_cache.clear()
+            Phi, gamma = self.flight_linear(dt * np.arange(n))
+            H = -(Phi[:, 0, :] - Phi[:, 2, :]) / noise_m
+            U, S, Vt = np.linalg.svd(H, full_matrices=False)
+            keep = S > S[0] * 1e-10
+            hit = (gamma[:, 0] - gamma[:, 2], U[:, keep], S[keep, None] * Vt[keep])
+            self._flight_cache[key] = hit
+        return hit
+
+    # -- contact (stance) ---------------------------------------------------------------
+    def contact_matrices(self, log_k, log_d):
+        """The contact mode's ``A`` (g, 4, 4) for the grounds ``exp(log_k), exp(log_d)``."""
+        kg = np.exp(np.asarray(log_k, dtype=float))[:, None, None]
+        dg = np.exp(np.asarray(log_d, dtype=float))[:, None, None]
+        return self.A0[None] + kg * self.Ak[None] + dg * self.Ad[None]
+
+    def stance(self, log_k, log_d, z0, tendon: int = RELEASED) -> StancePhase:
+        """The exact contact phase from ``z0`` (n, 4) on the grounds ``exp(log_k),
+        exp(log_d)`` (the paper's stance: ``tendon`` released)."""
+        rows, pick = _ground_rows(log_k, log_d)
+        A = self.contact_matrices(log_k[pick], log_d[pick])
+        return StancePhase(A, self.b_contact[tendon], z0, rows)
+
+
+class FlightBasisView:
+    """One leg's row of a batched :class:`~hasta_ctrl.sim.modal.FlightBasis` (tests' reference)."""
+
+    def __init__(self, basis, i: int):
+        self.basis, self.i = basis, i
+
+    def start(self, z):
+        return self.basis.start(np.full(len(z), self.i, dtype=int), z)
+
+
+def _ground_rows(log_k, log_d):
+    """Rows on the first row's ground (the state perturbations of a Jacobian) share its
+    eigendecomposition: ``(rows, pick)``, the distinct grounds ``pick`` and each row's one."""
+    same = (log_k == log_k[0]) & (log_d == log_d[0])
+    rows = np.where(same, 0, np.cumsum(~same))
+    pick = np.concatenate([[0], np.flatnonzero(~same)])
+    return rows, pick
+
+
+def leg_models(robot, legs, physics: str) -> list:
+    """:class:`LegModel` for each :class:`LegKey` in ``legs``, from one batched evaluation of
+    the CasADi model (``physics`` ``"paper"``: :func:`hasta_ctrl.model.affine_matrices`;
+    ``"robot"``: :func:`hasta_ctrl.model.robot_terms`, massless plate)."""
+    from hasta_ctrl.sim.modal import FlightBasis
+
+    legs = list(legs)
+    n = len(legs)
+    r = robot
+    grounds = ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (3e3, 40.0))
+    rows = []
+    for leg in legs:
+        for k_g, d_g in grounds:
+            row = [r.m_b, r.m_t, r.l, r.g, leg.k_l, leg.d_l, k_g, d_g, leg.E_in]
+            rows.append(row + ([0.0] if physics == "robot" else []))
+    theta = np.array(rows, dtype=float)
+    if physics == "robot":
+        from hasta_ctrl.model import robot_terms
+
+        t = robot_terms(theta)
+        A_f = t["free_retracted_A"][:, :4, :4]
+        b_f = t["free_retracted_b"][:, :4]
+        b_fr = t["free_released_b"][:, :4]
+        A_c = t["contact_released_A"][:, :4, :4]
+        b_c = (t["contact_retracted_b"][:, :4], t["contact_released_b"][:, :4])
+        _check_robot_structure(t, theta)
+    else:
+        from hasta_ctrl.model import affine_matrices
+
+        A_f, b_f, A_s, b_s = affine_matrices(theta)
+        b_fr = None
+        A_c = A_s
+        b_c = (None, b_s)
+    A_c = A_c.reshape(n, 4, 4, 4)
+    A0, Ak, Ad = A_c[:, 0], A_c[:, 1] - A_c[:, 0], A_c[:, 2] - A_c[:, 0]
+    first = np.arange(n) * 4
+    for i in range(n):
+        # the contact mode is affine in (k_g, d_g) with a fixed b (a guard on model edits)
+        aff = np.allclose(A_c[i, 3], A0[i] + 3e3 * Ak[i] + 40.0 * Ad[i], rtol=1e-12, atol=1e-9)
+        for b in b_c:
+            if b is not None:
+                aff &= bool(np.array_equal(b[4 * i : 4 * i + 4], np.repeat(b[None, 4 * i], 4, 0)))
+        if not aff:  # pragma: no cover - a guard on future model edits
+            raise AssertionError("the contact mode is not affine in (k_g, d_g) with a fixed b")
+    m_b = np.full(n, r.m_b)
+    m_t = np.full(n, r.m_t)
+    flight = FlightBasis(A_f[first], b_f[first], m_b, m_t)
+    released = FlightBasis(A_f[first], b_fr[first], m_b, m_t) if b_fr is not None else None
+    out = []
+    for i, leg in enumerate(legs):
+        if not flight.ok[i] or (released is not None and not released.ok[i]):
+            raise ValueError(f"the flight mode of {leg} cannot be solved: {flight.reason[i]}")
+        j = first[i]
+        b_ret = b_c[RETRACTED][j] if b_c[RETRACTED] is not None else None
+        out.append(
+            LegModel(
+                physics=physics,
+                l=r.l,
+                p=math.sqrt(2.0 * leg.E_in / leg.k_l),
+                key=leg,
+                flight=flight,
+                i=i,
+                A0=A0[i],
+                Ak=Ak[i],
+                Ad=Ad[i],
+                b_contact=(b_ret, b_c[RELEASED][j]),
+                q_eq_released=released.q_eq[i] if released is not None else None,
+            )
+        )
+    return out
+
+
+def _check_robot_structure(t, theta) -> None:
+    """The robot model's plate and contact force are what the map assumes (massless plate):
+    free ``r' = -(k_g / d_g) r``, contact force ``-k_g x_t - d_g v_t``, the tendon changing only
+    ``b`` (a guard on model edits, at the test ground ``(3e3, 40)``)."""
+    j = np.arange(3, len(theta), 4)
+    k_g, d_g = theta[j, 6], theta[j, 7]
+    plate = t["free_retracted_A"][j, 4, 4]
+    force = t["contact_force_released_w"][j]
+    want = np.zeros_like(force)
+    want[:, 2], want[:, 3] = -k_g, -d_g
+    ok = (
+        np.allclose(plate, -k_g / d_g, rtol=1e-12)
+        and np.allclose(force, want, rtol=1e-12, atol=0)
+        and np.allclose(t["contact_force_retracted_w"][j], want, rtol=1e-12, atol=0)
+        and np.array_equal(t["contact_retracted_A"], t["contact_released_A"])
+        and np.array_equal(t["free_retracted_A"], t["free_released_A"])
+    )
+    if not ok:  # pragma: no cover - a guard on future model edits
+        raise AssertionError("the robot model's plate or contact force is not the map's")
+
+
+class FlightPhase:
+    """The free phase of :class:`~hasta_ctrl.sim.modal.FlightBasis` written from its start
+    state: with ``y = T z`` (centre of mass and leg) and the leg modes ``gamma = V^-1 (q - q_eq)``,
+    ``z(s) = z0 + Tinv_0 (v_cm s + a s^2 / 2) + Tinv_1 a s + Re W (gamma (exp(lam s) - 1))``,
+    exact at ``s = 0`` and a handful of array operations per evaluation."""
+
+    def __init__(self, m: LegModel, z0: np.ndarray, q_eq: np.ndarray):
+        self.m = m
+        self.z0 = z0
+        y0 = z0 @ m.fl_T.T
+        self.v_cm = y0[:, 1]
+        self.gamma = (y0[:, 2:] - q_eq) @ m.fl_Vinv.T  # (n, modes)
+        self.ok = np.isfinite(z0).all(axis=1)
+
+    def state(self, s: np.ndarray) -> np.ndarray:
+        m = self.m
+        poly = (self.v_cm * s + 0.5 * m.fl_a * s * s)[:, None] * m.fl_Tinv[:, 0]
+        poly = poly + (m.fl_a * s)[:, None] * m.fl_Tinv[:, 1]
+        modal = ((self.gamma * np.expm1(m.fl_lam * s[:, None])) @ m.fl_W.T).real
+        return self.z0 + poly + modal
+
+    def rate(self, s: np.ndarray) -> np.ndarray:
+        """``dz/ds`` at one time per row."""
+        m = self.m
+        poly = (self.v_cm + m.fl_a * s)[:, None] * m.fl_Tinv[:, 0] + m.fl_a * m.fl_Tinv[:, 1]
+        modal = ((self.gamma * m.fl_lam * np.exp(m.fl_lam * s[:, None])) @ m.fl_W.T).real
+        return poly + modal
+
+    def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
+        """``w . z(s) + offset`` at times ``s`` (n, k)."""
+        m = self.m
+        w0, w1 = w @ m.fl_Tinv[:, 0], w @ m.fl_Tinv[:, 1]
+        a = self.gamma * (w @ m.fl_W)[None, :]  # (n, modes)
+        e = np.expm1(m.fl_lam[None, None, :] * s[:, :, None])
+        poly = (self.v_cm[:, None] * s + 0.5 * m.fl_a * s * s) * w0 + m.fl_a * s * w1
+        return (self.z0 @ w + offset)[:, None] + poly + (e * a[:, None, :]).real.sum(axis=2)
+
+
+def contact_bases(A: np.ndarray, bs) -> list:
+    """Eigendecompositions of contact matrices ``A`` (g, 4, 4) in one batch, and the
+    equilibria ``z_eq = -A^-1 b`` for each offset of ``bs`` (each ``(4,)`` or ``(g, 4)``):
+    ``[(lam, V, Vinv, [z_eq, ...])]`` (a list of one, for symmetry with the batched use)."""
+    lam, V = np.linalg.eig(A)
+    Vinv = np.linalg.inv(V)
+    z_eq = [-np.linalg.solve(A, np.broadcast_to(b, (len(A), 4))[..., None])[..., 0] for b in bs]
+    return [(lam, V, Vinv, z_eq)]
+
+
+class StancePhase:
+    """``z(s) = z_eq + Re V diag(exp(lam s)) V^-1 (z0 - z_eq)`` for a batch of contact matrices
+    (the closed form of :class:`hasta_ctrl.sim.modal.StanceBasis`, without its batch
+    bookkeeping: the filter evaluates a handful of nearby grounds many times per stance).
+    ``ok`` flags rows that are finite and decaying."""
+
+    def __init__(self, A, b, z0: np.ndarray, rows: np.ndarray, basis=None):
+        """``A`` (g, 4, 4) distinct contact matrices, ``rows`` (n,) the matrix of each start
+        state ``z0`` (n, 4); ``basis``: their ``(lam, V, Vinv, z_eq)`` if already known
+        (:func:`contact_bases`), else computed here."""
+        n = len(z0)
+        with np.errstate(all="ignore"):
+            try:
+                lam, V, Vinv, z_eq = basis if basis is not None else contact_bases(A, [b])[0]
+                self.lam, self.z_eq = lam[rows], z_eq[0][rows]
+                gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
+                V = V[rows]
+            except np.linalg.LinAlgError:
+                self.lam = np.full((n, 4), np.nan + 0j)
+                self.z_eq = np.full((n, 4), np.nan)
+                V = np.full((n, 4, 4), np.nan + 0j)
+                gamma = np.full((n, 4), np.nan + 0j)
+            self.C = V * gamma[:, None, :]  # column i: V_i gamma_i
+        self.ok = (
+            np.isfinite(self.C).all(axis=(1, 2))
+            & np.isfinite(self.z_eq).all(axis=1)
+            & (self.lam.real < 0).all(axis=1)
+        )
+        # A conjugate pair contributes 2 Re(a e^{lam s}) of its upper member: fold the pairs
+        # (half the exponentials in values()).
+        weight = np.where(self.lam.imag > 0, 2.0, np.where(self.lam.imag < 0, 0.0, 1.0))
+        order = np.argsort(weight == 0, axis=1, kind="stable")
+        m = max(int((weight > 0).sum(axis=1).max()), 1)
+        rows = np.arange(len(weight))[:, None]
+        self._order, self._w = order[:, :m], weight[rows, order[:, :m]]
+        self._lam = self.lam[rows, self._order]
+
+    def state(self, s: np.ndarray) -> np.ndarray:
+        e = np.exp(self.lam * s[:, None])
+        return self.z_eq + np.einsum("nij,nj->ni", self.C, e).real
+
+    def rate(self, s: np.ndarray) -> np.ndarray:
+        """``dz/ds`` at one time per row."""
+        e = self.lam * np.exp(self.lam * s[:, None])
+        return np.einsum("nij,nj->ni", self.C, e).real
+
+    def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
+        """``w . z(s) + offset`` at times ``s`` (n, k)."""
+        a = w @ self.C  # (n, 4): the functional's modal coefficients
+        a = a[np.arange(len(a))[:, None], self._order] * self._w
+        e = np.exp(self._lam[:, None, :] * s[:, :, None])
+        return (self.z_eq @ w + offset)[:, None] + (e * a[:, None, :]).real.sum(axis=2)
+
+
+# ------------------------------------------------------------------------------ episodes
+#: Step kinds: guard events (``start``: contact start; ``end``: robot contact end ``F_g = 0``;
+#: ``lift``: the paper's lift-off ``x_b - x_t = l``; ``timer``: the paper's robot-guards lift-off
+#: at the touchdown plus the delay) and known-time events (``release``, ``retract``, ``leg``).
+GUARDS = ("start", "end", "lift", "timer")
+
+
+@dataclass(frozen=True)
+class Step:
+    """One event of an episode: ``kind`` (see :data:`GUARDS`), the known time ``t`` (NaN for
+    guards), the sensor's interval ``(lo, hi]`` of a guard event, its pseudo-measurement index
+    ``edge`` (-1: none) and, for ``leg``, the new leg's index."""
+
+    kind: str
+    t: float = math.nan
+    lo: float = math.nan
+    hi: float = math.nan
+    edge: int = -1
+    leg: int = -1
+
+
+@dataclass(frozen=True)
+class EpisodeProgram:
+    """The data-ordered chain of one episode (see the module docstring): the physics, the
+    start ``t_a`` and end ``t_close``, the steps, the legs (``legs[i]`` a :class:`LegModel`;
+    ``leg0`` the one at ``t_a``), the compression sample times ``ts``, the edges' intervals
+    (``edges``: ``(lo, hi)`` per pseudo-measurement, the touchdown first), the index of the
+    edge that ends the last contact (``end_edge``, -1 if none), the tendon's delay and, for the
+    robot physics, the time ``t_plate`` at which the state's plate height is given."""
+
+    physics: str
+    t_a: float
+    t_close: float
+    steps: tuple
+    legs: tuple
+    leg0: int
+    ts: np.ndarray
+    edges: tuple
+    end_edge: int
+    delay_s: float
+    t_plate: float
+
+    @property
+    def n_z(self) -> int:
+        return 5 if self.physics == "robot" else 4
+
+
+def episode_program(
+    *,
+    physics: str,
+    robot_guards: bool,
+    delay_s: float,
+    t_a: float,
+    t_b: float,
+    times,
+    touch,
+    ts,
+    t_close: float,
+    t_retract: float,
+    legs: list,
+    t_plate: float = math.nan,
+):
+    """The chain of one episode, or a string saying why the data cannot be ordered.
+
+    ``times``, ``touch``: every sample of the episode (from the touch onset ``t_b`` on, before
+    ``t_close``); ``ts`` the ones with a compression; ``legs``: ``(t_from, LegModel)`` pieces in
+    time order, the first covering ``t_a``; ``t_retract``: the retraction's time (robot physics:
+    the first sample at or after ``t_b + delay_s``)."""
+    times = list(times)
+    touch = [bool(x) for x in touch]
+    edges = [(t_a, t_b, "start")]
+    for j in range(1, len(times)):
+        if touch[j] != touch[j - 1]:
+            edges.append((times[j - 1], times[j], "start" if touch[j] else "end"))
+    if touch[-1]:
+        edges.append((times[-1], t_close, "end"))
+    if physics == "paper":
+        if len(edges) != 2 and not robot_guards:
+            return "the touch sensor went off and on within a stance (not the paper physics)"
+        if robot_guards:
+            # the contact ends with the retraction, inside (t_a + d, t_b + d]: no measurement
+            edges = edges[:1]
+            events = [
+                Step("start", lo=t_a, hi=t_b, edge=0),
+                Step("timer", lo=t_a + delay_s, hi=t_b + delay_s),
+            ]
+        else:
+            events = [
+                Step("start", lo=t_a, hi=t_b, edge=0),
+                Step("lift", lo=edges[1][0], hi=edges[1][1], edge=1),
+            ]
+        known = []
+    else:
+        events = [Step(kind, lo=lo, hi=hi, edge=i) for i, (lo, hi, kind) in enumerate(edges)]
+        known = [Step("release", t=t_b), Step("retract", t=t_retract)]
+    leg_list = [m for _, m in legs]
+    for i, (t_from, _m) in enumerate(legs[1:], start=1):
+        if t_a < t_from < t_close:
+            known.append(Step("leg", t=t_from, leg=i))
+    known.sort(key=lambda s: (s.t, s.kind != "release"))
+    steps = []
+    i = j = 0
+    while i < len(events) or j < len(known):
+        if j == len(known) or (i < len(events) and events[i].hi <= known[j].t):
+            steps.append(events[i])
+            i += 1
+        elif i == len(events) or known[j].t <= events[i].lo:
+            steps.append(known[j])
+            j += 1
+        else:
+            what = "tendon switch" if known[j].kind != "leg" else "leg change"
+            return (
+                f"a {what} at t = {known[j].t:.4f} s falls inside a touch edge's sample "
+                "interval: the order of the two is unknown"
+            )
+    # the mode sequence the steps imply must be the physics'
+    contact, tendon = False, RETRACTED
+    for s in steps:
+        if s.kind == "start":
+            if contact:
+                return "a contact start while in contact"  # pragma: no cover - by construction
+            contact = True
+            if physics == "paper":
+                tendon = RELEASED
+        elif s.kind in ("end", "lift", "timer"):
+            contact = False
+            if physics == "paper":
+                tendon = RETRACTED
+        elif s.kind == "release":
+            if tendon == RELEASED:
+                return "a release while released"  # pragma: no cover - by construction
+            tendon = RELEASED
+        elif s.kind == "retract":
+            tendon = RETRACTED
+    if contact or tendon != RETRACTED:
+        return "the episode does not end in flight with the tendon retracted"
+    end_edge = -1
+    for s in steps:
+        if s.kind in ("end", "lift") and s.edge >= 0:
+            end_edge = s.edge
+    return EpisodeProgram(
+        physics=physics,
+        t_a=float(t_a),
+        t_close=float(t_close),
+        steps=tuple(steps),
+        legs=tuple(leg_list),
+        leg0=0,
+        ts=np.asarray(ts, dtype=float),
+        edges=tuple((lo, hi) for lo, hi, _ in edges),
+        end_edge=end_edge,
+        delay_s=float(delay_s),
+        t_plate=float(t_plate),
+    )
+
+
+def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
+    """The contact bases of every leg the episode is in contact with, for the grounds given,
+    from one batched eigendecomposition: ``{leg index: (lam, V, Vinv, (z_eq retracted,
+    z_eq released))}`` (``z_eq`` NaN for a tendon state the physics has not)."""
+    contact, legs = False, set()
+    leg_i = prog.leg0
+    for st in prog.steps:
+        if contact:
+            legs.add(leg_i)
+        if st.kind == "start":
+            contact = True
+        elif st.kind in ("end", "lift", "timer"):
+            contact = False
+        elif st.kind == "leg":
+            leg_i = st.leg
+    if contact:
+        legs.add(leg_i)
+    legs = sorted(legs)
+    if not legs:
+        return {}
+    g = len(log_k)
+    A = np.concatenate([prog.legs[i].contact_matrices(log_k, log_d) for i in legs])
+    nan = np.full(4, np.nan)
+    b = [
+        np.concatenate([np.broadcast_to(_or(prog.legs[i].b_contact[t], nan), (g, 4)) for i in legs])
+        for t in (RETRACTED, RELEASED)
+    ]
+    lam, V, Vinv, z_eq = contact_bases(A, b)[0]
+    out = {}
+    for j, i in enumerate(legs):
+        sl = slice(j * g, (j + 1) * g)
+        out[i] = (lam[sl], V[sl], Vinv[sl], (z_eq[0][sl], z_eq[1][sl]))
+    return out
+
+
+def _or(x, default):
+    return default if x is None else x
+
+
+def evaluate(prog: EpisodeProgram, W: np.ndarray):
+    """The episode map for each row of ``W`` (m, n_w): ``w = [x_b, v_b, x_t, v_t, (r),
+    log k_g, log d_g]`` with the hopper's state at ``t_a`` and (robot physics) the plate height
+    at ``t_plate``. Returns ``(c, ev, z_close, ok, t_touchdown, t_end)``: the compressions at
+    ``prog.ts`` (m, k), the guard events' times at the edges (m, n_edges), the state
+    ``[x_b, v_b, x_t, v_t, (r)]`` at ``t_close``, a validity mask (finite, events solved and in
+    order), the touchdown and the last contact end."""
+    with np.errstate(all="ignore"):
+        return _evaluate(prog, W)
+
+
+def _evaluate(prog: EpisodeProgram, W: np.ndarray):
+    n = W.shape[0]
+    nz = prog.n_z
+    robot = prog.physics == "robot"
+    lk, ld = W[:, nz], W[:, nz + 1]
+    k_g, d_g = np.exp(lk), np.exp(ld)
+    kappa = np.exp(lk - ld)
+    z = W[:, :4].copy()
+    r = W[:, 4] * np.exp(-kappa * (prog.t_a - prog.t_plate)) if robot else np.zeros(n)
+    cur = np.full(n, prog.t_a)
+    ts = prog.ts
+    c = np.full((n, len(ts)), np.nan)
+    ev = np.full((n, len(prog.edges)), np.nan)
+    ok = np.isfinite(W).all(axis=1)
+    t_td = np.full(n, np.nan)
+    t_end = np.full(n, np.nan)
+    contact, tendon, leg_i = False, RETRACTED, prog.leg0
+    rows, pick = _ground_rows(lk, ld)
+    bases = _contact_segments(prog, lk[pick], ld[pick])
+
+    def phase():
+        leg = prog.legs[leg_i]
+        if not contact:
+            return leg.flight(z, tendon)
+        lam, V, Vinv, z_eqs = bases[leg_i]
+        return StancePhase(None, None, z, rows, basis=(lam, V, Vinv, [z_eqs[tendon]]))
+
+    def newton(ph, kind, s, r0):
+        """Newton on the guard of ``kind`` in phase ``ph`` from offsets ``s``."""
+        good = np.ones(n, dtype=bool)
+        for _ in range(NEWTON_ITERATIONS):
+            zz, dz = ph.state(s), ph.rate(s)
+            if kind == "start":
+                rr = r0 * np.exp(-kappa * s) if robot else 0.0
+                g, gp = zz[:, 2] - rr, dz[:, 2] + (kappa * rr if robot else 0.0)
+            elif kind == "end":
+                g = -k_g * zz[:, 2] - d_g * zz[:, 3]
+                gp = -k_g * dz[:, 2] - d_g * dz[:, 3]
+            else:  # lift: x_b - x_t - l
+                g, gp = zz[:, 0] - zz[:, 2] - prog.legs[0].l, dz[:, 0] - dz[:, 2]
+            gp = np.where(np.abs(gp) > 1e-9, gp, np.where(gp < 0, -1e-9, 1e-9))
+            step = np.clip(g / gp, -5e-3, 5e-3)
+            s = s - step
+            good = np.abs(step) <= NEWTON_TOL_S
+            if good.all():
+                break
+        return s, good
+
+    def advance(ph, T):
+        """Fill the samples in [cur, T) from ``ph`` and move the state to ``T``."""
+        nonlocal z, r
+        j0 = int(np.searchsorted(ts, np.nanmin(cur), side="left"))
+        j1 = int(np.searchsorted(ts, np.nanmax(T), side="left"))
+        if j1 > j0:
+            tw = ts[j0:j1]
+            S = tw[None, :] - cur[:, None]
+            mask = (S >= 0) & (tw[None, :] < T[:, None])
+            vals = ph.values(_W_C, prog.legs[0].l, np.where(mask, S, 0.0))
+            c[:, j0:j1] = np.where(mask, vals, c[:, j0:j1])
+        s = T - cur
+        zz = ph.state(s)
+        if contact:
+            r = zz[:, 2].copy()
+        elif robot:
+            r = r * np.exp(-kappa * s)
+        z = zz
+
+    for st in prog.steps:
+        ph = phase()
+        if isinstance(ph, StancePhase):
+            ok &= ph.ok
+        if st.kind == "timer":
+            T = t_td + prog.delay_s
+        elif st.kind in GUARDS:
+            mid = 0.5 * (st.lo + st.hi)
+            s, good = newton(ph, st.kind, np.maximum(mid - cur, 0.0), r)
+            T = cur + s
+            ok &= good & (np.abs(T - mid) < MAX_EVENT_OFFSET_S)
+        else:
+            T = np.full(n, st.t)
+        # A point whose event falls on the other side of a known-time event (e.g. a touchdown
+        # after the release sample) is not in the data's order: its phase between the two
+        # runs backwards (the closed form at a negative duration), which continues the map
+        # analytically across the boundary instead of breaking it.
+        advance(ph, T)
+        cur = T
+        if st.edge >= 0:
+            ev[:, st.edge] = T
+        if st.kind == "start":
+            contact = True
+            if np.isnan(t_td).all():
+                t_td = T.copy()
+            if not robot:
+                tendon = RELEASED
+        elif st.kind in ("end", "lift", "timer"):
+            contact = False
+            t_end = T.copy()
+            if not robot:
+                tendon = RETRACTED
+        elif st.kind == "release":
+            tendon = RELEASED
+        elif st.kind == "retract":
+            tendon = RETRACTED
+        elif st.kind == "leg":
+            leg_i = st.leg
+    ph = phase()
+    advance(ph, np.full(n, prog.t_close))
+    z_close = np.column_stack([z, r]) if robot else z
+    ok &= np.isfinite(c).all(axis=1) & np.isfinite(z_close).all(axis=1)
+    ok &= np.isfinite(ev).all(axis=1)
+    return c, ev, z_close, ok, t_td, t_end
