@@ -140,12 +140,24 @@ def test_online_selector_dwell_confirmation_and_hysteresis(table):
     assert d.t_s >= 3.0  # not before the dwell
     assert "minimum dwell not over" in reasons
     assert sel.step(soft, cov, d.t_s + 0.5).reason == "current setting is best or tied"
-    # a gain inside the tie band plus hysteresis never moves the leg
-    near = _ground_where(table, lambda a: 1.05e-3 < a.max() - a[0] < 1.45e-3)
+    # a setting inside the tie band is kept, however close to its edge
+    inside = _ground_where(table, lambda a: 0.6e-3 < a.max() - a[0] < 0.95e-3)
     sel2 = StiffnessSelector(cfg, table, current=3351.0)
     for t in range(10):
-        d = sel2.step(near, cov, 10.0 + t)
-        assert not d.changed and d.reason == "gain within the hysteresis"
+        d = sel2.step(inside, cov, 10.0 + t)
+        assert not d.changed and d.reason == "current setting is best or tied"
+    # one just outside it is left (after the confirmation), for a setting well inside the band:
+    # its apex within tie_m - hysteresis_m of the best, so it has to drift by more than the
+    # hysteresis before it is left in turn
+    near = _ground_where(table, lambda a: 1.05e-3 < a.max() - a[0] < 1.45e-3)
+    sel2 = StiffnessSelector(cfg, table, current=3351.0)
+    first = sel2.step(near, cov, 10.0)
+    assert not first.changed and first.reason == "waiting for confirmation"
+    d = sel2.step(near, cov, 11.0)
+    assert d.changed and d.reason == "current setting not tied with the best"
+    best = d.choice.score(d.choice.best_k_l).expected_apex_m
+    assert best - d.choice.score(d.k_l).expected_apex_m <= 0.5e-3
+    assert sel2.step(near, cov, 12.0).reason == "current setting is best or tied"
     # a current setting that breaks the failure bound is left at once, dwell or not
     fail = None
     for i, lk in enumerate(table.log_k_g):
