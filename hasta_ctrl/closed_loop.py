@@ -64,6 +64,7 @@ HOP_COLUMNS = (
     "hop",
     "t_s",
     "t_end_s",
+    "t_touchdown_s",
     "apex_m",
     "k_g_true",
     "d_g_true",
@@ -298,6 +299,7 @@ class ClosedLoop:
         self.switch_times: list = []
         self._next_spell = 1
         self._t_last_hop = cfg.t0_s
+        self._t_touchdown = math.nan
         self._samples = {
             k: [] for k in ("t_s", "touch", "leg_compression_m", "compression_true_m", "k_l_actual")
         }
@@ -309,7 +311,9 @@ class ClosedLoop:
         cfg = self.config
         plant = self.plant
         t = cfg.t0_s + self.k * cfg.period_s
-        plant.advance_to(t)
+        for e in plant.advance_to(t).events:
+            if e.kind == "touchdown":
+                self._t_touchdown = e.t_s
         if self.k > 0 and self.bellows.step(cfg.period_s):
             plant.set_leg(k_l=self.bellows.k_l, E_in=cfg.E_in)
             if self.estimator is not None:
@@ -358,6 +362,14 @@ class ClosedLoop:
         self.t = t
         self.k += 1
 
+    def set_leg_now(self, k_l: float) -> None:
+        """An instant leg change at the current tick, bypassing the bellows (a synthetic log's
+        leg per spell): the plant, the bellows' stiffness and setpoint, and the estimator."""
+        self.plant.set_leg(k_l=k_l, E_in=self.config.E_in)
+        self.bellows.k_l = self.bellows.target = float(k_l)
+        if self.estimator is not None:
+            self.estimator.set_leg(k_l=k_l, t_s=self.t)
+
     def _start_hop(self, t: float) -> None:
         if self.rows:
             self.rows[-1]["t_end_s"] = t
@@ -369,6 +381,7 @@ class ClosedLoop:
                 "hop": self.hop,
                 "t_s": t,
                 "t_end_s": math.nan,
+                "t_touchdown_s": self._t_touchdown,
                 "apex_m": math.nan,
                 "k_g_true": k_g,
                 "d_g_true": d_g,

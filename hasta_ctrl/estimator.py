@@ -116,6 +116,9 @@ ESTIMATE_COLUMNS = (
 )
 
 _SQRT12 = math.sqrt(12.0)
+#: A ground prior narrower than this (sd of log k_g, log d_g) is tested for a change at its own
+#: linearization; a broader one (the map not linear over it) at the MAP's.
+TIGHT_LOG_SD = (0.01, 0.03)
 
 
 @dataclass(frozen=True)
@@ -863,11 +866,16 @@ class GroundEstimator:
             r = y - hi
             return float(d @ P0inv() @ d + r @ r)
 
+        # the ground's prior is tight when the map is linear over it; a broad one (after a
+        # first stance) is tested at the MAP's linearization instead of the prior's
+        tight = P0[nz, nz] <= TIGHT_LOG_SD[0] ** 2 and P0[nz + 1, nz + 1] <= TIGHT_LOG_SD[1] ** 2
+
         def run(x0_, P0_, start, test=False):
             """Iterated EKF from the prior ``(x0_, P0_)``, starting the iterations at
             ``start``; returns ``(x, P, evaluation, nis, iterations, dof, map_cost)``, or with
-            ``test`` ``("change", nis)`` as soon as the first linearization's innovation fails
-            the change test (no point iterating towards the old ground)."""
+            ``test`` ``("change", nis)`` when the innovation fails the change test: at once
+            when the first linearization's (at the prior) fails and the prior is tight (no
+            point iterating towards the old ground), else at the last linearization."""
             from filterpy.kalman import update
 
             P0inv = _Lazy(lambda: np.linalg.pinv(P0_, hermitian=True))
@@ -878,6 +886,7 @@ class GroundEstimator:
             J = _Lazy(lambda x=xi, h=ev[0]: cost(x, h, x0_, P0inv))  # only to halve a step
             nis, P_new, dof = math.nan, None, 0
             iterations = 0
+            suspect = False
             while iterations < cfg.max_iterations:
                 iterations += 1
                 h, Hj, *_ = ev
@@ -885,10 +894,14 @@ class GroundEstimator:
                 dof = len(z)
                 nu = z - Hc @ x0_
                 S = Hc @ P0_ @ Hc.T + np.eye(dof)
-                if iterations == 1:  # the innovation of the linearization at the prior
+                if iterations == 1 or suspect:  # the innovation of this linearization
                     nis = float(nu @ np.linalg.solve(S, nu))
                     if test and nis > self._threshold(dof):
-                        return ("change", nis)
+                        if tight or iterations > 1 and not suspect:
+                            return ("change", nis)
+                        suspect = True  # a broad prior: test again nearer the MAP
+                    elif suspect:
+                        suspect = False
                 x_new, P_new = update(x0_, P0_, z, np.eye(dof), Hc)
                 step = x_new - xi
                 sd = np.sqrt(np.maximum(np.diag(P_new), 1e-300))
@@ -913,6 +926,8 @@ class GroundEstimator:
                     break  # xi is the minimum to within rounding
                 xi = xi + step
                 ev, J = ev_new, _Lazy(lambda v=J_new: v)
+            if suspect:
+                return ("change", nis)
             if P_new is None:
                 return None
             return xi, P_new, ev, nis, iterations, dof, J

@@ -31,7 +31,7 @@ the map).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -404,6 +404,8 @@ class EpisodeProgram:
     end_edge: int
     delay_s: float
     t_plate: float
+    #: the last solved time of each guard event (first row), the next evaluation's start
+    warm: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def n_z(self) -> int:
@@ -635,7 +637,7 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             r = r * np.exp(-kappa * s)
         z = zz
 
-    for st in prog.steps:
+    for i_step, st in enumerate(prog.steps):
         ph = phase()
         if isinstance(ph, StancePhase):
             ok &= ph.ok
@@ -643,9 +645,12 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             T = t_td + prog.delay_s
         elif st.kind in GUARDS:
             mid = 0.5 * (st.lo + st.hi)
-            s, good = newton(ph, st.kind, np.maximum(mid - cur, 0.0), r)
+            start = prog.warm.get(i_step, mid)  # nearby points: the last solution is close
+            s, good = newton(ph, st.kind, np.maximum(start - cur, 0.0), r)
             T = cur + s
             ok &= good & (np.abs(T - mid) < MAX_EVENT_OFFSET_S)
+            if ok[0]:
+                prog.warm[i_step] = float(T[0])
         else:
             T = np.full(n, st.t)
         # A point whose event falls on the other side of a known-time event (e.g. a touchdown

@@ -3,14 +3,19 @@
 The physics is pluggable (:class:`Physics`): anything that runs hops exactly from a flight
 state and returns the phases it went through (:class:`Segment`, each with the exact state at
 any time inside it). :class:`PaperPhysics` is the paper's model (``docs/model.md``), solved with
-the simulator's own closed-form phases and certified guard searches; the robot physics (contact
-and tendon as separate modes) can be plugged in the same way later.
+the simulator's own closed-form phases and certified guard searches. :class:`RobotPhysics`
+(contact and tendon as separate modes, the relaxing plate) samples itself: it is the plant
+(:class:`hasta_ctrl.sim.plant.Plant`) driven by the robot's own controller on the sample grid
+(:mod:`hasta_ctrl.closed_loop`: release at the touch-onset sample, retraction at the first sample
+``liftoff_delay_s`` later), so a robot-physics log is what the robot itself would record.
 
-The sensor model (``docs/estimator.md``): samples at ``rate_hz`` on the grid ``t_j = j / rate``;
-``touch`` = 1 while the toe is in contact, ``leg_compression_m = l - (x_b - x_t)`` plus Gaussian
-noise of standard deviation ``noise_m`` (0.3 mm by default). A terrain change happens between two
-hops: the next ground is simulated from the exact state at the end of the last stance on the old
-one (its lift-off), so the run is continuous across the change.
+The sensor model (``docs/estimator.md``): samples at ``rate_hz`` on the grid ``t_j = j / rate``
+(robot physics: the control grid ``t_k = k * (1 / rate)``); ``touch`` = 1 while the toe is in
+contact, ``leg_compression_m = l - (x_b - x_t)`` plus Gaussian noise of standard deviation
+``noise_m`` (0.3 mm by default). A terrain change happens between two hops: the next ground is
+simulated from the exact state at the end of the last stance on the old one (paper physics: its
+lift-off; robot physics: the first sample after its retraction with the toe in the air), so the
+run is continuous across the change.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ __all__ = [
     "PhysicsRun",
     "Physics",
     "PaperPhysics",
+    "RobotPhysics",
     "GroundSpell",
     "SyntheticLog",
     "sample_segments",
@@ -165,6 +171,92 @@ class PaperPhysics:
 
 
 @dataclass(frozen=True)
+class RobotPhysics:
+    """The robot physics (``docs/model.md``) as the robot runs it: the plant with the robot's
+    controller on the sample grid (:class:`hasta_ctrl.closed_loop.ClosedLoop` without estimator
+    or selector, the leg fixed per spell), ``liftoff_delay_s`` the tendon's timer,
+    ``plate_mass_kg`` the plate's mass (0: massless, what the estimator models). A spell's
+    ``hops`` counts its stances (touchdowns); a spell's leg, if given, is set at the change
+    (instantly, not through the bellows). Its hop records: the plant's touchdown, first contact
+    end (``t_liftoff_s``), apex (from this touchdown to the next) and the ground; the log ends
+    at the sample that closes the last stance, whose record has only its touchdown and ground
+    (its apex comes after the end)."""
+
+    liftoff_delay_s: float = 0.150
+    plate_mass_kg: float = 0.0
+    robot_guards = None  # (the paper physics' option; recorded in SyntheticLog.meta)
+
+    def sampled_run(self, spells, params, *, rate_hz: float, noise_m: float, seed):
+        """Run ``spells`` (:class:`GroundSpell`, with ``params(spell)`` their HopParams) and
+        sample every control tick: ``(t_s, touch, noisy, exact, hops, switches, status)``."""
+        from hasta_ctrl.closed_loop import ClosedLoop, LoopConfig, Terrain
+
+        first = params(spells[0])
+        starts, total = [], 0
+        for sp in spells:
+            starts.append(total + 1)
+            total += sp.hops
+        terrain = Terrain(tuple((h, sp.k_g, sp.d_g) for h, sp in zip(starts, spells, strict=True)))
+        cfg = LoopConfig(
+            physics="robot",
+            k_l0=first.leg.k_l,
+            d_l=first.leg.d_l,
+            E_in=first.E_in,
+            h0=first.h0,
+            period_s=1.0 / rate_hz,
+            liftoff_delay_s=self.liftoff_delay_s,
+            noise_m=noise_m,
+            seed=0 if seed is None else int(seed),
+            robot=first.robot,
+        )
+        loop = ClosedLoop(cfg, terrain, plate_mass_kg=self.plate_mass_kg)
+        from hasta_ctrl.closed_loop import STUCK_S
+        from hasta_ctrl.sim.plant import PlantError
+
+        status = "ok"
+        n_switch = 0
+        try:
+            while True:
+                loop.tick()
+                if len(loop.switch_times) > n_switch:  # a new spell: its leg, if any
+                    n_switch = len(loop.switch_times)
+                    hp = params(spells[n_switch])
+                    if hp.leg.k_l != loop.plant.params.leg.k_l:
+                        loop.set_leg_now(hp.leg.k_l)
+                if loop.hop == total and loop.retracted_hop == total and not loop.last_touch:
+                    break
+                if loop.t - loop._t_last_hop > STUCK_S:
+                    status = "no_liftoff" if loop.plant.contact else "no_touchdown"
+                    break
+        except PlantError as exc:
+            status = f"plant stopped: {exc}"
+        res = loop.result()
+        s = res.samples
+        rows = {r["hop"]: r for r in loop.rows}
+        hops = []
+        for h in res.plant_hops:
+            if h.index < 1 or h.index > total:
+                continue
+            r = rows.get(h.index)
+            k_g, d_g = (r["k_g_true"], r["d_g_true"]) if r else (math.nan, math.nan)
+            hops.append(HopRecord(h.t_touchdown_s, h.values["t_liftoff_s"], h.apex_m, k_g, d_g))
+        if len(hops) < total and loop.hop >= total:  # the last hop's record closes later
+            r = rows[total]
+            hops.append(
+                HopRecord(r["t_touchdown_s"], math.nan, math.nan, r["k_g_true"], r["d_g_true"])
+            )
+        return (
+            s["t_s"],
+            s["touch"].astype(bool),
+            s["leg_compression_m"],
+            s["compression_true_m"],
+            hops,
+            list(res.switch_times_s),
+            status,
+        )
+
+
+@dataclass(frozen=True)
 class GroundSpell:
     """``hops`` consecutive hops on the ground ``(k_g, d_g)``; ``k_l`` [N/m], if given, is the
     leg stiffness during this spell (the pre-compression follows it), else the log's ``k_l``."""
@@ -273,7 +365,8 @@ def synthetic_log(
     sample it. ``spells``: :class:`GroundSpell` objects or ``(k_g, d_g, hops)`` tuples; the
     first spell's first hop is the release hop (hop 0), so ``spells[0].hops`` counts it.
     ``physics`` defaults to :class:`PaperPhysics` (``PaperPhysics(robot_guards=True)`` for the
-    robot's guards). Deterministic for a given ``seed``.
+    robot's guards; :class:`RobotPhysics` for the robot physics, where a spell's ``hops`` counts
+    its stances). Deterministic for a given ``seed``.
     """
     from hasta_ctrl.params import LegParams, RobotParams
 
@@ -296,6 +389,23 @@ def synthetic_log(
         leg = LegParams(k_l=s.k_l if s.k_l is not None else k_l, d_l=d_l)
         return HopParams(robot=robot, leg=leg, ground=GroundParams(s.k_g, s.d_g), E_in=E_in, h0=h0)
 
+    if hasattr(physics, "sampled_run"):  # a physics that samples itself (the robot's)
+        t_s, touch, noisy, comp, hops, switches, status = physics.sampled_run(
+            spells, hp, rate_hz=float(rate_hz), noise_m=float(noise_m), seed=seed
+        )
+        return SyntheticLog(
+            t_s=t_s,
+            touch=touch,
+            leg_compression_m=noisy,
+            compression_true_m=comp,
+            hops=hops,
+            switch_times_s=switches,
+            status=status,
+            params=hp(spells[0]),
+            noise_m=float(noise_m),
+            rate_hz=float(rate_hz),
+            meta={"physics": "robot", "robot_guards": None},
+        )
     z = physics.release_state(hp(spells[0]))
     t = 0.0
     segments, hops, switches = [], [], []
@@ -324,5 +434,5 @@ def synthetic_log(
         params=hp(spells[0]),
         noise_m=float(noise_m),
         rate_hz=float(rate_hz),
-        meta={"robot_guards": getattr(physics, "robot_guards", None)},
+        meta={"physics": "paper", "robot_guards": getattr(physics, "robot_guards", None)},
     )

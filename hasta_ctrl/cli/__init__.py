@@ -35,13 +35,14 @@ class HastaParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import bridge, calibration, estimate, study
+    from hasta_ctrl.cli import adapt, bridge, calibration, estimate, study
 
     parser = HastaParser(prog="hasta", description="Model, simulate and identify the HASTA hopper.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     study.register(sub)
     calibration.register(sub)
     estimate.register(sub)
+    adapt.register(sub)
     bridge.register(sub)
     return parser
 
