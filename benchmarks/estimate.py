@@ -36,14 +36,21 @@ import numpy as np
 from scipy.stats import chi2
 
 from hasta_ctrl.estimator import EstimatorConfig, GroundEstimator
-from hasta_ctrl.synthlog import GroundSpell, PaperPhysics, synthetic_log
+from hasta_ctrl.synthlog import GroundSpell, PaperPhysics, RobotPhysics, synthetic_log
 
 K_G = np.arange(2400.0, 5400.0 + 1, 200.0)
 D_G = np.arange(15.0, 75.0 + 1, 5.0)
 
 
-def draw_run(rng, robot_guards: bool):
-    physics = PaperPhysics(robot_guards=robot_guards)
+MODES = {
+    "paper": ("paper schedule", dict(physics="paper")),
+    "robot_guards": ("robot guards (paper physics)", dict(physics="paper", robot_guards=True)),
+    "robot": ("robot physics", dict(physics="robot")),
+}
+
+
+def draw_run(rng, mode: str):
+    physics = RobotPhysics() if mode == "robot" else PaperPhysics(robot_guards=mode != "paper")
     while True:
         k_l = float(rng.choice([3000.0, 4000.0, 5000.0]))
         d_l = float(rng.choice([30.0, 35.0, 40.0]))
@@ -65,8 +72,9 @@ def draw_run(rng, robot_guards: bool):
             return log, (k_l, d_l, e_in), n1
 
 
-def run_set(runs: int, seed: int, robot_guards: bool) -> None:
+def run_set(runs: int, seed: int, mode: str) -> None:
     rng = np.random.default_rng(seed)
+    label, options = MODES[mode]
     err_new, err_first = [], []
     nees_by_index: dict[int, list] = {}
     nees_all, nees_settled = [], []
@@ -75,8 +83,8 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
     cpu_summary, cpu_new, cpu_known = [], [], []
     changes_detected, missed = 0, 0
     for _ in range(runs):
-        log, (k_l, d_l, e_in), n1 = draw_run(rng, robot_guards)
-        cfg = EstimatorConfig(k_l=k_l, d_l=d_l, E_in=e_in, robot_guards=robot_guards)
+        log, (k_l, d_l, e_in), n1 = draw_run(rng, mode)
+        cfg = EstimatorConfig(k_l=k_l, d_l=d_l, E_in=e_in, **options)
         est = GroundEstimator(cfg)
         samples = list(
             zip(log.t_s.tolist(), log.touch.tolist(), log.leg_compression_m.tolist(), strict=True)
@@ -95,11 +103,11 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
         cpu += time.process_time() - c0
         duration += log.t_s[-1] - log.t_s[0]
         td = np.array([h.t_touchdown_s for h in log.hops])
-        hop_periods += list(np.diff(td))
+        hop_periods += list(np.diff(td[np.isfinite(td)]))
         stances = [s for s in est.estimates if s.status == "ok"]
         # match each estimate to the true hop by its touchdown time
         for s in stances:
-            i = int(np.argmin(np.abs(td - s.t_touchdown_s)))
+            i = int(np.nanargmin(np.abs(td - s.t_touchdown_s)))
             truth = log.hops[i]
             on_new = i >= n1
             k_on_ground = i - n1 if on_new else i  # 0 = first stance on this ground
@@ -120,7 +128,6 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
                 changes_detected += int(s.change)
                 missed += int(not s.change)
     err_new, err_first = np.array(err_new), np.array(err_first)
-    label = "robot guards" if robot_guards else "paper schedule"
     print(f"--- {label}: {runs} runs, {len(nees_all)} stances")
     med_new = 100 * np.median(err_new, axis=0)
     p90_new = 100 * np.quantile(err_new, 0.9, axis=0)
@@ -227,12 +234,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--paper-only", action="store_true", help="skip the robot-guards set")
+    ap.add_argument(
+        "--sets",
+        default="paper,robot_guards,robot",
+        help="which estimator sets to run (comma-separated: paper, robot_guards, robot)",
+    )
     args = ap.parse_args()
     GroundEstimator(EstimatorConfig(k_l=4000.0, d_l=35.0, E_in=1.0))  # warm-up (imports, model)
-    run_set(args.runs, args.seed, robot_guards=False)
-    if not args.paper_only:
-        run_set(args.runs, args.seed, robot_guards=True)
+    for mode in args.sets.split(","):
+        if mode not in MODES:
+            raise SystemExit(f"unknown set {mode!r}; known: {', '.join(MODES)}")
+        run_set(args.runs, args.seed, mode)
     selector_set(args.seed)
     print(
         "closed loop (hasta adapt): not measured here yet; it needs the simulated-robot plant "

@@ -65,7 +65,7 @@ def test_terrain_change_continues_from_the_state_at_the_switch():
 
 def test_example_log_reads_as_csv_and_parquet(tmp_path):
     log = read_sensor_log(EXAMPLE)
-    assert len(log) > 4000 and set(np.unique(log.touch)) == {0.0, 1.0}
+    assert len(log) > 3800 and set(np.unique(log.touch)) == {0.0, 1.0}
     pq = tmp_path / "log.parquet"
     log.to_frame().to_parquet(pq)
     again = read_sensor_log(pq)
@@ -137,7 +137,7 @@ def test_cli_estimate_bad_logs_exit_2_and_write_nothing(tmp_path, capsys):
     args = ["estimate", str(tmp_path / "nope.csv"), "--k-l", "4279", "--d-l", "35"]
     assert main(args + ["--E-in", "1.5", "--out", str(tmp_path / "x.csv")]) == 2
     assert "file not found" in capsys.readouterr().err
-    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
+    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "0.97"]
     assert main(args + ["--out", str(tmp_path / "x.txt")]) == 2
     assert main(args + ["--out", str(tmp_path / "x.csv"), "--plot", str(tmp_path / "x.jpg")]) == 2
     assert main(args[:-1] + ["-1", "--out", str(tmp_path / "x.csv")]) == 2
@@ -145,21 +145,32 @@ def test_cli_estimate_bad_logs_exit_2_and_write_nothing(tmp_path, capsys):
 
 
 def test_cli_estimate_on_the_example_log(tmp_path, capsys):
+    """The example log stands for the robot: the robot physics (the default) follows it, the
+    paper physics does not and the command says so."""
     out, png = tmp_path / "est.csv", tmp_path / "est.png"
-    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
+    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "0.97"]
     assert main(args + ["--out", str(out), "--plot", str(png)]) == 0
     captured = capsys.readouterr()
     text = captured.out
-    assert "15 stances" in text and "1 terrain changes detected" in text
+    assert "16 stances (16 estimated, 1 terrain changes detected)" in text
     assert "warning" not in captured.err
     est = pd.read_csv(out)
     assert list(est.columns[:6]) == ["hop", "t_s", "k_g", "d_g", "k_g_sd", "d_g_sd"]
     truth = pd.read_csv("data/sensors/example_truth.csv")
+    assert list(est["change"]) == [0] * 8 + [1] + [0] * 7  # the switch after 8 stances
     last = est.iloc[-1]
     assert abs(last["k_g"] / truth["k_g"].iloc[-1] - 1) < 0.01
     assert abs(last["d_g"] / truth["d_g"].iloc[-1] - 1) < 0.03
+    assert abs(est["t_touchdown_s"] - truth["t_touchdown_s"]).max() < 5e-4
+    assert (est["residual_rms_m"] < 4e-4).all()
     assert png.stat().st_size > 10000 and png.read_bytes()[:4] == b"\x89PNG"
     assert (est["t_s"].diff().dropna() > 0).all()
+    paper = tmp_path / "paper.csv"
+    assert main(args + ["--physics", "paper", "--out", str(paper)]) == 0
+    assert "the model does not follow the log" in capsys.readouterr().err
+    assert main(args + ["--robot-guards", "--out", str(tmp_path / "rg.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--physics paper only" in err
 
 
 def test_cli_estimate_warns_when_the_schedule_does_not_fit(tmp_path, capsys):
@@ -171,6 +182,7 @@ def test_cli_estimate_warns_when_the_schedule_does_not_fit(tmp_path, capsys):
     path = tmp_path / "robot.parquet"
     log.to_frame().to_parquet(path)
     args = ["estimate", str(path), "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
+    args += ["--physics", "paper"]
     assert main(args + ["--out", str(tmp_path / "a.csv")]) == 0
     assert "residuals" in capsys.readouterr().err
     assert main(args + ["--robot-guards", "--out", str(tmp_path / "b.csv")]) == 0

@@ -9,16 +9,20 @@ import sys
 
 def register(subparsers) -> None:
     """Add ``estimate`` and ``select`` to the ``hasta`` parser."""
-    from hasta_ctrl.params import table1
+    from hasta_ctrl.closed_loop import DEFAULT_D_L, DEFAULT_E_IN
 
-    d = table1()["defaults"]
     p = subparsers.add_parser(
         "estimate",
         help="estimate the ground (k_g, d_g) stance by stance from a sensor log",
         description=(
             "Run the online ground estimator over LOG (CSV or Parquet with t, touch, "
             "leg_compression_m) for a known leg, and write one row per stance: hop, t_s (when "
-            "the estimate became available), k_g, d_g, k_g_sd, d_g_sd and diagnostics."
+            "the estimate became available), k_g, d_g, k_g_sd, d_g_sd and diagnostics. "
+            "--physics robot (default: a log of the robot, or of hasta adapt's simulated "
+            "robot): contact and tendon as separate modes, the tendon released at the "
+            "touch-onset sample and retracted at the first sample 150 ms later, bounces and a "
+            "relaxing plate. --physics paper: the paper's sticky stance, lift-off when the leg "
+            "is back at l; with --robot-guards the stance ends with the retraction instead."
         ),
     )
     p.add_argument("log", metavar="LOG", help="the sensor log (.csv or .parquet)")
@@ -26,9 +30,16 @@ def register(subparsers) -> None:
     p.add_argument("--d-l", type=float, required=True, metavar="N*s/m", help="leg damping")
     p.add_argument("--E-in", type=float, required=True, metavar="J", help="energy input per hop")
     p.add_argument(
+        "--physics",
+        choices=("robot", "paper"),
+        default="robot",
+        help="the physics the log follows (default robot; see above)",
+    )
+    p.add_argument(
         "--robot-guards",
         action="store_true",
-        help="the robot's tendon schedule: released at touch onset, retracted 150 ms later",
+        help="paper physics only: the robot's tendon timer (released at the touchdown, the "
+        "stance ending with the retraction 150 ms later); the robot physics always has it",
     )
     p.add_argument(
         "--noise", type=float, default=3e-4, metavar="M", help="compression noise sd (3e-4 m)"
@@ -72,9 +83,24 @@ def register(subparsers) -> None:
         help="leg settings [N/m]: 'a,b,c' or a range 'start:step:stop' "
         "(default: the hardware's 3351,4279,5341)",
     )
-    s.add_argument("--d-l", type=float, default=float(d["d_l"]), help="leg damping (Table I)")
-    s.add_argument("--E-in", type=float, default=float(d["E_in"]), help="energy input (Table I)")
-    s.add_argument("--robot-guards", action="store_true", help="the robot's guards")
+    s.add_argument(
+        "--d-l", type=float, default=DEFAULT_D_L, help=f"leg damping (Table I: {DEFAULT_D_L:g})"
+    )
+    s.add_argument(
+        "--E-in",
+        type=float,
+        default=DEFAULT_E_IN,
+        help=f"energy input (Table I's robot value: {DEFAULT_E_IN:g})",
+    )
+    s.add_argument(
+        "--physics",
+        choices=("robot", "paper"),
+        default="robot",
+        help="the simulator's physics for the steady apex (default robot)",
+    )
+    s.add_argument(
+        "--robot-guards", action="store_true", help="paper physics only: the robot's guards"
+    )
     s.add_argument("--current", type=float, metavar="N/m", help="the current setting (for ties)")
     s.add_argument(
         "--max-failure-prob",
@@ -105,10 +131,16 @@ def cmd_estimate(args) -> int:
     for name, v in (("--d-l", args.d_l), ("--velocity-noise", args.velocity_noise)):
         _positive(name, v, zero=True)
     _positive("--walk", args.walk, zero=True)
+    if args.physics == "robot" and args.robot_guards:
+        raise ValueError(
+            "--robot-guards applies to --physics paper only (the robot physics always has the "
+            "robot's touch sensor and tendon timer)"
+        )
     config = EstimatorConfig(
         k_l=args.k_l,
         d_l=args.d_l,
         E_in=args.E_in,
+        physics=args.physics,
         robot_guards=args.robot_guards,
         noise_m=args.noise,
         velocity_noise_mps=args.velocity_noise,
@@ -145,7 +177,15 @@ def cmd_estimate(args) -> int:
         print(
             f"warning: the compression residuals (median RMS {rms * 1e3:.2f} mm) are "
             f"{rms / args.noise:.1f}x the noise: check the leg (--k-l, --d-l, --E-in), the "
-            "schedule (--robot-guards) and --noise",
+            "physics (--physics, --robot-guards) and --noise",
+            file=sys.stderr,
+        )
+    n_change = int(good["change"].sum())
+    if len(good) >= 4 and n_change > len(good) / 2:
+        print(
+            f"warning: a terrain change was detected at {n_change} of {len(good)} stances: the "
+            "model does not follow the log; check the physics (--physics, --robot-guards), the "
+            "leg (--k-l, --d-l, --E-in) and --noise",
             file=sys.stderr,
         )
     skipped = frame[frame["status"] != "ok"]
@@ -189,7 +229,8 @@ def _plot(frame, path, args) -> None:
     axes[0].legend(loc="best", fontsize="small")
     axes[1].set_xlabel("t [s] (estimate available at the end of each stance; dotted: change)")
     axes[0].set_title(
-        f"ground estimate, k_l = {args.k_l:g} N/m, d_l = {args.d_l:g} N s/m, E_in = {args.E_in:g} J"
+        f"ground estimate ({args.physics} physics), k_l = {args.k_l:g} N/m, d_l = {args.d_l:g} "
+        f"N s/m, E_in = {args.E_in:g} J"
     )
     fig.savefig(path, format="png", dpi=120)
     plt.close(fig)
@@ -217,12 +258,16 @@ def cmd_select(args) -> int:
     sk, sd = args.k_g_sd / args.k_g, args.d_g_sd / args.d_g  # sd of the logs (delta method)
     mean = [math.log(args.k_g), math.log(args.d_g)]
     cov = [[sk * sk, args.corr * sk * sd], [args.corr * sk * sd, sd * sd]]
-    model = SimulatedApex(d_l=args.d_l, E_in=args.E_in, robot_guards=args.robot_guards)
+    if args.physics == "robot" and args.robot_guards:
+        raise ValueError("--robot-guards applies to --physics paper only")
+    model = SimulatedApex(
+        d_l=args.d_l, E_in=args.E_in, robot_guards=args.robot_guards, physics=args.physics
+    )
     scores = score_settings(mean, cov, settings, model)
     ch = choose(scores, current=args.current, max_failure_prob=args.max_failure_prob)
     print(
         f"ground k_g = {args.k_g:g} +- {args.k_g_sd:g} N/m, d_g = {args.d_g:g} +- {args.d_g_sd:g} "
-        f"N s/m; leg d_l = {args.d_l:g} N s/m, E_in = {args.E_in:g} J"
+        f"N s/m; leg d_l = {args.d_l:g} N s/m, E_in = {args.E_in:g} J; {args.physics} physics"
         + (", robot guards" if args.robot_guards else "")
     )
     print(f"{'k_l [N/m]':>10}  {'E[apex | ok] [mm]':>17}  {'P(fail)':>8}")
