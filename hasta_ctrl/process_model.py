@@ -645,12 +645,15 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             T = t_td + prog.delay_s
         elif st.kind in GUARDS:
             mid = 0.5 * (st.lo + st.hi)
-            start = prog.warm.get(i_step, mid)  # nearby points: the last solution is close
+            # the last solution, if inside the sensor's interval (nearby points: it is close)
+            start = prog.warm.get(i_step, mid)
             s, good = newton(ph, st.kind, np.maximum(start - cur, 0.0), r)
             T = cur + s
             ok &= good & (np.abs(T - mid) < MAX_EVENT_OFFSET_S)
-            if ok[0]:
+            if ok[0] and st.lo < T[0] <= st.hi:
                 prog.warm[i_step] = float(T[0])
+            else:
+                prog.warm.pop(i_step, None)
         else:
             T = np.full(n, st.t)
         # A point whose event falls on the other side of a known-time event (e.g. a touchdown
