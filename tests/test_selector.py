@@ -191,3 +191,41 @@ def test_cli_select(capsys):
         assert main(["select"] + bad) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "error" in err
+
+
+def test_robot_physics_apex_models(tmp_path):
+    """The apex models with the robot physics: the simulator's steady state at a point, the
+    interpolant within 0.3 mm of it away from failures, saved and loaded with its physics (a
+    table saved before the physics field loads as the paper physics)."""
+    sim = SimulatedApex(35.0, 0.97, physics="robot")
+    apex, ok = sim.evaluate([4279.0], np.log([4420.0]), np.log([17.1]))
+    hp = HopParams.from_values(k_l=4279.0, d_l=35.0, E_in=0.97, k_g=4420.0, d_g=17.1)
+    ref = simulate(hp, SimOptions(physics="robot", toe_clearance=False))
+    assert ok[0, 0] == 1 and apex[0, 0] == pytest.approx(ref.apex_m[0], abs=1e-12)
+    table = ApexTable.build(
+        HARDWARE_SETTINGS,
+        d_l=35.0,
+        E_in=0.97,
+        physics="robot",
+        k_g_range=(3500.0, 5500.0),
+        d_g_range=(12.0, 70.0),
+        n=15,
+    )
+    cov = np.diag([0.01**2, 0.02**2])
+    for k_g, d_g in ((4420.0, 17.1), (4800.0, 45.0)):
+        mean = [math.log(k_g), math.log(d_g)]
+        a = score_settings(mean, cov, HARDWARE_SETTINGS, table, n_points=32)
+        b = score_settings(mean, cov, HARDWARE_SETTINGS, sim, n_points=32)
+        for x, y in zip(a, b, strict=True):
+            assert x.failure_prob == y.failure_prob == 0
+            assert abs(x.expected_apex_m - y.expected_apex_m) < 3e-4
+    path = tmp_path / "robot.npz"
+    table.save(path)
+    assert ApexTable.load(path).physics == "robot"
+    with np.load(path) as f:
+        old = {k: f[k] for k in f.files}
+    old["meta"] = old["meta"][:3]
+    np.savez(tmp_path / "old.npz", **old)
+    assert ApexTable.load(tmp_path / "old.npz").physics == "paper"
+    with pytest.raises(ValueError, match="robot_guards"):
+        SimulatedApex(35.0, 0.97, robot_guards=True, physics="robot")

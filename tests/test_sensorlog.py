@@ -211,3 +211,40 @@ def test_sampling_hop_by_hop_equals_sampling_the_whole_run():
     log = synthetic_log([GroundSpell(4400.0, 35.0, 4)], **LEG, noise_m=0.0)
     np.testing.assert_allclose(t_all, log.t_s, atol=1e-12)
     np.testing.assert_allclose(c_all, log.compression_true_m, atol=1e-12)
+
+
+def test_robot_physics_generator_is_the_closed_loop_without_estimator():
+    """RobotPhysics samples the plant with the robot's controller: the same samples as a
+    closed-loop run with the same seed, one record per stance with the plant's touchdowns, the
+    ground changed after the spell's last stance, a spell's leg set at the change."""
+    from hasta_ctrl.closed_loop import ClosedLoop, LoopConfig, Terrain
+    from hasta_ctrl.synthlog import RobotPhysics
+
+    leg = {"k_l": 4279.0, "d_l": 35.0, "E_in": 0.97}
+    log = synthetic_log(
+        [GroundSpell(4420.0, 35.2, 3), GroundSpell(3410.8, 53.3, 2, k_l=5341.0)],
+        **leg,
+        physics=RobotPhysics(),
+        seed=4,
+    )
+    assert log.status == "ok" and len(log.hops) == 5
+    loop = ClosedLoop(LoopConfig(seed=4), Terrain(((1, 4420.0, 35.2), (4, 3410.8, 53.3))))
+    n = len(log.t_s)
+    for _ in range(n):
+        loop.tick()
+        if len(loop.switch_times) == 1 and loop.plant.params.leg.k_l != 5341.0:
+            loop.set_leg_now(5341.0)
+    res = loop.result()
+    np.testing.assert_array_equal(res.samples["t_s"], log.t_s)
+    np.testing.assert_array_equal(res.samples["leg_compression_m"], log.leg_compression_m)
+    td = [h.t_touchdown_s for h in res.plant_hops if 1 <= h.index <= 5]
+    np.testing.assert_array_equal([h.t_touchdown_s for h in log.hops][: len(td)], td)
+    assert [h.k_g for h in log.hops] == [4420.0] * 3 + [3410.8] * 2
+    sw = log.switch_times_s[0]
+    assert log.hops[2].t_touchdown_s < sw < log.hops[3].t_touchdown_s
+    touch = log.touch.astype(bool)
+    rising = np.flatnonzero(touch[1:] & ~touch[:-1]) + 1
+    retract = rising[2] + 150  # the third stance's retraction tick
+    assert int(round(sw * 1000)) == retract + int(np.flatnonzero(~touch[retract:])[0])
+    # the log ends at the sample that closes the last stance (the toe in the air)
+    assert not log.touch[-1] and log.touch[-20:].any()
