@@ -20,10 +20,19 @@ estimator):
   sample period) and of the ones that end a stance (the per-stance summary, vs the mean hop
   period), and the CPU time of the whole stream vs the logs' duration.
 
-The closed-loop targets (``hasta adapt``) are printed by the closed-loop benchmark once the
-simulated-robot plant lands; see the placeholder at the end.
+The closed-loop targets (``hasta adapt``, robot physics, ``hasta_ctrl.adapt``): ``--loops``
+(8) scenarios, each two grounds (the first two: (5400, 15) and (4800, 65), where the best
+setting differs, in both orders; the others drawn from the paper's grid), the switch at hop 35
+of 70 (long enough for the bellows' 1.5 s lag to settle after a change), d_l 35, E_in 0.97, the
+hardware
+settings, the robot starting at 4279 N/m; per ground spell: the hops until the commanded setting
+is the simulator's best or tied and stays so (target 8 after the switch), the number of changes
+(at most 1), the mean apex of the last 5 hops against the best fixed setting on the same
+scenario and seed (target: at most 0.5 mm below), whether the bellows had stopped; and the apex
+regret after the switch against every fixed setting.
 
-    python benchmarks/estimate.py [--runs 50] [--seed 0] [--paper-only]
+    python benchmarks/estimate.py [--runs 50] [--seed 0] [--sets paper,robot_guards,robot]
+                                  [--loops 8]
 """
 
 from __future__ import annotations
@@ -230,6 +239,85 @@ def selector_set(seed: int) -> None:
     )
 
 
+def closed_loop_set(n: int, seed: int, *, switch_at: int = 35, hops: int = 70) -> None:
+    """The closed-loop targets on ``n`` scenarios (see the module docstring)."""
+    from hasta_ctrl.adapt import TARGETS, AdaptScenario, run_adapt
+    from hasta_ctrl.selector import HARDWARE_SETTINGS, ApexTable
+
+    rng = np.random.default_rng(seed + 1)
+    t0 = time.process_time()
+    table = ApexTable.build(HARDWARE_SETTINGS, d_l=35.0, E_in=0.97, physics="robot")
+    build = time.process_time() - t0
+    print(
+        f"--- closed loop (robot physics, d_l 35, E_in 0.97, hardware settings, from 4279 N/m; "
+        f"bellows 1.5 s; {n} scenarios, switch at hop {switch_at} of {hops}; apex table "
+        f"{build:.1f} s CPU)"
+    )
+    spells, regrets, cpu, sim_s = [], [], 0.0, 0.0
+    # two scenarios where the best setting changes with the ground (5341 alone on the hard,
+    # lightly damped ground; 3351 or the tied 4279 on the damped one), then random draws
+    pairs = [((5400.0, 15.0), (4800.0, 65.0)), ((4800.0, 65.0), (5400.0, 15.0))]
+    while len(pairs) < n:
+        g1 = (float(rng.choice(K_G)), float(rng.choice(D_G)))
+        g2 = g1
+        while g2 == g1:
+            g2 = (float(rng.choice(K_G)), float(rng.choice(D_G)))
+        pairs.append((g1, g2))
+    for i, (g1, g2) in enumerate(pairs[:n]):
+        sc = AdaptScenario(ground=g1, switch_to=g2, at_hop=switch_at, hops=hops, seed=seed + i)
+        rep = run_adapt(sc, table=table)
+        cpu += rep.timings["adaptive_cpu"]
+        sim_s += rep.adaptive.hops[-1]["t_end_s"] if rep.adaptive.hops else 0.0
+        line = []
+        for j, sp in enumerate(rep.spells()):
+            spells.append((j, sp))
+            m = sp.met()
+            line.append(
+                f"({sp.ground[0]:g}, {sp.ground[1]:g}) best {sp.best_k_l:g} ties "
+                f"{'/'.join(f'{k:g}' for k in sp.ties)}: choice after "
+                f"{'never' if sp.hops_to_choice is None else sp.hops_to_choice} hops, "
+                f"{sp.changes} change(s), shortfall {sp.shortfall_m * 1e3:+.3f} mm"
+                + ("" if sp.bellows_settled else " (bellows moving)")
+                + ("" if all(v is not False for v in m.values()) else " <- NOT met")
+            )
+        reg = rep.regret()
+        regrets.append(reg)
+        print(f"  {i}: {rep.adaptive.status}; " + "; ".join(line))
+    after = [sp for j, sp in spells if j == 1]
+    every = [sp for _, sp in spells]
+    choice = sum(1 for sp in after if sp.met()["choice"])
+    first = sum(1 for j, sp in spells if j == 0 and sp.met()["choice"])
+    changes = sum(1 for sp in every if sp.met()["changes"])
+    settled = [sp for sp in every if sp.bellows_settled]
+    apex_ok = sum(1 for sp in settled if sp.met()["settled_apex"])
+    worst = max((sp.shortfall_m for sp in every), default=math.nan)
+    to_choice = sorted(sp.hops_to_choice for sp in after if sp.hops_to_choice is not None)
+    print(
+        f"after the switch, best-or-tied within {TARGETS['choice_hops']} hops and held: "
+        f"{choice}/{len(after)} (the first ground, from the start: {first}/{len(after)}); hops "
+        f"to the choice after the switch: {to_choice}"
+    )
+    print(
+        f"at most one change per ground: {changes}/{len(every)} spells; settled apex within "
+        f"0.5 mm of the best fixed setting: {apex_ok}/{len(settled)} spells with the bellows "
+        f"stopped ({len(every) - len(settled)} still moving); largest shortfall "
+        f"{worst * 1e3:.3f} mm"
+    )
+    for k in HARDWARE_SETTINGS:
+        r = [g["fixed"][k]["regret_m"] for g in regrets]
+        print(
+            f"apex regret after the switch against fixed {k:g}: mean {np.mean(r) * 1e3:+.3f} mm, "
+            f"max {np.max(r) * 1e3:+.3f} mm (positive: the fixed setting hopped higher)"
+        )
+    best_fixed = [max(v["regret_m"] for v in g["fixed"].values()) for g in regrets]
+    print(
+        f"regret against the best fixed setting of each scenario: mean "
+        f"{np.mean(best_fixed) * 1e3:+.3f} mm, max {np.max(best_fixed) * 1e3:+.3f} mm; "
+        f"adaptive runs {cpu:.0f} s CPU for {sim_s:.0f} s simulated ({sim_s / cpu:.2f}x real "
+        "time; the plant re-solves its modes at every tick while the bellows move)"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50)
@@ -239,6 +327,7 @@ def main() -> None:
         default="paper,robot_guards,robot",
         help="which estimator sets to run (comma-separated: paper, robot_guards, robot)",
     )
+    ap.add_argument("--loops", type=int, default=8, help="closed-loop scenarios (0: none)")
     args = ap.parse_args()
     GroundEstimator(EstimatorConfig(k_l=4000.0, d_l=35.0, E_in=1.0))  # warm-up (imports, model)
     for mode in args.sets.split(","):
@@ -246,12 +335,8 @@ def main() -> None:
             raise SystemExit(f"unknown set {mode!r}; known: {', '.join(MODES)}")
         run_set(args.runs, args.seed, mode)
     selector_set(args.seed)
-    print(
-        "closed loop (hasta adapt): not measured here yet; it needs the simulated-robot plant "
-        "(hasta_ctrl/sim/plant.py). Targets: best-or-tied setting within 8 hops of a switch and "
-        "held; settled apex within 0.5 mm of the best fixed setting; at most one stiffness "
-        "change per ground change."
-    )
+    if args.loops:
+        closed_loop_set(args.loops, args.seed)
 
 
 if __name__ == "__main__":
