@@ -450,11 +450,9 @@ class ClosedLoop:
         rows = [dict(r) for r in self.rows if not math.isnan(r["t_end_s"])]
         if hops is not None:
             rows = rows[:hops]
-        records = {h.index: h for h in self.plant.hops}
+        apex = _hop_apexes(self.rows, self.plant.hops)
         for r in rows:
-            rec = records.get(r["hop"])
-            if rec is not None:
-                r["apex_m"] = rec.apex_m
+            r["apex_m"] = apex.get(r["hop"], math.nan)
         samples = {k: np.asarray(v) for k, v in self._samples.items()}
         return LoopResult(
             config=self.config,
@@ -467,6 +465,21 @@ class ClosedLoop:
             status=self.status,
             plant_hops=list(self.plant.hops),
         )
+
+
+def _hop_apexes(rows, records) -> dict:
+    """Each complete hop's apex: the highest of the plant's hop records from the touchdown that
+    started it to the next hop's. (Usually one record; a contact that breaks and closes again
+    within a tick after a retraction is a touchdown to the plant but not to the sensor, and
+    splits the hop into two records.)"""
+    out = {}
+    starts = [r["t_touchdown_s"] for r in rows]
+    for i, r in enumerate(rows[:-1]):
+        lo, hi = starts[i], starts[i + 1]
+        inside = [h.apex_m for h in records if h.index > 0 and lo <= h.t_touchdown_s < hi]
+        if inside and math.isfinite(lo) and math.isfinite(hi):
+            out[r["hop"]] = max(inside)
+    return out
 
 
 def steady_best(grounds, settings, *, physics: str, d_l: float, E_in: float, tie_m=None):

@@ -177,10 +177,10 @@ class RobotPhysics:
     or selector, the leg fixed per spell), ``liftoff_delay_s`` the tendon's timer,
     ``plate_mass_kg`` the plate's mass (0: massless, what the estimator models). A spell's
     ``hops`` counts its stances (touchdowns); a spell's leg, if given, is set at the change
-    (instantly, not through the bellows). Its hop records: the plant's touchdown, first contact
-    end (``t_liftoff_s``), apex (from this touchdown to the next) and the ground; the log ends
-    at the sample that closes the last stance, whose record has only its touchdown and ground
-    (its apex comes after the end)."""
+    (instantly, not through the bellows). Its hop records, one per sensed touchdown (the
+    controller's hops): the plant's touchdown, its first contact end (``t_liftoff_s``), the apex
+    (from this touchdown to the next) and the ground; the log ends at the sample that closes the
+    last stance, whose record has no apex (it comes after the end)."""
 
     liftoff_delay_s: float = 0.150
     plate_mass_kg: float = 0.0
@@ -232,19 +232,20 @@ class RobotPhysics:
             status = f"plant stopped: {exc}"
         res = loop.result()
         s = res.samples
-        rows = {r["hop"]: r for r in loop.rows}
-        hops = []
-        for h in res.plant_hops:
-            if h.index < 1 or h.index > total:
-                continue
-            r = rows.get(h.index)
-            k_g, d_g = (r["k_g_true"], r["d_g_true"]) if r else (math.nan, math.nan)
-            hops.append(HopRecord(h.t_touchdown_s, h.values["t_liftoff_s"], h.apex_m, k_g, d_g))
-        if len(hops) < total and loop.hop >= total:  # the last hop's record closes later
-            r = rows[total]
-            hops.append(
-                HopRecord(r["t_touchdown_s"], math.nan, math.nan, r["k_g_true"], r["d_g_true"])
+        from hasta_ctrl.closed_loop import _hop_apexes
+
+        apex = _hop_apexes(loop.rows, res.plant_hops)
+        lift = {h.t_touchdown_s: h.values["t_liftoff_s"] for h in res.plant_hops}
+        hops = [
+            HopRecord(
+                r["t_touchdown_s"],
+                lift.get(r["t_touchdown_s"], math.nan),
+                apex.get(r["hop"], math.nan),
+                r["k_g_true"],
+                r["d_g_true"],
             )
+            for r in loop.rows[:total]
+        ]
         return (
             s["t_s"],
             s["touch"].astype(bool),
