@@ -284,10 +284,18 @@ class FlightPhase:
 
     def rate(self, s: np.ndarray) -> np.ndarray:
         """``dz/ds`` at one time per row."""
+        return self.state_rate(s)[1]
+
+    def state_rate(self, s: np.ndarray):
+        """``(z(s), dz/ds)`` at one time per row (one exponential for both)."""
         m = self.m
-        poly = (self.v_cm + m.fl_a * s)[:, None] * m.fl_Tinv[:, 0] + m.fl_a * m.fl_Tinv[:, 1]
-        modal = ((self.gamma * m.fl_lam * np.exp(m.fl_lam * s[:, None])) @ m.fl_W.T).real
-        return poly + modal
+        e = np.exp(m.fl_lam * s[:, None])
+        ge = self.gamma * e
+        poly = (self.v_cm * s + 0.5 * m.fl_a * s * s)[:, None] * m.fl_Tinv[:, 0]
+        poly = poly + (m.fl_a * s)[:, None] * m.fl_Tinv[:, 1]
+        z = self.z0 + poly + ((ge - self.gamma) @ m.fl_W.T).real
+        dpoly = (self.v_cm + m.fl_a * s)[:, None] * m.fl_Tinv[:, 0] + m.fl_a * m.fl_Tinv[:, 1]
+        return z, dpoly + ((ge * m.fl_lam) @ m.fl_W.T).real
 
     def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
         """``w . z(s) + offset`` at times ``s`` (n, k)."""
@@ -297,6 +305,18 @@ class FlightPhase:
         e = np.expm1(m.fl_lam[None, None, :] * s[:, :, None])
         poly = (self.v_cm[:, None] * s + 0.5 * m.fl_a * s * s) * w0 + m.fl_a * s * w1
         return (self.z0 @ w + offset)[:, None] + poly + (e * a[:, None, :]).real.sum(axis=2)
+
+
+def _fold(lam: np.ndarray):
+    """A conjugate pair contributes ``2 Re(a e^{lam s})`` of its upper member: the order of the
+    terms kept, their weights (2 for a pair, 1 for a real mode) and eigenvalues (half the
+    exponentials in :meth:`StancePhase.values`)."""
+    weight = np.where(lam.imag > 0, 2.0, np.where(lam.imag < 0, 0.0, 1.0))
+    order = np.argsort(weight == 0, axis=1, kind="stable")
+    m = max(int((weight > 0).sum(axis=1).max()), 1) if len(lam) else 1
+    rows = np.arange(len(weight))[:, None]
+    order = order[:, :m]
+    return order, weight[rows, order], lam[rows, order]
 
 
 def contact_bases(A: np.ndarray, bs) -> list:
@@ -322,7 +342,7 @@ class StancePhase:
         n = len(z0)
         with np.errstate(all="ignore"):
             try:
-                lam, V, Vinv, z_eq = basis if basis is not None else contact_bases(A, [b])[0]
+                lam, V, Vinv, z_eq = (basis if basis is not None else contact_bases(A, [b])[0])[:4]
                 self.lam, self.z_eq = lam[rows], z_eq[0][rows]
                 gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
                 V = V[rows]
@@ -337,14 +357,11 @@ class StancePhase:
             & np.isfinite(self.z_eq).all(axis=1)
             & (self.lam.real < 0).all(axis=1)
         )
-        # A conjugate pair contributes 2 Re(a e^{lam s}) of its upper member: fold the pairs
-        # (half the exponentials in values()).
-        weight = np.where(self.lam.imag > 0, 2.0, np.where(self.lam.imag < 0, 0.0, 1.0))
-        order = np.argsort(weight == 0, axis=1, kind="stable")
-        m = max(int((weight > 0).sum(axis=1).max()), 1)
-        rows = np.arange(len(weight))[:, None]
-        self._order, self._w = order[:, :m], weight[rows, order[:, :m]]
-        self._lam = self.lam[rows, self._order]
+        folded = basis[4] if basis is not None and len(basis) > 4 else _fold(self.lam)
+        if basis is not None and len(basis) > 4:
+            self._order, self._w, self._lam = (x[rows] for x in folded)
+        else:
+            self._order, self._w, self._lam = folded
 
     def state(self, s: np.ndarray) -> np.ndarray:
         e = np.exp(self.lam * s[:, None])
@@ -354,6 +371,14 @@ class StancePhase:
         """``dz/ds`` at one time per row."""
         e = self.lam * np.exp(self.lam * s[:, None])
         return np.einsum("nij,nj->ni", self.C, e).real
+
+    def state_rate(self, s: np.ndarray):
+        """``(z(s), dz/ds)`` at one time per row (one exponential for both)."""
+        e = np.exp(self.lam * s[:, None])
+        return (
+            self.z_eq + np.einsum("nij,nj->ni", self.C, e).real,
+            np.einsum("nij,nj->ni", self.C, self.lam * e).real,
+        )
 
     def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
         """``w . z(s) + offset`` at times ``s`` (n, k)."""
@@ -548,10 +573,12 @@ def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
         for t in (RETRACTED, RELEASED)
     ]
     lam, V, Vinv, z_eq = contact_bases(A, b)[0]
+    folded = _fold(lam)
     out = {}
     for j, i in enumerate(legs):
         sl = slice(j * g, (j + 1) * g)
-        out[i] = (lam[sl], V[sl], Vinv[sl], (z_eq[0][sl], z_eq[1][sl]))
+        fold = tuple(x[sl] for x in folded)
+        out[i] = (lam[sl], V[sl], Vinv[sl], (z_eq[0][sl], z_eq[1][sl]), fold)
     return out
 
 
@@ -594,14 +621,14 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
         leg = prog.legs[leg_i]
         if not contact:
             return leg.flight(z, tendon)
-        lam, V, Vinv, z_eqs = bases[leg_i]
-        return StancePhase(None, None, z, rows, basis=(lam, V, Vinv, [z_eqs[tendon]]))
+        lam, V, Vinv, z_eqs, fold = bases[leg_i]
+        return StancePhase(None, None, z, rows, basis=(lam, V, Vinv, [z_eqs[tendon]], fold))
 
     def newton(ph, kind, s, r0):
         """Newton on the guard of ``kind`` in phase ``ph`` from offsets ``s``."""
         good = np.ones(n, dtype=bool)
         for _ in range(NEWTON_ITERATIONS):
-            zz, dz = ph.state(s), ph.rate(s)
+            zz, dz = ph.state_rate(s)
             if kind == "start":
                 rr = r0 * np.exp(-kappa * s) if robot else 0.0
                 g, gp = zz[:, 2] - rr, dz[:, 2] + (kappa * rr if robot else 0.0)
@@ -621,8 +648,8 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
     def advance(ph, T):
         """Fill the samples in [cur, T) from ``ph`` and move the state to ``T``."""
         nonlocal z, r
-        j0 = int(np.searchsorted(ts, np.nanmin(cur), side="left"))
-        j1 = int(np.searchsorted(ts, np.nanmax(T), side="left"))
+        j0 = int(np.searchsorted(ts, np.fmin.reduce(cur), side="left"))
+        j1 = int(np.searchsorted(ts, np.fmax.reduce(T), side="left"))
         if j1 > j0:
             tw = ts[j0:j1]
             S = tw[None, :] - cur[:, None]
