@@ -624,26 +624,44 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
         lam, V, Vinv, z_eqs, fold = bases[leg_i]
         return StancePhase(None, None, z, rows, basis=(lam, V, Vinv, [z_eqs[tendon]], fold))
 
-    def newton(ph, kind, s, r0):
-        """Newton on the guard of ``kind`` in phase ``ph`` from offsets ``s``."""
-        good = np.ones(n, dtype=bool)
+    def guard(ph, kind, s, r0):
+        """The guard of ``kind`` and its rate at offsets ``s`` of phase ``ph``."""
+        zz, dz = ph.state_rate(s)
+        if kind == "start":
+            rr = r0 * np.exp(-kappa * s) if robot else 0.0
+            return zz[:, 2] - rr, dz[:, 2] + (kappa * rr if robot else 0.0)
+        if kind == "end":
+            return -k_g * zz[:, 2] - d_g * zz[:, 3], -k_g * dz[:, 2] - d_g * dz[:, 3]
+        return zz[:, 0] - zz[:, 2] - prog.legs[0].l, dz[:, 0] - dz[:, 2]  # lift
+
+    def _safe(x):
+        return np.where(np.abs(x) > 1e-9, x, np.where(x < 0, -1e-9, 1e-9))
+
+    def newton(ph, kind, s0, r0):
+        """Newton on the guard of ``kind`` in phase ``ph`` from offsets ``s0``. Rows whose guard
+        does not cross near there (a point far from the data: the toe never reaches the plate,
+        the force never vanishes) take the guard's closest approach instead (Newton on its
+        rate): the map goes on continuously, and the data's misfit says how far off it is."""
+        s = s0
         for _ in range(NEWTON_ITERATIONS):
-            zz, dz = ph.state_rate(s)
-            if kind == "start":
-                rr = r0 * np.exp(-kappa * s) if robot else 0.0
-                g, gp = zz[:, 2] - rr, dz[:, 2] + (kappa * rr if robot else 0.0)
-            elif kind == "end":
-                g = -k_g * zz[:, 2] - d_g * zz[:, 3]
-                gp = -k_g * dz[:, 2] - d_g * dz[:, 3]
-            else:  # lift: x_b - x_t - l
-                g, gp = zz[:, 0] - zz[:, 2] - prog.legs[0].l, dz[:, 0] - dz[:, 2]
-            gp = np.where(np.abs(gp) > 1e-9, gp, np.where(gp < 0, -1e-9, 1e-9))
-            step = np.clip(g / gp, -5e-3, 5e-3)
+            g, gp = guard(ph, kind, s, r0)
+            step = np.clip(g / _safe(gp), -5e-3, 5e-3)
             s = s - step
             good = np.abs(step) <= NEWTON_TOL_S
             if good.all():
+                return s, good
+        bad = ~good
+        s2 = s0.copy()
+        for _ in range(NEWTON_ITERATIONS):
+            _, gp = guard(ph, kind, s2, r0)
+            _, gp2 = guard(ph, kind, s2 + 1e-6, r0)
+            step = np.clip(gp / _safe((gp2 - gp) / 1e-6), -5e-3, 5e-3)
+            s2 = s2 - step
+            near = np.abs(step) <= 1e-9
+            if near[bad].all():
                 break
-        return s, good
+        use = bad & near
+        return np.where(use, s2, s), good | use
 
     def advance(ph, T):
         """Fill the samples in [cur, T) from ``ph`` and move the state to ``T``."""
