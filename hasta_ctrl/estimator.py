@@ -1021,16 +1021,28 @@ def _compress(y: np.ndarray, H: np.ndarray):
     return U[:, keep].T @ y, S[keep, None] * Vt[keep]
 
 
-def estimate(log, config: EstimatorConfig) -> EstimateResult:
+def estimate(log, config: EstimatorConfig, *, k_l=None) -> EstimateResult:
     """Run the estimator over a whole log (a :class:`hasta_ctrl.sensorlog.SensorLog`, or
     anything with arrays ``t_s``, ``touch``, ``leg_compression_m``): the same numbers as feeding
-    its samples to :meth:`GroundEstimator.update` one by one."""
+    its samples to :meth:`GroundEstimator.update` one by one. ``k_l``: the leg stiffness of each
+    sample [N/m] (an array, e.g. a log's ``k_l_actual`` column; NaN keeps the last value), given
+    to :meth:`GroundEstimator.set_leg` with the sample's time whenever it changes, before the
+    sample (the bellows moving; ``config.k_l`` is the leg before the first value)."""
     est = GroundEstimator(config)
-    for t, touch, c in zip(
-        np.asarray(log.t_s, dtype=float).tolist(),
+    t_s = np.asarray(log.t_s, dtype=float).tolist()
+    legs = [math.nan] * len(t_s) if k_l is None else np.asarray(k_l, dtype=float).tolist()
+    if len(legs) != len(t_s):
+        raise ValueError(f"k_l has {len(legs)} values for {len(t_s)} samples")
+    current = float(config.k_l)
+    for t, touch, c, k in zip(
+        t_s,
         np.asarray(log.touch, dtype=float).tolist(),
         np.asarray(log.leg_compression_m, dtype=float).tolist(),
+        legs,
         strict=True,
     ):
+        if k == k and k != current:
+            est.set_leg(k_l=k, t_s=t)
+            current = k
         est.update((t, None if touch != touch else touch > 0.5, c))
     return EstimateResult(stances=list(est.estimates), config=config)

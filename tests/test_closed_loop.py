@@ -150,6 +150,14 @@ def test_adaptive_run_follows_a_ground_switch(small_table):
     moved = np.diff(res.samples["k_l_actual"]) != 0
     assert moved.sum() > 300
     assert f.loc[f["hop"] >= 3, "k_g_est"].sub(f["k_g_true"]).abs().div(f["k_g_true"]).max() < 0.02
+    # replaying the run's sensor log with its stiffness column gives the online estimates
+    from hasta_ctrl.estimator import estimate
+    from hasta_ctrl.sensorlog import validate_arrays
+
+    s = res.samples
+    log = validate_arrays(s["t_s"], s["touch"].astype(float), s["leg_compression_m"])
+    again = estimate(log, est, k_l=s["k_l_actual"])
+    assert [e.row() for _, e in res.estimates] == [e.row() for e in again.stances]
 
 
 def test_cli_adapt_writes_its_outputs(tmp_path, capsys):

@@ -171,6 +171,9 @@ def test_cli_estimate_on_the_example_log(tmp_path, capsys):
     assert main(args + ["--robot-guards", "--out", str(tmp_path / "rg.csv")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--physics paper only" in err
+    assert main(args + ["--k-l-column", "k_l_actual", "--out", str(tmp_path / "k.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no column 'k_l_actual'" in err
 
 
 def test_cli_estimate_warns_when_the_schedule_does_not_fit(tmp_path, capsys):

@@ -59,6 +59,12 @@ def register(subparsers) -> None:
         metavar="1/sqrt(s)",
         help="random-walk intensity of log k_g and log d_g (2e-5)",
     )
+    p.add_argument(
+        "--k-l-column",
+        metavar="NAME",
+        help="the leg stiffness of each sample from this column of LOG (e.g. hasta adapt's "
+        "k_l_actual, the bellows moving); --k-l is the stiffness before its first value",
+    )
     p.add_argument("--out", required=True, metavar="FILE", help="the estimates (.csv or .parquet)")
     p.add_argument("--plot", metavar="FILE", help="also draw the estimates (.png)")
     p.set_defaults(func=cmd_estimate)
@@ -121,6 +127,8 @@ def _positive(name: str, value: float, *, zero: bool = False) -> None:
 def cmd_estimate(args) -> int:
     import contextlib
 
+    import numpy as np
+
     from hasta_ctrl.atomic import atomic_path
     from hasta_ctrl.estimator import EstimatorConfig, estimate
     from hasta_ctrl.sensorlog import read_sensor_log
@@ -151,7 +159,25 @@ def cmd_estimate(args) -> int:
     if args.plot:
         _check_png(args.plot)
     log = read_sensor_log(args.log)
-    result = estimate(log, config)
+    k_l = None
+    if args.k_l_column:
+        if args.k_l_column not in log.extra:
+            raise ValueError(
+                f"sensor log {args.log}: no column {args.k_l_column!r} (--k-l-column); columns: "
+                + ", ".join(["t", "touch", "leg_compression_m", *log.extra])
+            )
+        try:
+            k_l = np.asarray(log.extra[args.k_l_column], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"sensor log {args.log}: column {args.k_l_column!r} is not numeric"
+            ) from None
+        good = k_l[np.isfinite(k_l)]
+        if good.size and not (good > 0).all():
+            raise ValueError(
+                f"sensor log {args.log}: column {args.k_l_column!r} has stiffnesses <= 0"
+            )
+    result = estimate(log, config, k_l=k_l)
     frame = result.to_frame()
     good = frame[frame["status"] == "ok"]
     if good.empty:
@@ -191,6 +217,13 @@ def cmd_estimate(args) -> int:
     skipped = frame[frame["status"] != "ok"]
     for _, row in skipped.iterrows():
         print(f"warning: stance {int(row['hop'])} skipped: {row['status']}", file=sys.stderr)
+    named = [c for c in ("k_l_actual", "k_l") if c in log.extra]
+    if named and not args.k_l_column and (len(skipped) or rms > 2.0 * args.noise):
+        print(
+            f"note: the log has a column {named[0]!r}; if the leg moved during it, pass "
+            f"--k-l-column {named[0]}",
+            file=sys.stderr,
+        )
     print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
     return 0
 
