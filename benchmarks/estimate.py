@@ -20,10 +20,19 @@ estimator):
   sample period) and of the ones that end a stance (the per-stance summary, vs the mean hop
   period), and the CPU time of the whole stream vs the logs' duration.
 
-The closed-loop targets (``hasta adapt``) are printed by the closed-loop benchmark once the
-simulated-robot plant lands; see the placeholder at the end.
+The closed-loop targets (``hasta adapt``, robot physics, ``hasta_ctrl.adapt``): ``--loops``
+(8) scenarios, each two grounds (the first two: (5400, 15) and (4800, 65), where the best
+setting differs, in both orders; the others drawn from the paper's grid), the switch at hop 35
+of 70 (long enough for the bellows' 1.5 s lag to settle after a change), d_l 35, E_in 0.97, the
+hardware
+settings, the robot starting at 4279 N/m; per ground spell: the hops until the commanded setting
+is the simulator's best or tied and stays so (target 8 after the switch), the number of changes
+(at most 1), the mean apex of the last 5 hops against the best fixed setting on the same
+scenario and seed (target: at most 0.5 mm below), whether the bellows had stopped; and the apex
+regret after the switch against every fixed setting.
 
-    python benchmarks/estimate.py [--runs 50] [--seed 0] [--paper-only]
+    python benchmarks/estimate.py [--runs 50] [--seed 0] [--sets paper,robot_guards,robot]
+                                  [--loops 8]
 """
 
 from __future__ import annotations
@@ -36,14 +45,21 @@ import numpy as np
 from scipy.stats import chi2
 
 from hasta_ctrl.estimator import EstimatorConfig, GroundEstimator
-from hasta_ctrl.synthlog import GroundSpell, PaperPhysics, synthetic_log
+from hasta_ctrl.synthlog import GroundSpell, PaperPhysics, RobotPhysics, synthetic_log
 
 K_G = np.arange(2400.0, 5400.0 + 1, 200.0)
 D_G = np.arange(15.0, 75.0 + 1, 5.0)
 
 
-def draw_run(rng, robot_guards: bool):
-    physics = PaperPhysics(robot_guards=robot_guards)
+MODES = {
+    "paper": ("paper schedule", dict(physics="paper")),
+    "robot_guards": ("robot guards (paper physics)", dict(physics="paper", robot_guards=True)),
+    "robot": ("robot physics", dict(physics="robot")),
+}
+
+
+def draw_run(rng, mode: str):
+    physics = RobotPhysics() if mode == "robot" else PaperPhysics(robot_guards=mode != "paper")
     while True:
         k_l = float(rng.choice([3000.0, 4000.0, 5000.0]))
         d_l = float(rng.choice([30.0, 35.0, 40.0]))
@@ -65,8 +81,9 @@ def draw_run(rng, robot_guards: bool):
             return log, (k_l, d_l, e_in), n1
 
 
-def run_set(runs: int, seed: int, robot_guards: bool) -> None:
+def run_set(runs: int, seed: int, mode: str) -> None:
     rng = np.random.default_rng(seed)
+    label, options = MODES[mode]
     err_new, err_first = [], []
     nees_by_index: dict[int, list] = {}
     nees_all, nees_settled = [], []
@@ -75,8 +92,8 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
     cpu_summary, cpu_new, cpu_known = [], [], []
     changes_detected, missed = 0, 0
     for _ in range(runs):
-        log, (k_l, d_l, e_in), n1 = draw_run(rng, robot_guards)
-        cfg = EstimatorConfig(k_l=k_l, d_l=d_l, E_in=e_in, robot_guards=robot_guards)
+        log, (k_l, d_l, e_in), n1 = draw_run(rng, mode)
+        cfg = EstimatorConfig(k_l=k_l, d_l=d_l, E_in=e_in, **options)
         est = GroundEstimator(cfg)
         samples = list(
             zip(log.t_s.tolist(), log.touch.tolist(), log.leg_compression_m.tolist(), strict=True)
@@ -95,11 +112,11 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
         cpu += time.process_time() - c0
         duration += log.t_s[-1] - log.t_s[0]
         td = np.array([h.t_touchdown_s for h in log.hops])
-        hop_periods += list(np.diff(td))
+        hop_periods += list(np.diff(td[np.isfinite(td)]))
         stances = [s for s in est.estimates if s.status == "ok"]
         # match each estimate to the true hop by its touchdown time
         for s in stances:
-            i = int(np.argmin(np.abs(td - s.t_touchdown_s)))
+            i = int(np.nanargmin(np.abs(td - s.t_touchdown_s)))
             truth = log.hops[i]
             on_new = i >= n1
             k_on_ground = i - n1 if on_new else i  # 0 = first stance on this ground
@@ -120,7 +137,6 @@ def run_set(runs: int, seed: int, robot_guards: bool) -> None:
                 changes_detected += int(s.change)
                 missed += int(not s.change)
     err_new, err_first = np.array(err_new), np.array(err_first)
-    label = "robot guards" if robot_guards else "paper schedule"
     print(f"--- {label}: {runs} runs, {len(nees_all)} stances")
     med_new = 100 * np.median(err_new, axis=0)
     p90_new = 100 * np.quantile(err_new, 0.9, axis=0)
@@ -223,23 +239,104 @@ def selector_set(seed: int) -> None:
     )
 
 
+def closed_loop_set(n: int, seed: int, *, switch_at: int = 35, hops: int = 70) -> None:
+    """The closed-loop targets on ``n`` scenarios (see the module docstring)."""
+    from hasta_ctrl.adapt import TARGETS, AdaptScenario, run_adapt
+    from hasta_ctrl.selector import HARDWARE_SETTINGS, ApexTable
+
+    rng = np.random.default_rng(seed + 1)
+    t0 = time.process_time()
+    table = ApexTable.build(HARDWARE_SETTINGS, d_l=35.0, E_in=0.97, physics="robot")
+    build = time.process_time() - t0
+    print(
+        f"--- closed loop (robot physics, d_l 35, E_in 0.97, hardware settings, from 4279 N/m; "
+        f"bellows 1.5 s; {n} scenarios, switch at hop {switch_at} of {hops}; apex table "
+        f"{build:.1f} s CPU)"
+    )
+    spells, regrets, cpu, sim_s = [], [], 0.0, 0.0
+    # two scenarios where the best setting changes with the ground (5341 alone on the hard,
+    # lightly damped ground; 3351 or the tied 4279 on the damped one), then random draws
+    pairs = [((5400.0, 15.0), (4800.0, 65.0)), ((4800.0, 65.0), (5400.0, 15.0))]
+    while len(pairs) < n:
+        g1 = (float(rng.choice(K_G)), float(rng.choice(D_G)))
+        g2 = g1
+        while g2 == g1:
+            g2 = (float(rng.choice(K_G)), float(rng.choice(D_G)))
+        pairs.append((g1, g2))
+    for i, (g1, g2) in enumerate(pairs[:n]):
+        sc = AdaptScenario(ground=g1, switch_to=g2, at_hop=switch_at, hops=hops, seed=seed + i)
+        rep = run_adapt(sc, table=table)
+        cpu += rep.timings["adaptive_cpu"]
+        sim_s += rep.adaptive.hops[-1]["t_end_s"] if rep.adaptive.hops else 0.0
+        line = []
+        for j, sp in enumerate(rep.spells()):
+            spells.append((j, sp))
+            m = sp.met()
+            line.append(
+                f"({sp.ground[0]:g}, {sp.ground[1]:g}) best {sp.best_k_l:g} ties "
+                f"{'/'.join(f'{k:g}' for k in sp.ties)}: choice after "
+                f"{'never' if sp.hops_to_choice is None else sp.hops_to_choice} hops, "
+                f"{sp.changes} change(s), shortfall {sp.shortfall_m * 1e3:+.3f} mm"
+                + ("" if sp.bellows_settled else " (bellows moving)")
+                + ("" if all(v is not False for v in m.values()) else " <- NOT met")
+            )
+        reg = rep.regret()
+        regrets.append(reg)
+        print(f"  {i}: {rep.adaptive.status}; " + "; ".join(line))
+    after = [sp for j, sp in spells if j == 1]
+    every = [sp for _, sp in spells]
+    choice = sum(1 for sp in after if sp.met()["choice"])
+    first = sum(1 for j, sp in spells if j == 0 and sp.met()["choice"])
+    changes = sum(1 for sp in every if sp.met()["changes"])
+    settled = [sp for sp in every if sp.bellows_settled]
+    apex_ok = sum(1 for sp in settled if sp.met()["settled_apex"])
+    worst = max((sp.shortfall_m for sp in every), default=math.nan)
+    to_choice = sorted(sp.hops_to_choice for sp in after if sp.hops_to_choice is not None)
+    print(
+        f"after the switch, best-or-tied within {TARGETS['choice_hops']} hops and held: "
+        f"{choice}/{len(after)} (the first ground, from the start: {first}/{len(after)}); hops "
+        f"to the choice after the switch: {to_choice}"
+    )
+    print(
+        f"at most one change per ground: {changes}/{len(every)} spells; settled apex within "
+        f"0.5 mm of the best fixed setting: {apex_ok}/{len(settled)} spells with the bellows "
+        f"stopped ({len(every) - len(settled)} still moving); largest shortfall "
+        f"{worst * 1e3:.3f} mm"
+    )
+    for k in HARDWARE_SETTINGS:
+        r = [g["fixed"][k]["regret_m"] for g in regrets]
+        print(
+            f"apex regret after the switch against fixed {k:g}: mean {np.mean(r) * 1e3:+.3f} mm, "
+            f"max {np.max(r) * 1e3:+.3f} mm (positive: the fixed setting hopped higher)"
+        )
+    best_fixed = [max(v["regret_m"] for v in g["fixed"].values()) for g in regrets]
+    print(
+        f"regret against the best fixed setting of each scenario: mean "
+        f"{np.mean(best_fixed) * 1e3:+.3f} mm, max {np.max(best_fixed) * 1e3:+.3f} mm; "
+        f"adaptive runs {cpu:.0f} s CPU for {sim_s:.0f} s simulated ({sim_s / cpu:.2f}x real "
+        "time; the plant re-solves its modes at every tick while the bellows move)"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--paper-only", action="store_true", help="skip the robot-guards set")
+    ap.add_argument(
+        "--sets",
+        default="paper,robot_guards,robot",
+        help="which estimator sets to run (comma-separated: paper, robot_guards, robot)",
+    )
+    ap.add_argument("--loops", type=int, default=8, help="closed-loop scenarios (0: none)")
     args = ap.parse_args()
     GroundEstimator(EstimatorConfig(k_l=4000.0, d_l=35.0, E_in=1.0))  # warm-up (imports, model)
-    run_set(args.runs, args.seed, robot_guards=False)
-    if not args.paper_only:
-        run_set(args.runs, args.seed, robot_guards=True)
+    for mode in args.sets.split(","):
+        if mode not in MODES:
+            raise SystemExit(f"unknown set {mode!r}; known: {', '.join(MODES)}")
+        run_set(args.runs, args.seed, mode)
     selector_set(args.seed)
-    print(
-        "closed loop (hasta adapt): not measured here yet; it needs the simulated-robot plant "
-        "(hasta_ctrl/sim/plant.py). Targets: best-or-tied setting within 8 hops of a switch and "
-        "held; settled apex within 0.5 mm of the best fixed setting; at most one stiffness "
-        "change per ground change."
-    )
+    if args.loops:
+        closed_loop_set(args.loops, args.seed)
 
 
 if __name__ == "__main__":

@@ -65,7 +65,7 @@ def test_terrain_change_continues_from_the_state_at_the_switch():
 
 def test_example_log_reads_as_csv_and_parquet(tmp_path):
     log = read_sensor_log(EXAMPLE)
-    assert len(log) > 4000 and set(np.unique(log.touch)) == {0.0, 1.0}
+    assert len(log) > 3800 and set(np.unique(log.touch)) == {0.0, 1.0}
     pq = tmp_path / "log.parquet"
     log.to_frame().to_parquet(pq)
     again = read_sensor_log(pq)
@@ -137,7 +137,7 @@ def test_cli_estimate_bad_logs_exit_2_and_write_nothing(tmp_path, capsys):
     args = ["estimate", str(tmp_path / "nope.csv"), "--k-l", "4279", "--d-l", "35"]
     assert main(args + ["--E-in", "1.5", "--out", str(tmp_path / "x.csv")]) == 2
     assert "file not found" in capsys.readouterr().err
-    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
+    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "0.97"]
     assert main(args + ["--out", str(tmp_path / "x.txt")]) == 2
     assert main(args + ["--out", str(tmp_path / "x.csv"), "--plot", str(tmp_path / "x.jpg")]) == 2
     assert main(args[:-1] + ["-1", "--out", str(tmp_path / "x.csv")]) == 2
@@ -145,21 +145,35 @@ def test_cli_estimate_bad_logs_exit_2_and_write_nothing(tmp_path, capsys):
 
 
 def test_cli_estimate_on_the_example_log(tmp_path, capsys):
+    """The example log stands for the robot: the robot physics (the default) follows it, the
+    paper physics does not and the command says so."""
     out, png = tmp_path / "est.csv", tmp_path / "est.png"
-    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
+    args = ["estimate", EXAMPLE, "--k-l", "4279", "--d-l", "35", "--E-in", "0.97"]
     assert main(args + ["--out", str(out), "--plot", str(png)]) == 0
     captured = capsys.readouterr()
     text = captured.out
-    assert "15 stances" in text and "1 terrain changes detected" in text
+    assert "16 stances (16 estimated, 1 terrain changes detected)" in text
     assert "warning" not in captured.err
     est = pd.read_csv(out)
     assert list(est.columns[:6]) == ["hop", "t_s", "k_g", "d_g", "k_g_sd", "d_g_sd"]
     truth = pd.read_csv("data/sensors/example_truth.csv")
+    assert list(est["change"]) == [0] * 8 + [1] + [0] * 7  # the switch after 8 stances
     last = est.iloc[-1]
     assert abs(last["k_g"] / truth["k_g"].iloc[-1] - 1) < 0.01
     assert abs(last["d_g"] / truth["d_g"].iloc[-1] - 1) < 0.03
+    assert abs(est["t_touchdown_s"] - truth["t_touchdown_s"]).max() < 5e-4
+    assert (est["residual_rms_m"] < 4e-4).all()
     assert png.stat().st_size > 10000 and png.read_bytes()[:4] == b"\x89PNG"
     assert (est["t_s"].diff().dropna() > 0).all()
+    paper = tmp_path / "paper.csv"
+    assert main(args + ["--physics", "paper", "--out", str(paper)]) == 0
+    assert "the model does not follow the log" in capsys.readouterr().err
+    assert main(args + ["--robot-guards", "--out", str(tmp_path / "rg.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--physics paper only" in err
+    assert main(args + ["--k-l-column", "k_l_actual", "--out", str(tmp_path / "k.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no column 'k_l_actual'" in err
 
 
 def test_cli_estimate_warns_when_the_schedule_does_not_fit(tmp_path, capsys):
@@ -171,6 +185,7 @@ def test_cli_estimate_warns_when_the_schedule_does_not_fit(tmp_path, capsys):
     path = tmp_path / "robot.parquet"
     log.to_frame().to_parquet(path)
     args = ["estimate", str(path), "--k-l", "4279", "--d-l", "35", "--E-in", "1.5"]
+    args += ["--physics", "paper"]
     assert main(args + ["--out", str(tmp_path / "a.csv")]) == 0
     assert "residuals" in capsys.readouterr().err
     assert main(args + ["--robot-guards", "--out", str(tmp_path / "b.csv")]) == 0
@@ -199,3 +214,40 @@ def test_sampling_hop_by_hop_equals_sampling_the_whole_run():
     log = synthetic_log([GroundSpell(4400.0, 35.0, 4)], **LEG, noise_m=0.0)
     np.testing.assert_allclose(t_all, log.t_s, atol=1e-12)
     np.testing.assert_allclose(c_all, log.compression_true_m, atol=1e-12)
+
+
+def test_robot_physics_generator_is_the_closed_loop_without_estimator():
+    """RobotPhysics samples the plant with the robot's controller: the same samples as a
+    closed-loop run with the same seed, one record per stance with the plant's touchdowns, the
+    ground changed after the spell's last stance, a spell's leg set at the change."""
+    from hasta_ctrl.closed_loop import ClosedLoop, LoopConfig, Terrain
+    from hasta_ctrl.synthlog import RobotPhysics
+
+    leg = {"k_l": 4279.0, "d_l": 35.0, "E_in": 0.97}
+    log = synthetic_log(
+        [GroundSpell(4420.0, 35.2, 3), GroundSpell(3410.8, 53.3, 2, k_l=5341.0)],
+        **leg,
+        physics=RobotPhysics(),
+        seed=4,
+    )
+    assert log.status == "ok" and len(log.hops) == 5
+    loop = ClosedLoop(LoopConfig(seed=4), Terrain(((1, 4420.0, 35.2), (4, 3410.8, 53.3))))
+    n = len(log.t_s)
+    for _ in range(n):
+        loop.tick()
+        if len(loop.switch_times) == 1 and loop.plant.params.leg.k_l != 5341.0:
+            loop.set_leg_now(5341.0)
+    res = loop.result()
+    np.testing.assert_array_equal(res.samples["t_s"], log.t_s)
+    np.testing.assert_array_equal(res.samples["leg_compression_m"], log.leg_compression_m)
+    td = [h.t_touchdown_s for h in res.plant_hops if 1 <= h.index <= 5]
+    np.testing.assert_array_equal([h.t_touchdown_s for h in log.hops][: len(td)], td)
+    assert [h.k_g for h in log.hops] == [4420.0] * 3 + [3410.8] * 2
+    sw = log.switch_times_s[0]
+    assert log.hops[2].t_touchdown_s < sw < log.hops[3].t_touchdown_s
+    touch = log.touch.astype(bool)
+    rising = np.flatnonzero(touch[1:] & ~touch[:-1]) + 1
+    retract = rising[2] + 150  # the third stance's retraction tick
+    assert int(round(sw * 1000)) == retract + int(np.flatnonzero(~touch[retract:])[0])
+    # the log ends at the sample that closes the last stance (the toe in the air)
+    assert not log.touch[-1] and log.touch[-20:].any()

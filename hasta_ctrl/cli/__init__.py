@@ -35,7 +35,7 @@ class HastaParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import bridge, calibration, estimate, identify, orbits, study
+    from hasta_ctrl.cli import adapt, bridge, calibration, estimate, identify, orbits, study
 
     parser = HastaParser(prog="hasta", description="Model, simulate and identify the HASTA hopper.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     orbits.register(sub)
     estimate.register(sub)
     identify.register(sub)
+    adapt.register(sub)
     bridge.register(sub)
     return parser
 
