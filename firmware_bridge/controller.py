@@ -11,8 +11,9 @@ Each control period (1 ms by default) it
    reports (so the energy put in stays ``E_in`` while the bellows move); a rising touch sensor
    releases the tendon (``theta_release``, below the taut point); ``liftoff_delay_s`` (150 ms)
    after the touch sample it retracts to ``theta_hold`` again. A hop runs from one sensed
-   touchdown to the next. At the end of each stance the estimator, if any, gives its estimate
-   and the selector, if any, the next stiffness setpoint;
+   touchdown to the next. Every sample also goes to the ground estimator, if any; when it
+   returns a stance's estimate (or hands one out through ``poll()``), the selector, if any,
+   chooses the next stiffness setpoint at once;
 4. sends the heartbeat (10 ms) and the stiffness setpoint (50 ms and on change);
 5. sends the tendon motor its position command (with the moteus watchdog) and checks the reply:
    at once when the command changes (release, retract, a new hold angle, the stop), else every
@@ -47,7 +48,13 @@ import can
 from firmware_bridge.backend import BusError
 from firmware_bridge.canlog import FrameLog, classify, sample_from
 from firmware_bridge.hooks import GroundEstimate, SensorSample
-from firmware_bridge.protocol import MalformedFrame, Protocol, ProtocolError, UnknownFrame
+from firmware_bridge.protocol import (
+    MalformedFrame,
+    Protocol,
+    ProtocolError,
+    UnknownFrame,
+    is_robot_node_id,
+)
 from firmware_bridge.safety import SafeReason, SafetyLatch, SafetyLimits
 from firmware_bridge.tendon import (
     MODE_FAULT,
@@ -60,10 +67,29 @@ from firmware_bridge.tendon import (
     TendonMotor,
 )
 
-__all__ = ["ControllerConfig", "HopRecord", "HoppingController", "Phase", "SensorLog"]
+__all__ = [
+    "ControllerConfig",
+    "HopRecord",
+    "HoppingController",
+    "Phase",
+    "SensorLog",
+    "is_start_marker",
+]
 
 PREPARING_MODES = (2, 3, 4)  # moteus enabling, calibrating, calibration complete
 PI_MODES = {"init": 0, "run": 1, "safe": 2, "shutdown": 3}
+
+
+def is_start_marker(msg, protocol: Protocol) -> bool:
+    """Whether ``msg`` is the controller's start marker: a valid ``PI_HEARTBEAT`` with
+    ``boot = 1`` (:meth:`HoppingController.run`)."""
+    if msg.is_error_frame or not is_robot_node_id(msg.arbitration_id, msg.is_extended_id):
+        return False
+    try:
+        dec = protocol.decode(msg)
+    except ProtocolError:
+        return False
+    return dec.name == "PI_HEARTBEAT" and bool(dec["boot"])
 
 
 class Phase:
@@ -162,6 +188,9 @@ class HopRecord:
     d_g_est: float = math.nan
     k_g_sd: float = math.nan
     d_g_sd: float = math.nan
+    est_status: str = ""  # the estimator's status for this hop's stance ("" if none came)
+    t_est_s: float = math.nan  # when the estimate came out (Pico time)
+    k_l_chosen: float = math.nan  # the selector's answer to this hop's estimate
     complete: bool = False
 
 
@@ -221,10 +250,10 @@ class HoppingController:
         self.protocol.message("PICO_SAMPLE")  # load the DBC now, not in the first period
         self.sensor_log = SensorLog()
         self.sinks = [self.sensor_log, *sinks]
-        if estimator is not None:
-            self.sinks.append(estimator)
         self.estimator = estimator
+        self._estimator_poll = getattr(estimator, "poll", None)
         self.selector = selector
+        self.estimates: list[dict] = []  # every stance summary, with the selector's answer
         self.motor = TendonMotor(
             backend.moteus_transport,
             self.clock,
@@ -277,6 +306,8 @@ class HoppingController:
         self._last_motor_command = None
         self._next_motor = 0.0
         self._motor_task: asyncio.Future | None = None
+        self._carry: list = []  # frames after the start marker, for the first period
+        self.start_marker_seen = False
 
     # ------------------------------------------------------------------ public API
     def theta_hold(self, k_l: float) -> float:
@@ -295,6 +326,12 @@ class HoppingController:
         """Ask the loop to make a safe stop and end (what Ctrl-C and SIGTERM do)."""
         if self._stop_requested is None:
             self._stop_requested = why
+
+    @property
+    def stop_reason(self) -> str | None:
+        """Why the run ended: ``done``, ``SIGINT``, ``SIGTERM``, or a request's text (None
+        while it runs, or when it ended in the safe state without a stop request)."""
+        return self._stop_requested
 
     def reset(self) -> bool:
         """Clear the safe-state latch (an explicit operator action). Refused (False) while a
@@ -329,6 +366,8 @@ class HoppingController:
     def _process_frames(self) -> None:
         now = self.clock.now()
         frames = self.backend.drain()
+        if self._carry:
+            frames, self._carry = self._carry + frames, []
         for msg in frames:
             self.frames_seen += 1
             if self.log is not None:
@@ -411,6 +450,10 @@ class HoppingController:
         sample = sample_from(dec, self.k_l_actual)
         for sink in self.sinks:
             sink.update(sample)
+        if self.estimator is not None:
+            est = self.estimator.update(sample)
+            if est is not None:
+                self._on_estimate(est)
         self._hop_comp_max = max(self._hop_comp_max, sample.leg_compression_m)
         rising = sample.touch and not self._last_touch
         falling = self._last_touch and not sample.touch
@@ -456,28 +499,66 @@ class HoppingController:
             return
         rec.stance_s = sample.t - self._touch_pico_t
         self._stance_end_pico_t = sample.t
-        if self.estimator is not None:
-            est = self.estimator.stance_summary()
-            if est is not None:
-                self._apply_estimate(rec, est)
 
-    def _apply_estimate(self, rec: HopRecord, est: GroundEstimate) -> None:
-        rec.k_g_est, rec.d_g_est = est.k_g, est.d_g
-        rec.k_g_sd, rec.d_g_sd = est.k_g_sd, est.d_g_sd
-        if self.selector is not None and not self.latch.latched:
+    def _hop_of(self, est: GroundEstimate) -> HopRecord | None:
+        """The hop whose stance ``est`` summarizes: the one that began at its touch sample
+        (else the last one that began before the estimate came out)."""
+        for rec in reversed(self.hops):
+            if rec.t_pico_s == est.t_touch_s:
+                return rec
+        for rec in reversed(self.hops):
+            if rec.t_pico_s <= est.t_s:
+                return rec
+        return None
+
+    def _on_estimate(self, est: GroundEstimate) -> None:
+        """A stance summary: into its hop's record; if usable, to the selector, whose answer
+        becomes the setpoint now (not while the safe state holds the bellows)."""
+        now = self.clock.now()
+        rec = self._hop_of(est)
+        if rec is not None:
+            rec.est_status, rec.t_est_s = est.status, est.t_s
+            if est.status == "ok":
+                rec.k_g_est, rec.d_g_est = est.k_g, est.d_g
+                rec.k_g_sd, rec.d_g_sd = est.k_g_sd, est.d_g_sd
+        k_new, applied = math.nan, False
+        if self.selector is not None and est.status == "ok":
             k_new = float(self.selector.choose(est, k_l_current=self.k_l_cmd))
+            if rec is not None:
+                rec.k_l_chosen = k_new
             lo, hi = self.lut.k_l_range
             if not (math.isfinite(k_new) and lo <= k_new <= hi):
                 self._event(
-                    self.clock.now(),
-                    "selector",
-                    f"refused k_l = {k_new!r} outside [{lo:g}, {hi:g}] N/m",
+                    now, "selector", f"refused k_l = {k_new!r} outside [{lo:g}, {hi:g}] N/m"
                 )
-                return
-            if k_new != self.k_l_cmd:
-                self._event(self.clock.now(), "stiffness", f"{self.k_l_cmd:g} -> {k_new:g} N/m")
-                self.k_l_cmd = k_new
-                self._setpoint_dirty = True
+            elif k_new != self.k_l_cmd:
+                if self.latch.latched or self._shutdown:
+                    self._event(now, "selector", f"{k_new:g} N/m not applied: the bellows are held")
+                else:
+                    self._event(now, "stiffness", f"{self.k_l_cmd:g} -> {k_new:g} N/m")
+                    self.k_l_cmd = k_new
+                    self._setpoint_dirty = True
+                    applied = True
+        row = {
+            "hop": rec.hop if rec is not None else 0,
+            "t_s": est.t_s,
+            "t_touch_s": est.t_touch_s,
+            "status": est.status,
+            "k_g": est.k_g,
+            "d_g": est.d_g,
+            "k_g_sd": est.k_g_sd,
+            "d_g_sd": est.d_g_sd,
+            "log_k_g": est.log_mean[0],
+            "log_d_g": est.log_mean[1],
+            "var_log_k_g": est.log_cov[0][0],
+            "cov_log_k_g_d_g": est.log_cov[0][1],
+            "var_log_d_g": est.log_cov[1][1],
+            "k_l_chosen": k_new,
+        }
+        if isinstance(est.detail, dict):
+            row.update({k: v for k, v in est.detail.items() if k not in row})
+        row["t_applied_s"] = now if applied else math.nan
+        self.estimates.append(row)
 
     def _close_hop(self, rec: HopRecord) -> None:
         rec.max_compression_m = self._hop_comp_max
@@ -657,6 +738,9 @@ class HoppingController:
         self._prev_wake = now
         lateness = now - t_sched
         self._process_frames()
+        if self._estimator_poll is not None:
+            for est in self._estimator_poll():
+                self._on_estimate(est)
         if self.phase != Phase.STARTUP and not self.latch.latched:
             self._check_timeouts(now)
         if self._stop_requested is not None and not self._shutdown:
@@ -714,14 +798,10 @@ class HoppingController:
             import signal
 
             for sig in (signal.SIGINT, signal.SIGTERM):
+                installed.append((sig, signal.getsignal(sig)))
                 loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
-                installed.append(sig)
         try:
-            # Frames that waited for the run to start are logged but not acted on: stale.
-            for msg in self.backend.drain():
-                self.frames_seen += 1
-                if self.log is not None:
-                    self.log.write(msg)
+            await self._start_marker()
             t0 = self.clock.now()
             self._startup_t0 = t0
             self._next_heartbeat = t0
@@ -746,8 +826,43 @@ class HoppingController:
                     self.request_stop("done")
             await self._final_stop(t0 + k * cfg.period_s)
         finally:
-            for sig in installed:
+            import signal
+
+            for sig, old in installed:
                 loop.remove_signal_handler(sig)
+                signal.signal(sig, old if old is not None else signal.SIG_DFL)
+
+    async def _start_marker(self) -> None:
+        """Mark where the run starts: a ``PI_HEARTBEAT`` with ``boot = 1`` (mode init). Every
+        frame the bus delivered before its echo is stale: logged, not acted on. The frames after
+        it are the run's (the first period takes them), which is how a replay of the log finds
+        the samples the controller saw (``firmware_bridge.replay``)."""
+        self._send(
+            "PI_HEARTBEAT",
+            {
+                "counter": self._hb_counter,
+                "boot": 1,
+                "mode": PI_MODES["init"],
+                "safe_reason": 0,
+                "hop": 0,
+            },
+        )
+        self._hb_counter = 0 if self._hb_counter >= 14 else self._hb_counter + 1
+        deadline = self.clock.now() + 0.05
+        while True:
+            frames = self.backend.drain()
+            for i, msg in enumerate(frames):
+                self.frames_seen += 1
+                if self.log is not None:
+                    self.log.write(msg)
+                if is_start_marker(msg, self.protocol):
+                    self.start_marker_seen = True
+                    self._carry = frames[i + 1 :]
+                    return
+            if self.clock.now() >= deadline:
+                self._event(self.clock.now(), "start", "the start marker's echo was not seen")
+                return
+            await self.clock.sleep_until(self.clock.now() + 0.0005)
 
     async def _final_stop(self, t_next: float) -> None:
         """Repeat the stop until the motor reports stopped (a few periods at most), then drain
@@ -763,6 +878,10 @@ class HoppingController:
             self._motor_task = None
         await self.clock.sleep_until(self.clock.now() + cfg.period_s)
         self._process_frames()
+        close = getattr(self.estimator, "close", None)
+        if close is not None:  # summaries still in the works: recorded, not applied
+            for est in close() or ():
+                self._on_estimate(est)
         self.phase = Phase.DONE
         self._event(
             self.clock.now(), "stopped", self.latch.state.reason.label if self.latch.state else ""

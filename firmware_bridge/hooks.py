@@ -2,18 +2,22 @@
 
 The controller decodes every Pico frame into a :class:`SensorSample` and hands each one, in bus
 order, to every :class:`SampleSink` it was given (the sensor log is one; the ground estimator is
-another). At the end of each stance (the touch sensor falls) it asks the estimator, if any, for
-its :class:`GroundEstimate` of that stance, and gives the estimate to the selector, if any, whose
-answer is the stiffness setpoint sent to the Arduino. A :class:`SensorSample` depends on its
-frame and on the frames before it in the log only (``t`` is the Pico's own clock, ``k_l`` the
-stiffness the last Arduino status reported), so decoding a log gives the same samples in the
-same order as the run did: the basis of replaying a run offline.
+another). The estimator's :meth:`GroundEstimator.update` returns a :class:`GroundEstimate` when
+the sample it was given ended a stance (the estimator decides when: with the robot's schedule,
+the first sample after the tendon's retraction), else None; an estimator that works beside the
+loop (in a thread) returns None and hands its summaries out through ``poll()``, which the
+controller calls once per period. Each usable estimate (``status == "ok"``) goes at once to the
+selector, if any, whose answer is the stiffness setpoint sent to the Arduino (not while the
+safe state holds the bellows). A :class:`SensorSample` depends on its frame and on the frames
+before it in the log only (``t`` is the Pico's own clock, ``k_l`` the stiffness the last Arduino
+status reported), so decoding a log gives the same samples in the same order as the run did:
+the basis of replaying a run offline (``firmware_bridge.replay``).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 __all__ = ["GroundEstimate", "GroundEstimator", "SampleSink", "SensorSample", "StiffnessSelector"]
@@ -40,7 +44,12 @@ class SensorSample:
 @dataclass(frozen=True)
 class GroundEstimate:
     """The estimator's summary of one stance: ground stiffness ``k_g`` [N/m] and damping
-    ``d_g`` [N s/m] with their standard deviations, available at ``t_s`` (the stance's end)."""
+    ``d_g`` [N s/m] with their standard deviations, available at ``t_s`` (the Pico time of the
+    sample that ended the stance). ``t_touch_s``: the Pico time of the touch sample that began
+    it (the controller's hop); ``log_mean``, ``log_cov``: the Gaussian posterior of
+    ``(log k_g, log d_g)`` (what a selector needs); ``status``: ``ok`` or why the stance gave
+    no estimate (then the values are the belief before it); ``detail``: the estimator's own
+    record (e.g. a ``hasta_ctrl.estimator.StanceEstimate``)."""
 
     hop: int
     t_s: float
@@ -48,21 +57,28 @@ class GroundEstimate:
     d_g: float
     k_g_sd: float
     d_g_sd: float
+    t_touch_s: float = math.nan
+    log_mean: tuple = (math.nan, math.nan)
+    log_cov: tuple = ((math.nan, math.nan), (math.nan, math.nan))
+    status: str = "ok"
+    detail: object = field(default=None, compare=False, repr=False)
 
 
 @runtime_checkable
 class SampleSink(Protocol):
-    """Takes every decoded sample, in order."""
+    """Takes every decoded sample, in order (the return value is ignored)."""
 
-    def update(self, sample: SensorSample) -> None: ...
+    def update(self, sample: SensorSample) -> object: ...
 
 
 @runtime_checkable
-class GroundEstimator(SampleSink, Protocol):
-    """A streaming ground estimator: :meth:`update` per sample; after each stance the
-    controller calls :meth:`stance_summary` once (None: no estimate from this stance)."""
+class GroundEstimator(Protocol):
+    """A streaming ground estimator: :meth:`update` per sample, returning the stance's
+    :class:`GroundEstimate` when this sample ended a stance, else None. Optionally ``poll()``
+    (summaries completed beside the loop, in order) and ``close()`` (end of the run: the
+    summaries still in the works, in order)."""
 
-    def stance_summary(self) -> GroundEstimate | None: ...
+    def update(self, sample: SensorSample) -> GroundEstimate | None: ...
 
 
 @runtime_checkable

@@ -184,7 +184,9 @@ def test_e_in_stays_constant_while_the_bellows_move(traj, lut):
         ) ** 2 == pytest.approx(0.97, rel=1e-9)
     legs = [c for c in phys.commands if c.kind == "set_leg"]
     assert len({round(c.k_l) for c in legs}) > 3  # the leg changed under the held tendon
-    assert all(abs(c.E_in - 0.97) < 0.02 for c in legs[5:])  # the robot's truth
+    held = [c for c in legs if np.isfinite(c.E_in)]  # NaN: the tendon slack, E_in as before
+    assert len(held) < len(legs)  # the bellows reach the physics in stance too
+    assert all(abs(c.E_in - 0.97) < 0.02 for c in held[5:])  # the robot's truth
 
 
 def test_setpoints_reach_the_arduino(traj, lut):
@@ -201,25 +203,37 @@ def test_setpoints_reach_the_arduino(traj, lut):
 
 
 def test_estimator_and_selector_seams(traj, lut):
-    """The contract phase 2 plugs into: every sample in order to the estimator, one summary per
-    stance at its end, the selector's answer sent to the Arduino and used for the hold angle.
-    (Recording test instruments, not an estimator: they check the controller's side.)"""
+    """The contract the estimator and selector plug into: every sample in order to the
+    estimator, a summary returned by the update of the sample that ends a stance (here: the
+    first sample after the touch falls), the selector's answer at once sent to the Arduino and
+    used for the hold angle. (Recording test instruments, not an estimator: they check the
+    controller's side.)"""
     from firmware_bridge.hooks import GroundEstimate, GroundEstimator, StiffnessSelector
 
     class Recorder:
         def __init__(self):
             self.samples, self.summaries = [], []
+            self._touch_t = None
 
         def update(self, sample):
             self.samples.append(sample)
-
-        def stance_summary(self):
-            n = len(self.summaries) + 1
-            est = GroundEstimate(
-                hop=n, t_s=self.samples[-1].t, k_g=4000.0 + n, d_g=30.0 + n, k_g_sd=10.0, d_g_sd=1.0
-            )
-            self.summaries.append((est, self.samples[-1]))
-            return est
+            prev = self.samples[-2].touch if len(self.samples) > 1 else 0
+            if sample.touch and not prev:
+                self._touch_t = sample.t
+            if prev and not sample.touch and self._touch_t is not None:
+                n = len(self.summaries) + 1
+                est = GroundEstimate(
+                    hop=n,
+                    t_s=sample.t,
+                    k_g=4000.0 + n,
+                    d_g=30.0 + n,
+                    k_g_sd=10.0,
+                    d_g_sd=1.0,
+                    t_touch_s=self._touch_t,
+                )
+                self.summaries.append((est, sample))
+                return est
+            return None
 
     class AfterTwo:
         def __init__(self):
@@ -243,10 +257,15 @@ def test_estimator_and_selector_seams(traj, lut):
     assert [(s.counter, s.touch) for s in rec.samples] == [
         (s.counter, s.touch) for s in ctl.sensor_log.rows
     ]
-    assert all(last.touch == 0 for _, last in rec.summaries)  # asked when the touch fell
+    assert all(last.touch == 0 for _, last in rec.summaries)
     hops = ctl.hops_frame()
     assert list(hops["k_g_est"][:3]) == [4001.0, 4002.0, 4003.0]
+    assert list(hops["k_l_chosen"][:3]) == [4279.0, 3800.0, 3800.0]
     assert [c[0] for c in sel.calls] == [1, 2, 3]
     assert sel.calls[2][1] == 3800.0  # the choice after stance 2 is the command now
     assert run.robot.arduino.target == 3800.0
-    assert any(e["kind"] == "stiffness" and "4279 -> 3800" in e["detail"] for e in ctl.events)
+    change = next(e for e in ctl.events if e["kind"] == "stiffness")
+    assert "4279 -> 3800" in change["detail"]
+    # chosen in the period of the sample that ended stance 2 (lockstep: its own time)
+    assert change["t_s"] == pytest.approx(rec.summaries[1][1].t, abs=1e-12)
+    assert [r["t_applied_s"] for r in ctl.estimates][1] == pytest.approx(change["t_s"])

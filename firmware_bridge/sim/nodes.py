@@ -73,6 +73,7 @@ class SimPico(_Node):
         protocol,
         rng: np.random.Generator,
         *,
+        compression_rng: np.random.Generator | None = None,
         t0: float = 0.0,
         rate_hz: float = 1000.0,
         compression_noise_m: float = 3e-4,
@@ -80,6 +81,7 @@ class SimPico(_Node):
         super().__init__(protocol, 1.0 / rate_hz, t0)
         self.rate_hz = rate_hz
         self.rng = rng
+        self.compression_rng = compression_rng if compression_rng is not None else rng
         self.compression_noise_m = compression_noise_m
         self._t_boot = t0
 
@@ -87,11 +89,13 @@ class SimPico(_Node):
         super().reboot(t)
         self._t_boot = t
 
-    def sample(self, t: float, state, k_l: float):
-        """The ``PICO_SAMPLE`` frame for time ``t`` from the physics ``state``."""
+    def sample(self, t: float, state, k_l: float, *, running: bool = True):
+        """The ``PICO_SAMPLE`` frame for time ``t`` from the physics ``state``; the compression
+        noise is the next draw of ``compression_rng`` while the physics is ``running``."""
         rng = self.rng
         counter = int(round((t - self._t_boot) * self.rate_hz))
-        comp = state.leg_compression_m + rng.normal(0.0, self.compression_noise_m)
+        noise_rng = self.compression_rng if running else rng
+        comp = state.leg_compression_m + noise_rng.normal(0.0, self.compression_noise_m)
         comp = min(0.2, max(-0.05, comp))
         touch_v = (2.8 if state.contact else 0.2) + rng.normal(0.0, 0.02)
         frac = (min(max(k_l, K_L_HARDWARE[0]), K_L_HARDWARE[1]) - K_L_HARDWARE[0]) / (

@@ -73,7 +73,7 @@ class Physics(Protocol):
 
     def retract(self) -> None: ...
 
-    def set_leg(self, *, k_l: float, E_in: float) -> None: ...
+    def set_leg(self, *, k_l: float, E_in: float | None = None) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -186,5 +186,6 @@ class TrajectoryPhysics:
     def retract(self) -> None:
         self.commands.append(PhysicsCommand(self.t, "retract"))
 
-    def set_leg(self, *, k_l: float, E_in: float) -> None:
-        self.commands.append(PhysicsCommand(self.t, "set_leg", float(k_l), float(E_in)))
+    def set_leg(self, *, k_l: float, E_in: float | None = None) -> None:
+        e = math.nan if E_in is None else float(E_in)
+        self.commands.append(PhysicsCommand(self.t, "set_leg", float(k_l), e))

@@ -20,11 +20,29 @@ tells it what the motor is *commanded* to do, at the simulated time the emulated
 controller takes the command (in :meth:`service`): a commanded position at or below the taut
 angle of the spool, or any mode but position control (stopped, fault, timeout: the motor no
 longer holds the tendon), is ``release()``; a commanded position above it is ``retract()``
-after ``set_leg(k_l=<bellows now>, E_in=k_l p^2 / 2)`` with ``p`` the spool model's compression
-at that angle (``firmware_bridge.spool``, the robot's truth). Only a new commanded position
-(or mode) is news to the physics; while the bellows move, ``set_leg`` follows them once per
-tick. The motor's own motion (PD, trajectory limits, the tendon's load) is what the moteus
-replies report.
+after ``set_leg(k_l=<bellows now>, E_in=...)``. The energy the tendon holds depends on
+``RobotConfig.tendon``:
+
+- ``"spool"`` (default, the robot): ``E_in = k_l p^2 / 2`` with ``p`` the spool model's
+  compression at the commanded angle (``firmware_bridge.spool``, the robot's truth, which the
+  compression table only approximates);
+- ``"exact"`` (an ideal tendon: the semantics of ``hasta adapt``): any angle above the taut
+  point holds exactly the physics' own ``E_in`` (``p = sqrt(2 E_in / k_l)`` at every stiffness),
+  so only the timing of the commands reaches the physics.
+
+Only a new commanded position (or mode) is news to the physics; while the bellows move,
+``set_leg`` follows them every ``RobotConfig.leg_update_s`` (10 ms by default; every tick for
+the ideal robot), tendon released or retracted (the stiffness matters in both), after the
+physics has advanced to that tick (so with per-tick updates the leg over ``(t_{k-1}, t_k]`` is
+the bellows' stiffness at ``t_{k-1}``). Each update starts a new phase of the plant (a few
+milliseconds of work with the robot physics), hence the default period. The motor's own
+motion (PD, trajectory limits, the tendon's load) is what the moteus replies report.
+
+Noise: the leg compression's noise is the only draw of its own stream,
+``numpy.random.default_rng(seed)``, one ``normal(0, compression_noise_m)`` per Pico sample while
+the physics runs (``Physics.running``; the first draw is the first sample after the drop), in
+tick order; every other noise (touch voltage, pressures, the compression while the robot hangs
+before the drop) comes from a second stream, ``default_rng([seed, 1])``.
 """
 
 from __future__ import annotations
@@ -47,7 +65,8 @@ __all__ = ["RobotConfig", "SimRobot"]
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """The simulated robot: its tick, moteus id, starting leg, spool, sensor noise, seed."""
+    """The simulated robot: its tick, moteus id, starting leg, spool, the tendon model
+    (``"spool"`` or ``"exact"``, module docstring), sensor noise, seed."""
 
     tick_s: float = 0.001
     moteus_id: int = 1
@@ -57,6 +76,25 @@ class RobotConfig:
     arduino: ArduinoConfig = ArduinoConfig()
     compression_noise_m: float = 3e-4
     seed: int = 0
+    tendon: str = "spool"
+    leg_update_s: float = 0.010
+
+    def __post_init__(self):
+        if self.tendon not in ("spool", "exact"):
+            raise ValueError(f"tendon must be 'spool' or 'exact', got {self.tendon!r}")
+        if not (math.isfinite(self.leg_update_s) and self.leg_update_s > 0):
+            raise ValueError(f"leg_update_s must be a positive number, got {self.leg_update_s!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+
+    @classmethod
+    def ideal(cls, **kw) -> RobotConfig:
+        """The robot of ``hasta adapt``'s semantics (docs/firmware-bridge.md, "Lockstep"): an
+        exact tendon, an Arduino status every tick and bellows that follow their first-order
+        lag every tick (no dead band), followed by the physics every tick."""
+        tick = kw.get("tick_s", 0.001)
+        arduino = kw.pop("arduino", ArduinoConfig(period_s=tick, moving_tolerance=0.0))
+        return cls(tendon="exact", arduino=arduino, leg_update_s=kw.pop("leg_update_s", tick), **kw)
 
 
 class SimRobot:
@@ -86,10 +124,10 @@ class SimRobot:
             receive_own_messages=False,
         )
         self.t = float(physics.t)
-        rng = np.random.default_rng(cfg.seed)
         self.pico = SimPico(
             self.protocol,
-            rng,
+            np.random.default_rng([cfg.seed, 1]),
+            compression_rng=np.random.default_rng(cfg.seed),
             t0=self.t,
             compression_noise_m=cfg.compression_noise_m,
             rate_hz=1.0 / cfg.tick_s,
@@ -110,6 +148,7 @@ class SimRobot:
         self._last_target = None
         self._released = None
         self._last_k_set = None
+        self._next_leg_t = -math.inf
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -132,23 +171,31 @@ class SimRobot:
             if self._released is not True:
                 self.physics.release()
                 self._released = True
+                if self._last_k_set is None:
+                    self._last_k_set = self.arduino.k_l
             self._last_target = target
             return
         k = self.arduino.k_l
         if self._released is not False or target != self._last_target:
-            p = spool.compression_m(target, k)
-            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
-            self._last_k_set = k
+            self._set_leg(k, target)
             self.physics.retract()
             self._released = False
         self._last_target = target
 
+    def _set_leg(self, k: float, target: float | None) -> None:
+        """The leg to the physics: the stiffness ``k`` and, with the spool model and the tendon
+        held at ``target``, the energy it holds (None: the tendon is slack, or exact)."""
+        if target is None or self.config.tendon == "exact":
+            self.physics.set_leg(k_l=k)
+        else:
+            p = self.config.spool.compression_m(target, k)
+            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
+        self._last_k_set = k
+
     def _follow_bellows(self) -> None:
         k = self.arduino.k_l
-        if self._released is False and self._last_k_set is not None and k != self._last_k_set:
-            p = self.config.spool.compression_m(self._last_target, k)
-            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
-            self._last_k_set = k
+        if self._last_k_set is not None and k != self._last_k_set:
+            self._set_leg(k, self._last_target if self._released is False else None)
 
     # --------------------------------------------------------------------- the bus
     def _send(self, node: str, msg, t: float) -> None:
@@ -229,7 +276,9 @@ class SimRobot:
             self.events.extend(self.physics.advance_to(t))
             self._state = self.physics.state()
             self.t = t
-            self._follow_bellows()
+            if t >= self._next_leg_t - 1e-9 * cfg.tick_s:
+                self._follow_bellows()
+                self._next_leg_t = t + cfg.leg_update_s
             if self._last_target is not None or self._released is not None:
                 # a stopped or faulted motor no longer holds the tendon
                 self._couple_tendon()
@@ -242,7 +291,8 @@ class SimRobot:
                         node._schedule(t)
                     continue
                 if name == "pico":
-                    msg = node.sample(t, self._state, self.arduino.k_l)
+                    running = getattr(self.physics, "running", True)
+                    msg = node.sample(t, self._state, self.arduino.k_l, running=running)
                 elif name == "arduino":
                     msg = node.status(t)
                 else:

@@ -35,7 +35,7 @@ class HastaParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import bridge, calibration, estimate, study
+    from hasta_ctrl.cli import bridge, calibration, estimate, run, study
 
     parser = HastaParser(prog="hasta", description="Model, simulate and identify the HASTA hopper.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -43,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibration.register(sub)
     estimate.register(sub)
     bridge.register(sub)
+    run.register(sub)
     return parser
 
 

@@ -571,6 +571,7 @@ class _PaperCore:
         self.phase = None
         self.T_end = math.nan  # the phase's end (guard or limit) since t0
         self.lifted = False
+        self.t_td = math.nan  # the touchdown of the stance in progress
         self.rec = self._new_record(0.0)
 
     def _batch(self, params):
@@ -611,8 +612,10 @@ class _PaperCore:
             self.T_end = float(T[0]) if found[0] else opts.flight_limit_s
         else:
             st = b.stance.start(idx, self.z0)
-            if opts.robot_guards:
-                T, lifted = np.full(1, opts.liftoff_delay_s), np.ones(1, dtype=bool)
+            if opts.robot_guards:  # the timer runs from the touchdown, across cuts
+                d = opts.liftoff_delay_s
+                d = d if self.t0 == self.t_td else max(self.t_td + d - self.t0, 0.0)
+                T, lifted = np.full(1, d), np.ones(1, dtype=bool)
             else:
                 T, lifted, stuck = first_crossing(
                     b.functional(st, "liftoff", idx), zeros, np.full(1, opts.stance_limit_s), +1
@@ -686,6 +689,7 @@ class _PaperCore:
             if cut:
                 return
             rec["t_touchdown_s"] = t_ev
+            self.t_td = t_ev
             rec["E_injected_touchdown_J"] = float(_quad(terms, "rest_length_switch", idx, z)[0])
             self.stance = True
             zz = z[0]

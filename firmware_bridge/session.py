@@ -1,0 +1,668 @@
+"""One closed-loop run of the hopping controller with the ground estimator and the stiffness
+selector, on the simulated robot or on the robot's bus: what ``hasta run`` does.
+
+:class:`RunSpec` says what to run (backend, clock, physics, scenario, leg, selector, seed);
+:func:`run_session` builds it all, runs the controller to the requested number of hops (or a
+Ctrl-C / SIGTERM: the same safe stop) and returns a :class:`Session`: the controller, the
+simulated robot's physics (the truth: apexes, grounds), the adapters. :func:`hop_table` is the
+per-hop table (the controller's hops with the plant's apex and ground), :func:`write_outputs`
+writes the run's folder, :func:`manifest` the run's description that ``hasta replay`` needs
+(written beside the log as ``<log>.json``).
+
+The frame log is written to a temporary file beside its path and renamed into place when the
+run ends (normally, in the safe state or after a signal): a reader never sees a BLF file being
+written, and the log of an interrupted run holds every frame up to its stop.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from firmware_bridge.backend import BusConfig
+from firmware_bridge.sim.plant_physics import GroundSwitch
+
+__all__ = [
+    "MANIFEST_SCHEMA",
+    "RunSpec",
+    "Session",
+    "build_apex_table",
+    "estimator_config",
+    "hop_table",
+    "load_lut",
+    "manifest",
+    "manifest_path",
+    "run_session",
+    "write_outputs",
+]
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_LUT = ROOT / "data" / "compression" / "table.csv"
+MANIFEST_SCHEMA = "hasta-run/1"
+
+#: The first columns of hops.csv, in this order (the rest follow).
+HOP_COLUMNS = (
+    "hop",
+    "t_s",
+    "apex_m",
+    "k_l_cmd",
+    "k_g_est",
+    "d_g_est",
+    "k_g_sd",
+    "d_g_sd",
+    "k_l_actual",
+    "k_l_chosen",
+    "k_g_true",
+    "d_g_true",
+    "est_status",
+)
+
+
+def _positive(name: str, v, *, zero: bool = False) -> None:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
+    if v < 0 or (v == 0 and not zero):
+        raise ValueError(f"{name} must be {'>= 0' if zero else 'positive'}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What to run (SI units). ``backend`` ``"sim"`` (the simulated robot on a virtual bus) or
+    ``"can"`` (the robot, through ``bus``); ``clock`` ``"lockstep"`` (sim only) or
+    ``"realtime"``; the controller's ``E_in`` and starting stiffness ``k_l0``; the leg damping
+    ``d_l`` (the simulated robot's and the estimator's); the simulated ground ``ground`` and an
+    optional ``switch``; ``physics`` of the simulated robot (``"robot"`` or ``"paper"``);
+    ``ideal``: the simulated robot of ``hasta adapt``'s semantics (``RobotConfig.ideal``);
+    ``settings`` and ``select`` for the selector; ``noise_m`` the compression noise (the
+    simulated Pico's and the estimator's); ``leg_update`` (``EstimatorAdapter``); the apex
+    table's grid ``apex_grid`` and cache file ``apex_table_path``; the compression table
+    ``lut_path`` (CSV table or fitted JSON; default the shipped synthetic table)."""
+
+    backend: str = "sim"
+    bus: BusConfig = field(default_factory=BusConfig)
+    hops: int = 20
+    E_in: float = 0.97
+    d_l: float = 35.0
+    k_l0: float = 4279.0
+    ground: tuple = (4420.0, 35.2)
+    switch: GroundSwitch | None = None
+    physics: str = "robot"
+    clock: str = "lockstep"
+    seed: int = 0
+    ideal: bool = False
+    settings: tuple = (3351.0, 4279.0, 5341.0)
+    select: bool = True
+    noise_m: float = 3e-4
+    leg_update: str = "touchdown"
+    apex_grid: int = 49
+    apex_table_path: str | None = None
+    lut_path: str | None = None
+    h0: float = 0.05
+
+    def __post_init__(self):
+        if self.backend not in ("sim", "can"):
+            raise ValueError(f"backend must be 'sim' or 'can', got {self.backend!r}")
+        if self.clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {self.clock!r}")
+        if self.backend == "can" and self.clock != "realtime":
+            raise ValueError("the robot's bus runs on the wall clock: use --clock realtime")
+        if self.physics not in ("robot", "paper"):
+            raise ValueError(f"physics must be 'robot' or 'paper', got {self.physics!r}")
+        if isinstance(self.hops, bool) or not isinstance(self.hops, int) or self.hops < 1:
+            raise ValueError(f"hops must be a positive integer, got {self.hops!r}")
+        for name in ("E_in", "k_l0", "noise_m", "h0"):
+            _positive(name, getattr(self, name))
+        _positive("d_l", self.d_l, zero=True)
+        if len(self.ground) != 2:
+            raise ValueError(f"ground must be (k_g, d_g), got {self.ground!r}")
+        for v in self.ground:
+            _positive("ground", v)
+        if self.switch is not None and self.switch.hop > self.hops:
+            raise ValueError(
+                f"the ground switch at hop {self.switch.hop} comes after the last hop ({self.hops})"
+            )
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        settings = tuple(float(k) for k in self.settings)
+        object.__setattr__(self, "settings", settings)
+        if not settings:
+            raise ValueError("the selector needs at least one setting")
+        for k in settings:
+            _positive("settings", k)
+        if self.select and not any(abs(self.k_l0 - k) <= 1e-9 * k for k in settings):
+            raise ValueError(
+                f"the starting stiffness {self.k_l0:g} N/m must be one of the selector's "
+                f"settings ({', '.join(f'{k:g}' for k in settings)})"
+            )
+        if isinstance(self.apex_grid, bool) or not isinstance(self.apex_grid, int):
+            raise ValueError(f"apex_grid must be an integer, got {self.apex_grid!r}")
+        if not 5 <= self.apex_grid <= 201:
+            raise ValueError(f"apex_grid must be 5..201, got {self.apex_grid}")
+        if self.leg_update not in ("touchdown", "summary"):
+            raise ValueError(
+                f"leg_update must be 'touchdown' or 'summary', got {self.leg_update!r}"
+            )
+
+    @property
+    def params(self):
+        """The simulated robot's ``HopParams`` at the start."""
+        from hasta_ctrl.params import HopParams
+
+        return HopParams.from_values(
+            k_l=self.k_l0,
+            d_l=self.d_l,
+            k_g=self.ground[0],
+            d_g=self.ground[1],
+            E_in=self.E_in,
+            h0=self.h0,
+        )
+
+    @property
+    def table_physics(self) -> str:
+        """The physics the selector's apex table is built with (the robot's for the bus)."""
+        return self.physics if self.backend == "sim" else "robot"
+
+
+# ----------------------------------------------------------------------------- building
+def load_lut(path: str | os.PathLike | None = None):
+    """The compression table: a measured CSV (fitted here) or a fitted ``lut.json``."""
+    from firmware_bridge.compression import CompressionMap
+
+    p = Path(path) if path is not None else DEFAULT_LUT
+    if p.suffix.lower() == ".json":
+        return CompressionMap.load(p)
+    return CompressionMap.from_table(p)
+
+
+def estimator_config(spec: RunSpec):
+    """The estimator's settings for this run: the leg (``k_l0``, ``d_l``, ``E_in``), the
+    robot's tendon schedule, the compression noise; everything else the estimator's defaults.
+    (The one place to pass a physics option once ``EstimatorConfig`` has one.)"""
+    from hasta_ctrl.estimator import EstimatorConfig
+
+    return EstimatorConfig(
+        k_l=spec.k_l0, d_l=spec.d_l, E_in=spec.E_in, robot_guards=True, noise_m=spec.noise_m
+    )
+
+
+def apex_spec(spec: RunSpec) -> dict:
+    return {
+        "physics": spec.table_physics,
+        "settings": list(spec.settings),
+        "d_l": spec.d_l,
+        "E_in": spec.E_in,
+        "k_g_range": [1500.0, 8000.0],
+        "d_g_range": [5.0, 150.0],
+        "n": spec.apex_grid,
+    }
+
+
+def build_apex_table(aspec: dict, path: str | None = None, *, say=None):
+    """The selector's apex table for ``aspec`` (:func:`apex_spec`): loaded from ``path`` if it
+    exists (it must be for the same settings, leg and grid), else built (and saved there)."""
+    import numpy as np
+
+    from firmware_bridge.adapters import apex_table
+    from hasta_ctrl.selector import ApexTable
+
+    n = int(aspec["n"])
+    if path is not None and Path(path).exists():
+        try:
+            table = ApexTable.load(path)
+        except (OSError, ValueError, KeyError) as exc:
+            raise ValueError(f"--apex-table {path}: not an apex table ({exc})") from None
+        grid_ok = (
+            table.apex_m.shape == (len(aspec["settings"]), n, n)
+            and np.allclose(table.settings, aspec["settings"], rtol=1e-12, atol=0)
+            and abs(table.log_k_g[0] - math.log(aspec["k_g_range"][0])) < 1e-12
+            and abs(table.log_k_g[-1] - math.log(aspec["k_g_range"][1])) < 1e-12
+            and abs(table.log_d_g[0] - math.log(aspec["d_g_range"][0])) < 1e-12
+            and abs(table.log_d_g[-1] - math.log(aspec["d_g_range"][1])) < 1e-12
+        )
+        if not grid_ok or table.d_l != aspec["d_l"] or table.E_in != aspec["E_in"]:
+            raise ValueError(
+                f"--apex-table {path}: made for other settings, leg or grid (settings "
+                f"{', '.join(f'{k:g}' for k in table.settings)}, d_l {table.d_l:g}, E_in "
+                f"{table.E_in:g}); remove it to build a new one"
+            )
+        return table
+    if say is not None:
+        runs = len(aspec["settings"]) * n * n
+        say(f"building the selector's apex table ({runs} runs, {aspec['physics']} physics) ...")
+    table = apex_table(
+        aspec["settings"],
+        physics=aspec["physics"],
+        d_l=aspec["d_l"],
+        E_in=aspec["E_in"],
+        k_g_range=tuple(aspec["k_g_range"]),
+        d_g_range=tuple(aspec["d_g_range"]),
+        n=n,
+    )
+    if path is not None:
+        table.save(path)
+    return table
+
+
+def manifest_path(log_path: str | os.PathLike) -> Path:
+    """Where a run's description is kept: beside the log, ``<log>.json``."""
+    return Path(f"{log_path}.json")
+
+
+def manifest(spec: RunSpec, table_digest: str | None) -> dict:
+    """What ``hasta replay`` needs to rerun the estimator and selector on the log."""
+    from hasta_ctrl.params import RobotParams
+
+    est = estimator_config(spec)
+    if est.robot != RobotParams():
+        raise ValueError("the estimator's robot differs from Table I: cannot describe it")
+    est_fields = {f.name: getattr(est, f.name) for f in fields(est) if f.name != "robot"}
+    sel = None
+    if spec.select:
+        from hasta_ctrl.selector import SelectorConfig
+
+        sel = asdict(SelectorConfig(settings=spec.settings))
+    return {
+        "schema": MANIFEST_SCHEMA,
+        "backend": spec.backend,
+        "clock": spec.clock,
+        "k_l0": spec.k_l0,
+        "E_in": spec.E_in,
+        "estimator": est_fields,
+        "leg_update": spec.leg_update,
+        "selector": sel,
+        "apex_table": None
+        if sel is None
+        else {**apex_spec(spec), "sha256": table_digest, "path": spec.apex_table_path},
+        "scenario": None
+        if spec.backend != "sim"
+        else {
+            "physics": spec.physics,
+            "ground": list(spec.ground),
+            "switch": None if spec.switch is None else asdict(spec.switch),
+            "d_l": spec.d_l,
+            "seed": spec.seed,
+            "ideal": spec.ideal,
+            "noise_m": spec.noise_m,
+            "h0": spec.h0,
+        },
+    }
+
+
+# ------------------------------------------------------------------------------ running
+@dataclass
+class Session:
+    """A finished run: the spec, the controller, the estimator and selector adapters, the
+    simulated robot's physics (None on the bus), the log's path, wall and CPU seconds."""
+
+    spec: RunSpec
+    controller: object
+    estimator: object
+    selector: object | None
+    physics: object | None
+    robot: object | None
+    log_path: Path | None
+    manifest: dict
+    wall_s: float = math.nan
+    cpu_s: float = math.nan
+
+    @property
+    def interrupted(self) -> str | None:
+        """``SIGINT`` or ``SIGTERM`` when a signal ended the run."""
+        why = self.controller.stop_reason
+        return why if why in ("SIGINT", "SIGTERM") else None
+
+
+class _LogFile:
+    """The frame log, written beside its path and renamed into place at the end."""
+
+    def __init__(self, path: Path):
+        from firmware_bridge.canlog import FrameLog, check_log_path
+
+        self.path = check_log_path(path)
+        from hasta_ctrl.atomic import default_mode
+
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{self.path.stem}.tmp-", suffix=self.path.suffix, dir=self.path.parent
+        )
+        os.close(fd)
+        self.tmp = Path(tmp)
+        os.chmod(self.tmp, default_mode())
+        try:
+            self.log = FrameLog(self.tmp)
+        except BaseException:
+            self.tmp.unlink(missing_ok=True)
+            raise
+
+    def finish(self, keep: bool, manifest: dict) -> None:
+        from hasta_ctrl.atomic import atomic_path
+
+        self.log.close()
+        if not keep:
+            self.tmp.unlink(missing_ok=True)
+            return
+        os.replace(self.tmp, self.path)
+        with atomic_path(manifest_path(self.path)) as tmp:
+            tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+
+
+def run_session(
+    spec: RunSpec,
+    log_path: str | os.PathLike | None,
+    *,
+    lut=None,
+    table=None,
+    say=None,
+    handle_signals: bool = True,
+    faults=(),
+    channel: str | None = None,
+) -> Session:
+    """Run ``spec`` (module docstring); ``log_path`` the frame log (None: no log); ``lut`` and
+    ``table`` (the apex table) if already loaded; ``say`` a callable for progress lines;
+    ``faults`` (:class:`~firmware_bridge.sim.faults.FaultSpec`, simulated robot only)."""
+    import asyncio
+    import resource
+
+    from firmware_bridge.adapters import (
+        EstimatorAdapter,
+        SelectorAdapter,
+        ThreadedEstimator,
+        apex_table_digest,
+    )
+    from firmware_bridge.backend import CanBackend
+    from firmware_bridge.clock import LockstepClock, RealtimeClock
+    from firmware_bridge.controller import ControllerConfig, HoppingController
+
+    lut = lut if lut is not None else load_lut(spec.lut_path)
+    lo, hi = lut.k_l_range
+    for k in (spec.k_l0, *(spec.settings if spec.select else ())):
+        if not lo <= k <= hi:
+            raise ValueError(
+                f"stiffness {k:g} N/m is outside the compression table [{lo:g}, {hi:g}] N/m"
+            )
+    ctl_cfg = ControllerConfig(E_in=spec.E_in, k_l=spec.k_l0)
+    lut.precompression_theta(spec.E_in, spec.k_l0)  # reachable, or a clear error now
+    physics = robot = None
+    holder: dict = {}
+    if spec.backend == "can":
+        clock = RealtimeClock()
+        backend = CanBackend(spec.bus, clock=clock).open()  # no bus: BusUnavailable, one line
+    else:
+        from firmware_bridge.sim.backend import SimBackend
+        from firmware_bridge.sim.faults import FaultInjector
+        from firmware_bridge.sim.plant_physics import PlantPhysics
+        from firmware_bridge.sim.robot import RobotConfig, SimRobot
+
+        physics = PlantPhysics(
+            spec.params,
+            physics=spec.physics,
+            switches=() if spec.switch is None else (spec.switch,),
+        )
+        rkw = {"seed": spec.seed, "k_l0": spec.k_l0, "compression_noise_m": spec.noise_m}
+        rcfg = RobotConfig.ideal(**rkw) if spec.ideal else RobotConfig(**rkw)
+        injector = FaultInjector(tuple(faults), seed=spec.seed)
+        clock = LockstepClock(rcfg.tick_s) if spec.clock == "lockstep" else RealtimeClock()
+
+        def factory(ch):
+            holder["robot"] = SimRobot(physics, ch, config=rcfg, faults=injector)
+            return holder["robot"]
+
+        backend = SimBackend(factory, clock=clock, channel=channel)
+    try:
+        if spec.select and table is None:
+            table = build_apex_table(apex_spec(spec), spec.apex_table_path, say=say)
+        digest = apex_table_digest(table) if spec.select else None
+        man = manifest(spec, digest)
+        inner = EstimatorAdapter(estimator_config(spec), leg_update=spec.leg_update)
+        estimator = inner if spec.clock == "lockstep" else ThreadedEstimator(inner)
+        selector = (
+            SelectorAdapter.build(table, k_l0=spec.k_l0, settings=spec.settings)
+            if spec.select
+            else None
+        )
+        if spec.backend == "sim":
+            backend.open()
+            robot = holder["robot"]
+        log = _LogFile(Path(log_path)) if log_path is not None else None
+        started = False
+        ru0 = resource.getrusage(resource.RUSAGE_SELF)
+        w0 = time.perf_counter()
+        try:
+            ctl = HoppingController(
+                backend,
+                lut,
+                ctl_cfg,
+                log=log.log if log is not None else None,
+                estimator=estimator,
+                selector=selector,
+            )
+            started = True
+            asyncio.run(ctl.run(hops=spec.hops, handle_signals=handle_signals))
+        finally:
+            wall = time.perf_counter() - w0
+            ru1 = resource.getrusage(resource.RUSAGE_SELF)
+            cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+            if isinstance(estimator, ThreadedEstimator):
+                estimator.close()
+            if log is not None:
+                log.finish(started, man)
+    finally:
+        backend.close()
+        if isinstance(clock, RealtimeClock):
+            clock.close()
+    if physics is not None:
+        physics.finish_hops()
+    return Session(
+        spec,
+        ctl,
+        inner,
+        selector,
+        physics,
+        robot,
+        None if log is None else log.path,
+        man,
+        wall,
+        cpu,
+    )
+
+
+# ------------------------------------------------------------------------------ tables
+def hop_table(session: Session):
+    """The per-hop table: the controller's hops (docs/firmware-bridge.md) with, on the
+    simulated robot, the plant's truth: ``apex_m`` (docs/model.md's robot or paper apex of the
+    hop), ``k_g_true``, ``d_g_true`` (the ground under the hop's touchdown) and the plant's exact
+    touchdown time ``t_touchdown_true_s`` (robot time; the touch sample comes up to one tick
+    later). A controller hop is matched to the plant hop whose touchdown lies within the tick
+    before its touch sample."""
+    import numpy as np
+    import pandas as pd
+
+    df = session.controller.hops_frame()
+    n = len(df)
+    apex = np.full(n, np.nan)
+    kg = np.full(n, np.nan)
+    dg = np.full(n, np.nan)
+    ttd = np.full(n, np.nan)
+    phys = session.physics
+    if phys is not None and n:
+        tick = phys.tick_s
+        tds = phys.touchdowns  # (t, k_g, d_g) of touchdown 1, 2, ...
+        t_td = np.array([t for t, _, _ in tds])
+        apexes = {h.hop: h.apex_m for h in phys.hops}
+        for i, t_sample in enumerate(df["t_pico_s"].to_numpy(dtype=float)):
+            if not len(t_td):
+                break
+            j = int(np.argmin(np.abs(t_td - (t_sample - 0.5 * tick))))
+            if t_sample - tick - 1e-9 <= t_td[j] <= t_sample + 1e-9:
+                ttd[i], kg[i], dg[i] = tds[j]
+                apex[i] = apexes.get(j + 1, np.nan)  # plant hop j + 1 starts at touchdown j + 1
+    df["apex_m"] = apex
+    df["k_g_true"] = kg
+    df["d_g_true"] = dg
+    df["t_touchdown_true_s"] = ttd
+    first = [c for c in HOP_COLUMNS if c in df.columns]
+    return pd.DataFrame(df[first + [c for c in df.columns if c not in first]])
+
+
+def estimates_frame(session: Session):
+    """Every stance summary of the run, in order, with the selector's decision (``k_l_chosen``,
+    ``changed``, ``reason``) where one was made."""
+    import pandas as pd
+
+    rows = [dict(r) for r in session.controller.estimates]
+    decisions = list(session.selector.decisions) if session.selector is not None else []
+    _attach_decisions(rows, decisions)
+    return pd.DataFrame(rows, columns=_estimate_columns(rows))
+
+
+ESTIMATE_COLUMNS = (
+    "hop",
+    "t_s",
+    "t_touch_s",
+    "status",
+    "k_g",
+    "d_g",
+    "k_g_sd",
+    "d_g_sd",
+    "log_k_g",
+    "log_d_g",
+    "var_log_k_g",
+    "cov_log_k_g_d_g",
+    "var_log_d_g",
+    "nis",
+    "change",
+    "iterations",
+    "samples",
+    "residual_rms_m",
+    "k_l_model",
+    "k_l_chosen",
+    "changed",
+    "reason",
+    "t_applied_s",
+)
+
+
+def _estimate_columns(rows) -> list:
+    extra = [k for r in rows for k in r if k not in ESTIMATE_COLUMNS]
+    return list(ESTIMATE_COLUMNS) + list(dict.fromkeys(extra))
+
+
+def _attach_decisions(rows: list[dict], decisions: list) -> None:
+    """Decisions are made for the ``ok`` summaries, one each, in order."""
+    it = iter(decisions)
+    for r in rows:
+        r.setdefault("changed", math.nan)
+        r.setdefault("reason", "")
+        if r["status"] == "ok" and decisions:
+            d = next(it, None)
+            if d is not None:
+                r["changed"] = int(bool(d.changed))
+                r["reason"] = d.reason
+
+
+def write_outputs(session: Session, out_dir: Path) -> list[str]:
+    """The run's folder: ``hops.csv``, ``estimates.csv``, ``samples.csv``, ``timing.csv``,
+    ``events.csv``, ``summary.json``, ``run.json`` (the manifest) and ``run.png``."""
+    from hasta_ctrl.atomic import atomic_path
+
+    ctl = session.controller
+    out = Path(out_dir)
+    ctl.write_tables(out)
+    hops = hop_table(session)
+    with atomic_path(out / "hops.csv") as tmp:
+        hops.to_csv(tmp, index=False)
+    est = estimates_frame(session)
+    with atomic_path(out / "estimates.csv") as tmp:
+        est.to_csv(tmp, index=False)
+    summary = ctl.summary()
+    summary.update(run_summary(session, hops))
+    with atomic_path(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    with atomic_path(out / "run.json") as tmp:
+        tmp.write_text(json.dumps(session.manifest, indent=1) + "\n")
+    figure(hops, est, session.spec, out / "run.png")
+    return [
+        "hops.csv",
+        "estimates.csv",
+        "samples.csv",
+        "timing.csv",
+        "events.csv",
+        "summary.json",
+        "run.json",
+        "run.png",
+    ]
+
+
+def run_summary(session: Session, hops) -> dict:
+    """The run's headline numbers (also printed by ``hasta run``)."""
+    ctl = session.controller
+    changes = [e for e in ctl.events if e["kind"] == "stiffness"]
+    return {
+        "backend": session.spec.backend,
+        "physics": session.spec.physics if session.spec.backend == "sim" else None,
+        "wall_s": session.wall_s,
+        "cpu_s": session.cpu_s,
+        "t_end_s": ctl.clock.now() if ctl.clock.lockstep else math.nan,
+        "stiffness_changes": [{"t_s": e["t_s"], "detail": e["detail"]} for e in changes],
+        "stances": len(ctl.estimates),
+        "stances_ok": sum(1 for r in ctl.estimates if r["status"] == "ok"),
+        "stop": ctl.stop_reason,
+        "log": None if session.log_path is None else str(session.log_path),
+    }
+
+
+def figure(hops, est, spec: RunSpec, path: Path) -> None:
+    """``run.png``: apex, the ground estimates (95 % bands) against the truth, and the leg
+    stiffness (commanded, reported, chosen) per hop; the ground switch marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from hasta_ctrl.atomic import atomic_path
+
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True, constrained_layout=True)
+    h = hops["hop"].to_numpy()
+    ax = axes[0]
+    ax.plot(h, hops["apex_m"] * 1e3, "o-", ms=3, label="apex (simulated truth)")
+    ax.set_ylabel("apex [mm]")
+    for ax, name, unit in ((axes[1], "k_g", "N/m"), (axes[2], "d_g", "N s/m")):
+        v, sd = hops[f"{name}_est"].to_numpy(float), hops[f"{name}_sd"].to_numpy(float)
+        ok = np.isfinite(v)
+        ax.fill_between(h[ok], (v - 1.96 * sd)[ok], (v + 1.96 * sd)[ok], alpha=0.3, label="95 %")
+        ax.plot(h[ok], v[ok], "o-", ms=3, label="estimate (after the hop's stance)")
+        if np.isfinite(hops[f"{name}_true"]).any():
+            ax.step(h, hops[f"{name}_true"], where="mid", color="k", lw=1, label="true")
+        ax.set_ylabel(f"{name} [{unit}]")
+        ax.legend(loc="best", fontsize="small")
+    ax = axes[3]
+    ax.step(h, hops["k_l_cmd"], where="mid", label="commanded (at touchdown)")
+    ax.plot(h, hops["k_l_actual"], ".-", label="reported by the Arduino (at touchdown)")
+    ch = hops["k_l_chosen"].to_numpy(float)
+    ok = np.isfinite(ch)
+    ax.plot(h[ok], ch[ok], "x", label="selector's choice (after the stance)")
+    ax.set_ylabel("k_l [N/m]")
+    ax.set_xlabel("hop")
+    ax.legend(loc="best", fontsize="small")
+    if spec.switch is not None:
+        for ax in axes:
+            ax.axvline(spec.switch.hop - 0.5, color="r", lw=0.8, ls="--")
+    where = (
+        f"simulated robot ({spec.physics} physics, {spec.clock})"
+        if spec.backend == "sim"
+        else "robot bus"
+    )
+    axes[0].set_title(
+        f"hasta run: {where}\nE_in = {spec.E_in:g} J, d_l = {spec.d_l:g} N s/m"
+        + ("" if spec.switch is None else f"; dashed: ground switch at hop {spec.switch.hop}"),
+        fontsize="medium",
+    )
+    axes[0].legend(loc="best", fontsize="small")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
