@@ -474,10 +474,10 @@ def run_session(
 def hop_table(session: Session):
     """The per-hop table: the controller's hops (docs/firmware-bridge.md) with, on the
     simulated robot, the plant's truth: ``apex_m`` (docs/model.md's robot or paper apex of the
-    hop), ``k_g_true``, ``d_g_true`` (the ground under the hop's touchdown) and the plant's exact
-    touchdown time ``t_touchdown_true_s`` (robot time; the touch sample comes up to one tick
-    later). A controller hop is matched to the plant hop whose touchdown lies within the tick
-    before its touch sample."""
+    hop), ``k_g_true``, ``d_g_true`` (the ground under the hop's touchdown), ``k_l_true`` (the
+    leg then) and the plant's exact touchdown time ``t_touchdown_true_s`` (robot time; the
+    touch sample comes up to one tick later). A controller hop is matched to the plant's
+    touchdown within the tick before its touch sample."""
     import numpy as np
     import pandas as pd
 
@@ -487,23 +487,25 @@ def hop_table(session: Session):
     kg = np.full(n, np.nan)
     dg = np.full(n, np.nan)
     ttd = np.full(n, np.nan)
+    kl = np.full(n, np.nan)
     phys = session.physics
     if phys is not None and n:
         tick = phys.tick_s
-        tds = phys.touchdowns  # (t, k_g, d_g) of touchdown 1, 2, ...
-        t_td = np.array([t for t, _, _ in tds])
+        tds = phys.touchdowns  # (t, k_g, d_g, k_l) of touchdown 1, 2, ...
+        t_td = np.array([td[0] for td in tds])
         apexes = {h.hop: h.apex_m for h in phys.hops}
         for i, t_sample in enumerate(df["t_pico_s"].to_numpy(dtype=float)):
             if not len(t_td):
                 break
             j = int(np.argmin(np.abs(t_td - (t_sample - 0.5 * tick))))
             if t_sample - tick - 1e-9 <= t_td[j] <= t_sample + 1e-9:
-                ttd[i], kg[i], dg[i] = tds[j]
+                ttd[i], kg[i], dg[i], kl[i] = tds[j]
                 apex[i] = apexes.get(j + 1, np.nan)  # plant hop j + 1 starts at touchdown j + 1
     df["apex_m"] = apex
     df["k_g_true"] = kg
     df["d_g_true"] = dg
     df["t_touchdown_true_s"] = ttd
+    df["k_l_true"] = kl
     first = [c for c in HOP_COLUMNS if c in df.columns]
     return pd.DataFrame(df[first + [c for c in df.columns if c not in first]])
 

@@ -1,7 +1,8 @@
 """Every injected fault reaches the safe state within 100 ms, none is missed, the log is whole.
 
-Lockstep runs on the simulated robot (a played-back run of the exact simulator); each fault
-starts at 150 ms, in the first stance, with the tendon released and the motor engaged.
+Lockstep runs on the simulated robot with the real physics (the exact plant, robot physics:
+the tendon moves when the emulated moteus takes the commands); each fault starts at 150 ms, in
+the first stance, with the tendon released and the motor engaged.
 """
 
 from __future__ import annotations
@@ -17,11 +18,11 @@ from firmware_bridge.controller import ControllerConfig, Phase
 from firmware_bridge.safety import SafeReason
 from firmware_bridge.sim.faults import FaultSpec
 from firmware_bridge.sim.harness import run_controller
-from firmware_bridge.sim.physics import TrajectoryPhysics
+from firmware_bridge.sim.plant_physics import PlantPhysics
 from hasta_ctrl.params import HopParams
 
 ROOT = Path(__file__).resolve().parents[1]
-HP = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97)
+HP = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97, h0=0.05)
 T_FAULT = 0.15
 R = SafeReason
 
@@ -57,36 +58,17 @@ CASES = [
 
 
 @pytest.fixture(scope="module")
-def traj():
-    from hasta_ctrl.sim.trajectory import trajectory
-
-    return trajectory(HP, n_hops=2, rate_hz=1000.0)
-
-
-@pytest.fixture(scope="module")
 def lut():
     return CompressionMap.from_table(ROOT / "data" / "compression" / "table.csv")
 
 
-def physics_of(traj):
-    return TrajectoryPhysics(
-        traj["t"],
-        traj["x_b"],
-        traj["v_b"],
-        traj["x_t"],
-        traj["v_t"],
-        traj["mode"].to_numpy() == 1,
-        l=HP.robot.l,
-    )
-
-
-def _run(traj, lut, faults, tmp_path, *, duration_s=0.3, seed=3, tap=None, **kw):
+def _run(lut, faults, tmp_path, *, duration_s=0.3, seed=3, tap=None, **kw):
     def before(backend):
         if tap is not None:
             tap["bus"] = can.Bus(interface="hasta_virtual", channel=backend.channel)
 
     return run_controller(
-        physics_of(traj),
+        PlantPhysics(HP),
         lut,
         config=ControllerConfig(**kw),
         faults=faults,
@@ -98,9 +80,9 @@ def _run(traj, lut, faults, tmp_path, *, duration_s=0.3, seed=3, tap=None, **kw)
 
 
 @pytest.mark.parametrize("fault, reasons", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
-def test_fault_reaches_the_safe_state_within_100_ms(traj, lut, tmp_path, fault, reasons):
+def test_fault_reaches_the_safe_state_within_100_ms(lut, tmp_path, fault, reasons):
     tap = {}
-    run = _run(traj, lut, [fault], tmp_path, tap=tap)
+    run = _run(lut, [fault], tmp_path, tap=tap)
     ctl = run.controller
     effects = run.faults.effects
     assert effects, "the fault never took effect"
@@ -123,6 +105,11 @@ def test_fault_reaches_the_safe_state_within_100_ms(traj, lut, tmp_path, fault, 
     sp = dec.setpoints
     assert sp[sp["hold"] == 1]["t_rx"].min() - t_effect <= 0.100
     assert ctl.phase == Phase.DONE and ctl.latch.latched  # still latched at the end
+    # The robot (the plant) was in its first stance, tendon released, and never retracted
+    # after the fault: the stopped motor leaves the tendon slack.
+    phys = run.robot.physics
+    assert phys.running and len(phys.touchdowns) == 1
+    assert not [t for t, k in phys.events if k == "retract" and t >= t_effect]
     # Every frame on the bus up to the stop is in the log.
     tapped = []
     while (m := tap["bus"].recv(0)) is not None:
@@ -132,17 +119,17 @@ def test_fault_reaches_the_safe_state_within_100_ms(traj, lut, tmp_path, fault, 
     assert logged == tapped
 
 
-def test_no_fault_no_trip(traj, lut, tmp_path):
-    run = _run(traj, lut, [], tmp_path)
+def test_no_fault_no_trip(lut, tmp_path):
+    run = _run(lut, [], tmp_path)
     assert [s.reason for s in run.controller.latch.history] == [R.SHUTDOWN]
     assert not run.faults.effects
 
 
-def test_safe_state_is_latched_until_reset(traj, lut, tmp_path):
+def test_safe_state_is_latched_until_reset(lut, tmp_path):
     # 40 ms of Pico silence, then it comes back: the controller stays safe until reset.
     fault = FaultSpec("silence", "pico", 0.12, duration_s=0.04)
     run = run_controller(
-        physics_of(traj), lut, config=ControllerConfig(), faults=[fault], duration_s=0.3
+        PlantPhysics(HP), lut, config=ControllerConfig(), faults=[fault], duration_s=0.3
     )
     ctl = run.controller
     assert ctl.latch.history[0].reason == R.PICO_SILENT
@@ -153,7 +140,7 @@ def test_safe_state_is_latched_until_reset(traj, lut, tmp_path):
     assert set(after["phase"]) <= {Phase.SAFE}  # the Pico came back; the latch held
 
 
-def test_reset_is_refused_while_a_node_is_silent_then_hopping_resumes(traj, lut):
+def test_reset_is_refused_while_a_node_is_silent_then_hopping_resumes(lut):
     import asyncio
 
     from firmware_bridge.clock import LockstepClock
@@ -164,7 +151,7 @@ def test_reset_is_refused_while_a_node_is_silent_then_hopping_resumes(traj, lut)
 
     injector = FaultInjector((FaultSpec("silence", "esp32", 0.05, duration_s=0.1),))
     backend = SimBackend(
-        lambda ch: SimRobot(physics_of(traj), ch, faults=injector), clock=LockstepClock()
+        lambda ch: SimRobot(PlantPhysics(HP), ch, faults=injector), clock=LockstepClock()
     ).open()
     ctl = HoppingController(backend, lut, ControllerConfig())
     answers = {}
@@ -190,9 +177,8 @@ def test_reset_is_refused_while_a_node_is_silent_then_hopping_resumes(traj, lut)
     assert any(e["kind"] == "release" and e["t_s"] > 0.2 for e in ctl.events)
 
 
-def test_a_node_that_never_appears_is_a_fault_at_startup(traj, lut, tmp_path):
+def test_a_node_that_never_appears_is_a_fault_at_startup(lut, tmp_path):
     run = _run(
-        traj,
         lut,
         [FaultSpec("silence", "esp32", 0.0)],
         tmp_path,

@@ -26,8 +26,10 @@ and hop ``N`` are counted as the controller counts them (hop 1 starts at the fir
 
 Events come back in the robot's time: ``contact_start`` (a touchdown or a bounce) and
 ``contact_end`` (:class:`~firmware_bridge.sim.physics.PhysicsEvent`); :attr:`events` keeps the
-plant's own kinds (``touchdown``, ``release``, ``retract``, ...) and :attr:`hops` the plant's
-hop records (apex, touchdown time, the ground under the touchdown).
+plant's own kinds (``touchdown``, ``contact_start``, ``contact_end``; ``release`` and
+``retract`` when the tendon switched, by a command or, paper physics, by the plant; ``drop``)
+and :attr:`hops` the plant's hop records (apex, touchdown time, the ground under the
+touchdown).
 """
 
 from __future__ import annotations
@@ -126,7 +128,7 @@ class PlantPhysics:
         self._released_since_td = False
         self._next_switch = 0
         self._hops: list[PlantHop] = []
-        self._td_ground: list[tuple[float, float, float]] = []  # (t_robot, k_g, d_g) per td
+        self._td_ground: list[tuple] = []  # (t_robot, k_g, d_g, k_l) per touchdown
         self.commands: list[PhysicsCommand] = []
         self.events: list[tuple[float, str]] = []  # (robot time, plant event kind)
         self.ground_changes: list[tuple[float, float, float]] = []  # (robot time, k_g, d_g)
@@ -181,8 +183,9 @@ class PlantPhysics:
         return len(self._td_ground)
 
     @property
-    def touchdowns(self) -> list[tuple[float, float, float]]:
-        """Every touchdown so far: ``(t, k_g, d_g)``, the robot's time and the ground then."""
+    def touchdowns(self) -> list[tuple]:
+        """Every touchdown so far: ``(t, k_g, d_g, k_l)``, the robot's time, the ground and the
+        leg's stiffness then."""
         return list(self._td_ground)
 
     @property
@@ -251,8 +254,8 @@ class PlantPhysics:
         elif ev.kind == "contact_end":
             out.append(PhysicsEvent(t, "contact_end"))
         if ev.kind == "touchdown":
-            g = self._plant.params.ground
-            self._td_ground.append((t, g.k_g, g.d_g))
+            p = self._plant.params
+            self._td_ground.append((t, p.ground.k_g, p.ground.d_g, p.leg.k_l))
             self._released_since_td = self.physics == "paper"  # its release comes with it
         elif ev.kind == "release":
             self._released_since_td = True
@@ -262,7 +265,7 @@ class PlantPhysics:
         if i == 0:
             t_td, (k_g, d_g) = math.nan, self._ground0
         else:
-            t_td, k_g, d_g = self._td_ground[i - 1]
+            t_td, k_g, d_g, _ = self._td_ground[i - 1]
         self._hops.append(PlantHop(i, float(rec.apex_m), t_td, k_g, d_g))
 
     def _maybe_switch(self) -> None:
@@ -307,9 +310,10 @@ class PlantPhysics:
         self.commands.append(PhysicsCommand(self._t, "release"))
         if self._plant is None or self.physics != "robot":
             return
-        self._plant.release()
-        if self._plant.released:
-            self._released_since_td = True
+        if not self._plant.released:
+            self._plant.release()
+            self.events.append((self._t, "release"))
+        self._released_since_td = True
 
     def retract(self) -> None:
         self.commands.append(PhysicsCommand(self._t, "retract"))
@@ -318,7 +322,9 @@ class PlantPhysics:
             return
         if self.physics != "robot":
             return
-        self._plant.retract()
+        if self._plant.released:
+            self._plant.retract()
+            self.events.append((self._t, "retract"))
         self._maybe_switch()
 
     def set_leg(self, *, k_l: float, E_in: float | None = None) -> None:
