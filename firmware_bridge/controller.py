@@ -229,6 +229,9 @@ class HoppingController:
     chooses the stiffness from that summary. ``log`` is the frame log (:class:`FrameLog`).
     """
 
+    #: The longest the final stop waits for the motor to report stopped [s].
+    FINAL_STOP_S = 0.2
+
     def __init__(
         self,
         backend,
@@ -307,6 +310,10 @@ class HoppingController:
         self._next_motor = 0.0
         self._motor_task: asyncio.Future | None = None
         self._carry: list = []  # frames after the start marker, for the first period
+        self._startup_late = 0  # moteus replies late during start-up (not a fault there)
+        self._exchange_seq = 0
+        self._motor_state_seq = -1
+        self._shutdown_seq: int | None = None
         self.start_marker_seen = False
 
     # ------------------------------------------------------------------ public API
@@ -329,8 +336,8 @@ class HoppingController:
 
     @property
     def stop_reason(self) -> str | None:
-        """Why the run ended: ``done``, ``SIGINT``, ``SIGTERM``, or a request's text (None
-        while it runs, or when it ended in the safe state without a stop request)."""
+        """Why the run ended: ``done``, ``SIGINT``, ``SIGTERM``, ``safe state: <reason>``
+        (``end_after_safe_s``) or a request's text (None while it runs)."""
         return self._stop_requested
 
     def reset(self) -> bool:
@@ -678,6 +685,10 @@ class HoppingController:
     async def _motor_exchange(self, now: float) -> float:
         """One moteus exchange; returns its round trip (wall seconds)."""
         w0 = time.perf_counter()
+        self._exchange_seq += 1
+        seq = self._exchange_seq
+        if self._shutdown and self._shutdown_seq is None:
+            self._shutdown_seq = seq  # the first exchange of the safe stop
         try:
             if self.latch.latched or self._shutdown or self.theta_cmd is None:
                 st = await self.motor.stop()
@@ -694,6 +705,11 @@ class HoppingController:
                     accel_limit=self.config.retract_accel_rev_s2,
                 )
         except MotorReplyTimeout as exc:
+            if self.phase == Phase.STARTUP and not self.latch.latched:
+                # nothing moves yet (the motor is commanded stopped): ask again next period;
+                # the start-up timeout bounds it
+                self._startup_late += 1
+                return time.perf_counter() - w0
             self._trip(SafeReason.MOTEUS_NO_REPLY, str(exc))
             return time.perf_counter() - w0
         except MotorReplyError as exc:
@@ -703,6 +719,7 @@ class HoppingController:
             self._trip(SafeReason.BUS_ERROR, f"moteus frame not sent: {exc}")
             return time.perf_counter() - w0
         self.motor_state = st
+        self._motor_state_seq = seq  # the exchange this state answers
         self._hop_torque_max = max(self._hop_torque_max, abs(st.torque_nm))
         if not self.latch.latched:
             self._check_motor(st)
@@ -712,12 +729,16 @@ class HoppingController:
     async def _startup_step(self, now: float) -> None:
         if now - self._startup_t0 > self.config.startup_timeout_s:
             missing = self._stale(now)
-            self._trip(
-                SafeReason[f"{missing.upper()}_SILENT"] if missing else SafeReason.MOTEUS_FAULT,
-                f"{missing} did not appear within {self.config.startup_timeout_s:g} s"
-                if missing
-                else "moteus did not reach position mode",
-            )
+            limit = f"{self.config.startup_timeout_s:g} s"
+            if missing:
+                self._trip(
+                    SafeReason[f"{missing.upper()}_SILENT"],
+                    f"{missing} did not appear within {limit}",
+                )
+            elif self.motor_state is None:
+                self._trip(SafeReason.MOTEUS_NO_REPLY, f"moteus did not answer within {limit}")
+            else:
+                self._trip(SafeReason.MOTEUS_FAULT, "moteus did not reach position mode")
             return
         if (
             self._stale(now) is None
@@ -728,7 +749,12 @@ class HoppingController:
             self.theta_cmd = self.theta_hold(
                 self.k_l_actual if math.isfinite(self.k_l_actual) else self.k_l_cmd
             )
-            self._event(now, "run", f"holding {self.theta_cmd:.4f} rev")
+            late = f" ({self._startup_late} late moteus replies at start-up)"
+            self._event(
+                now,
+                "run",
+                f"holding {self.theta_cmd:.4f} rev" + (late if self._startup_late else ""),
+            )
 
     async def step(self, t_sched: float) -> None:
         """One control period scheduled at ``t_sched`` (the clock is already there)."""
@@ -786,11 +812,14 @@ class HoppingController:
         hops: int | None = None,
         duration_s: float | None = None,
         handle_signals: bool = False,
+        end_after_safe_s: float | None = None,
     ) -> None:
         """Run until ``hops`` hops are complete, ``duration_s`` has passed, or a stop request;
         then a safe stop (motor stopped, bellows held, heartbeat ``shutdown``) and a final
         drain so that the log holds every frame up to the stop. With ``handle_signals``,
-        SIGINT and SIGTERM request the stop."""
+        SIGINT and SIGTERM request the stop. ``end_after_safe_s``: end that long after the
+        safe state latched (an unattended run; without it the latch holds until
+        :meth:`reset` or the end)."""
         cfg = self.config
         loop = asyncio.get_running_loop()
         installed = []
@@ -824,6 +853,14 @@ class HoppingController:
                     break
                 if (done_hops or done_time) and self._stop_requested is None:
                     self.request_stop("done")
+                st = self.latch.state
+                if (
+                    end_after_safe_s is not None
+                    and st is not None
+                    and now - st.t >= end_after_safe_s - 1e-9
+                    and self._stop_requested is None
+                ):
+                    self.request_stop(f"safe state: {st.reason.label}")
             await self._final_stop(t0 + k * cfg.period_s)
         finally:
             import signal
@@ -865,13 +902,20 @@ class HoppingController:
             await self.clock.sleep_until(self.clock.now() + 0.0005)
 
     async def _final_stop(self, t_next: float) -> None:
-        """Repeat the stop until the motor reports stopped (a few periods at most), then drain
-        the bus once more so that the last frames are logged."""
+        """Repeat the stop until the motor reports stopped (a few periods; at most
+        ``FINAL_STOP_S`` when replies are late or missing), then drain the bus once more so
+        that the last frames are logged."""
         cfg = self.config
-        for k in range(10):
+        n = max(10, int(self.FINAL_STOP_S / cfg.period_s))
+        for k in range(n):
             await self.clock.sleep_until(t_next + k * cfg.period_s)
             await self.step(t_next + k * cfg.period_s)
-            if self.motor_state is not None and self.motor_state.mode == MODE_STOPPED:
+            if (
+                self.motor_state is not None
+                and self.motor_state.mode == MODE_STOPPED
+                and self._shutdown_seq is not None
+                and self._motor_state_seq >= self._shutdown_seq
+            ):  # a reply to the safe stop's own exchange, not a state from before it
                 break
         if self._motor_task is not None:  # the last exchange (bounded by the reply timeout)
             await self._motor_task

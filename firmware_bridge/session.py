@@ -31,6 +31,7 @@ __all__ = [
     "MANIFEST_SCHEMA",
     "RunSpec",
     "Session",
+    "SessionError",
     "build_apex_table",
     "estimator_config",
     "hop_table",
@@ -350,6 +351,73 @@ class _LogFile:
             tmp.write_text(json.dumps(manifest, indent=1) + "\n")
 
 
+class SessionError(ValueError):
+    """The run could not go on (e.g. the simulated robot's process failed); one line."""
+
+
+class _RobotProcess:
+    """The simulated robot in its own process (real time): ``python -m firmware_bridge.sim.serve``
+    on a ``hasta_ipc`` bus in a private temporary folder; :meth:`finish` stops it and returns
+    the plant's truth (:class:`~firmware_bridge.sim.plant_physics.PlantTruth`)."""
+
+    def __init__(self, spec: RunSpec):
+        import subprocess
+        import sys
+
+        self.dir = Path(tempfile.mkdtemp(prefix="hasta-robot-"))
+        self.socket = str(self.dir / "bus.sock")
+        self.truth = self.dir / "truth.json"
+        cmd = [sys.executable, "-m", "firmware_bridge.sim.serve", "--socket", self.socket]
+        cmd += ["--seconds", "1e9", "--physics", spec.physics, "--truth", str(self.truth)]
+        cmd += ["--k-l", repr(spec.k_l0), "--d-l", repr(spec.d_l), "--E-in", repr(spec.E_in)]
+        cmd += ["--ground", f"{spec.ground[0]!r},{spec.ground[1]!r}", "--seed", str(spec.seed)]
+        cmd += ["--noise", repr(spec.noise_m)]
+        if spec.switch is not None:
+            sw = spec.switch
+            cmd += ["--switch-to", f"{sw.k_g!r},{sw.d_g!r}", "--at-hop", str(sw.hop)]
+        if spec.ideal:
+            cmd.append("--ideal")
+        # its own session: Ctrl-C in the terminal reaches the controller, which stops safely
+        # and then ends the robot
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        line = self.proc.stdout.readline().strip()
+        if line != "READY":
+            err = self.proc.communicate(timeout=30)[1].strip().splitlines()
+            self._cleanup()
+            raise SessionError(
+                "the simulated robot's process did not start: " + (err[-1] if err else line)
+            )
+
+    def finish(self):
+        from firmware_bridge.sim.plant_physics import PlantTruth
+
+        try:
+            if self.proc.poll() is None:
+                self.proc.terminate()
+            _, err = self.proc.communicate(timeout=60)
+            if self.proc.returncode not in (0, None) and err.strip():
+                raise SessionError(f"the simulated robot failed: {err.strip().splitlines()[-1]}")
+            if not self.truth.is_file():
+                return None
+            return PlantTruth.from_json(json.loads(self.truth.read_text()))
+        finally:
+            self._cleanup()
+
+    def _cleanup(self) -> None:
+        import shutil
+
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
 def run_session(
     spec: RunSpec,
     log_path: str | os.PathLike | None,
@@ -386,33 +454,15 @@ def run_session(
             )
     ctl_cfg = ControllerConfig(E_in=spec.E_in, k_l=spec.k_l0)
     lut.precompression_theta(spec.E_in, spec.k_l0)  # reachable, or a clear error now
-    physics = robot = None
+    if faults and not (spec.backend == "sim" and spec.clock == "lockstep"):
+        raise ValueError("fault injection needs the simulated robot in lockstep")
+    physics = robot = child = None
     holder: dict = {}
-    if spec.backend == "can":
-        clock = RealtimeClock()
-        backend = CanBackend(spec.bus, clock=clock).open()  # no bus: BusUnavailable, one line
-    else:
-        from firmware_bridge.sim.backend import SimBackend
-        from firmware_bridge.sim.faults import FaultInjector
-        from firmware_bridge.sim.plant_physics import PlantPhysics
-        from firmware_bridge.sim.robot import RobotConfig, SimRobot
-
-        physics = PlantPhysics(
-            spec.params,
-            physics=spec.physics,
-            switches=() if spec.switch is None else (spec.switch,),
-        )
-        rkw = {"seed": spec.seed, "k_l0": spec.k_l0, "compression_noise_m": spec.noise_m}
-        rcfg = RobotConfig.ideal(**rkw) if spec.ideal else RobotConfig(**rkw)
-        injector = FaultInjector(tuple(faults), seed=spec.seed)
-        clock = LockstepClock(rcfg.tick_s) if spec.clock == "lockstep" else RealtimeClock()
-
-        def factory(ch):
-            holder["robot"] = SimRobot(physics, ch, config=rcfg, faults=injector)
-            return holder["robot"]
-
-        backend = SimBackend(factory, clock=clock, channel=channel)
+    backend = None
+    clock = LockstepClock() if spec.clock == "lockstep" else RealtimeClock()
     try:
+        if spec.backend == "can":  # first: no bus is one line, before any work
+            backend = CanBackend(spec.bus, clock=clock).open()
         if spec.select and table is None:
             table = build_apex_table(apex_spec(spec), spec.apex_table_path, say=say)
         digest = apex_table_digest(table) if spec.select else None
@@ -424,9 +474,32 @@ def run_session(
             if spec.select
             else None
         )
-        if spec.backend == "sim":
-            backend.open()
+        if spec.backend == "sim" and spec.clock == "lockstep":
+            from firmware_bridge.sim.backend import SimBackend
+            from firmware_bridge.sim.faults import FaultInjector
+            from firmware_bridge.sim.plant_physics import PlantPhysics
+            from firmware_bridge.sim.robot import RobotConfig, SimRobot
+
+            physics = PlantPhysics(
+                spec.params,
+                physics=spec.physics,
+                switches=() if spec.switch is None else (spec.switch,),
+            )
+            rkw = {"seed": spec.seed, "k_l0": spec.k_l0, "compression_noise_m": spec.noise_m}
+            rcfg = RobotConfig.ideal(**rkw) if spec.ideal else RobotConfig(**rkw)
+            injector = FaultInjector(tuple(faults), seed=spec.seed)
+
+            def factory(ch):
+                holder["robot"] = SimRobot(physics, ch, config=rcfg, faults=injector)
+                return holder["robot"]
+
+            backend = SimBackend(factory, clock=clock, channel=channel).open()
             robot = holder["robot"]
+        elif spec.backend == "sim":
+            child = _RobotProcess(spec)
+            backend = CanBackend(
+                BusConfig(interface="hasta_ipc", channel=child.socket), clock=clock
+            ).open()
         log = _LogFile(Path(log_path)) if log_path is not None else None
         started = False
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
@@ -441,7 +514,9 @@ def run_session(
                 selector=selector,
             )
             started = True
-            asyncio.run(ctl.run(hops=spec.hops, handle_signals=handle_signals))
+            asyncio.run(
+                ctl.run(hops=spec.hops, handle_signals=handle_signals, end_after_safe_s=0.5)
+            )
         finally:
             wall = time.perf_counter() - w0
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
@@ -451,10 +526,13 @@ def run_session(
             if log is not None:
                 log.finish(started, man)
     finally:
-        backend.close()
+        if backend is not None:
+            backend.close()
         if isinstance(clock, RealtimeClock):
             clock.close()
-    if physics is not None:
+        if child is not None:
+            physics = child.finish()
+    if physics is not None and hasattr(physics, "finish_hops"):
         physics.finish_hops()
     return Session(
         spec,
@@ -629,23 +707,27 @@ def figure(hops, est, spec: RunSpec, path: Path) -> None:
     from hasta_ctrl.atomic import atomic_path
 
     fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True, constrained_layout=True)
-    h = hops["hop"].to_numpy()
+    h = hops["hop"].to_numpy(dtype=float)
+
+    def col(name):
+        return hops[name].to_numpy(dtype=float)
+
     ax = axes[0]
-    ax.plot(h, hops["apex_m"] * 1e3, "o-", ms=3, label="apex (simulated truth)")
+    ax.plot(h, col("apex_m") * 1e3, "o-", ms=3, label="apex (simulated truth)")
     ax.set_ylabel("apex [mm]")
     for ax, name, unit in ((axes[1], "k_g", "N/m"), (axes[2], "d_g", "N s/m")):
-        v, sd = hops[f"{name}_est"].to_numpy(float), hops[f"{name}_sd"].to_numpy(float)
+        v, sd = col(f"{name}_est"), col(f"{name}_sd")
         ok = np.isfinite(v)
         ax.fill_between(h[ok], (v - 1.96 * sd)[ok], (v + 1.96 * sd)[ok], alpha=0.3, label="95 %")
         ax.plot(h[ok], v[ok], "o-", ms=3, label="estimate (after the hop's stance)")
-        if np.isfinite(hops[f"{name}_true"]).any():
-            ax.step(h, hops[f"{name}_true"], where="mid", color="k", lw=1, label="true")
+        if np.isfinite(col(f"{name}_true")).any():
+            ax.step(h, col(f"{name}_true"), where="mid", color="k", lw=1, label="true")
         ax.set_ylabel(f"{name} [{unit}]")
         ax.legend(loc="best", fontsize="small")
     ax = axes[3]
-    ax.step(h, hops["k_l_cmd"], where="mid", label="commanded (at touchdown)")
-    ax.plot(h, hops["k_l_actual"], ".-", label="reported by the Arduino (at touchdown)")
-    ch = hops["k_l_chosen"].to_numpy(float)
+    ax.step(h, col("k_l_cmd"), where="mid", label="commanded (at touchdown)")
+    ax.plot(h, col("k_l_actual"), ".-", label="reported by the Arduino (at touchdown)")
+    ch = col("k_l_chosen")
     ok = np.isfinite(ch)
     ax.plot(h[ok], ch[ok], "x", label="selector's choice (after the stance)")
     ax.set_ylabel("k_l [N/m]")

@@ -308,3 +308,25 @@ def test_lockstep_semantics_match_the_direct_loop(physics, paper_table, robot_ta
         rel = np.abs(a["k_g_est"].to_numpy() / ref["k_g_est"].to_numpy() - 1)
         assert rel.max() < 1e-3  # quantization only
         assert list(a["k_l_best"]) == [5341.0] * 2 + [3351.0] * 3
+
+
+def test_real_time_run_with_the_robot_in_its_own_process(robot_table, tmp_path):
+    """Real time: the simulated robot runs in its own process (hasta_ipc bus); whatever the
+    shared machine's scheduling does to the loop (a late moteus reply trips the safe state, a
+    correct reaction), the log is whole, the robot's process ends, its truth comes back, and
+    the replay reproduces the online estimates (from the worker thread) exactly."""
+    spec = RunSpec(physics="robot", clock="realtime", hops=3, apex_grid=9)
+    s = run_session(spec, tmp_path / "rt.blf", table=robot_table, handle_signals=False)
+    ctl = s.controller
+    assert ctl.stop_reason == "done" or ctl.stop_reason.startswith("safe state")
+    assert len(list(can.LogReader(str(s.log_path)))) == ctl.frames_seen
+    assert ctl.start_marker_seen
+    truth = s.physics  # the plant's record, from the robot's process
+    assert truth.tick_s == 0.001
+    if ctl.stop_reason == "done":
+        assert len(truth.touchdowns) >= 4
+        assert hop_table(s)["apex_m"][:3].notna().all()
+    online = estimates_frame(s).drop(columns=["hop", "t_applied_s"])
+    rep = replay_log(s.log_path, table=robot_table)
+    assert rep.estimates.equals(online)
+    assert not list(tmp_path.glob(".*tmp*"))

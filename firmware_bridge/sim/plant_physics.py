@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 from firmware_bridge.sim.physics import PhysicsCommand, PhysicsError, PhysicsEvent, PhysicsState
 
-__all__ = ["GroundSwitch", "PlantHop", "PlantPhysics"]
+__all__ = ["GroundSwitch", "PlantHop", "PlantPhysics", "PlantTruth"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +70,57 @@ class PlantHop:
     t_touchdown_s: float
     k_g: float
     d_g: float
+
+
+@dataclass(frozen=True)
+class PlantTruth:
+    """What a finished run's plant knew (the truth :func:`firmware_bridge.session.hop_table`
+    needs), as a record that crosses processes (:meth:`to_json` / :meth:`from_json`): the tick,
+    the drop's time, the touchdowns ``(t, k_g, d_g, k_l)``, the hops, the plant's events
+    ``(t, kind)`` and the ground changes ``(t, k_g, d_g)``, all in the robot's time."""
+
+    tick_s: float
+    t_drop: float
+    touchdowns: tuple
+    hops: tuple
+    events: tuple
+    ground_changes: tuple
+
+    @classmethod
+    def of(cls, phys: PlantPhysics) -> PlantTruth:
+        return cls(
+            phys.tick_s,
+            phys.t_drop,
+            tuple(tuple(td) for td in phys.touchdowns),
+            tuple(phys.hops),
+            tuple(phys.events),
+            tuple(phys.ground_changes),
+        )
+
+    @property
+    def running(self) -> bool:
+        return math.isfinite(self.t_drop)
+
+    def to_json(self) -> dict:
+        return {
+            "tick_s": self.tick_s,
+            "t_drop": self.t_drop,
+            "touchdowns": [list(td) for td in self.touchdowns],
+            "hops": [[h.hop, h.apex_m, h.t_touchdown_s, h.k_g, h.d_g] for h in self.hops],
+            "events": [list(e) for e in self.events],
+            "ground_changes": [list(g) for g in self.ground_changes],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> PlantTruth:
+        return cls(
+            float(d["tick_s"]),
+            float(d["t_drop"]),
+            tuple(tuple(td) for td in d["touchdowns"]),
+            tuple(PlantHop(int(h[0]), *map(float, h[1:])) for h in d["hops"]),
+            tuple((float(t), str(k)) for t, k in d["events"]),
+            tuple(tuple(g) for g in d["ground_changes"]),
+        )
 
 
 class PlantPhysics:
@@ -140,7 +191,9 @@ class PlantPhysics:
         from hasta_ctrl.sim.plant import Plant, PlantError
 
         try:
-            Plant(params, self.options, controller=self._controller())
+            # kept for the drop: building a plant takes milliseconds, the drop must not (it
+            # happens while the emulated moteus controller answers a command)
+            self._ready = Plant(params, self.options, controller=self._controller())
         except (PlantError, ParameterError) as exc:
             raise PhysicsError(f"the plant cannot run these parameters: {exc}") from None
 
@@ -201,9 +254,10 @@ class PlantPhysics:
     def state(self) -> PhysicsState:
         if self._plant is None:
             if self._hanging is None or self._hanging[0] != self._params:
-                from hasta_ctrl.sim.plant import Plant
-
-                start = Plant(self._params, self.options, controller=self._controller())
+                start = self._ready
+                if start is None or start.params != self._params:
+                    self._check_plant(self._params)
+                    start = self._ready
                 self._hanging = (self._params, start.z, start.contact, start.leg_compression_m)
             _, z, contact, comp = self._hanging
         else:
@@ -303,7 +357,10 @@ class PlantPhysics:
             self._next_switch = 1
         self._params = params
         self._ground0 = (params.ground.k_g, params.ground.d_g)
-        self._plant = Plant(params, self.options, controller=self._controller())
+        ready, self._ready = self._ready, None
+        if ready is None or ready.params != params:
+            ready = Plant(params, self.options, controller=self._controller())
+        self._plant = ready
         self.events.append((self._t, "drop"))
 
     def release(self) -> None:
@@ -340,16 +397,13 @@ class PlantPhysics:
         from hasta_ctrl.sim.plant import PlantError
 
         try:
-            if self._plant is None:
+            if self._plant is None:  # validated now (HopParams), built at the drop
                 p = self._params
-                new = replace(
+                self._params = replace(
                     p,
                     leg=LegParams(k_l=k_l, d_l=p.leg.d_l),
                     E_in=p.E_in if E_in is None else E_in,
                 )
-                if new != p:
-                    self._check_plant(new)
-                    self._params = new
                 return
             self._plant.set_leg(k_l=k_l, E_in=E_in)
         except (ParameterError, PlantError) as exc:

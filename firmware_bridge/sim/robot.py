@@ -7,7 +7,11 @@ ways to run it:
 
 - lockstep: a :class:`~firmware_bridge.clock.LockstepClock` calls :meth:`service` (act on the
   frames received, at the current simulated time) and :meth:`tick` (advance to the next tick);
-- real time: :meth:`start` runs the same two calls from a thread on the wall clock.
+- real time: :meth:`start` runs the same two calls from a thread on the wall clock, and the
+  physics from a second thread (:class:`ThreadedPhysics`): its work (milliseconds for each new
+  leg of the plant) must not delay a moteus reply, so the bus thread hands it the tendon and
+  leg calls in order and the Pico reports the newest state the physics has published (at most
+  a few ticks old when the physics falls behind; lockstep has no such lag).
 
 One tick ``t_{k-1} -> t_k`` (:meth:`tick`): the moteus emulator integrates the motor with the
 tendon load of the current leg compression, the bellows lag and the power monitor advance, the
@@ -60,7 +64,95 @@ from firmware_bridge.sim.moteus_emu import POSITION, MoteusConfig, MoteusEmulato
 from firmware_bridge.sim.nodes import ArduinoConfig, SimArduino, SimEsp32, SimPico
 from firmware_bridge.spool import SpoolModel
 
-__all__ = ["RobotConfig", "SimRobot"]
+__all__ = ["RobotConfig", "SimRobot", "ThreadedPhysics"]
+
+
+class ThreadedPhysics:
+    """A :class:`~firmware_bridge.sim.physics.Physics` run in its own thread (real time): the
+    calls are queued in order and return at once; :meth:`state` is the newest state the
+    thread has published; :meth:`advance_to` returns the contact events that came since the
+    last call. An exception in the thread is raised again by the next call."""
+
+    def __init__(self, inner):
+        import queue
+
+        self.inner = inner
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._state = inner.state()
+        self._running = bool(getattr(inner, "running", True))
+        self._t = float(inner.t)
+        self._events: list = []
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="sim-physics", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            op = self._q.get()
+            if op is None:
+                return
+            if self._error is not None:
+                continue
+            name, args, kwargs = op
+            try:
+                out = getattr(self.inner, name)(*args, **kwargs)
+                if name == "advance_to":
+                    if self._q.qsize() > 2:  # behind: publish only the newest state
+                        with self._lock:
+                            self._events.extend(out)
+                        continue
+                    st = self.inner.state()
+                    with self._lock:
+                        self._events.extend(out)
+                        self._state = st
+                        self._running = bool(getattr(self.inner, "running", True))
+                elif name in ("retract", "release"):
+                    with self._lock:
+                        self._running = bool(getattr(self.inner, "running", True))
+            except BaseException as exc:  # noqa: BLE001 - raised again in the bus thread
+                self._error = exc
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    def state(self):
+        self._check()
+        with self._lock:
+            return self._state
+
+    def advance_to(self, t_end: float) -> list:
+        self._check()
+        self._t = float(t_end)
+        self._q.put(("advance_to", (t_end,), {}))
+        with self._lock:
+            out, self._events = self._events, []
+        return out
+
+    def release(self) -> None:
+        self._check()
+        self._q.put(("release", (), {}))
+
+    def retract(self) -> None:
+        self._check()
+        self._q.put(("retract", (), {}))
+
+    def set_leg(self, **kwargs) -> None:
+        self._check()
+        self._q.put(("set_leg", (), kwargs))
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout_s)
 
 
 @dataclass(frozen=True)
@@ -243,8 +335,7 @@ class SimRobot:
                 if not self._moteus_alive or self.faults.silenced("moteus", self.t):
                     continue
                 reply = self.moteus.handle(msg.arbitration_id, bytes(msg.data))
-                self._couple_tendon()
-                if reply is not None:
+                if reply is not None:  # the reply first: the physics' work must not delay it
                     out = can.Message(
                         arbitration_id=reply.arbitration_id,
                         is_extended_id=reply.arbitration_id > 0x7FF,
@@ -254,6 +345,7 @@ class SimRobot:
                         timestamp=self.t,
                     )
                     self._send("moteus", out, self.t)
+                self._couple_tendon()
             return n
 
     # ---------------------------------------------------------------------- time
@@ -342,11 +434,20 @@ class SimRobot:
 
     # ------------------------------------------------------------------ real time
     def start(self) -> None:
-        """Run on the wall clock from a thread (tick ``k`` at ``start + k * tick_s``)."""
+        """Run on the wall clock from a thread (tick ``k`` at ``start + k * tick_s``), the
+        physics from another (:class:`ThreadedPhysics`). The interpreter's thread switch
+        interval is lowered to 0.2 ms meanwhile, so that no thread holds the others (the bus,
+        the controller) for the default 5 ms."""
+        import sys
+
         if self._thread is not None:
             raise RuntimeError("the simulated robot is already running")
         self._stop.clear()
         self.realtime = True
+        if not isinstance(self.physics, ThreadedPhysics):
+            self.physics = ThreadedPhysics(self.physics)
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, 2e-4))
         self._thread = threading.Thread(target=self._run, name="sim-robot", daemon=True)
         self._thread.start()
 
@@ -382,10 +483,18 @@ class SimRobot:
         return bool(ready)
 
     def stop(self) -> None:
+        import sys
+
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+        if isinstance(self.physics, ThreadedPhysics):
+            self.physics.close()
+            self.physics = self.physics.inner
+        if getattr(self, "_switch_interval", None) is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
 
     def close(self) -> None:
         self.stop()

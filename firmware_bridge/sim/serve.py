@@ -1,36 +1,72 @@
 """Run the simulated robot in its own process, on a ``hasta_ipc`` bus (real time).
 
-    python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 10] [--n-hops 40]
+    python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 60]
+        [--physics robot|paper|playback] [--k-l 4279] [--d-l 35] [--E-in 0.97]
+        [--ground 4420,35.2] [--switch-to KG,DG --at-hop N] [--seed 0] [--noise 3e-4]
+        [--ideal] [--truth truth.json]
 
-It starts the bus hub at ``--socket``, the simulated robot (a played-back run of the exact
-simulator for the robot's defaults: k_l 4279 N/m, d_l 35, ground (4420, 35.2), E_in 0.97 J),
-prints ``READY`` and runs until ``--seconds`` have passed or it gets SIGTERM/SIGINT. A
-controller in another process reaches it with ``interface="hasta_ipc", channel=<socket>``.
+It starts the bus hub at ``--socket``, the simulated robot (by default the exact plant with the
+robot physics, ``firmware_bridge.sim.plant_physics``; ``--physics playback`` plays back a
+recorded run of the paper physics instead, whose motion does not answer the tendon), prints
+``READY`` and runs until ``--seconds`` have passed or it gets SIGTERM/SIGINT; then, with
+``--truth``, writes what the plant knew (touchdowns, hops and their apexes, events, ground
+changes: :class:`~firmware_bridge.sim.plant_physics.PlantTruth`) as JSON. A controller in
+another process reaches it with ``interface="hasta_ipc", channel=<socket>`` (``hasta run
+--backend sim --clock realtime`` does this).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
 
 
+def _pair(text: str) -> tuple[float, float]:
+    a, b = (float(t) for t in text.split(","))
+    return a, b
+
+
 def main(argv=None) -> int:
     from firmware_bridge.sim.ipcbus import IpcHub
     from firmware_bridge.sim.physics import TrajectoryPhysics
-    from firmware_bridge.sim.robot import SimRobot
+    from firmware_bridge.sim.plant_physics import GroundSwitch, PlantPhysics, PlantTruth
+    from firmware_bridge.sim.robot import RobotConfig, SimRobot
+    from hasta_ctrl.atomic import atomic_path
     from hasta_ctrl.params import HopParams
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--socket", required=True, help="path of the bus socket to create")
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--n-hops", type=int, default=40, help="hops of the played-back run")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--physics", choices=("robot", "paper", "playback"), default="robot")
+    ap.add_argument("--n-hops", type=int, default=40, help="playback: hops of the recording")
+    ap.add_argument("--k-l", type=float, default=4279.0)
+    ap.add_argument("--d-l", type=float, default=35.0)
+    ap.add_argument("--E-in", type=float, default=0.97)
+    ap.add_argument("--ground", type=_pair, default=(4420.0, 35.2))
+    ap.add_argument("--switch-to", type=_pair)
+    ap.add_argument("--at-hop", type=int)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise", type=float, default=3e-4, help="compression noise sd [m]")
+    ap.add_argument("--ideal", action="store_true", help="RobotConfig.ideal (hasta adapt's)")
+    ap.add_argument("--truth", help="write the plant's truth here at the end (JSON)")
     args = ap.parse_args(argv)
-    hp = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97)
-    physics = TrajectoryPhysics.from_params(hp, n_hops=args.n_hops)
+    hp = HopParams.from_values(
+        k_l=args.k_l, d_l=args.d_l, k_g=args.ground[0], d_g=args.ground[1], E_in=args.E_in
+    )
+    if args.physics == "playback":
+        physics = TrajectoryPhysics.from_params(hp, n_hops=args.n_hops)
+    else:
+        switches = ()
+        if args.switch_to is not None:
+            switches = (GroundSwitch(args.at_hop, *args.switch_to),)
+        physics = PlantPhysics(hp, physics=args.physics, switches=switches)
+    rkw = {"seed": args.seed, "k_l0": args.k_l, "compression_noise_m": args.noise}
+    cfg = RobotConfig.ideal(**rkw) if args.ideal else RobotConfig(**rkw)
     hub = IpcHub(args.socket)
-    robot = SimRobot(physics, args.socket, interface="hasta_ipc")
+    robot = SimRobot(physics, args.socket, config=cfg, interface="hasta_ipc")
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
@@ -39,6 +75,10 @@ def main(argv=None) -> int:
     done.wait(args.seconds)
     robot.close()
     hub.close()
+    if args.truth and isinstance(physics, PlantPhysics):
+        physics.finish_hops()
+        with atomic_path(args.truth) as tmp:
+            tmp.write_text(json.dumps(PlantTruth.of(physics).to_json()) + "\n")
     if robot.error is not None:
         print(f"robot stopped: {robot.error}", file=sys.stderr)
         return 1
