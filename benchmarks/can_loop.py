@@ -1,25 +1,31 @@
-"""Benchmark: the hopping controller's loop in real time on the simulated robot bus.
+"""Benchmark: the hopping controller's loop in real time on the simulated robot bus, with the
+real physics (the exact plant) and the ground estimator and stiffness selector in the loop.
 
-Runs the controller (1 kHz) in real time for ``--seconds`` against the simulated robot (Pico at
-1 kHz, Arduino 50 Hz, ESP32 100 Hz, the moteus emulation answering every command) running in its
-own process (``python -m firmware_bridge.sim.serve``) on a ``hasta_ipc`` bus (a Unix socket), as
-the real boards are not on the Pi; and prints:
+The headline arrangement is what ``hasta run --backend sim --clock realtime`` does: the
+controller (1 kHz) with the estimator (a worker thread) and the selector (robot physics' apex
+table) in this process; the simulated robot (Pico at 1 kHz, Arduino 50 Hz, ESP32 100 Hz, the
+moteus emulation answering every command, and the plant, robot physics, behind them) in its own
+process (``python -m firmware_bridge.sim.serve``) on a ``hasta_ipc`` bus (a Unix socket), as
+the real boards are not on the Pi. It prints, per arrangement:
 
 - the control period's jitter ``|period - 1 ms|`` (p50, p99, max) and the wake-up lateness;
 - the computation per period and the moteus round trip (wall clock; the motor is exchanged with
   when its command changes and every 4 ms otherwise);
 - the frame rate on the bus (every frame the controller logged, per second);
-- the CPU used by the whole process (controller, robot thread, logging), in % of one core;
-- any safe-state trip (on a loaded machine a late period can trip the 5 ms moteus timeout).
+- the CPU used by the controller's process (controller, estimator thread, logging) and by the
+  robot's process, in % of one core;
+- any safe-state trip (on a loaded machine a late period or a late reply trips the 5 ms moteus
+  timeout: the run then ends 0.5 s later, as ``hasta run`` does).
 
-Side by side: both timers alone (an empty 1 kHz loop: the machine's scheduling noise floor),
-and the controller with the robot in its own process but plain ``asyncio.sleep`` timing instead
-of the clock's timer thread, and with the robot as a thread of the controller's process (the
-in-process ``hasta_virtual`` bus the tests use). The last lines are ``period_jitter_p99_ms:
-<value>`` (the target is <= 1 ms), ``frame_rate_hz: <value>`` and ``cpu_percent: <value>`` (the
-controller's process) for the robot in its own process and the default timer.
+Side by side: both timers alone (an empty 1 kHz loop: the machine's scheduling noise floor), the
+controller alone against a robot that plays back a recorded run (phase 1's arrangement: no
+estimator, a physics that costs nothing), and the real-physics arrangement with the paper
+physics and a ground switch (the estimator fits every stance, the selector changes the
+stiffness, the bellows move the plant's leg). The last lines are ``period_jitter_p99_ms``
+(target <= 1 ms), ``frame_rate_hz`` and ``cpu_percent`` (the controller's process) of the
+headline arrangement (robot physics).
 
-    python benchmarks/can_loop.py [--seconds 5]
+    python benchmarks/can_loop.py [--seconds 10]
 """
 
 from __future__ import annotations
@@ -36,9 +42,6 @@ import numpy as np
 from firmware_bridge.clock import RealtimeClock
 from firmware_bridge.compression import CompressionMap
 from firmware_bridge.controller import ControllerConfig
-from firmware_bridge.sim.harness import run_controller
-from firmware_bridge.sim.physics import TrajectoryPhysics
-from hasta_ctrl.params import HopParams
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -74,23 +77,6 @@ def empty_loop(timer: str, seconds: float) -> np.ndarray:
     return asyncio.run(run())
 
 
-def controller_run(physics_params, lut, timer: str, seconds: float, log_dir: Path) -> dict:
-    phys = TrajectoryPhysics.from_params(physics_params, n_hops=int(seconds / 0.2) + 20)
-    cpu0, wall0 = cpu_seconds(), time.perf_counter()
-    run = run_controller(
-        phys,
-        lut,
-        config=ControllerConfig(E_in=0.97, k_l=4279.0),
-        clock="realtime",
-        timer=timer,
-        duration_s=seconds,
-        log_path=log_dir / f"{timer}.blf",
-    )
-    wall = time.perf_counter() - wall0
-    cpu = cpu_seconds() - cpu0
-    return summarize(run.controller, timer + ", robot as a thread", wall, cpu)
-
-
 def controller_vs_robot_process(lut, timer: str, seconds: float, log_dir: Path) -> dict:
     """The controller here, the robot in a child process on a ``hasta_ipc`` bus."""
     import subprocess
@@ -110,6 +96,8 @@ def controller_vs_robot_process(lut, timer: str, seconds: float, log_dir: Path) 
             sock,
             "--seconds",
             str(seconds + 30),
+            "--physics",
+            "playback",
             "--n-hops",
             str(int(seconds / 0.2) + 40),
         ],
@@ -173,34 +161,84 @@ def report(r: dict) -> None:
     print(f"  safe-state trips: {trips or 'none'}")
 
 
+def child_cpu_seconds() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch) -> dict:
+    """``hasta run --backend sim --clock realtime`` for about ``seconds``: the robot (the
+    plant) in its own process, the estimator and selector here."""
+    from firmware_bridge.session import RunSpec, run_session
+
+    spec = RunSpec(
+        backend="sim",
+        clock="realtime",
+        physics=physics,
+        hops=max(2, int(seconds / 0.22)),
+        k_l0=5341.0 if switch is not None else 4279.0,
+        ground=(2401.7, 53.3) if switch is not None else (4420.0, 35.2),
+        switch=switch,
+        apex_grid=table.apex_m.shape[1],
+    )
+    child0 = child_cpu_seconds()
+    s = run_session(
+        spec, log_dir / f"plant-{physics}.blf", lut=lut, table=table, handle_signals=False
+    )
+    label = f"thread, robot ({physics} physics plant) in its own process, estimator + selector"
+    r = summarize(s.controller, label, s.wall_s, s.cpu_s)
+    r["robot_cpu"] = child_cpu_seconds() - child0
+    r["changes"] = sum(e["kind"] == "stiffness" for e in s.controller.events)
+    r["stances"] = len(s.controller.estimates)
+    return r
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=5.0, help="length of each run [s]")
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of each run [s]")
     args = ap.parse_args()
+    from firmware_bridge.adapters import apex_table
+    from firmware_bridge.sim.plant_physics import GroundSwitch
+
     lut = CompressionMap.from_table(ROOT / "data" / "compression" / "table.csv")
-    hp = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97)
     import tempfile
 
     load = os.getloadavg()
     print(
         f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} (1 min) at the start; "
-        "runs one after the other; a safe-state trip does not end a run (the loop keeps "
-        "draining, logging, decoding and commanding the stop, nearly the same work)"
+        "runs one after the other; after a safe-state trip a run ends 0.5 s later"
     )
+    t0 = time.perf_counter()
+    tables = {
+        ph: apex_table((3351.0, 4279.0, 5341.0), physics=ph, d_l=35.0, E_in=0.97, n=25)
+        for ph in ("robot", "paper")
+    }
+    print(f"apex tables (2 x 1875 runs) built in {time.perf_counter() - t0:.1f} s")
     for timer in ("thread", "asyncio"):
         per = empty_loop(timer, min(2.0, args.seconds))
         print(f"empty 1 kHz loop, timer={timer}: period jitter {stats_ms(np.abs(per - 0.001))}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        runs = [
-            controller_vs_robot_process(lut, "asyncio", args.seconds, tmp),
-            controller_run(hp, lut, "thread", args.seconds, tmp),
-            controller_vs_robot_process(lut, "thread", args.seconds, tmp),
-        ]
-    for r in runs:
+        base = controller_vs_robot_process(lut, "thread", args.seconds, tmp)
+        base["timer"] = "thread, playback robot in its own process, no estimator (phase 1)"
+        paper = plant_run(
+            lut,
+            tables["paper"],
+            args.seconds,
+            tmp,
+            physics="paper",
+            switch=GroundSwitch(3, 4420.0, 71.4),
+        )
+        robot = plant_run(lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None)
+    for r in (base, paper, robot):
         report(r)
+        if "robot_cpu" in r:
+            print(
+                f"  robot's process CPU {100 * r['robot_cpu'] / r['wall']:.0f} % of one core; "
+                f"{r['stances']} stances estimated, {r['changes']} stiffness change(s)"
+            )
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
-    best = runs[-1]
+    best = robot
     print(f"period_jitter_p99_ms: {np.quantile(best['jitter'], 0.99) * 1e3:.3f}")
     print(f"frame_rate_hz: {best['frames'] / best['wall']:.0f}")
     print(f"cpu_percent: {100 * best['cpu'] / best['wall']:.0f}")

@@ -732,6 +732,15 @@ def figure(hops, est, spec: RunSpec, path: Path) -> None:
     ax.plot(h[ok], ch[ok], "x", label="selector's choice (after the stance)")
     ax.set_ylabel("k_l [N/m]")
     ax.set_xlabel("hop")
+    if not np.isfinite(col("k_g_est")).any():
+        axes[1].text(
+            0.5,
+            0.5,
+            "no estimate: every stance skipped by the estimator (estimates.csv says why)",
+            transform=axes[1].transAxes,
+            ha="center",
+            fontsize="small",
+        )
     ax.legend(loc="best", fontsize="small")
     if spec.switch is not None:
         for ax in axes:

@@ -286,10 +286,9 @@ def _report(session, hops, log) -> None:
         )
     else:
         where = f"robot bus {spec.bus.interface or ''}:{spec.bus.channel or ''} (real time)"
-    t_end = ctl.clock.now()
+    span = f"{ctl.clock.now():.3f} s simulated, " if ctl.clock.lockstep else ""
     print(
-        f"hasta run: {where}: {len(done)} hops in {t_end:.3f} s "
-        f"({'simulated; ' if ctl.clock.lockstep else ''}{session.wall_s:.1f} s wall, "
+        f"hasta run: {where}: {len(done)} hops ({span}{session.wall_s:.1f} s wall, "
         f"{session.cpu_s:.1f} s CPU), {ctl.frames_seen} frames logged to {log}"
     )
     if spec.backend == "sim":
@@ -309,14 +308,11 @@ def _report(session, hops, log) -> None:
     print(f"  stiffness: {spec.k_l0:g} N/m at the start" + (f"; {text}" if text else ", unchanged"))
     ok = hops[hops["est_status"] == "ok"]
     n_est = len(ctl.estimates)
-    print(
-        f"  stances: {n_est} summarized, {len(ok)} estimated"
-        + (
-            ""
-            if len(ok) == n_est
-            else f" ({n_est - len(ok)} skipped by the estimator: see estimates.csv)"
-        )
+    n_ok = sum(1 for r in ctl.estimates if r["status"] == "ok")
+    skipped = (
+        f" ({n_est - n_ok} skipped by the estimator: see estimates.csv)" if n_ok < n_est else ""
     )
+    print(f"  stances: {n_est} summarized, {n_ok} estimated{skipped}")
     if len(ok):
         last = ok.iloc[-1]
         line = (
@@ -334,10 +330,14 @@ def _report(session, hops, log) -> None:
             + " mm (simulated truth)"
         )
     s = ctl.summary()
-    print(
-        f"  control period jitter p99 {s['period_jitter_p99_s'] * 1e3:.3f} ms, "
-        f"{s['missed_periods']} missed periods; stop: {ctl.stop_reason or 'safe state'}"
-    )
+    if ctl.clock.lockstep:
+        timing = f"{s['steps']} control periods of simulated time"
+    else:
+        timing = (
+            f"control period jitter p99 {s['period_jitter_p99_s'] * 1e3:.3f} ms, "
+            f"{s['missed_periods']} missed periods"
+        )
+    print(f"  {timing}; stop: {ctl.stop_reason or 'safe state'}")
 
 
 def cmd_replay(args) -> int:
