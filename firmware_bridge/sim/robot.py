@@ -7,7 +7,11 @@ ways to run it:
 
 - lockstep: a :class:`~firmware_bridge.clock.LockstepClock` calls :meth:`service` (act on the
   frames received, at the current simulated time) and :meth:`tick` (advance to the next tick);
-- real time: :meth:`start` runs the same two calls from a thread on the wall clock.
+- real time: :meth:`start` runs the same two calls from a thread on the wall clock, and the
+  physics from a second thread (:class:`ThreadedPhysics`): its work (milliseconds for each new
+  leg of the plant) must not delay a moteus reply, so the bus thread hands it the tendon and
+  leg calls in order and the Pico reports the newest state the physics has published (at most
+  a few ticks old when the physics falls behind; lockstep has no such lag).
 
 One tick ``t_{k-1} -> t_k`` (:meth:`tick`): the moteus emulator integrates the motor with the
 tendon load of the current leg compression, the bellows lag and the power monitor advance, the
@@ -20,11 +24,29 @@ tells it what the motor is *commanded* to do, at the simulated time the emulated
 controller takes the command (in :meth:`service`): a commanded position at or below the taut
 angle of the spool, or any mode but position control (stopped, fault, timeout: the motor no
 longer holds the tendon), is ``release()``; a commanded position above it is ``retract()``
-after ``set_leg(k_l=<bellows now>, E_in=k_l p^2 / 2)`` with ``p`` the spool model's compression
-at that angle (``firmware_bridge.spool``, the robot's truth). Only a new commanded position
-(or mode) is news to the physics; while the bellows move, ``set_leg`` follows them once per
-tick. The motor's own motion (PD, trajectory limits, the tendon's load) is what the moteus
-replies report.
+after ``set_leg(k_l=<bellows now>, E_in=...)``. The energy the tendon holds depends on
+``RobotConfig.tendon``:
+
+- ``"spool"`` (default, the robot): ``E_in = k_l p^2 / 2`` with ``p`` the spool model's
+  compression at the commanded angle (``firmware_bridge.spool``, the robot's truth, which the
+  compression table only approximates);
+- ``"exact"`` (an ideal tendon: the semantics of ``hasta adapt``): any angle above the taut
+  point holds exactly the physics' own ``E_in`` (``p = sqrt(2 E_in / k_l)`` at every stiffness),
+  so only the timing of the commands reaches the physics.
+
+Only a new commanded position (or mode) is news to the physics; while the bellows move,
+``set_leg`` follows them every ``RobotConfig.leg_update_s`` (10 ms by default; every tick for
+the ideal robot), tendon released or retracted (the stiffness matters in both), after the
+physics has advanced to that tick (so with per-tick updates the leg over ``(t_{k-1}, t_k]`` is
+the bellows' stiffness at ``t_{k-1}``). Each update starts a new phase of the plant (a few
+milliseconds of work with the robot physics), hence the default period. The motor's own
+motion (PD, trajectory limits, the tendon's load) is what the moteus replies report.
+
+Noise: the leg compression's noise is the only draw of its own stream,
+``numpy.random.default_rng(seed)``, one ``normal(0, compression_noise_m)`` per Pico sample while
+the physics runs (``Physics.running``; the first draw is the first sample after the drop), in
+tick order; every other noise (touch voltage, pressures, the compression while the robot hangs
+before the drop) comes from a second stream, ``default_rng([seed, 1])``.
 """
 
 from __future__ import annotations
@@ -42,12 +64,101 @@ from firmware_bridge.sim.moteus_emu import POSITION, MoteusConfig, MoteusEmulato
 from firmware_bridge.sim.nodes import ArduinoConfig, SimArduino, SimEsp32, SimPico
 from firmware_bridge.spool import SpoolModel
 
-__all__ = ["RobotConfig", "SimRobot"]
+__all__ = ["RobotConfig", "SimRobot", "ThreadedPhysics"]
+
+
+class ThreadedPhysics:
+    """A :class:`~firmware_bridge.sim.physics.Physics` run in its own thread (real time): the
+    calls are queued in order and return at once; :meth:`state` is the newest state the
+    thread has published; :meth:`advance_to` returns the contact events that came since the
+    last call. An exception in the thread is raised again by the next call."""
+
+    def __init__(self, inner):
+        import queue
+
+        self.inner = inner
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._state = inner.state()
+        self._running = bool(getattr(inner, "running", True))
+        self._t = float(inner.t)
+        self._events: list = []
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="sim-physics", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            op = self._q.get()
+            if op is None:
+                return
+            if self._error is not None:
+                continue
+            name, args, kwargs = op
+            try:
+                out = getattr(self.inner, name)(*args, **kwargs)
+                if name == "advance_to":
+                    if self._q.qsize() > 2:  # behind: publish only the newest state
+                        with self._lock:
+                            self._events.extend(out)
+                        continue
+                    st = self.inner.state()
+                    with self._lock:
+                        self._events.extend(out)
+                        self._state = st
+                        self._running = bool(getattr(self.inner, "running", True))
+                elif name in ("retract", "release"):
+                    with self._lock:
+                        self._running = bool(getattr(self.inner, "running", True))
+            except BaseException as exc:  # noqa: BLE001 - raised again in the bus thread
+                self._error = exc
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    def state(self):
+        self._check()
+        with self._lock:
+            return self._state
+
+    def advance_to(self, t_end: float) -> list:
+        self._check()
+        self._t = float(t_end)
+        self._q.put(("advance_to", (t_end,), {}))
+        with self._lock:
+            out, self._events = self._events, []
+        return out
+
+    def release(self) -> None:
+        self._check()
+        self._q.put(("release", (), {}))
+
+    def retract(self) -> None:
+        self._check()
+        self._q.put(("retract", (), {}))
+
+    def set_leg(self, **kwargs) -> None:
+        self._check()
+        self._q.put(("set_leg", (), kwargs))
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout_s)
 
 
 @dataclass(frozen=True)
 class RobotConfig:
-    """The simulated robot: its tick, moteus id, starting leg, spool, sensor noise, seed."""
+    """The simulated robot: its tick, moteus id, starting leg, spool, the tendon model
+    (``"spool"`` or ``"exact"``, module docstring), sensor noise, seed."""
 
     tick_s: float = 0.001
     moteus_id: int = 1
@@ -57,6 +168,25 @@ class RobotConfig:
     arduino: ArduinoConfig = ArduinoConfig()
     compression_noise_m: float = 3e-4
     seed: int = 0
+    tendon: str = "spool"
+    leg_update_s: float = 0.010
+
+    def __post_init__(self):
+        if self.tendon not in ("spool", "exact"):
+            raise ValueError(f"tendon must be 'spool' or 'exact', got {self.tendon!r}")
+        if not (math.isfinite(self.leg_update_s) and self.leg_update_s > 0):
+            raise ValueError(f"leg_update_s must be a positive number, got {self.leg_update_s!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+
+    @classmethod
+    def ideal(cls, **kw) -> RobotConfig:
+        """The robot of ``hasta adapt``'s semantics (docs/firmware-bridge.md, "Lockstep"): an
+        exact tendon, an Arduino status every tick and bellows that follow their first-order
+        lag every tick (no dead band), followed by the physics every tick."""
+        tick = kw.get("tick_s", 0.001)
+        arduino = kw.pop("arduino", ArduinoConfig(period_s=tick, moving_tolerance=0.0))
+        return cls(tendon="exact", arduino=arduino, leg_update_s=kw.pop("leg_update_s", tick), **kw)
 
 
 class SimRobot:
@@ -86,10 +216,10 @@ class SimRobot:
             receive_own_messages=False,
         )
         self.t = float(physics.t)
-        rng = np.random.default_rng(cfg.seed)
         self.pico = SimPico(
             self.protocol,
-            rng,
+            np.random.default_rng([cfg.seed, 1]),
+            compression_rng=np.random.default_rng(cfg.seed),
             t0=self.t,
             compression_noise_m=cfg.compression_noise_m,
             rate_hz=1.0 / cfg.tick_s,
@@ -110,6 +240,7 @@ class SimRobot:
         self._last_target = None
         self._released = None
         self._last_k_set = None
+        self._next_leg_t = -math.inf
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -132,23 +263,31 @@ class SimRobot:
             if self._released is not True:
                 self.physics.release()
                 self._released = True
+                if self._last_k_set is None:
+                    self._last_k_set = self.arduino.k_l
             self._last_target = target
             return
         k = self.arduino.k_l
         if self._released is not False or target != self._last_target:
-            p = spool.compression_m(target, k)
-            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
-            self._last_k_set = k
+            self._set_leg(k, target)
             self.physics.retract()
             self._released = False
         self._last_target = target
 
+    def _set_leg(self, k: float, target: float | None) -> None:
+        """The leg to the physics: the stiffness ``k`` and, with the spool model and the tendon
+        held at ``target``, the energy it holds (None: the tendon is slack, or exact)."""
+        if target is None or self.config.tendon == "exact":
+            self.physics.set_leg(k_l=k)
+        else:
+            p = self.config.spool.compression_m(target, k)
+            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
+        self._last_k_set = k
+
     def _follow_bellows(self) -> None:
         k = self.arduino.k_l
-        if self._released is False and self._last_k_set is not None and k != self._last_k_set:
-            p = self.config.spool.compression_m(self._last_target, k)
-            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
-            self._last_k_set = k
+        if self._last_k_set is not None and k != self._last_k_set:
+            self._set_leg(k, self._last_target if self._released is False else None)
 
     # --------------------------------------------------------------------- the bus
     def _send(self, node: str, msg, t: float) -> None:
@@ -196,8 +335,7 @@ class SimRobot:
                 if not self._moteus_alive or self.faults.silenced("moteus", self.t):
                     continue
                 reply = self.moteus.handle(msg.arbitration_id, bytes(msg.data))
-                self._couple_tendon()
-                if reply is not None:
+                if reply is not None:  # the reply first: the physics' work must not delay it
                     out = can.Message(
                         arbitration_id=reply.arbitration_id,
                         is_extended_id=reply.arbitration_id > 0x7FF,
@@ -207,6 +345,7 @@ class SimRobot:
                         timestamp=self.t,
                     )
                     self._send("moteus", out, self.t)
+                self._couple_tendon()
             return n
 
     # ---------------------------------------------------------------------- time
@@ -229,7 +368,9 @@ class SimRobot:
             self.events.extend(self.physics.advance_to(t))
             self._state = self.physics.state()
             self.t = t
-            self._follow_bellows()
+            if t >= self._next_leg_t - 1e-9 * cfg.tick_s:
+                self._follow_bellows()
+                self._next_leg_t = t + cfg.leg_update_s
             if self._last_target is not None or self._released is not None:
                 # a stopped or faulted motor no longer holds the tendon
                 self._couple_tendon()
@@ -242,7 +383,8 @@ class SimRobot:
                         node._schedule(t)
                     continue
                 if name == "pico":
-                    msg = node.sample(t, self._state, self.arduino.k_l)
+                    running = getattr(self.physics, "running", True)
+                    msg = node.sample(t, self._state, self.arduino.k_l, running=running)
                 elif name == "arduino":
                     msg = node.status(t)
                 else:
@@ -292,11 +434,20 @@ class SimRobot:
 
     # ------------------------------------------------------------------ real time
     def start(self) -> None:
-        """Run on the wall clock from a thread (tick ``k`` at ``start + k * tick_s``)."""
+        """Run on the wall clock from a thread (tick ``k`` at ``start + k * tick_s``), the
+        physics from another (:class:`ThreadedPhysics`). The interpreter's thread switch
+        interval is lowered to 0.2 ms meanwhile, so that no thread holds the others (the bus,
+        the controller) for the default 5 ms."""
+        import sys
+
         if self._thread is not None:
             raise RuntimeError("the simulated robot is already running")
         self._stop.clear()
         self.realtime = True
+        if not isinstance(self.physics, ThreadedPhysics):
+            self.physics = ThreadedPhysics(self.physics)
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, 2e-4))
         self._thread = threading.Thread(target=self._run, name="sim-robot", daemon=True)
         self._thread.start()
 
@@ -332,10 +483,18 @@ class SimRobot:
         return bool(ready)
 
     def stop(self) -> None:
+        import sys
+
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+        if isinstance(self.physics, ThreadedPhysics):
+            self.physics.close()
+            self.physics = self.physics.inner
+        if getattr(self, "_switch_interval", None) is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
 
     def close(self) -> None:
         self.stop()

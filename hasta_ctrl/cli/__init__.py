@@ -35,7 +35,7 @@ class HastaParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hasta_ctrl.cli import adapt, bridge, calibration, estimate, identify, orbits, study
+    from hasta_ctrl.cli import adapt, bridge, calibration, estimate, identify, orbits, run, study
 
     parser = HastaParser(prog="hasta", description="Model, simulate and identify the HASTA hopper.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -46,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     identify.register(sub)
     adapt.register(sub)
     bridge.register(sub)
+    run.register(sub)
     return parser
 
 
