@@ -80,7 +80,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hasta_ctrl.params import LegParams, RobotParams
+from hasta_ctrl.params import LegParams, RobotParams, require_number
 from hasta_ctrl.process_model import LegKey, episode_program, evaluate, leg_models
 
 __all__ = [
@@ -172,23 +172,9 @@ class EstimatorConfig:
             "plate_sd_m",
             "stance_limit_s",
         ):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not math.isfinite(v)
-                or v <= 0
-            ):
-                raise ValueError(f"EstimatorConfig.{name} must be a positive number, got {v!r}")
+            require_number("EstimatorConfig", name, getattr(self, name))
         for name in ("walk_k", "walk_d", "velocity_noise_mps"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not math.isfinite(v)
-                or v < 0
-            ):
-                raise ValueError(f"EstimatorConfig.{name} must be a non-negative number, got {v!r}")
+            require_number("EstimatorConfig", name, getattr(self, name), allow_zero=True)
         if not isinstance(self.robot_guards, bool):
             raise ValueError(
                 f"EstimatorConfig.robot_guards must be True or False, got {self.robot_guards!r}"

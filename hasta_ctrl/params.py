@@ -66,6 +66,20 @@ def table1() -> dict:
     return load_toml(data_dir() / "table1.toml")
 
 
+def require_number(owner: str, name: str, value, *, allow_zero: bool = False) -> None:
+    """Refuse (``ParameterError``, naming ``owner.name``) a setting that is not a finite real
+    number ``> 0`` (``>= 0`` with ``allow_zero``); booleans are not numbers."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or not math.isfinite(value)
+        or value < 0
+        or (value == 0 and not allow_zero)
+    ):
+        kind = "a non-negative number" if allow_zero else "a positive number"
+        raise ParameterError(f"{owner}.{name} must be {kind}, got {value!r}")
+
+
 def _check_finite(obj, name: str) -> float:
     value = getattr(obj, name)
     if isinstance(value, bool) or not isinstance(value, int | float):

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hasta_ctrl.params import table1
+from hasta_ctrl.params import require_number, table1
 
 __all__ = [
     "HARDWARE_SETTINGS",
@@ -340,14 +340,7 @@ class SelectorConfig:
             raise ValueError(f"settings must be positive leg stiffnesses, got {self.settings!r}")
         object.__setattr__(self, "settings", tuple(float(x) for x in k))
         for name in ("tie_m", "min_dwell_s", "hysteresis_m"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not math.isfinite(v)
-                or v < 0
-            ):
-                raise ValueError(f"SelectorConfig.{name} must be a non-negative number, got {v!r}")
+            require_number("SelectorConfig", name, getattr(self, name), allow_zero=True)
         if not (0.0 <= self.max_failure_prob <= 1.0):
             raise ValueError(
                 f"SelectorConfig.max_failure_prob must be in [0, 1], got {self.max_failure_prob!r}"

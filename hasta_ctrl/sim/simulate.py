@@ -39,7 +39,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from hasta_ctrl.model import batch_terms
-from hasta_ctrl.params import ParamBatch
+from hasta_ctrl.params import ParamBatch, require_number
 from hasta_ctrl.sim.events import first_crossing, maximum_on_interval
 from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis
 
@@ -127,13 +127,7 @@ class SimOptions:
                 continue
             if v is None or f.name in ("physics", "plate_mass_kg"):
                 continue
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not np.isfinite(v)
-                or v <= 0
-            ):
-                raise ValueError(f"SimOptions.{f.name} must be a positive number, got {v!r}")
+            require_number("SimOptions", f.name, v)
         for name in ("n_converge", "max_hops", "max_period"):
             if int(getattr(self, name)) != getattr(self, name):
                 raise ValueError(
