@@ -8,21 +8,23 @@ Small adapters over the public APIs of ``hasta_ctrl.estimator`` and ``hasta_ctrl
   leg_compression_m))`` in order; a returned ``StanceEstimate`` becomes a
   :class:`~firmware_bridge.hooks.GroundEstimate` (its log-space posterior kept for the
   selector). The leg the estimator assumes follows the stiffness the Arduino reports
-  (``SensorSample.k_l``), once per hop (the estimator takes it constant over a hop):
-  ``leg_update="touchdown"`` (default) calls ``set_leg(k_l=<the touch sample's k_l>)`` just
-  before the sample that opens a stance is given to it (the flight in progress and that stance
-  are then processed with it); ``"summary"`` calls it right after the update that returned a
-  stance's summary, with that sample's ``k_l``. Samples whose time does not increase (a
-  rebooted Pico) are not given to it (counted in ``skipped``).
+  (``SensorSample.k_l``): ``leg_update="tick"`` (default; ``hasta adapt``'s rule,
+  ``docs/closed-loop.md`` step 2) calls ``set_leg(k_l=<the sample's k_l>, t_s=<its time>)``
+  just before each sample whose reported stiffness differs from the estimator's, so the leg
+  changes at that time, inside a stance or a flight alike (the bellows moving during a hop);
+  ``"touchdown"`` takes it constant over a hop: ``set_leg(k_l=<the touch sample's k_l>)`` just
+  before the sample that opens a stance (the flight in progress and that stance are then
+  processed with it); ``"summary"`` calls it right after the update that returned a stance's
+  summary, with that sample's ``k_l``. Samples whose time does not increase (a rebooted Pico)
+  are not given to it (counted in ``skipped``).
 - :class:`ThreadedEstimator` runs any such estimator in a worker thread (real time: a stance's
   fit takes milliseconds, longer than a control period); summaries come back through ``poll()``
   in order, the rest at ``close()``.
 - :class:`SelectorAdapter` is a :class:`~firmware_bridge.hooks.StiffnessSelector`: each usable
   estimate's ``(log_mean, log_cov, t_s)`` goes to ``StiffnessSelector.step``; the decision's
   ``k_l`` is the answer (the selector keeps its own current setting, dwell and hysteresis).
-- :func:`apex_table`: the selector's interpolant for the robot physics (a sweep of
-  ``hasta_ctrl.sim.simulate`` with ``SimOptions(physics="robot")``; ``ApexTable.build`` sweeps
-  the paper physics only) or the paper physics with the robot's schedule (``ApexTable.build``).
+- :func:`apex_table`: the selector's interpolant (``ApexTable.build``) for the robot physics or
+  the paper physics with the robot's schedule.
 
 The adapters are deterministic: the same samples give the same estimates and choices, which is
 what ``hasta replay`` relies on.
@@ -44,14 +46,14 @@ __all__ = [
     "apex_table_digest",
 ]
 
-LEG_UPDATES = ("touchdown", "summary")
+LEG_UPDATES = ("tick", "touchdown", "summary")
 
 
 class EstimatorAdapter:
     """``hasta_ctrl.estimator.GroundEstimator`` as the controller's estimator (module
     docstring). ``config``: an ``EstimatorConfig`` (its ``k_l`` the starting leg)."""
 
-    def __init__(self, config, *, leg_update: str = "touchdown"):
+    def __init__(self, config, *, leg_update: str = "tick"):
         from hasta_ctrl.estimator import GroundEstimator
 
         if leg_update not in LEG_UPDATES:
@@ -69,9 +71,9 @@ class EstimatorAdapter:
         """The leg stiffness the estimator assumes now [N/m]."""
         return float(self.estimator.config.k_l)
 
-    def _set_leg(self, k_l: float, t: float) -> None:
+    def _set_leg(self, k_l: float, t: float, *, at_t: bool = False) -> None:
         if math.isfinite(k_l) and k_l != self.k_l:
-            self.estimator.set_leg(k_l=k_l)
+            self.estimator.set_leg(k_l=k_l, t_s=t if at_t else None)
             self.leg_changes.append((t, float(k_l)))
 
     def update(self, sample) -> GroundEstimate | None:
@@ -81,6 +83,8 @@ class EstimatorAdapter:
             return None
         self._t_prev = t
         touch = int(sample.touch)
+        if self.leg_update == "tick":
+            self._set_leg(float(sample.k_l), t, at_t=True)
         if touch and self._airborne and math.isnan(self._open_touch):
             # this sample opens a stance (the estimator's own rule: a touch after flight)
             if self.leg_update == "touchdown":
@@ -208,42 +212,24 @@ def apex_table(
 ):
     """The selector's ``ApexTable`` for ``physics`` (``"robot"`` or ``"paper"``, the latter with
     the robot's schedule): the steady apex and the ok indicator of every setting on an
-    ``n x n`` log-spaced grid of grounds (``ApexTable.build``'s grid and defaults)."""
-    import numpy as np
-
-    from hasta_ctrl.params import ParamBatch
+    ``n x n`` log-spaced grid of grounds: ``ApexTable.build`` (the table ``hasta adapt``
+    builds for the robot physics)."""
     from hasta_ctrl.selector import ApexTable
-    from hasta_ctrl.sim.simulate import SimOptions, simulate
 
-    if physics == "paper":
-        return ApexTable.build(
-            settings,
-            d_l=d_l,
-            E_in=E_in,
-            robot_guards=True,
-            k_g_range=k_g_range,
-            d_g_range=d_g_range,
-            n=n,
-        )
-    if physics != "robot":
+    if physics not in ("robot", "paper"):
         raise ValueError(f"physics must be 'robot' or 'paper', got {physics!r}")
     if isinstance(n, bool) or not isinstance(n, int) or n < 2:
         raise ValueError(f"the apex table's grid size must be an integer >= 2, got {n!r}")
-    k = np.asarray(settings, dtype=float)
-    u = np.linspace(math.log(k_g_range[0]), math.log(k_g_range[1]), n)
-    v = np.linspace(math.log(d_g_range[0]), math.log(d_g_range[1]), n)
-    U, V = np.meshgrid(u, v, indexing="ij")
-    batch = ParamBatch.from_arrays(
-        k_l=np.repeat(k, U.size),
+    return ApexTable.build(
+        settings,
         d_l=d_l,
         E_in=E_in,
-        k_g=np.tile(np.exp(U.ravel()), len(k)),
-        d_g=np.tile(np.exp(V.ravel()), len(k)),
+        physics=physics,
+        robot_guards=physics == "paper",
+        k_g_range=k_g_range,
+        d_g_range=d_g_range,
+        n=n,
     )
-    r = simulate(batch, SimOptions(toe_clearance=False, physics="robot"))
-    ok = (r.status == "ok").reshape(len(k), n, n).astype(float)
-    apex = np.where(ok > 0, r.apex_m.reshape(len(k), n, n), np.nan)
-    return ApexTable(k, u, v, apex, ok, float(d_l), float(E_in), True)
 
 
 def apex_table_digest(table) -> str:
@@ -258,4 +244,5 @@ def apex_table_digest(table) -> str:
         h.update(str(a.shape).encode())
         h.update(a.tobytes())
     h.update(repr((float(table.d_l), float(table.E_in), bool(table.robot_guards))).encode())
+    h.update(str(getattr(table, "physics", "paper")).encode())
     return h.hexdigest()

@@ -99,7 +99,7 @@ class RunSpec:
     settings: tuple = (3351.0, 4279.0, 5341.0)
     select: bool = True
     noise_m: float = 3e-4
-    leg_update: str = "touchdown"
+    leg_update: str = "tick"
     apex_grid: int = 49
     apex_table_path: str | None = None
     lut_path: str | None = None
@@ -144,9 +144,9 @@ class RunSpec:
             raise ValueError(f"apex_grid must be an integer, got {self.apex_grid!r}")
         if not 5 <= self.apex_grid <= 201:
             raise ValueError(f"apex_grid must be 5..201, got {self.apex_grid}")
-        if self.leg_update not in ("touchdown", "summary"):
+        if self.leg_update not in ("tick", "touchdown", "summary"):
             raise ValueError(
-                f"leg_update must be 'touchdown' or 'summary', got {self.leg_update!r}"
+                f"leg_update must be 'tick', 'touchdown' or 'summary', got {self.leg_update!r}"
             )
 
     @property
@@ -182,12 +182,22 @@ def load_lut(path: str | os.PathLike | None = None):
 
 def estimator_config(spec: RunSpec):
     """The estimator's settings for this run: the leg (``k_l0``, ``d_l``, ``E_in``), the
-    robot's tendon schedule, the compression noise; everything else the estimator's defaults.
-    (The one place to pass a physics option once ``EstimatorConfig`` has one.)"""
+    physics it models (the robot physics on the bus and for the simulated robot's robot
+    physics, as ``hasta adapt``; the paper physics with the robot's tendon schedule for the
+    simulated robot's paper physics), the controller's lift-off delay, the compression noise;
+    everything else the estimator's defaults."""
+    from firmware_bridge.controller import ControllerConfig
     from hasta_ctrl.estimator import EstimatorConfig
 
+    physics = spec.table_physics
     return EstimatorConfig(
-        k_l=spec.k_l0, d_l=spec.d_l, E_in=spec.E_in, robot_guards=True, noise_m=spec.noise_m
+        k_l=spec.k_l0,
+        d_l=spec.d_l,
+        E_in=spec.E_in,
+        physics=physics,
+        robot_guards=physics == "paper",
+        noise_m=spec.noise_m,
+        liftoff_delay_s=ControllerConfig().liftoff_delay_s,
     )
 
 

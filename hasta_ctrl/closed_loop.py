@@ -135,9 +135,13 @@ class LoopConfig:
     default, or ``"paper"``), the starting stiffness ``k_l0``, the leg damping ``d_l`` and
     energy input ``E_in`` (held constant: ``p = sqrt(2 E_in / k_l)`` follows ``k_l``), the
     release height ``h0``, the control period, the tendon's ``liftoff_delay_s``, the
-    compression noise, the seed, the bellows' lag and band, the robot's mechanics."""
+    compression noise, the seed, the bellows' lag and band, the robot's mechanics;
+    ``robot_guards`` (paper physics only): the paper's sticky stance with the robot's tendon
+    timer (``SimOptions(robot_guards=True)``: retracted ``liftoff_delay_s`` after the
+    touchdown), the paper physics of the CAN bridge's simulated robot."""
 
     physics: str = "robot"
+    robot_guards: bool = False
     k_l0: float = DEFAULT_K_L0
     d_l: float = DEFAULT_D_L
     E_in: float = DEFAULT_E_IN
@@ -154,6 +158,10 @@ class LoopConfig:
     def __post_init__(self):
         if self.physics not in ("robot", "paper"):
             raise ValueError(f"LoopConfig.physics must be 'robot' or 'paper', got {self.physics!r}")
+        if not isinstance(self.robot_guards, bool):
+            raise ValueError(f"LoopConfig.robot_guards must be a bool, got {self.robot_guards!r}")
+        if self.robot_guards and self.physics != "paper":
+            raise ValueError("LoopConfig.robot_guards applies to the paper physics only")
         for name in ("k_l0", "E_in", "h0", "period_s", "liftoff_delay_s", "bellows_tau_s"):
             v = getattr(self, name)
             if (
@@ -251,6 +259,7 @@ class ClosedLoop:
         self.robot_physics = cfg.physics == "robot"
         opts = SimOptions(
             physics=cfg.physics,
+            robot_guards=cfg.robot_guards,
             liftoff_delay_s=cfg.liftoff_delay_s,
             plate_mass_kg=plate_mass_kg,
             toe_clearance=False,
@@ -268,6 +277,7 @@ class ClosedLoop:
 
             for name, want in (
                 ("physics", cfg.physics),
+                ("robot_guards", cfg.robot_guards),
                 ("k_l", cfg.k_l0),
                 ("d_l", cfg.d_l),
                 ("E_in", cfg.E_in),
@@ -450,7 +460,7 @@ class ClosedLoop:
         rows = [dict(r) for r in self.rows if not math.isnan(r["t_end_s"])]
         if hops is not None:
             rows = rows[:hops]
-        apex = _hop_apexes(self.rows, self.plant.hops)
+        apex = _hop_apexes(self.rows, self.plant.hops, paper=not self.robot_physics)
         for r in rows:
             r["apex_m"] = apex.get(r["hop"], math.nan)
         samples = {k: np.asarray(v) for k, v in self._samples.items()}
@@ -467,26 +477,40 @@ class ClosedLoop:
         )
 
 
-def _hop_apexes(rows, records) -> dict:
-    """Each complete hop's apex: the highest of the plant's hop records from the touchdown that
-    started it to the next hop's. (Usually one record; a contact that breaks and closes again
-    within a tick after a retraction is a touchdown to the plant but not to the sensor, and
-    splits the hop into two records.)"""
+def _hop_apexes(rows, records, *, paper: bool = False) -> dict:
+    """Each complete hop's apex. Robot physics: the highest of the plant's hop records from the
+    touchdown that started it to the next hop's. (Usually one record; a contact that breaks and
+    closes again within a tick after a retraction is a touchdown to the plant but not to the
+    sensor, and splits the hop into two records.) Paper physics: the apex of the flight after
+    the hop's stance, i.e. of the plant's records whose touchdown (the one inside a paper
+    record, after its flight) is the next hop's (up to the one after it)."""
     out = {}
-    starts = [r["t_touchdown_s"] for r in rows]
+    starts = [r["t_touchdown_s"] for r in rows] + [math.inf]
+    shift = 1 if paper else 0
     for i, r in enumerate(rows[:-1]):
-        lo, hi = starts[i], starts[i + 1]
+        lo, hi = starts[i + shift], starts[i + 1 + shift]
         inside = [h.apex_m for h in records if h.index > 0 and lo <= h.t_touchdown_s < hi]
-        if inside and math.isfinite(lo) and math.isfinite(hi):
+        if inside and math.isfinite(starts[i]) and math.isfinite(lo):
             out[r["hop"]] = max(inside)
     return out
 
 
-def steady_best(grounds, settings, *, physics: str, d_l: float, E_in: float, tie_m=None):
+def steady_best(
+    grounds,
+    settings,
+    *,
+    physics: str,
+    d_l: float,
+    E_in: float,
+    tie_m=None,
+    robot_guards: bool = False,
+):
     """The best setting per ground from the exact simulator's steady state (``docs/model.md``:
-    the highest steady apex among ``ok`` runs, legs within ``tie_m`` (1 mm) tied). Returns
-    ``{(k_g, d_g): (best_k_l, ties, {k_l: apex_m or NaN})}`` (``best_k_l`` NaN when no setting
-    hops)."""
+    the highest steady apex among ``ok`` runs, legs within ``tie_m`` (1 mm) tied), with
+    ``SimOptions(physics=physics, robot_guards=robot_guards)`` (the latter for the paper
+    physics only). Returns ``{(k_g, d_g): (best_k_l, ties, {k_l: apex_m or NaN})}``
+    (``best_k_l`` NaN when no setting hops). The one definition of "best setting" that
+    ``hasta adapt`` and the CAN bridge's ``lockstep_hops`` share."""
     from hasta_ctrl.params import ParamBatch
     from hasta_ctrl.sim.simulate import SimOptions, simulate
     from hasta_ctrl.study.sweep import TIE_M
@@ -503,7 +527,7 @@ def steady_best(grounds, settings, *, physics: str, d_l: float, E_in: float, tie
         k_g=np.array([grounds[i][0] for i in gg]),
         d_g=np.array([grounds[i][1] for i in gg]),
     )
-    r = simulate(batch, SimOptions(physics=physics, toe_clearance=False))
+    r = simulate(batch, SimOptions(physics=physics, robot_guards=robot_guards, toe_clearance=False))
     out = {}
     for i, g in enumerate(grounds):
         apex = {}

@@ -22,7 +22,7 @@ from hasta_ctrl.params import HopParams
 
 SETTINGS = (3351.0, 4279.0, 5341.0)
 # Paper physics (robot schedule): on the soft ground 5341 N/m is best; on the hard, damped one
-# 5341 is 2 mm below the best (3351; 4279 within the 1 mm tie, nearest to 5341): a change.
+# 5341 is 2 mm below the best (3351; 4279 within the 1 mm tie): a change, to the best.
 PAPER = {"k_l0": 5341.0, "ground": (2401.7, 53.3), "switch": GroundSwitch(3, 4420.0, 71.4)}
 
 
@@ -58,9 +58,9 @@ def test_switch_estimate_selector_and_bellows(paper_run):
     # the first stance on the new ground is detected as a change, the second confirms
     est = estimates_frame(s)
     assert list(est["change"][:4]) == [0, 0, 1, 0]
-    assert list(done["k_l_chosen"]) == [5341.0] * 3 + [4279.0] * 3
+    assert list(done["k_l_chosen"]) == [5341.0] * 3 + [3351.0] * 3
     change = [e for e in s.controller.events if e["kind"] == "stiffness"]
-    assert [e["detail"] for e in change] == ["5341 -> 4279 N/m"]
+    assert [e["detail"] for e in change] == ["5341 -> 3351 N/m"]
     # the setpoint went to the Arduino in the period of the deciding sample
     assert change[0]["t_s"] == pytest.approx(est["t_s"].iloc[3], abs=1e-12)
     # the bellows follow (first-order lag, tau 1.5 s): reported at each touchdown and true
@@ -68,9 +68,9 @@ def test_switch_estimate_selector_and_bellows(paper_run):
     assert (done[done["t_touchdown_true_s"] < t_set]["k_l_true"] == 5341.0).all()
     after = done[done["t_touchdown_true_s"] > t_set]
     k = after["k_l_true"].to_numpy()
-    assert len(k) >= 2 and np.all(np.diff(k) < 0) and k[0] < 5341.0 and k[-1] > 4279.0
+    assert len(k) >= 2 and np.all(np.diff(k) < 0) and k[0] < 5341.0 and k[-1] > 3351.0
     t = after["t_touchdown_true_s"].to_numpy()
-    expect = 4279.0 + (5341.0 - 4279.0) * np.exp(-(t - t_set) / 1.5)
+    expect = 3351.0 + (5341.0 - 3351.0) * np.exp(-(t - t_set) / 1.5)
     assert np.allclose(k, expect, rtol=0, atol=15.0)  # the physics follows every 10 ms
     assert np.all(np.abs(after["k_l_actual"].to_numpy() - k) < 15.0)
     # the hold angle keeps E_in with the reported stiffness; apexes are the plant's
@@ -83,7 +83,7 @@ def test_replay_reproduces_the_estimates_and_choices_exactly(paper_run, paper_ta
     rep = replay_log(paper_run.log_path, table=paper_table)
     assert rep.estimates.equals(online)  # equality, not closeness
     assert rep.samples == len(paper_run.controller.sensor_log.rows)
-    assert rep.changes_chosen == [4279.0] and rep.setpoints_sent == [4279.0]
+    assert rep.changes_chosen == [3351.0] and rep.setpoints_sent == [3351.0]
     assert rep.setpoints_agree
     # the manifest beside the log describes the run
     assert rep.manifest["k_l0"] == 5341.0 and rep.manifest["scenario"]["physics"] == "paper"
@@ -122,12 +122,6 @@ def test_robot_physics_follows_the_tendon_commands(robot_table, tmp_path):
     assert ctl.stop_reason == "done" and [x.reason.label for x in ctl.latch.history] == ["shutdown"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the estimator on main models the paper physics' stance (the contact ends with the "
-    "retraction) and skips robot-physics stances; remove this mark once it models the robot "
-    "physics (issue 8's robot-physics estimator)",
-)
 def test_robot_physics_closed_loop_adapts(robot_table, tmp_path):
     # on (4420, 53.3) 3351 N/m is best; on (4420, 17.1) 5341 is 3.8 mm higher: a change
     spec = RunSpec(
@@ -179,16 +173,21 @@ def test_two_lockstep_runs_are_bit_identical(robot_table, tmp_path):
 
 
 # ------------------------------------------------------------------- lockstep semantics
-def reference_loop(params, *, physics, switch, hops, seed, table, noise_m, k_l0, tau_s=1.5):
-    """The lockstep semantics written directly (docs/firmware-bridge.md, "Lockstep"), with no
-    bus, node, spool or quantization: the plant on the fixed 1 kHz grid ``t_n = n / 1000``;
-    per tick: the bellows' lag, the plant to ``t_n`` (the ground switch in the flight before
-    its touchdown), ``set_leg`` to the new stiffness, the touch sensor = contact at ``t_n``,
-    the compression with one normal draw of ``default_rng(seed)``; release at the first tick
-    in contact after one in the air while retracted, retract 150 ticks later; every sample to
-    the estimator (the leg set at the sample opening a stance: the bellows at ``t_{n-1}``); the
-    selector at the sample whose update returns a usable summary, its choice the bellows'
-    setpoint from that tick on. The independent reference of what the bus run claims."""
+def reference_loop(
+    params, *, physics, switch, hops, seed, table, noise_m, k_l0, tau_s=1.5, band=0.002
+):
+    """The lockstep semantics written directly (docs/firmware-bridge.md, "Lockstep semantics",
+    which are docs/closed-loop.md's "One tick"), with no bus, node, spool or quantization: tick
+    ``n`` at ``t_n = n / 1000`` since the drop (``n = 0, 1, ...``): the plant to ``t_n``; for
+    ``n >= 1`` one step of the bellows' lag while they are off by more than 0.2 % of the
+    setpoint, the new stiffness to the plant and to the estimator (from ``t_n``); the sample:
+    touch = contact at ``t_n``, the compression plus ``noise_m`` times draw ``n`` of
+    ``default_rng(seed)``; robot physics: a rising edge in flight releases at ``t_n`` and
+    starts a hop, 150 ticks later the retraction; paper physics: a hop starts at a rising edge,
+    its "retraction" is the first tick without contact; the ground for hop ``N`` at the first
+    tick of hop ``N - 1`` at or after its retraction with touch 0; the sample to the estimator;
+    a usable summary to the selector at ``t_n``, its choice the setpoint (the bellows' first
+    step towards it at ``t_{n+1}``). The independent reference of what the bus run claims."""
     from hasta_ctrl.estimator import EstimatorConfig, GroundEstimator
     from hasta_ctrl.selector import SelectorConfig, StiffnessSelector
     from hasta_ctrl.sim.plant import Plant
@@ -200,71 +199,56 @@ def reference_loop(params, *, physics, switch, hops, seed, table, noise_m, k_l0,
     rng = np.random.default_rng(seed)
     est = GroundEstimator(
         EstimatorConfig(
-            k_l=k_l0, d_l=params.leg.d_l, E_in=params.E_in, robot_guards=True, noise_m=noise_m
+            k_l=k_l0,
+            d_l=params.leg.d_l,
+            E_in=params.E_in,
+            physics=physics,
+            robot_guards=not robot,
+            noise_m=noise_m,
         )
     )
     sel = StiffnessSelector(SelectorConfig(settings=SETTINGS), table, current=float(k_l0))
     k_l = sp = float(k_l0)
     gain = 1.0 - math.exp(-0.001 / tau_s)
-    state = {"td": 0, "released": False, "switched": switch is None}
-
-    def maybe_switch():
-        if not state["switched"] and state["td"] == switch.hop - 1 and state["released"]:
-            if not plant.released and not plant.contact:
-                plant.set_ground(k_g=switch.k_g, d_g=switch.d_g)
-                state["switched"] = True
-
-    stance, t_rel, touch_prev, airborne, opening = False, None, 0, False, None
-    rows = {}
+    hop, retracted, switched = 0, False, switch is None
+    stance, n_rel, touch_prev, touchdowns = False, 0, False, 0
+    rows = []
     n = 0
-    while state["td"] - 1 < hops:
-        n += 1
+    while not (hop > hops and len(plant.hops) > hops):
         t = n / 1000
-        k_prev = k_l
-        if k_l != sp:
-            k_l = k_l + (sp - k_l) * gain
-        while plant.t_s < t:
-            step = plant.advance_to(t, until=("contact_end",))
-            for ev in step.events:
-                if ev.kind == "touchdown":
-                    state["td"] += 1
-                    state["released"] = not robot
-                elif ev.kind == "release":
-                    state["released"] = True
-            if any(ev.kind == "contact_end" for ev in step.events):
-                maybe_switch()
-        plant.set_leg(k_l=k_l)
-        touch = int(plant.contact)
-        c = plant.leg_compression_m + rng.normal(0.0, noise_m)
-        if touch and not touch_prev and not stance:
+        touchdowns += sum(ev.kind == "touchdown" for ev in plant.advance_to(t).events)
+        if n >= 1 and abs(sp - k_l) > band * sp:
+            k_l += (sp - k_l) * gain
+            plant.set_leg(k_l=k_l)
+            est.set_leg(k_l=k_l, t_s=t)
+        touch = bool(plant.contact)
+        c = plant.leg_compression_m + noise_m * rng.standard_normal()
+        rising = touch and not touch_prev
+        if rising and not (robot and stance):
             if robot:
                 plant.release()
-                state["released"] = True
-            stance, t_rel = True, n
-            rows[state["td"]] = {"hop": state["td"], "t_s": t, "k_l_actual": k_prev}
-        if touch and airborne and opening is None:
-            if k_prev != est.config.k_l:
-                est.set_leg(k_l=k_prev)
-            opening = t
-        elif not touch and opening is None:
-            airborne = True
-        r = est.update((t, touch, c))
-        if r is not None:
-            row = next((v for v in rows.values() if v["t_s"] == opening), {})
-            opening = None
-            if r.status == "ok":
-                row.update(k_g_est=r.k_g, d_g_est=r.d_g)
-                sp = row["k_l_chosen"] = sel.step(r.log_mean, r.log_cov, r.t_s).k_l
-        if stance and n >= t_rel + 150:
-            if robot:
-                plant.retract()
-                maybe_switch()
-            stance = False
+                stance, n_rel = True, n
+            hop += 1
+            retracted = False
+            rows.append({"hop": hop, "t_s": t, "k_l_cmd": sp, "k_l_actual": k_l, "td": touchdowns})
+        elif robot and stance and n >= n_rel + 150:
+            plant.retract()
+            stance, retracted = False, True
+        if not robot and touch_prev and not touch:
+            retracted = True
         touch_prev = touch
-    for h in plant.hops:
-        if h.index in rows:
-            rows[h.index]["apex_m"] = h.apex_m
-    return pd.DataFrame([rows[h] for h in sorted(rows) if 1 <= h <= hops])
+        if not switched and hop == switch.hop - 1 and retracted and not touch:
+            plant.set_ground(k_g=switch.k_g, d_g=switch.d_g)
+            switched = True
+        r = est.update((t, int(touch), c))
+        if r is not None and r.status == "ok" and rows:
+            rows[-1].update(k_g_est=r.k_g, d_g_est=r.d_g)
+            sp = rows[-1]["k_l_chosen"] = sel.step(r.log_mean, r.log_cov, t).k_l
+        n += 1
+    apex = {h.index: h.apex_m for h in plant.hops}  # record n: robot hop n; paper: its flight
+    for row in rows:
+        row["apex_m"] = apex.get(row.pop("td"), math.nan)
+    return pd.DataFrame(rows[:hops])
 
 
 @pytest.mark.parametrize("physics", ["paper", "robot"])
@@ -295,18 +279,19 @@ def test_lockstep_semantics_match_the_direct_loop(physics, paper_table, robot_ta
     a = run.hops
     assert len(a) == len(ref) == hops
     assert list(a["t_s"]) == list(ref["t_s"])  # touch samples on the same ticks
-    # choices: the bus run's command after each hop's decision
-    chosen = run.session.controller.hops_frame()["k_l_chosen"][:hops].to_numpy()
+    assert list(a["k_l_cmd"]) == list(ref["k_l_cmd"])  # the setpoint at each release
+    chosen = a["decision_k_l"].to_numpy()
     ref_chosen = ref.get("k_l_chosen", pd.Series([np.nan] * hops)).to_numpy()
     assert np.array_equal(chosen, ref_chosen, equal_nan=True)
-    n = hops if physics == "robot" else hops - 1  # paper: the last apex needs one more stance
-    assert np.max(np.abs(a["apex_m"][:n].to_numpy() - ref["apex_m"][:n].to_numpy())) < 1e-12
-    assert np.allclose(a["k_l_actual"], ref["k_l_actual"], rtol=0, atol=1e-9)
+    assert np.max(np.abs(a["apex_m"].to_numpy() - ref["apex_m"].to_numpy())) < 1e-12
+    # the Arduino reports the bellows to 0.5 N/m
+    assert np.allclose(a["k_l_actual"], ref["k_l_actual"], rtol=0, atol=0.25 + 1e-9)
+    rel = np.abs(a["k_g_est"].to_numpy() / ref["k_g_est"].to_numpy() - 1)
+    assert rel.max() < 2e-3  # the bus's quantization only
     if physics == "paper":
-        assert list(a["k_l_cmd"]) == [5341.0] * 3 + [4279.0] * 2
+        # the setting changes after hop 4's stance (5341 is 2 mm below the best, 3351)
+        assert list(a["k_l_cmd"]) == [5341.0] * 4 + [3351.0]
         assert a["k_l_actual"].iloc[-1] < 5341.0  # the bellows moved
-        rel = np.abs(a["k_g_est"].to_numpy() / ref["k_g_est"].to_numpy() - 1)
-        assert rel.max() < 1e-3  # quantization only
         assert list(a["k_l_best"]) == [5341.0] * 2 + [3351.0] * 3
 
 

@@ -118,7 +118,13 @@ def test_a_ground_switch_comes_in_the_flight_before_its_touchdown(physics):
     assert "release" in [k for _, k in kinds] and "retract" in [k for _, k in kinds]
     last_contact_end = max(t for t, k in phys.events if k == "contact_end" and t <= t_sw)
     last_retract = max(t for t, k in phys.events if k == "retract" and t <= t_sw)
-    assert t_sw == max(last_contact_end, last_retract)  # the first instant in the air
+    # the first tick in the air after the retraction (hasta adapt's rule, docs/closed-loop.md
+    # step 5): the retraction's own tick if the toe has left, else the tick after the contact end
+    first_air = max(last_contact_end, last_retract)
+    assert abs(t_sw * 1000 - round(t_sw * 1000)) < 1e-6  # on the tick grid
+    assert first_air <= t_sw < first_air + 0.001
+    if physics == "robot":
+        assert (t_sw == last_retract) == (last_retract >= last_contact_end)
     assert [h.k_g for h in phys.hops[1:4]] == [4420.0, 4420.0, 2401.7]
 
 

@@ -13,7 +13,9 @@ here and in ``docs/firmware-bridge.md``:
   ``beta = 2000 kPa/m``, gains ``g = (1.0, 0.97, 1.03)``, 0.05 kPa noise.
 - Arduino: the bellows follow the setpoint with a first-order lag, ``k' = (k_set - k) / tau``
   with ``tau = 1.5 s`` (exact per tick: ``k += (k_set - k)(1 - exp(-dt / tau))``); ``moving``
-  while ``|k_set - k| > 0.2 %`` of ``k_set``; setpoints outside the hardware range 3351..5341 N/m
+  while ``|k_set - k| > 0.2 %`` of ``k_set``: the project's one bellows,
+  :class:`hasta_ctrl.bellows.Bellows` (the lag of ``hasta adapt``), stepped while not holding;
+  setpoints outside the hardware range 3351..5341 N/m
   are refused (fault 3, hold); without a Pi heartbeat for 100 ms it holds (fault 4) until the
   heartbeat returns and a setpoint without ``hold`` arrives.
 - ESP32: 14.0 V supply behind 0.15 ohm; current = 0.35 A idle + 0.8 A while the bellows motors
@@ -27,6 +29,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from hasta_ctrl.bellows import BELLOWS_MOVING_TOLERANCE, BELLOWS_TAU_S, Bellows
 
 __all__ = ["ArduinoConfig", "SimArduino", "SimEsp32", "SimPico"]
 
@@ -132,12 +136,12 @@ class ArduinoConfig:
     """Bellows lag ``tau_s``, hardware range, status period, Pi-heartbeat timeout, the
     ``moving`` tolerance (fraction of the setpoint)."""
 
-    tau_s: float = 1.5
+    tau_s: float = BELLOWS_TAU_S
     k_l_min: float = K_L_HARDWARE[0]
     k_l_max: float = K_L_HARDWARE[1]
     period_s: float = 0.020
     heartbeat_timeout_s: float = 0.100
-    moving_tolerance: float = 0.002
+    moving_tolerance: float = BELLOWS_MOVING_TOLERANCE
 
 
 class SimArduino(_Node):
@@ -150,8 +154,9 @@ class SimArduino(_Node):
     ):
         self.config = config or ArduinoConfig()
         super().__init__(protocol, self.config.period_s, t0)
-        self.k_l = float(k_l0)
-        self.target = float(k_l0)
+        self.bellows = Bellows(
+            k_l0, tau_s=self.config.tau_s, moving_tolerance=self.config.moving_tolerance
+        )
         self.holding = False
         self.fault = 0
         self.ack_seq = 0
@@ -167,10 +172,22 @@ class SimArduino(_Node):
         self._rx_counter.clear()
 
     @property
+    def k_l(self) -> float:
+        """The bellows' stiffness now [N/m]."""
+        return self.bellows.k_l
+
+    @property
+    def target(self) -> float:
+        """The setpoint the bellows follow [N/m]."""
+        return self.bellows.target
+
+    @target.setter
+    def target(self, k_l: float) -> None:
+        self.bellows.set_target(k_l)
+
+    @property
     def moving(self) -> bool:
-        return (not self.holding) and abs(self.target - self.k_l) > (
-            self.config.moving_tolerance * self.target
-        )
+        return (not self.holding) and self.bellows.moving
 
     def on_frame(self, decoded, t: float) -> None:
         if decoded.name == "PI_HEARTBEAT":
@@ -202,8 +219,8 @@ class SimArduino(_Node):
         ):
             self.holding = True
             self.fault = 4
-        if dt > 0 and self.moving:
-            self.k_l += (self.target - self.k_l) * (1.0 - math.exp(-dt / self.config.tau_s))
+        if not self.holding:
+            self.bellows.step(dt)
 
     def status(self, t: float):
         msg = self.protocol.encode(

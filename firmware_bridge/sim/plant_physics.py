@@ -17,12 +17,15 @@ pre-compression (the first ``retract()``); the plant starts then (its time 0, th
 has started; before, :meth:`state` is the hanging robot (the plant's starting state).
 
 Ground changes (``switches``): the ground emulator's profile changes between hops while the toe
-is in the air. A switch "at hop N" (``GroundSwitch(N, k_g, d_g)``) takes effect at the first
-instant of the flight that ends at touchdown N: after touchdown N - 1 and the release that
-follows it, the first moment the tendon is retracted and the toe off the plate (a contact end
-after the retraction, or the retraction itself when the toe has already left). Touchdown ``N``
-and hop ``N`` are counted as the controller counts them (hop 1 starts at the first touchdown);
-``N = 1`` is the ground from the drop on.
+is in the air, on the robot's tick grid, exactly as ``hasta adapt`` does it
+(``docs/closed-loop.md``, step 5): a switch "at hop N" (``GroundSwitch(N, k_g, d_g)``) is
+applied at the first tick of hop ``N - 1`` at or after its retraction at which the toe is off the
+plate (the touch sensor reads 0): at the end of ``advance_to`` to that tick, or at the
+retraction itself when the toe is already in the air. Hops are counted as the controller counts
+them: with the robot physics a hop starts at each release of the tendon (the controller releases
+at a rising touch edge), with the paper physics at each rising edge of the contact sampled on the
+ticks, its "retraction" the first tick without contact after it. ``N = 1`` is the ground from the
+drop on.
 
 Events come back in the robot's time: ``contact_start`` (a touchdown or a bounce) and
 ``contact_end`` (:class:`~firmware_bridge.sim.physics.PhysicsEvent`); :attr:`events` keeps the
@@ -176,7 +179,9 @@ class PlantPhysics:
         self._ground0 = (params.ground.k_g, params.ground.d_g)
         self._n0 = 0  # the robot's tick of the drop
         self._t0 = math.nan  # the robot's time of the drop
-        self._released_since_td = False
+        self._sensed_hops = 0  # hops as the controller counts them (module docstring)
+        self._sensed_retracted = False  # the tendon retracted since the last hop started
+        self._touch = False  # the contact at the last tick
         self._next_switch = 0
         self._hops: list[PlantHop] = []
         self._td_ground: list[tuple] = []  # (t_robot, k_g, d_g, k_l) per touchdown
@@ -292,8 +297,15 @@ class PlantPhysics:
                     self._on_event(ev, out)
                 for rec in step.hops:
                     self._on_hop(rec)
-                if any(ev.kind == "contact_end" for ev in step.events):
-                    self._maybe_switch()
+            if self.physics == "paper":  # the hops the touch sensor sees on the ticks
+                touch = bool(pl.contact)
+                if touch and not self._touch:
+                    self._sensed_hops += 1
+                    self._sensed_retracted = False
+                elif self._touch and not touch:
+                    self._sensed_retracted = True
+                self._touch = touch
+            self._maybe_switch()
         except PlantError as exc:
             raise PhysicsError(
                 f"the plant stopped at t = {self._t:.3f} s (robot time): {exc}"
@@ -310,9 +322,6 @@ class PlantPhysics:
         if ev.kind == "touchdown":
             p = self._plant.params
             self._td_ground.append((t, p.ground.k_g, p.ground.d_g, p.leg.k_l))
-            self._released_since_td = self.physics == "paper"  # its release comes with it
-        elif ev.kind == "release":
-            self._released_since_td = True
 
     def _on_hop(self, rec) -> None:
         i = rec.index
@@ -328,12 +337,7 @@ class PlantPhysics:
             return
         sw = self.switches[self._next_switch]
         pl = self._plant
-        if (
-            self.hop == sw.hop - 1
-            and self._released_since_td
-            and not pl.released
-            and not pl.contact
-        ):
+        if self._sensed_hops == sw.hop - 1 and self._sensed_retracted and not pl.contact:
             pl.set_ground(k_g=sw.k_g, d_g=sw.d_g)
             self.ground_changes.append((self._t_now(), sw.k_g, sw.d_g))
             self._next_switch += 1
@@ -370,7 +374,8 @@ class PlantPhysics:
         if not self._plant.released:
             self._plant.release()
             self.events.append((self._t, "release"))
-        self._released_since_td = True
+            self._sensed_hops += 1  # the controller releases once per hop
+            self._sensed_retracted = False
 
     def retract(self) -> None:
         self.commands.append(PhysicsCommand(self._t, "retract"))
@@ -382,6 +387,7 @@ class PlantPhysics:
         if self._plant.released:
             self._plant.retract()
             self.events.append((self._t, "retract"))
+            self._sensed_retracted = self._sensed_hops > 0
         self._maybe_switch()
 
     def set_leg(self, *, k_l: float, E_in: float | None = None) -> None:

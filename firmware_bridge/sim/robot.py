@@ -44,9 +44,11 @@ motion (PD, trajectory limits, the tendon's load) is what the moteus replies rep
 
 Noise: the leg compression's noise is the only draw of its own stream,
 ``numpy.random.default_rng(seed)``, one ``normal(0, compression_noise_m)`` per Pico sample while
-the physics runs (``Physics.running``; the first draw is the first sample after the drop), in
-tick order; every other noise (touch voltage, pressures, the compression while the robot hangs
-before the drop) comes from a second stream, ``default_rng([seed, 1])``.
+the physics runs (``Physics.running``), in tick order: draw ``n`` for the sample at the plant's
+tick ``n`` (draw 0 is the drop's own tick, whose sample went out before the drop: it is
+skipped), as ``hasta adapt`` draws them; every other noise (touch voltage, pressures, the
+compression while the robot hangs before the drop) comes from a second stream,
+``default_rng([seed, 1])``.
 """
 
 from __future__ import annotations
@@ -158,7 +160,9 @@ class ThreadedPhysics:
 @dataclass(frozen=True)
 class RobotConfig:
     """The simulated robot: its tick, moteus id, starting leg, spool, the tendon model
-    (``"spool"`` or ``"exact"``, module docstring), sensor noise, seed."""
+    (``"spool"`` or ``"exact"``, module docstring), sensor noise, seed, the period of
+    ``set_leg`` while the bellows move, and ``status_first``: a tick's Arduino status goes out
+    before its Pico sample (default: after)."""
 
     tick_s: float = 0.001
     moteus_id: int = 1
@@ -170,6 +174,7 @@ class RobotConfig:
     seed: int = 0
     tendon: str = "spool"
     leg_update_s: float = 0.010
+    status_first: bool = False
 
     def __post_init__(self):
         if self.tendon not in ("spool", "exact"):
@@ -181,12 +186,20 @@ class RobotConfig:
 
     @classmethod
     def ideal(cls, **kw) -> RobotConfig:
-        """The robot of ``hasta adapt``'s semantics (docs/firmware-bridge.md, "Lockstep"): an
-        exact tendon, an Arduino status every tick and bellows that follow their first-order
-        lag every tick (no dead band), followed by the physics every tick."""
+        """The robot of ``hasta adapt``'s semantics (docs/firmware-bridge.md, "Lockstep
+        semantics"): an exact tendon, an Arduino status every tick sent before the Pico's
+        sample (so a sample carries the bellows' stiffness of its own tick), the bellows'
+        lag of :class:`hasta_ctrl.bellows.Bellows` (its 0.2 % band included) followed by the
+        physics every tick."""
         tick = kw.get("tick_s", 0.001)
-        arduino = kw.pop("arduino", ArduinoConfig(period_s=tick, moving_tolerance=0.0))
-        return cls(tendon="exact", arduino=arduino, leg_update_s=kw.pop("leg_update_s", tick), **kw)
+        arduino = kw.pop("arduino", ArduinoConfig(period_s=tick))
+        return cls(
+            tendon="exact",
+            arduino=arduino,
+            leg_update_s=kw.pop("leg_update_s", tick),
+            status_first=kw.pop("status_first", True),
+            **kw,
+        )
 
 
 class SimRobot:
@@ -241,6 +254,7 @@ class SimRobot:
         self._released = None
         self._last_k_set = None
         self._next_leg_t = -math.inf
+        self._drop_draw = False
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -377,6 +391,8 @@ class SimRobot:
             for i, spec, what in self.faults.scheduled(t_prev, t):
                 self._fire(i, spec, what, t, can)
             nodes = (("pico", self.pico), ("arduino", self.arduino), ("esp32", self.esp32))
+            if cfg.status_first:
+                nodes = (nodes[1], nodes[0], nodes[2])
             for name, node in nodes:
                 if not node.due(t) or self.faults.silenced(name, t):
                     if node.due(t):
@@ -384,6 +400,12 @@ class SimRobot:
                     continue
                 if name == "pico":
                     running = getattr(self.physics, "running", True)
+                    if running and not self._drop_draw:
+                        # draw 0 belongs to the drop's own tick (plant time 0), whose sample
+                        # went out before the drop: the sample at plant tick n gets draw n
+                        self._drop_draw = True
+                        if math.isfinite(getattr(self.physics, "t_drop", math.nan)):
+                            node.compression_rng.standard_normal()
                     msg = node.sample(t, self._state, self.arduino.k_l, running=running)
                 elif name == "arduino":
                     msg = node.status(t)

@@ -9,21 +9,23 @@ complete hop with the columns of ``hasta adapt``'s ``hops.csv`` (:data:`ADAPT_CO
 - ``t_s``: the hop's touch sample on the plant's clock (seconds since the drop, the plant's
   time 0; the sample comes at the first 1 ms tick at or after the exact touchdown);
 - ``apex_m``, ``k_g_true``, ``d_g_true``: the plant's apex of the hop and the ground under its
-  touchdown; ``k_l_actual``: the leg's (bellows') stiffness at the touchdown, exact;
+  touchdown; ``k_l_actual``: the bellows' stiffness at the hop's touch sample, as the Arduino
+  reported it (quantized to 0.5 N/m);
 - ``k_g_est``, ``d_g_est``, ``k_g_sd``, ``d_g_sd``: the estimate from this hop's stance (NaN if
   the estimator skipped it);
-- ``k_l_cmd``: the stiffness commanded once this hop's stance was decided on (the selector's
-  answer, else the command before);
-- ``k_l_best``: the setting with the highest steady apex on the true ground (the exact
-  batched simulator in the same physics; NaN where no setting hops steadily).
+- ``k_l_cmd``: the setpoint in force at the hop's touch sample (its release), as ``hasta adapt``
+  defines it: a decision on hop ``n``'s stance shows from hop ``n + 1``; ``decision_k_l``: the
+  selector's answer to this hop's stance (NaN if none);
+- ``k_l_best``: the setting with the highest steady apex on the true ground
+  (:func:`hasta_ctrl.closed_loop.steady_best`, the exact batched simulator in the same physics;
+  NaN where no setting hops steadily).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-__all__ = ["ADAPT_COLUMNS", "ScenarioRun", "best_settings", "lockstep_hops"]
+__all__ = ["ADAPT_COLUMNS", "ScenarioRun", "lockstep_hops"]
 
 ADAPT_COLUMNS = (
     "hop",
@@ -37,6 +39,7 @@ ADAPT_COLUMNS = (
     "d_g_sd",
     "k_l_cmd",
     "k_l_actual",
+    "decision_k_l",
     "k_l_best",
 )
 
@@ -47,39 +50,6 @@ class ScenarioRun:
 
     hops: object
     session: object
-
-
-def best_settings(grounds, settings, *, physics: str, d_l: float, E_in: float) -> dict:
-    """``{(k_g, d_g): k_l}``: the setting with the highest steady apex among the ``ok`` runs of
-    the exact simulator (NaN if none)."""
-    import numpy as np
-
-    from hasta_ctrl.params import ParamBatch
-    from hasta_ctrl.sim.simulate import SimOptions, simulate
-
-    grounds = list(dict.fromkeys((float(a), float(b)) for a, b in grounds))
-    if not grounds:
-        return {}
-    k = np.asarray(settings, dtype=float)
-    batch = ParamBatch.from_arrays(
-        k_l=np.tile(k, len(grounds)),
-        d_l=d_l,
-        E_in=E_in,
-        k_g=np.repeat([g[0] for g in grounds], len(k)),
-        d_g=np.repeat([g[1] for g in grounds], len(k)),
-    )
-    opts = (
-        SimOptions(toe_clearance=False, physics="robot")
-        if physics == "robot"
-        else SimOptions(toe_clearance=False, robot_guards=True)
-    )
-    r = simulate(batch, opts)
-    ok = (r.status == "ok").reshape(len(grounds), len(k))
-    apex = np.where(ok, r.apex_m.reshape(len(grounds), len(k)), -np.inf)
-    return {
-        g: float(k[int(np.argmax(apex[i]))]) if ok[i].any() else math.nan
-        for i, g in enumerate(grounds)
-    }
 
 
 def lockstep_hops(
@@ -97,7 +67,7 @@ def lockstep_hops(
     apex_table=None,
     apex_grid: int = 49,
     noise_m: float = 3e-4,
-    leg_update: str = "touchdown",
+    leg_update: str = "tick",
     log_path=None,
 ) -> ScenarioRun:
     """Run the scenario (module docstring) and table its hops. ``apex_table``: the selector's
@@ -107,6 +77,7 @@ def lockstep_hops(
 
     from firmware_bridge.session import RunSpec, hop_table, run_session
     from firmware_bridge.sim.plant_physics import GroundSwitch
+    from hasta_ctrl.closed_loop import steady_best
 
     if (switch_to is None) != (at_hop is None):
         raise ValueError("switch_to and at_hop go together")
@@ -131,18 +102,17 @@ def lockstep_hops(
     h = hop_table(session)
     h = h[h["complete"]].reset_index(drop=True)
     t_drop = session.physics.t_drop
-    chosen = h["k_l_chosen"].to_numpy(dtype=float)
-    cmd = np.empty(len(h))
-    cur = float(k_l0)
-    for i, c in enumerate(chosen):
-        cur = c if math.isfinite(c) else cur
-        cmd[i] = cur
-    best = best_settings(
-        zip(h["k_g_true"], h["d_g_true"], strict=True),
-        settings,
-        physics=physics,
-        d_l=d_l,
-        E_in=E_in,
+    best = (
+        steady_best(
+            zip(h["k_g_true"], h["d_g_true"], strict=True),
+            settings,
+            physics=physics,
+            d_l=d_l,
+            E_in=E_in,
+            robot_guards=physics == "paper",
+        )
+        if len(h)
+        else {}
     )
     out = pd.DataFrame(
         {
@@ -155,9 +125,12 @@ def lockstep_hops(
             "d_g_est": h["d_g_est"].to_numpy(dtype=float),
             "k_g_sd": h["k_g_sd"].to_numpy(dtype=float),
             "d_g_sd": h["d_g_sd"].to_numpy(dtype=float),
-            "k_l_cmd": cmd,
-            "k_l_actual": h["k_l_true"].to_numpy(dtype=float),
-            "k_l_best": [best[(a, b)] for a, b in zip(h["k_g_true"], h["d_g_true"], strict=True)],
+            "k_l_cmd": h["k_l_cmd"].to_numpy(dtype=float),
+            "k_l_actual": h["k_l_actual"].to_numpy(dtype=float),
+            "decision_k_l": h["k_l_chosen"].to_numpy(dtype=float),
+            "k_l_best": [
+                best[(a, b)][0] for a, b in zip(h["k_g_true"], h["d_g_true"], strict=True)
+            ],
         },
         columns=list(ADAPT_COLUMNS),
     )
