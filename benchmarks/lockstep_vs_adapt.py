@@ -91,8 +91,8 @@ def main(argv=None) -> int:
     )
     scenarios = PAPER_SCENARIOS if paper else SCENARIOS
     args.scenarios = args.scenarios or ",".join(scenarios)
-    worst = 0.0
-    mismatches = 0
+    worst = worst_est = 0.0
+    mismatches = decisions = statuses = 0
     for name in args.scenarios.split(","):
         sc = scenarios[name]
         for seed in (int(s) for s in args.seeds.split(",")):
@@ -117,6 +117,11 @@ def main(argv=None) -> int:
                     worst = max(worst, abs(d))
                 same = ra["k_l_cmd"] == rb["k_l_cmd"]
                 mismatches += not same
+                da, db = ra["decision_k_l"], rb["decision_k_l"]
+                decisions += not (da == db or (np.isnan(da) and np.isnan(db)))
+                statuses += ra["est_status"] != rb["est_status"]
+                if ra["est_status"] == rb["est_status"] == "ok":
+                    worst_est = max(worst_est, abs(rb["k_g_est"] / ra["k_g_est"] - 1))
                 print(
                     f"{int(ra['hop']):4d} {ra['t_s']:8.3f} {rb['t_s']:7.3f} "
                     f"{ra['k_l_cmd']:10.1f} {rb['k_l_cmd']:9.1f}{'' if same else ' *'} "
@@ -124,10 +129,16 @@ def main(argv=None) -> int:
                     f"{ra['k_g_est']:9.2f} {rb['k_g_est']:8.2f} "
                     f"{ra['k_l_actual']:12.3f} {rb['k_l_actual']:11.3f}"
                 )
+                if ra["est_status"] != rb["est_status"]:
+                    print(f"     estimator: adapt {ra['est_status']!r}, bus {rb['est_status']!r}")
             if len(a) != len(b):
                 print(f"  hop counts differ: adapt {len(a)}, bus {len(b)}")
                 mismatches += 1
-    print(f"\nworst |apex difference| {worst:.3e} m; hops with other choices: {mismatches}")
+    print(
+        f"\nworst |apex difference| {worst:.3e} m; hops with another k_l_cmd: {mismatches}; "
+        f"with another decision: {decisions}; another estimator status: {statuses}; worst "
+        f"k_g estimate difference (both ok) {worst_est:.2e} relative"
+    )
     return 0
 
 

@@ -11,8 +11,8 @@ complete hop with the columns of ``hasta adapt``'s ``hops.csv`` (:data:`ADAPT_CO
 - ``apex_m``, ``k_g_true``, ``d_g_true``: the plant's apex of the hop and the ground under its
   touchdown; ``k_l_actual``: the bellows' stiffness at the hop's touch sample, as the Arduino
   reported it (quantized to 0.5 N/m);
-- ``k_g_est``, ``d_g_est``, ``k_g_sd``, ``d_g_sd``: the estimate from this hop's stance (NaN if
-  the estimator skipped it);
+- ``k_g_est``, ``d_g_est``, ``k_g_sd``, ``d_g_sd``, ``est_status``: the estimate from this hop's
+  stance and its status (``ok``, or why the estimator could not use the stance);
 - ``k_l_cmd``: the setpoint in force at the hop's touch sample (its release), as ``hasta adapt``
   defines it: a decision on hop ``n``'s stance shows from hop ``n + 1``; ``decision_k_l``: the
   selector's answer to this hop's stance (NaN if none);
@@ -37,6 +37,7 @@ ADAPT_COLUMNS = (
     "d_g_est",
     "k_g_sd",
     "d_g_sd",
+    "est_status",
     "k_l_cmd",
     "k_l_actual",
     "decision_k_l",
@@ -125,6 +126,7 @@ def lockstep_hops(
             "d_g_est": h["d_g_est"].to_numpy(dtype=float),
             "k_g_sd": h["k_g_sd"].to_numpy(dtype=float),
             "d_g_sd": h["d_g_sd"].to_numpy(dtype=float),
+            "est_status": h["est_status"].to_numpy(dtype=object),
             "k_l_cmd": h["k_l_cmd"].to_numpy(dtype=float),
             "k_l_actual": h["k_l_actual"].to_numpy(dtype=float),
             "decision_k_l": h["k_l_chosen"].to_numpy(dtype=float),
