@@ -52,6 +52,8 @@ NEWTON_ITERATIONS = 8
 NEWTON_TOL_S = 1e-11
 #: A guard event further than this from the middle of its sensor interval is not the data's [s].
 MAX_EVENT_OFFSET_S = 0.05
+#: Known times (a leg change, a tendon switch) this close to a sensor interval's end are at it [s].
+_SAME_INSTANT_S = 1e-9
 _W_C = np.array([-1.0, 0.0, 1.0, 0.0])  # c = l - (x_b - x_t) = l + w_c . z
 
 
@@ -493,10 +495,12 @@ def episode_program(
     steps = []
     i = j = 0
     while i < len(events) or j < len(known):
-        if j == len(known) or (i < len(events) and events[i].hi <= known[j].t):
+        # times within _SAME_INSTANT_S are one instant (t_a + delay_s can round one ulp past
+        # the tick it stands for); the order of a leg change and an edge at one instant is moot
+        if j == len(known) or (i < len(events) and events[i].hi <= known[j].t + _SAME_INSTANT_S):
             steps.append(events[i])
             i += 1
-        elif i == len(events) or known[j].t <= events[i].lo:
+        elif i == len(events) or known[j].t <= events[i].lo + _SAME_INSTANT_S:
             steps.append(known[j])
             j += 1
         else:

@@ -129,11 +129,13 @@ def test_robot_physics_switch_after_a_contact_that_outlasts_the_retraction(robot
 
 
 def test_paper_physics_bus_run_makes_the_loops_choices(paper_table):
-    hops = 5
+    # hop 6's stance ends at a timer bound t_a + 0.150 that rounds one ulp past its tick while
+    # the bellows move: the estimator must take it as that tick (process_model._SAME_INSTANT_S)
+    hops = 6
     loop = adapt_paper(2, hops, paper_table)
     run = lockstep_hops(
         hops=hops, seed=2, physics="paper", apex_table=paper_table, apex_grid=15, **PAPER
     )
     a, _ = check_same_loop(loop, run, hops)
-    assert list(a["k_l_cmd"]) == [5341.0] * 4 + [3351.0]
+    assert list(a["k_l_cmd"]) == [5341.0] * 4 + [3351.0] * 2
     assert a["k_l_actual"].iloc[-1] < 5341.0
