@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+from hasta_ctrl.params import require_number
+
 __all__ = ["BELLOWS_TAU_S", "BELLOWS_MOVING_TOLERANCE", "Bellows"]
 
 #: Time constant of the bellows' first-order lag [s] (seconds, not milliseconds: the paper's
@@ -33,13 +35,7 @@ class Bellows:
         moving_tolerance: float = BELLOWS_MOVING_TOLERANCE,
     ):
         for name, v in (("k_l0", k_l0), ("tau_s", tau_s)):
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not math.isfinite(v)
-                or v <= 0
-            ):
-                raise ValueError(f"Bellows {name} must be a positive number, got {v!r}")
+            require_number("Bellows", name, v)
         if not (isinstance(moving_tolerance, int | float) and 0 <= moving_tolerance < 1):
             raise ValueError(
                 f"Bellows moving_tolerance must be in [0, 1), got {moving_tolerance!r}"

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hasta_ctrl.bellows import BELLOWS_MOVING_TOLERANCE, BELLOWS_TAU_S, Bellows
-from hasta_ctrl.params import RobotParams, table1
+from hasta_ctrl.params import RobotParams, require_number, table1
 
 __all__ = [
     "Terrain",
@@ -163,23 +163,9 @@ class LoopConfig:
         if self.robot_guards and self.physics != "paper":
             raise ValueError("LoopConfig.robot_guards applies to the paper physics only")
         for name in ("k_l0", "E_in", "h0", "period_s", "liftoff_delay_s", "bellows_tau_s"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not math.isfinite(v)
-                or v <= 0
-            ):
-                raise ValueError(f"LoopConfig.{name} must be a positive number, got {v!r}")
+            require_number("LoopConfig", name, getattr(self, name))
         for name in ("d_l", "noise_m", "t0_s"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not math.isfinite(v)
-                or v < 0
-            ):
-                raise ValueError(f"LoopConfig.{name} must be a non-negative number, got {v!r}")
+            require_number("LoopConfig", name, getattr(self, name), allow_zero=True)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"LoopConfig.seed must be a non-negative integer, got {self.seed!r}")
 
