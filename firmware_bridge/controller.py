@@ -546,24 +546,7 @@ class HoppingController:
                     self.k_l_cmd = k_new
                     self._setpoint_dirty = True
                     applied = True
-        row = {
-            "hop": rec.hop if rec is not None else 0,
-            "t_s": est.t_s,
-            "t_touch_s": est.t_touch_s,
-            "status": est.status,
-            "k_g": est.k_g,
-            "d_g": est.d_g,
-            "k_g_sd": est.k_g_sd,
-            "d_g_sd": est.d_g_sd,
-            "log_k_g": est.log_mean[0],
-            "log_d_g": est.log_mean[1],
-            "var_log_k_g": est.log_cov[0][0],
-            "cov_log_k_g_d_g": est.log_cov[0][1],
-            "var_log_d_g": est.log_cov[1][1],
-            "k_l_chosen": k_new,
-        }
-        if isinstance(est.detail, dict):
-            row.update({k: v for k, v in est.detail.items() if k not in row})
+        row = {"hop": rec.hop if rec is not None else 0, **est.row(k_new)}
         row["t_applied_s"] = now if applied else math.nan
         self.estimates.append(row)
 

@@ -63,6 +63,29 @@ class GroundEstimate:
     status: str = "ok"
     detail: object = field(default=None, compare=False, repr=False)
 
+    def row(self, k_l_chosen: float) -> dict:
+        """One row of ``estimates.csv`` (the online run's and ``hasta replay``'s): the values,
+        the log-space posterior, the selector's answer, then the estimator's own ``detail``
+        keys that are not already there."""
+        row = {
+            "t_s": self.t_s,
+            "t_touch_s": self.t_touch_s,
+            "status": self.status,
+            "k_g": self.k_g,
+            "d_g": self.d_g,
+            "k_g_sd": self.k_g_sd,
+            "d_g_sd": self.d_g_sd,
+            "log_k_g": self.log_mean[0],
+            "log_d_g": self.log_mean[1],
+            "var_log_k_g": self.log_cov[0][0],
+            "cov_log_k_g_d_g": self.log_cov[0][1],
+            "var_log_d_g": self.log_cov[1][1],
+            "k_l_chosen": k_l_chosen,
+        }
+        if isinstance(self.detail, dict):
+            row.update({k: v for k, v in self.detail.items() if k not in row})
+        return row
+
 
 @runtime_checkable
 class SampleSink(Protocol):

@@ -165,23 +165,7 @@ def replay_log(log_path: str | Path, *, manifest: dict | None = None, table=None
             k_new = math.nan
             if selector is not None and est.status == "ok":
                 k_new = selector.choose(est, k_l_current=math.nan)
-            row = {
-                "t_s": est.t_s,
-                "t_touch_s": est.t_touch_s,
-                "status": est.status,
-                "k_g": est.k_g,
-                "d_g": est.d_g,
-                "k_g_sd": est.k_g_sd,
-                "d_g_sd": est.d_g_sd,
-                "log_k_g": est.log_mean[0],
-                "log_d_g": est.log_mean[1],
-                "var_log_k_g": est.log_cov[0][0],
-                "cov_log_k_g_d_g": est.log_cov[0][1],
-                "var_log_d_g": est.log_cov[1][1],
-                "k_l_chosen": k_new,
-            }
-            row.update(est.detail or {})
-            rows.append(row)
+            rows.append(est.row(k_new))
     decisions = selector.decisions if selector is not None else []
     _attach_decisions(rows, decisions)
     cols = [c for c in _estimate_columns(rows) if c not in ("hop", "t_applied_s")]
