@@ -11,8 +11,8 @@ from hasta_ctrl.params import HopParams
 from hasta_ctrl.sim.reference import (
     FLIGHT,
     STANCE,
-    _periodic_status,
     energy,
+    periodic_status,
     reference_run,
     reference_trajectory,
 )
@@ -119,7 +119,7 @@ def test_hop_limit_not_converged():
 
 def test_periodic_status():
     a2 = [0.01, 0.02] * 15
-    assert _periodic_status(a2, 10, 1e-9) == "period_2"
+    assert periodic_status(a2, 10, 1e-9) == "period_2"
     a3 = [0.01, 0.02, 0.03] * 12
-    assert _periodic_status(a3, 10, 1e-9) == "period_3"
-    assert _periodic_status(list(np.linspace(0, 1, 100)), 10, 1e-9) == "not_converged"
+    assert periodic_status(a3, 10, 1e-9) == "period_3"
+    assert periodic_status(list(np.linspace(0, 1, 100)), 10, 1e-9) == "not_converged"

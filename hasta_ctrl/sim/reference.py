@@ -231,7 +231,7 @@ class _Phases:
         return sol, t_end, z_end, lifted
 
 
-def _periodic_status(apexes: list[float], n_converge: int, tol: float) -> str:
+def periodic_status(apexes: list[float], n_converge: int, tol: float) -> str:
     a = np.asarray(apexes)
     for k in range(2, 9):
         if a.size < n_converge * k:
@@ -319,7 +319,7 @@ def reference_run(
             if np.ptp(tail) <= apex_tol_m:
                 return result("ok", float(tail.mean()), float(tail.std()))
         if len(apexes) >= max_hops:
-            return result(_periodic_status(apexes, n_converge, apex_tol_m))
+            return result(periodic_status(apexes, n_converge, apex_tol_m))
 
 
 def reference_trajectory(

@@ -2,7 +2,8 @@
 
 Like :mod:`hasta_ctrl.sim.reference`, deliberately separate from the main simulator: the
 equations below are typed by hand from ``docs/model.md`` ("The robot physics"), nothing here
-imports CasADi or any ``hasta_ctrl`` module but :mod:`hasta_ctrl.params`. Each phase is
+imports CasADi or any ``hasta_ctrl`` module but :mod:`hasta_ctrl.params` (and the paper
+reference's period test, itself independent of the simulator). Each phase is
 integrated with :func:`scipy.integrate.solve_ivp` (DOP853, ``rtol = atol = 1e-12``, a step cap:
 grazing contacts are short) and the mode switches are ``solve_ivp`` events. Slow, simple, for
 tests and benchmarks.
@@ -40,6 +41,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from hasta_ctrl.params import HopParams
+from hasta_ctrl.sim.reference import periodic_status
 
 __all__ = ["RobotReferenceResult", "reference_robot_run"]
 
@@ -147,17 +149,6 @@ def _maximum(direction_index):
     fun.terminal = False
     fun.direction = -1.0
     return fun
-
-
-def _periodic_status(apexes, n_converge, tol) -> str:
-    a = np.asarray(apexes)
-    for k in range(2, 9):
-        if a.size < n_converge * k:
-            break
-        tail = a[-n_converge * k :]
-        if all(np.ptp(tail[r::k]) <= tol for r in range(k)):
-            return f"period_{k}"
-    return "not_converged"
 
 
 def reference_robot_run(
@@ -319,4 +310,4 @@ def reference_robot_run(
                 tail = np.asarray(apexes[-n_converge:])
                 return result("ok", float(tail.mean()), float(tail.std()))
             if n >= max_hops:
-                return result(_periodic_status(apexes, n_converge, apex_tol_m))
+                return result(periodic_status(apexes, n_converge, apex_tol_m))
