@@ -202,21 +202,30 @@ class ApexTable:
 
     @classmethod
     def load(cls, path) -> ApexTable:
-        with np.load(path) as f:
-            meta = f["meta"].tolist()
-            d_l, e_in, rg = meta[:3]
-            physics = PHYSICS[int(meta[3])] if len(meta) > 3 else "paper"  # older tables: paper
-            return cls(
-                f["settings"],
-                f["log_k_g"],
-                f["log_d_g"],
-                f["apex_m"],
-                f["ok"],
-                d_l,
-                e_in,
-                rg > 0,
-                physics,
-            )
+        """A table written by :meth:`save`; ``ValueError`` naming ``path`` for anything else (a
+        folder, an empty, truncated or foreign file, missing or malformed arrays)."""
+        import zipfile
+
+        try:
+            with np.load(path) as f:
+                meta = f["meta"].tolist()
+                d_l, e_in, rg = meta[:3]
+                physics = PHYSICS[int(meta[3])] if len(meta) > 3 else "paper"  # older: paper
+                return cls(
+                    f["settings"],
+                    f["log_k_g"],
+                    f["log_d_g"],
+                    f["apex_m"],
+                    f["ok"],
+                    d_l,
+                    e_in,
+                    rg > 0,
+                    physics,
+                )
+        except FileNotFoundError:
+            raise
+        except (OSError, EOFError, zipfile.BadZipFile, KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f"cannot read {path} ({type(exc).__name__}: {exc})") from None
 
     def evaluate(self, settings, log_k_g, log_d_g):
         """``(apex_m, ok)`` of shape ``(len(settings), len(points))``; ``ok`` is the

@@ -232,12 +232,12 @@ def test_sweep_by_fixed_points_on_the_command_line(tmp_path, capsys):
     "extra, message",
     [
         (["--k-l", "1:1e-9:1e6"], "the range has 1e+15 values (8 PB as float64); an axis may"),
-        (["--chunk-size", "0"], "chunk size must be a positive number of runs, got 0"),
+        (["--chunk-size", "0"], "--chunk-size: must be between 1 and 50000, got '0'"),
         (["--sensitivities"], "sensitivities need the fixed-point method"),
         (["--method", "fixed-point", "--robot-guards"], "needs the paper physics with its own"),
         (["--method", "fixed-point", "--physics", "robot"], "needs the paper physics with its"),
         (["--partitioned"], "--partitioned needs --out"),
-        (["--dask", "--workers", "0"], "--workers must be at least 1, got 0"),
+        (["--dask", "--workers", "0"], "--workers: must be between 1 and 64, got '0'"),
         (["--out", "t.txt", "--chunk-size", "4"], "unknown table format '.txt'"),
     ],
 )

@@ -64,7 +64,7 @@ BAD = [
     (["--switch-to", "3000,30", "--at-hop", "9"], "--at-hop 9 is after the last hop"),
     (["--interface", "socketcan"], "--interface is for --backend can only"),
     (["--k-l", "4000"], "--k-l 4000 must be one of the settings"),
-    (["--settings", "3351,abc"], "--settings must be 'a,b,c'"),
+    (["--settings", "3351,abc"], "--settings: expected 'a,b,c'"),
     (["--hops", "0"], "--hops: must be between"),
     (["--E-in", "-1"], "--E-in: must be greater than 0"),
     (["--E-in", "80"], "outside what the table reaches"),

@@ -208,7 +208,7 @@ def test_cli_writes_the_three_files(trial_file, tmp_path, capsys):
     "extra, message",
     [
         (["--tracks", "toe=foot"], "no track 'foot'"),
-        (["--k-l", "-3"], "--k-l must be a positive number"),
+        (["--k-l", "-3"], "--k-l: must be greater than 0, got '-3'"),
         (["--guess", "k_g=fast"], "--guess: expected NAME=NUMBER"),
         (["--prior", "nowhere.json", "--K-p", "1", "--K-d", "1"], "mapping not found"),
         (["--prior", "nowhere.json"], "--prior needs the trial's gains"),

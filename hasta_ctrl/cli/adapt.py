@@ -5,7 +5,13 @@ from __future__ import annotations
 
 import argparse
 
-from hasta_ctrl.cli.options import integer, number
+from hasta_ctrl.cli.options import integer, number, value_list
+
+#: Most hops ``hasta adapt`` runs: each scenario (the loop and every fixed setting) keeps its 1 kHz
+#: sensor log in memory, about 0.5 s of samples per hop (10000 hops: some 5 million samples each).
+MAX_HOPS = 10_000
+#: Most leg settings: the loop runs once more with each one fixed.
+MAX_SETTINGS = 10
 
 
 def _ground(text: str) -> tuple:
@@ -44,16 +50,21 @@ def register(subparsers) -> None:
     p.add_argument("--ground", type=_ground, required=True, metavar="KG,DG", help="the ground")
     p.add_argument("--switch-to", type=_ground, metavar="KG,DG", help="the ground after the switch")
     p.add_argument(
-        "--at-hop", type=integer(low=2, high=100000), metavar="N", help="first hop on --switch-to"
+        "--at-hop", type=integer(low=2, high=MAX_HOPS), metavar="N", help="first hop on --switch-to"
     )
     p.add_argument(
-        "--hops", type=integer(low=1, high=100000), required=True, metavar="M", help="hops to run"
+        "--hops",
+        type=integer(low=1, high=MAX_HOPS),
+        required=True,
+        metavar="M",
+        help=f"hops to run, 1 to {MAX_HOPS}",
     )
     p.add_argument(
         "--settings",
         metavar="VALUES",
-        help="leg settings [N/m]: 'a,b,c' or 'start:step:stop' (default: the hardware's "
-        "3351,4279,5341)",
+        type=value_list(max_count=MAX_SETTINGS, what="leg setting"),
+        help="leg settings [N/m]: 'a,b,c' or 'start:step:stop', at most "
+        f"{MAX_SETTINGS} (default: the hardware's 3351,4279,5341)",
     )
     p.add_argument(
         "--physics",
@@ -103,13 +114,8 @@ def cmd_adapt(args) -> int:
     from hasta_ctrl.adapt import AdaptScenario, run_adapt
     from hasta_ctrl.atomic import Staging
     from hasta_ctrl.selector import HARDWARE_SETTINGS
-    from hasta_ctrl.study.sweep import parse_values
 
-    settings = (
-        tuple(float(k) for k in parse_values("k_l", args.settings))
-        if args.settings
-        else tuple(HARDWARE_SETTINGS)
-    )
+    settings = args.settings or tuple(HARDWARE_SETTINGS)
     scenario = AdaptScenario(
         ground=args.ground,
         hops=args.hops,

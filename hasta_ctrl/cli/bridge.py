@@ -6,6 +6,13 @@ import argparse
 import math
 import sys
 
+from hasta_ctrl.cli.options import integer, number, positive
+
+#: The highest nominal (arbitration) bit rate of CAN, ISO 11898-1 [bit/s].
+MAX_BITRATE = 1_000_000
+#: A CAN-FD data phase above this [bit/s] no transceiver supports.
+MAX_DATA_BITRATE = 16_000_000
+
 
 def register(subparsers) -> None:
     """Add this package's subcommands to the ``hasta`` parser."""
@@ -24,7 +31,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="LUT.json", help="output LUT (JSON)")
     p.add_argument(
         "--check-E-in",
-        type=float,
+        type=positive(),
         metavar="J",
         help="also print the hold angle theta_m = f_p^-1(sqrt(2 E_in / k_l), k_l) per setting",
     )
@@ -56,9 +63,17 @@ def register(subparsers) -> None:
         ),
     )
     _bus_options(c)
-    c.add_argument("--seconds", type=float, default=1.0, help="listening time (default 1 s)")
     c.add_argument(
-        "--moteus-id", type=int, default=1, help="moteus controller id, 1..31 (default 1)"
+        "--seconds",
+        type=number(low=0, low_open=True, high=60),
+        default=1.0,
+        help="listening time, at most 60 s (default 1 s)",
+    )
+    c.add_argument(
+        "--moteus-id",
+        type=integer(low=1, high=31),
+        default=1,
+        help="moteus controller id, 1..31 (default 1)",
     )
     c.set_defaults(func=_can_check)
 
@@ -66,8 +81,16 @@ def register(subparsers) -> None:
 def _bus_options(p) -> None:
     p.add_argument("--interface", help="python-can interface (socketcan, pcan, gs_usb, ...)")
     p.add_argument("--channel", help="python-can channel (can0, PCAN_USBBUS1, ...)")
-    p.add_argument("--bitrate", type=int, help="nominal bit rate [bit/s] (if the adapter takes it)")
-    p.add_argument("--data-bitrate", type=int, help="CAN-FD data bit rate [bit/s]")
+    p.add_argument(
+        "--bitrate",
+        type=integer(low=1, high=MAX_BITRATE),
+        help=f"nominal bit rate [bit/s], at most {MAX_BITRATE} (if the adapter takes it)",
+    )
+    p.add_argument(
+        "--data-bitrate",
+        type=integer(low=1, high=MAX_DATA_BITRATE),
+        help=f"CAN-FD data bit rate [bit/s], at most {MAX_DATA_BITRATE}",
+    )
     p.add_argument(
         "--fd",
         action=argparse.BooleanOptionalAction,
@@ -82,8 +105,6 @@ def _fit_compression(args) -> int:
     lut = CompressionMap.from_table(args.table)
     if args.check_E_in is not None:
         E = args.check_E_in
-        if not (math.isfinite(E) and E > 0):
-            raise ValueError(f"--check-E-in must be a positive number, got {E!r}")
         rows = []
         for c in lut.curves:
             p = math.sqrt(2 * E / c.k_l)
@@ -101,10 +122,24 @@ def _fit_compression(args) -> int:
 
 
 def _decode_log(args) -> int:
-    from firmware_bridge.canlog import decode_log_to_folder
+    import dataclasses
 
-    summary = decode_log_to_folder(args.log, args.out)
-    print(summary)
+    from firmware_bridge.canlog import decode_log
+    from hasta_ctrl.atomic import Staging
+
+    decoded = decode_log(args.log)
+    if not len(decoded.frames):
+        raise ValueError(
+            f"{args.log}: no CAN frame in it (empty, or not a log of the robot's bus); nothing "
+            f"written to {args.out}"
+        )
+    names = [f.name for f in dataclasses.fields(decoded)]
+    with Staging(args.out, label="--out") as stage:  # all tables or none
+        for name in names:
+            getattr(decoded, name).to_csv(stage.path / f"{name}.csv", index=False)
+        stage.publish()
+    print(decoded.summary())
+    print(f"wrote {', '.join(n + '.csv' for n in names)} into {args.out}")
     return 0
 
 
@@ -119,10 +154,6 @@ def _can_check(args) -> int:
         data_bitrate=args.data_bitrate,
         fd=args.fd,
     )
-    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 60):
-        raise ValueError(f"--seconds must be in (0, 60], got {args.seconds!r}")
-    if not 1 <= args.moteus_id < 0x20:
-        raise ValueError(f"--moteus-id must be 1..31 (docs/can-protocol.md), got {args.moteus_id}")
     report = check_bus(cfg, seconds=args.seconds, moteus_id=args.moteus_id)
     print(report.text())
     if not report.ok:

@@ -6,6 +6,11 @@ from __future__ import annotations
 import math
 import sys
 
+from hasta_ctrl.cli.options import non_negative, number, positive, value_list
+
+#: Most leg settings ``hasta select`` scores (each is simulated at 256 posterior points).
+MAX_SETTINGS = 50
+
 
 def register(subparsers) -> None:
     """Add ``estimate`` and ``select`` to the ``hasta`` parser."""
@@ -26,9 +31,11 @@ def register(subparsers) -> None:
         ),
     )
     p.add_argument("log", metavar="LOG", help="the sensor log (.csv or .parquet)")
-    p.add_argument("--k-l", type=float, required=True, metavar="N/m", help="leg stiffness")
-    p.add_argument("--d-l", type=float, required=True, metavar="N*s/m", help="leg damping")
-    p.add_argument("--E-in", type=float, required=True, metavar="J", help="energy input per hop")
+    p.add_argument("--k-l", type=positive(), required=True, metavar="N/m", help="leg stiffness")
+    p.add_argument("--d-l", type=non_negative(), required=True, metavar="N*s/m", help="leg damping")
+    p.add_argument(
+        "--E-in", type=positive(), required=True, metavar="J", help="energy input per hop"
+    )
     p.add_argument(
         "--physics",
         choices=("robot", "paper"),
@@ -42,11 +49,11 @@ def register(subparsers) -> None:
         "stance ending with the retraction 150 ms later); the robot physics always has it",
     )
     p.add_argument(
-        "--noise", type=float, default=3e-4, metavar="M", help="compression noise sd (3e-4 m)"
+        "--noise", type=positive(), default=3e-4, metavar="M", help="compression noise sd (3e-4 m)"
     )
     p.add_argument(
         "--velocity-noise",
-        type=float,
+        type=non_negative(),
         default=1e-5,
         metavar="M/S",
         help="process noise on the velocities per hop (1e-5 m/s suits exact simulated logs; "
@@ -54,7 +61,7 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--walk",
-        type=float,
+        type=non_negative(),
         default=2e-5,
         metavar="1/sqrt(s)",
         help="random-walk intensity of log k_g and log d_g (2e-5)",
@@ -78,23 +85,32 @@ def register(subparsers) -> None:
             "them and the choice (failure bound, 1 mm ties towards --current)."
         ),
     )
-    s.add_argument("--k-g", type=float, required=True, metavar="N/m", help="ground stiffness")
-    s.add_argument("--d-g", type=float, required=True, metavar="N*s/m", help="ground damping")
-    s.add_argument("--k-g-sd", type=float, default=0.0, metavar="N/m", help="its sd (0)")
-    s.add_argument("--d-g-sd", type=float, default=0.0, metavar="N*s/m", help="its sd (0)")
-    s.add_argument("--corr", type=float, default=0.0, help="correlation of k_g and d_g (0)")
+    s.add_argument("--k-g", type=positive(), required=True, metavar="N/m", help="ground stiffness")
+    s.add_argument("--d-g", type=positive(), required=True, metavar="N*s/m", help="ground damping")
+    s.add_argument("--k-g-sd", type=non_negative(), default=0.0, metavar="N/m", help="its sd (0)")
+    s.add_argument("--d-g-sd", type=non_negative(), default=0.0, metavar="N*s/m", help="its sd (0)")
+    s.add_argument(
+        "--corr",
+        type=number(low=-1, high=1, low_open=True, high_open=True),
+        default=0.0,
+        help="correlation of k_g and d_g, in (-1, 1) (0)",
+    )
     s.add_argument(
         "--settings",
         metavar="VALUES",
-        help="leg settings [N/m]: 'a,b,c' or a range 'start:step:stop' "
-        "(default: the hardware's 3351,4279,5341)",
+        type=value_list(max_count=MAX_SETTINGS, what="leg setting"),
+        help="leg settings [N/m]: 'a,b,c' or a range 'start:step:stop', at most "
+        f"{MAX_SETTINGS} (default: the hardware's 3351,4279,5341)",
     )
     s.add_argument(
-        "--d-l", type=float, default=DEFAULT_D_L, help=f"leg damping (Table I: {DEFAULT_D_L:g})"
+        "--d-l",
+        type=non_negative(),
+        default=DEFAULT_D_L,
+        help=f"leg damping (Table I: {DEFAULT_D_L:g})",
     )
     s.add_argument(
         "--E-in",
-        type=float,
+        type=positive(),
         default=DEFAULT_E_IN,
         help=f"energy input (Table I's robot value: {DEFAULT_E_IN:g})",
     )
@@ -107,21 +123,17 @@ def register(subparsers) -> None:
     s.add_argument(
         "--robot-guards", action="store_true", help="paper physics only: the robot's guards"
     )
-    s.add_argument("--current", type=float, metavar="N/m", help="the current setting (for ties)")
+    s.add_argument(
+        "--current", type=positive(), metavar="N/m", help="the current setting (for ties)"
+    )
     s.add_argument(
         "--max-failure-prob",
-        type=float,
+        type=number(low=0, high=1),
         default=0.01,
         metavar="P",
         help="never choose a setting more likely than this to fail (0.01)",
     )
     s.set_defaults(func=cmd_select)
-
-
-def _positive(name: str, value: float, *, zero: bool = False) -> None:
-    if not math.isfinite(value) or value < 0 or (value == 0 and not zero):
-        kind = "non-negative" if zero else "positive"
-        raise ValueError(f"{name} must be a {kind} number, got {value!r}")
 
 
 def cmd_estimate(args) -> int:
@@ -134,11 +146,6 @@ def cmd_estimate(args) -> int:
     from hasta_ctrl.sensorlog import read_sensor_log
     from hasta_ctrl.study.sweep import check_writable
 
-    for name, v in (("--k-l", args.k_l), ("--E-in", args.E_in), ("--noise", args.noise)):
-        _positive(name, v)
-    for name, v in (("--d-l", args.d_l), ("--velocity-noise", args.velocity_noise)):
-        _positive(name, v, zero=True)
-    _positive("--walk", args.walk, zero=True)
     if args.physics == "robot" and args.robot_guards:
         raise ValueError(
             "--robot-guards applies to --physics paper only (the robot physics always has the "
@@ -271,23 +278,8 @@ def _plot(frame, path, args) -> None:
 
 def cmd_select(args) -> int:
     from hasta_ctrl.selector import HARDWARE_SETTINGS, SimulatedApex, choose, score_settings
-    from hasta_ctrl.study.sweep import parse_values
 
-    for name, v in (("--k-g", args.k_g), ("--d-g", args.d_g), ("--E-in", args.E_in)):
-        _positive(name, v)
-    for name, v in (("--k-g-sd", args.k_g_sd), ("--d-g-sd", args.d_g_sd), ("--d-l", args.d_l)):
-        _positive(name, v, zero=True)
-    if not (math.isfinite(args.corr) and -1 < args.corr < 1):
-        raise ValueError(f"--corr must be in (-1, 1), got {args.corr!r}")
-    if not (0 <= args.max_failure_prob <= 1):
-        raise ValueError(f"--max-failure-prob must be in [0, 1], got {args.max_failure_prob!r}")
-    settings = (
-        [float(k) for k in parse_values("k_l", args.settings)]
-        if args.settings
-        else list(HARDWARE_SETTINGS)
-    )
-    for k in settings:
-        _positive("--settings", k)
+    settings = list(args.settings) if args.settings else list(HARDWARE_SETTINGS)
     sk, sd = args.k_g_sd / args.k_g, args.d_g_sd / args.d_g  # sd of the logs (delta method)
     mean = [math.log(args.k_g), math.log(args.d_g)]
     cov = [[sk * sk, args.corr * sk * sd], [args.corr * sk * sd, sd * sd]]

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
+
+from hasta_ctrl.cli.options import positive
 
 
 def register(subparsers) -> None:
@@ -22,16 +23,16 @@ def register(subparsers) -> None:
         ),
     )
     p.add_argument("source", metavar="TRIAL|MANIFEST", help="Tracker export or manifest CSV")
-    p.add_argument("--k-l", type=float, metavar="N/m", help="leg stiffness of the trial")
-    p.add_argument("--E-in", type=float, metavar="J", help="nominal energy input per hop")
+    p.add_argument("--k-l", type=positive(), metavar="N/m", help="leg stiffness of the trial")
+    p.add_argument("--E-in", type=positive(), metavar="J", help="nominal energy input per hop")
     p.add_argument(
         "--tracks",
         metavar="MAP",
         help="track names, e.g. body=mass A,toe=mass B,ground=plate (default body, leg, ground)",
     )
     p.add_argument("--prior", metavar="MAPPING", help="an emulator calibration's mapping.json")
-    p.add_argument("--K-p", type=float, help="the emulator's K_p (with --prior)")
-    p.add_argument("--K-d", type=float, help="the emulator's K_d (with --prior)")
+    p.add_argument("--K-p", type=positive(), help="the emulator's K_p (with --prior)")
+    p.add_argument("--K-d", type=positive(), help="the emulator's K_d (with --prior)")
     p.add_argument(
         "--robot-guards",
         action="store_true",
@@ -53,9 +54,9 @@ def register(subparsers) -> None:
         metavar="START",
         help="start values, e.g. d_l=30,k_g=4000,d_g=40 (default Table I / the prior)",
     )
-    p.add_argument("--m-b", type=float, help="body mass [kg] (default Table I)")
-    p.add_argument("--m-t", type=float, help="toe mass [kg] (default Table I)")
-    p.add_argument("--l", type=float, dest="leg_length", help="leg rest length [m]")
+    p.add_argument("--m-b", type=positive(), help="body mass [kg] (default Table I)")
+    p.add_argument("--m-t", type=positive(), help="toe mass [kg] (default Table I)")
+    p.add_argument("--l", type=positive(), dest="leg_length", help="leg rest length [m]")
     p.add_argument("--no-figure", action="store_true", help="skip fit.png")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_identify)
@@ -97,14 +98,6 @@ def cmd_identify(args) -> int:
     source = Path(args.source)
     if not source.exists():
         raise FileNotFoundError(2, "no such trial or manifest", str(source))
-    for name, v in (
-        ("--k-l", args.k_l),
-        ("--E-in", args.E_in),
-        ("--K-p", args.K_p),
-        ("--K-d", args.K_d),
-    ):
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be a positive number, got {v!r}")
     manifest = _is_manifest(source)
     if manifest:
         if args.k_l is not None or args.E_in is not None:

@@ -3,8 +3,15 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
+
+from hasta_ctrl.cli.options import number
+
+#: Most ground profiles one ``hasta optimal-leg`` solves (each takes about 13 simulated runs in
+#: one batch and some 20 ms; 20000 profiles are some 260000 runs, several minutes).
+MAX_PROFILES = 20_000
 
 
 def register(subparsers) -> None:
@@ -18,7 +25,7 @@ def register(subparsers) -> None:
         "print its status, orbit, multipliers and d apex / d theta for every parameter.",
     )
     for key, flag in _AXES:
-        orb.add_argument(flag, dest=key, type=float, metavar="VALUE", help=f"{key} (SI)")
+        orb.add_argument(flag, dest=key, type=number(), metavar="VALUE", help=f"{key} (SI)")
     orb.set_defaults(func=cmd_orbit)
 
     opt = subparsers.add_parser(
@@ -108,6 +115,10 @@ def _range(text: str) -> tuple[float, float]:
         lo, hi = (float(p) for p in parts)
     except ValueError:
         raise ValueError(f"--k-l-range must be LOW:HIGH in N/m, got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(
+            f"--k-l-range must be LOW:HIGH with 0 < LOW < HIGH (finite, N/m), got {text!r}"
+        )
     return lo, hi
 
 
@@ -121,8 +132,14 @@ def cmd_optimal_leg(args) -> int:
     if args.out:
         check_writable(args.out)
     axes = [parse_values(k, getattr(args, k)) for k in ("k_g", "d_g", "d_l", "E_in")]
-    mesh = [m.ravel() for m in np.meshgrid(*axes, indexing="ij")]
+    profiles = math.prod(len(a) for a in axes)  # counted before the mesh is allocated
+    if profiles > MAX_PROFILES:
+        raise ValueError(
+            f"--k-g x --d-g x --d-l x --E-in make {profiles:.6g} ground profiles; optimal-leg "
+            f"solves at most {MAX_PROFILES} (about 13 simulated runs each): use coarser axes"
+        )
     lo, hi = _range(args.k_l_range)
+    mesh = [m.ravel() for m in np.meshgrid(*axes, indexing="ij")]
     start = time.perf_counter()
     with Progress(1, "optimal-leg", enabled=False) as bar:
         res = optimal_leg_map(*mesh, (lo, hi))

@@ -6,7 +6,13 @@ from __future__ import annotations
 import math
 import sys
 
-from hasta_ctrl.cli.options import integer, number
+from hasta_ctrl.cli.options import integer, number, value_list
+
+#: Most hops of one run: the controller keeps every 1 kHz sample and period in memory (about
+#: 0.5 s of them per hop), so 100000 hops are already some 50 million of each.
+MAX_HOPS = 100_000
+#: Most leg settings of the selector (its apex table has N x N grounds for each).
+MAX_SETTINGS = 10
 
 #: Options that describe the simulated robot (refused with --backend can).
 _SIM_ONLY = (
@@ -47,7 +53,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("--backend", choices=("sim", "can"), required=True, help="sim or can")
     _bus_options(p)
-    p.add_argument("--hops", type=integer(low=1, high=1_000_000), required=True, help="hops to run")
+    p.add_argument(
+        "--hops",
+        type=integer(low=1, high=MAX_HOPS),
+        required=True,
+        help=f"hops to run, 1 to {MAX_HOPS}",
+    )
     p.add_argument(
         "--E-in",
         type=number(low=0, low_open=True),
@@ -73,7 +84,7 @@ def register(subparsers) -> None:
     p.add_argument("--switch-to", metavar="KG,DG", help="sim: the ground after the switch")
     p.add_argument(
         "--at-hop",
-        type=integer(low=1, high=1_000_000),
+        type=integer(low=1, high=MAX_HOPS),
         help="sim: the first hop whose touchdown is on the new ground",
     )
     p.add_argument(
@@ -99,7 +110,9 @@ def register(subparsers) -> None:
     p.add_argument(
         "--settings",
         metavar="VALUES",
-        help="the selector's leg settings [N/m], 'a,b,c' (default 3351,4279,5341)",
+        type=value_list(max_count=MAX_SETTINGS, what="leg setting"),
+        help=f"the selector's leg settings [N/m], 'a,b,c', at most {MAX_SETTINGS} (default "
+        "3351,4279,5341)",
     )
     p.add_argument(
         "--no-select", action="store_true", help="estimate only: keep the starting stiffness"
@@ -168,18 +181,7 @@ def spec_from_args(args):
         )
     if (args.switch_to is None) != (args.at_hop is None):
         raise ValueError("--switch-to and --at-hop go together")
-    settings = (3351.0, 4279.0, 5341.0)
-    if args.settings is not None:
-        try:
-            settings = tuple(float(t) for t in args.settings.split(",") if t.strip())
-        except ValueError:
-            raise ValueError(
-                f"--settings must be 'a,b,c' (numbers), got {args.settings!r}"
-            ) from None
-        if not settings or not all(math.isfinite(k) and k > 0 for k in settings):
-            raise ValueError(f"--settings must be positive stiffnesses, got {args.settings!r}")
-        if len(set(settings)) != len(settings):
-            raise ValueError(f"--settings has a value twice: {args.settings!r}")
+    settings = (3351.0, 4279.0, 5341.0) if args.settings is None else args.settings
     switch = None
     if args.switch_to is not None:
         if args.at_hop > args.hops:
@@ -255,6 +257,7 @@ def cmd_run(args) -> int:
             if session.interrupted == "SIGTERM":
                 raise Terminated("SIGTERM")
             raise KeyboardInterrupt
+        _check_started(session, log, args.out)
         names = write_outputs(session, stage.path)
         hops = hop_table(session)
         _report(session, hops, log)
@@ -270,6 +273,22 @@ def cmd_run(args) -> int:
         )
         return 1
     return 0
+
+
+def _check_started(session, log, out) -> None:
+    """On the robot's bus, a run that never left start-up (a node silent, moteus not
+    answering: no robot on the bus, or it is off) is a user error: one line, exit 2, nothing
+    written to ``out``. The frame log keeps what was sent (the stop commands), for the record."""
+    ctl = session.controller
+    if session.spec.backend != "can" or any(e["kind"] == "run" for e in ctl.events):
+        return
+    history = ctl.latch.history
+    why = f"{history[0].reason.label}: {history[0].detail}" if history else ctl.stop_reason
+    bus = f"{session.spec.bus.interface or ''}:{session.spec.bus.channel or ''}"
+    raise ValueError(
+        f"the robot did not start on the bus {bus} ({why or 'no answer'}): is it on the bus and "
+        f"powered? Nothing written to {out}; the frames sent are in {log}"
+    )
 
 
 def _report(session, hops, log) -> None:

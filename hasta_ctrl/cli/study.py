@@ -7,6 +7,14 @@ import time
 
 from hasta_ctrl.cli.options import integer, number
 
+#: Most local Dask worker processes (``--workers``); each takes a chunk's memory (0.6 GB at the
+#: default 5000 runs).
+MAX_WORKERS = 64
+#: Most runs per chunk (``--chunk-size``): the largest batch run in memory,
+#: ``hasta_ctrl.study.chunked.IN_MEMORY_MAX_RUNS`` (about 4 GB peak; kept equal by a test; not
+#: imported here so that ``hasta --help`` stays fast).
+MAX_CHUNK_RUNS = 50_000
+
 _AXES = (
     ("k_l", "--k-l"),
     ("d_l", "--d-l"),
@@ -43,7 +51,7 @@ def register(subparsers) -> None:
     )
     sweep.add_argument(
         "--plate-mass",
-        type=float,
+        type=number(low=0),
         default=0.0,
         metavar="KG",
         help="robot physics: the ground plate's mass (default 0: massless)",
@@ -125,14 +133,19 @@ def _register_scale_out(sweep) -> None:
         "at SCHEDULER_ADDRESS (tcp://host:port)",
     )
     sweep.add_argument(
-        "--workers", type=int, default=2, metavar="N", help="local Dask workers (default 2)"
+        "--workers",
+        type=integer(low=1, high=MAX_WORKERS),
+        default=2,
+        metavar="N",
+        help=f"local Dask workers, 1 to {MAX_WORKERS} (default 2)",
     )
     sweep.add_argument(
         "--chunk-size",
-        type=int,
+        type=integer(low=1, high=MAX_CHUNK_RUNS),
         default=None,
         metavar="RUNS",
-        help="runs per chunk (default 5000; grids over 50000 runs always run in chunks)",
+        help=f"runs per chunk, 1 to {MAX_CHUNK_RUNS} (default 5000; grids over "
+        f"{MAX_CHUNK_RUNS} runs always run in chunks)",
     )
     sweep.add_argument(
         "--partitioned",
