@@ -340,7 +340,8 @@ class AdaptReport:
         ax.legend(loc="best", fontsize="small", ncol=2)
         good = f["est_status"] == "ok"
         for ax, name, unit in ((axes[1], "k_g", "N/m"), (axes[2], "d_g", "N s/m")):
-            v, sd = f[f"{name}_est"].where(good), f[f"{name}_sd"].where(good)
+            # as floats: a column of a run without a single estimate holds only None
+            v, sd = (f[f"{name}{c}"].where(good).astype(float) for c in ("_est", "_sd"))
             ax.fill_between(h, v - 1.96 * sd, v + 1.96 * sd, alpha=0.3, step="mid", label="95 %")
             ax.plot(h, v, ".-", ms=3, lw=1, label="estimate")
             ax.plot(h, f[f"{name}_true"], "k--", lw=1, label="true")
@@ -400,6 +401,21 @@ def _ok(value) -> str:
     return "n/a" if value is None else ("met" if value else "NOT met")
 
 
+def _loop(sc: AdaptScenario, cfg, **kw) -> ClosedLoop:
+    """The closed loop of ``cfg`` on the scenario's terrain; a robot and ground the plant cannot
+    simulate at all (e.g. ``k_g = 1e300``) raise ``ValueError`` naming them (a failure during
+    the run is the loop's status instead)."""
+    from hasta_ctrl.sim.plant import PlantError
+
+    try:
+        return ClosedLoop(cfg, sc.terrain(), **kw)
+    except PlantError as exc:
+        raise ValueError(
+            f"cannot simulate the robot (k_l {cfg.k_l0:g} N/m) on the ground "
+            f"{sc.ground[0]:g} N/m, {sc.ground[1]:g} N s/m: {exc}"
+        ) from None
+
+
 def run_adapt(scenario: AdaptScenario, *, table=None, estimator_options=None, fixed=True):
     """Run the scenario (see the module docstring). ``table``: a prebuilt
     :class:`~hasta_ctrl.selector.ApexTable` for the scenario's settings, physics and leg (else
@@ -431,13 +447,13 @@ def run_adapt(scenario: AdaptScenario, *, table=None, estimator_options=None, fi
     )
     selector = StiffnessSelector(SelectorConfig(settings=tuple(sc.settings)), table)
     t0 = time.process_time()
-    adaptive = ClosedLoop(cfg, sc.terrain(), estimator=est, selector=selector).run(sc.hops)
+    adaptive = _loop(sc, cfg, estimator=est, selector=selector).run(sc.hops)
     timings["adaptive_cpu"] = time.process_time() - t0
     results = {}
     if fixed:
         t0 = time.process_time()
         for k in sc.settings:
-            results[float(k)] = ClosedLoop(sc.loop_config(k_l0=k), sc.terrain()).run(sc.hops)
+            results[float(k)] = _loop(sc, sc.loop_config(k_l0=k)).run(sc.hops)
         timings["fixed_cpu"] = time.process_time() - t0
     t0 = time.process_time()
     best = steady_best(

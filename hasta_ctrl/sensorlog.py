@@ -133,21 +133,21 @@ def validate_arrays(
     t_s = arrays["t"]
     if not np.isfinite(t_s).all():
         i = int(np.flatnonzero(~np.isfinite(t_s))[0])
-        _fail(source, f"time 't' must be finite in every row, row {i} is {t_s[i]!r}")
+        _fail(source, f"time 't' must be finite in every row, row {i} is {float(t_s[i])!r}")
     dt = np.diff(t_s)
     if (dt <= 0).any():
         i = int(np.flatnonzero(dt <= 0)[0])
         _fail(
             source,
-            f"time 't' must be strictly increasing, row {i + 1} ({t_s[i + 1]!r}) follows "
-            f"row {i} ({t_s[i]!r})",
+            f"time 't' must be strictly increasing, row {i + 1} ({float(t_s[i + 1])!r}) follows "
+            f"row {i} ({float(t_s[i])!r})",
         )
     touch_a = arrays["touch"]
     known = np.isfinite(touch_a)
     bad = known & (touch_a != 0) & (touch_a != 1)
     if bad.any() or np.isinf(touch_a).any():
         i = int(np.flatnonzero(bad | np.isinf(touch_a))[0])
-        _fail(source, f"column 'touch' must be 0 or 1, row {i} is {touch_a[i]!r}")
+        _fail(source, f"column 'touch' must be 0 or 1, row {i} is {float(touch_a[i])!r}")
     comp = arrays["leg_compression_m"]
     if np.isinf(comp).any():
         i = int(np.flatnonzero(np.isinf(comp))[0])

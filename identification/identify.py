@@ -311,6 +311,7 @@ def read_manifest(path) -> list[TrialSpec]:
     if missing:
         raise ValueError(f"manifest {path}: missing column(s) {', '.join(missing)}")
     specs = []
+    seen: dict[str, int] = {}
     for row_no, raw in enumerate(reader, start=2):
         row = {(k or "").strip(): (v or "").strip() for k, v in raw.items()}
         if not any(row.values()):
@@ -329,7 +330,10 @@ def read_manifest(path) -> list[TrialSpec]:
                     f"manifest {path}: row {row_no}: {col} = {v!r} is not a number"
                 ) from None
             if not math.isfinite(x) or x <= 0:
-                raise ValueError(f"manifest {path}: row {row_no}: {col} must be positive")
+                raise ValueError(
+                    f"manifest {path}: row {row_no}: {col} must be a finite number > 0, got "
+                    f"{v if len(v) <= 30 else v[:20] + '...'!r}"
+                )
             return x
 
         if not row["file"]:
@@ -339,6 +343,12 @@ def read_manifest(path) -> list[TrialSpec]:
         file = (path.parent / row["file"]).resolve()
         if not file.is_file():
             raise FileNotFoundError(2, f"manifest {path}: row {row_no}: file not found", str(file))
+        if str(file) in seen:  # counted twice, the same data would narrow every interval
+            raise ValueError(
+                f"manifest {path}: row {row_no}: {row['file']} is the trial of row "
+                f"{seen[str(file)]} again; list each trial once"
+            )
+        seen[str(file)] = row_no
         K_p, K_d = number("K_p", False), number("K_d", False)
         if (K_p is None) != (K_d is None):
             raise ValueError(f"manifest {path}: row {row_no}: give both K_p and K_d or neither")

@@ -102,9 +102,33 @@ def data_dir(tmp_path_factory):
     (d / "run-nomanifest.blf").write_bytes(log.read_bytes())
     (d / "badman.blf").write_bytes(log.read_bytes())
     (d / "badman.blf.json").write_text('{"schema": 1, "scenario": [')
+    _sensitivity_tables(d)
+    row = "hopping/trial.txt,4279,0.97,g\n"
+    (d / "dup-manifest.csv").write_text("file,k_l,E_in,ground\n" + row + row)
     (d / "wrongman.blf").write_bytes(log.read_bytes())
     (d / "wrongman.blf.json").write_text(json.dumps({"schema": "hasta-run/1", "scenario": 3}))
     return d
+
+
+def _sensitivity_tables(d: Path) -> None:
+    """A real sensitivity table (two runs) and hostile variants of it."""
+    import pandas as pd
+
+    table = d / "sens.csv"
+    argv = ["sensitivity-map", "--k-g", "4000,4400", "--d-g", "35", "--k-l", "4000", "--d-l"]
+    assert (
+        main([*argv, "35", "--E-in", "1", "--figures", str(d / "sens-figs"), "--out", str(table)])
+        == 0
+    )
+    f = pd.read_csv(table)
+    dcol = next(c for c in f.columns if c.startswith("dapex_d"))
+    f.iloc[:0].to_csv(d / "sens_empty.csv", index=False)
+    f.assign(k_g="x").to_csv(d / "sens_text_axis.csv", index=False)
+    f.assign(**{dcol: "abc"}).to_csv(d / "sens_text_column.csv", index=False)
+    f.assign(status="weird").to_csv(d / "sens_no_ok.csv", index=False)
+    f.assign(k_g=[float("inf"), 4400.0]).to_csv(d / "sens_inf_axis.csv", index=False)
+    many = pd.concat([f.assign(k_l=4000.0 + i) for i in range(70)], ignore_index=True)
+    many.to_csv(d / "sens_many_panels.csv", index=False)
 
 
 def _lut_mutations(good: dict) -> list:
@@ -179,9 +203,9 @@ COMMANDS = {
             "--k-l": ZERO_NEG,
             "--d-l": NEG,
             "--E-in": ZERO_NEG,
-            "--noise": ZERO_NEG,
-            "--velocity-noise": NEG,
-            "--walk": NEG,
+            "--noise": ZERO_NEG + ["0.2", "1e300"],  # 1e300 overflowed the estimator
+            "--velocity-noise": NEG + ["11", "1e300"],
+            "--walk": NEG + ["11", "1e300"],
         },
     ),
     "select": (
@@ -219,7 +243,7 @@ COMMANDS = {
             "--E-in": ZERO_NEG,
             "--k-l0": ZERO_NEG,
             "--seed": NEG,
-            "--noise": NEG,
+            "--noise": NEG + ["0.2", "1e300"],
             "--bellows-tau": ZERO_NEG,
         },
     ),
@@ -406,6 +430,15 @@ def test_malformed_lut_json_is_one_line_exit_2(work, data_dir):
         ["identify", "hopping/trial.txt", "--k-l", "4279", "--E-in", "0.97", "--out", "empty.txt"],
         ["sensitivity-map", "--k-g", "4400", "--figures", "empty.txt"],
         ["sensitivity-map", "--table", "sensors/example_log.csv", "--figures", "figs"],
+        # sensitivity tables with the columns but hostile content: tracebacks before
+        ["sensitivity-map", "--table", "sens_empty.csv", "--figures", "figs"],
+        ["sensitivity-map", "--table", "sens_text_axis.csv", "--figures", "figs"],
+        ["sensitivity-map", "--table", "sens_text_column.csv", "--figures", "figs"],
+        ["sensitivity-map", "--table", "sens_no_ok.csv", "--figures", "figs"],
+        ["sensitivity-map", "--table", "sens_inf_axis.csv", "--figures", "figs"],
+        ["sensitivity-map", "--table", "sens_many_panels.csv", "--figures", "figs"],
+        ["sensitivity-map", "--k-l", "1:1:100", "--figures", "figs"],  # 300 panels
+        ["sensitivity-map", "--d-l", "1:1:40", "--figures", "figs"],  # 40 figures
         ["optimal-leg", "--k-g", "4400", "--d-g", "35", "--out", "missing/x.csv"],
         ["optimal-leg", "--k-g", "4400", "--d-g", "35", "--figures", "empty.txt"],
         ["fit-compression", "compression/table.csv", "--out", "folder"],
@@ -434,6 +467,12 @@ def test_malformed_lut_json_is_one_line_exit_2(work, data_dir):
         + ["--at-hop", "9", "--out", "ad"],
         ["adapt", "--ground", "4400,35", "--hops", "2", "--out", "empty.txt"],
         ["adapt", "--ground", "4400,35", "--hops", "2", "--settings", "3351,3351", "--out", "ad"],
+        # a robot or ground the plant cannot simulate: a PlantError traceback before
+        ["adapt", "--ground", "1e300,35", "--hops", "2", "--settings", "4279", "--out", "ad"],
+        ["adapt", "--ground", "4400,35", "--hops", "2", "--settings", "1e300", "--out", "ad"],
+        # no hop at all (a plate with no damping): a TypeError in the figure before
+        ["adapt", "--ground", "4400,1e-300", "--hops", "2", "--settings", "4279", "--out", "ad"],
+        ["identify", "dup-manifest.csv", "--out", "id"],  # a trial twice: counted twice before
         ["select", "--k-g", "4400", "--d-g", "35", "--settings", "3351,3351"],
         ["select", "--k-g", "4400", "--d-g", "35", "--robot-guards"],
         ["can-check", "--interface", "no-such-interface", "--channel", "x"],

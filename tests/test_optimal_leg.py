@@ -111,6 +111,7 @@ def test_orbit_and_sensitivity_map_commands(tmp_path, capsys):
     figs = tmp_path / "f"
     assert main(["sensitivity-map", "--table", str(table), "--figures", str(figs)]) == 0
     assert {p.name for p in figs.iterdir()} == {
+        ".hasta-outputs.json",  # the figures are published all or none (hasta_ctrl.atomic)
         "dominant_parameter_dl35.png",
         "apex_effects_5000_35_1.56.png",
     }

@@ -10,6 +10,8 @@ from hasta_ctrl.cli.options import integer, number, value_list
 #: Most hops ``hasta adapt`` runs: each scenario (the loop and every fixed setting) keeps its 1 kHz
 #: sensor log in memory, about 0.5 s of samples per hop (10000 hops: some 5 million samples each).
 MAX_HOPS = 10_000
+#: Largest compression noise sd [m]: the leg's length scale (l = 0.0975 m).
+MAX_NOISE_M = 0.1
 #: Most leg settings: the loop runs once more with each one fixed.
 MAX_SETTINGS = 10
 
@@ -96,7 +98,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("--seed", type=integer(low=0, high=2**63 - 1), default=0, help="noise seed (0)")
     p.add_argument(
-        "--noise", type=number(low=0), default=3e-4, metavar="M", help="compression noise (3e-4)"
+        "--noise",
+        type=number(low=0, high=MAX_NOISE_M),
+        default=3e-4,
+        metavar="M",
+        help=f"compression noise sd, at most {MAX_NOISE_M:g} m (3e-4)",
     )
     p.add_argument(
         "--bellows-tau",
@@ -132,6 +138,11 @@ def cmd_adapt(args) -> int:
     )
     with Staging(args.out, label="--out") as stage:
         report = run_adapt(scenario)
+        if not len(report.adaptive.hops):  # nothing to report, compare or draw
+            raise ValueError(
+                f"the closed loop completed no hop on the ground {args.ground[0]:g} N/m, "
+                f"{args.ground[1]:g} N s/m: {report.adaptive.status}; nothing written"
+            )
         s = stage.path
         report.hops_frame().to_csv(s / "hops.csv", index=False, float_format="%.9g")
         report.adaptive.samples_frame().to_csv(s / "samples.csv", index=False, float_format="%.9g")

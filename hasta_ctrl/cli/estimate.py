@@ -8,6 +8,13 @@ import sys
 
 from hasta_ctrl.cli.options import non_negative, number, positive, value_list
 
+#: Largest compression noise sd [m]: the leg's length scale (l = 0.0975 m); above it the noise
+#: is the whole signal (and 1e300 overflowed the estimator).
+MAX_NOISE_M = 0.1
+#: Largest velocity process noise per hop [m/s] (hop velocities are about 1 m/s).
+MAX_VELOCITY_NOISE_MPS = 10.0
+#: Largest random-walk intensity of log k_g, log d_g [1/sqrt(s)] (10: a factor e^10 in a second).
+MAX_WALK = 10.0
 #: Most leg settings ``hasta select`` scores (each is simulated at 256 posterior points).
 MAX_SETTINGS = 50
 
@@ -49,22 +56,27 @@ def register(subparsers) -> None:
         "stance ending with the retraction 150 ms later); the robot physics always has it",
     )
     p.add_argument(
-        "--noise", type=positive(), default=3e-4, metavar="M", help="compression noise sd (3e-4 m)"
+        "--noise",
+        type=number(low=0, low_open=True, high=MAX_NOISE_M),
+        default=3e-4,
+        metavar="M",
+        help=f"compression noise sd, at most {MAX_NOISE_M:g} m (3e-4 m)",
     )
     p.add_argument(
         "--velocity-noise",
-        type=non_negative(),
+        type=number(low=0, high=MAX_VELOCITY_NOISE_MPS),
         default=1e-5,
         metavar="M/S",
         help="process noise on the velocities per hop (1e-5 m/s suits exact simulated logs; "
-        "raise it for a real robot, whose hops the model does not reproduce exactly)",
+        "raise it for a real robot, whose hops the model does not reproduce exactly; at most "
+        f"{MAX_VELOCITY_NOISE_MPS:g})",
     )
     p.add_argument(
         "--walk",
-        type=non_negative(),
+        type=number(low=0, high=MAX_WALK),
         default=2e-5,
         metavar="1/sqrt(s)",
-        help="random-walk intensity of log k_g and log d_g (2e-5)",
+        help=f"random-walk intensity of log k_g and log d_g, at most {MAX_WALK:g} (2e-5)",
     )
     p.add_argument(
         "--k-l-column",

@@ -158,23 +158,68 @@ def cmd_optimal_leg(args) -> int:
             f"{table.loc[hop, 'k_l_star'].max():.1f} N/m; apex gained over the best hardware "
             f"setting: median {np.nanmedian(gain):.4f} mm, max {np.nanmax(gain):.4f} mm"
         )
-    if args.out:
-        print(f"wrote {write_table(table, args.out)}")
     if args.figures:
         from hasta_ctrl.study.orbit_figures import optimal_leg_maps
 
-        for path in optimal_leg_maps(table, args.figures):
-            print(f"wrote {path}")
+        _publish_figures(args.figures, lambda d: optimal_leg_maps(table, d), args.out, table)
+    elif args.out:
+        print(f"wrote {write_table(table, args.out)}")
     if not args.out and not args.figures:
         cols = ["k_g", "d_g", "k_l_star", "apex_star_m", "kind", "best_setting_k_l", "gain_m"]
         print(table.loc[:, cols].head(20).to_string(index=False))
     return 0
 
 
+#: The maps draw one figure per d_l, one panel per (k_l, E_in) and one cell per (k_g, d_g).
+MAX_MAP_FIGURES = 32
+MAX_MAP_PANELS = 64
+MAX_MAP_CELLS = 1_000_000
+_MAP_AXES = ("k_l", "d_l", "E_in", "k_g", "d_g")
+
+
+def _check_map_sizes(counts: dict, what: str) -> None:
+    """Refuse maps too large to draw (``counts``: distinct values per axis), before any work."""
+    n = {k: int(counts.get(k, 1)) for k in _MAP_AXES}
+    for size, limit, text in (
+        (n["d_l"], MAX_MAP_FIGURES, "values of d_l (one figure each)"),
+        (n["k_l"] * n["E_in"], MAX_MAP_PANELS, "k_l x E_in panels per figure"),
+        (n["k_g"] * n["d_g"], MAX_MAP_CELLS, "k_g x d_g cells per panel"),
+    ):
+        if size > limit:
+            raise ValueError(f"{what} has {size} {text}; a sensitivity map draws at most {limit}")
+
+
+def _check_map_table(frame, name: str) -> None:
+    """A sweep table the maps can draw: the five study axes and the sensitivities numeric, the
+    axes finite, some ``ok`` run, and not too many figures, panels or cells."""
+    import numpy as np
+    import pandas as pd
+
+    from hasta_ctrl.study.sensitivity import SENSITIVITY_COLUMNS
+
+    for col in ("status", *_MAP_AXES):
+        if col not in frame.columns:
+            raise ValueError(
+                f"{name}: no column {col!r} (a table of hasta sweep --method "
+                "fixed-point --sensitivities has it)"
+            )
+    if frame.empty:
+        raise ValueError(f"{name}: no rows")
+    for col in (*_MAP_AXES, *SENSITIVITY_COLUMNS):
+        if not pd.api.types.is_numeric_dtype(frame[col]):
+            raise ValueError(f"{name}: column {col!r} is not numeric")
+    for col in _MAP_AXES:
+        if not np.isfinite(frame[col].to_numpy()).all():
+            raise ValueError(f"{name}: column {col!r} has values that are not finite")
+    if not (frame["status"] == "ok").any():
+        raise ValueError(f"{name}: no run with status 'ok': nothing to draw")
+    _check_map_sizes({k: frame[k].nunique() for k in _MAP_AXES}, name)
+
+
 def cmd_sensitivity_map(args) -> int:
     from hasta_ctrl.study.orbit_figures import dominant_parameter_maps, effect_maps
     from hasta_ctrl.study.sensitivity import SENSITIVITY_COLUMNS
-    from hasta_ctrl.study.sweep import check_writable, write_table
+    from hasta_ctrl.study.sweep import check_writable
 
     if args.out:
         check_writable(args.out)
@@ -196,11 +241,14 @@ def cmd_sensitivity_map(args) -> int:
                 f"{args.table} has no sensitivity columns ({missing[0]}, ...): make it with "
                 "hasta sweep --method fixed-point --sensitivities"
             )
+        _check_map_table(frame, args.table)
     else:
         from hasta_ctrl.cli.study import _grid_from_args
         from hasta_ctrl.study.chunked import Grid, SweepJob, plan
 
-        grid = Grid.from_mapping(_grid_from_args(args))
+        mapping = _grid_from_args(args)
+        _check_map_sizes({k: len(v) for k, v in mapping.items()}, "the grid")
+        grid = Grid.from_mapping(mapping)
         job = SweepJob(grid, method="fixed-point", sensitivities=True)
         plan(grid, job)
         if grid.n_runs > 200_000:
@@ -211,11 +259,30 @@ def cmd_sensitivity_map(args) -> int:
         start = time.perf_counter()
         frame = job.frame(0, grid.n_runs)
         print(f"{len(frame)} runs solved in {time.perf_counter() - start:.1f} s")
-    if args.out:
-        print(f"wrote {write_table(frame, args.out)}")
-    for path in [*dominant_parameter_maps(frame, args.figures), effect_maps(frame, args.figures)]:
-        print(f"wrote {path}")
+
+    def draw(folder):
+        return [*dominant_parameter_maps(frame, folder), effect_maps(frame, folder)]
+
+    _publish_figures(args.figures, draw, args.out, frame)
     return 0
+
+
+def _publish_figures(folder: str, draw, out: str | None, table) -> None:
+    """``draw(staging_folder)`` into a staging folder, write ``table`` to ``out`` (if given),
+    then publish the figures into ``folder``: a failure on the way leaves ``folder`` as it was
+    and ``out`` unwritten (``hasta_ctrl.atomic.Staging``)."""
+    from pathlib import Path
+
+    from hasta_ctrl.atomic import Staging
+    from hasta_ctrl.study.sweep import write_table
+
+    with Staging(folder, label="--figures") as stage:
+        paths = [Path(p).relative_to(stage.path) for p in draw(stage.path)]
+        if out:
+            print(f"wrote {write_table(table, out)}")
+        stage.publish()
+    for path in paths:
+        print(f"wrote {Path(folder) / path}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -424,7 +424,7 @@ class _RobotCore:
                 stop = float(eng.t0[0]) + chunk
             self.plan = eng.plan(self.idx, np.array([stop - eng.t0[0]]))
             if self.plan.bad[0]:
-                raise PlantError(f"at t = {eng.t0[0]!r} s: {self.plan.bad[0]}")
+                raise PlantError(f"at t = {float(eng.t0[0])!r} s: {self.plan.bad[0]}")
             self.searched = float(self.plan.s_max[0])
         return self.plan
 
@@ -478,7 +478,7 @@ class _RobotCore:
         s_to = np.array([stop - float(eng.t0[0])])
         s_event, found, stuck = first_crossing(plan.guard, np.array([self.searched]), s_to, -1)
         if stuck[0]:
-            raise PlantError(f"at t = {eng.t0[0]!r} s: contact search did not converge")
+            raise PlantError(f"at t = {float(eng.t0[0])!r} s: contact search did not converge")
         plan.found[:] = found
         plan.s_event[:] = np.where(found, s_event, np.nan)
         plan.s_max[:] = s_to
@@ -494,7 +494,7 @@ class _RobotCore:
         ended = eng.end(plan, T, np.array([t_ev]), np.array([guard]))
         self.plan = None
         if ended.stuck[0] or ended.broken[0]:
-            raise PlantError(f"at t = {t_ev!r} s: the phase's end could not be computed")
+            raise PlantError(f"at t = {float(t_ev)!r} s: the phase's end could not be computed")
         z = eng.z0[0, :5].copy()
         if guard and was_contact:
             events.append(PlantEvent("contact_end", t_ev, z))
@@ -535,7 +535,7 @@ class _RobotCore:
         ended = eng.end(self.plan, T, np.array([self.t]), np.array([False]))
         self.plan = None
         if ended.stuck[0] or ended.broken[0]:
-            raise PlantError(f"at t = {self.t!r} s: the phase's end could not be computed")
+            raise PlantError(f"at t = {float(self.t)!r} s: the phase's end could not be computed")
 
     def command(self, released: bool):
         if released == self.released:
@@ -649,7 +649,9 @@ class _PaperCore:
                 break
             if not self.found:  # the paper's failures: the run cannot go on
                 kind = "no_liftoff" if self.stance else "no_touchdown"
-                raise PlantError(f"{kind} at t = {t_ev!r} s (the paper physics ends the run)")
+                raise PlantError(
+                    f"{kind} at t = {float(t_ev)!r} s (the paper physics ends the run)"
+                )
             k = int(np.searchsorted(times, t_ev, side="left"))
             self._sample(times, j, k, out_z, out_c, out_r)
             j = k
