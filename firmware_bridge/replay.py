@@ -121,6 +121,9 @@ def replay_log(log_path: str | Path, *, manifest: dict | None = None, table=None
         leg_update = man["leg_update"]
         sel_cfg = man["selector"]
         k_l0 = float(man["k_l0"])
+        if sel_cfg is not None:
+            cfg = dict(sel_cfg)
+            cfg["settings"] = tuple(cfg["settings"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ReplayError(f"{log_path}: the run manifest is incomplete ({exc})") from None
     if sel_cfg is not None and table is None:
@@ -128,8 +131,6 @@ def replay_log(log_path: str | Path, *, manifest: dict | None = None, table=None
     estimator = EstimatorAdapter(est_cfg, leg_update=leg_update)
     selector = None
     if sel_cfg is not None:
-        cfg = dict(sel_cfg)
-        cfg["settings"] = tuple(cfg["settings"])
         selector = SelectorAdapter.build(table, k_l0=k_l0, **cfg)
     proto = Protocol()
     try:

@@ -121,6 +121,19 @@ _SQRT12 = math.sqrt(12.0)
 TIGHT_LOG_SD = (0.01, 0.03)
 
 
+#: Upper limits of the noise and prior settings: a log-sd of 10 is a factor e^10, a random walk
+#: of 10 / sqrt(s) the same in a second, 10 m/s of velocity noise ten times the hop's velocities,
+#: 0.1 m of compression noise the leg's whole length.
+_MOST = {
+    "prior_log_sd_k": 10.0,
+    "prior_log_sd_d": 10.0,
+    "walk_k": 10.0,
+    "walk_d": 10.0,
+    "velocity_noise_mps": 10.0,
+    "noise_m": 0.1,
+}
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Settings of :class:`GroundEstimator` (SI units).
@@ -189,6 +202,11 @@ class EstimatorConfig:
                 or v < 0
             ):
                 raise ValueError(f"EstimatorConfig.{name} must be a non-negative number, got {v!r}")
+        for name, most in _MOST.items():  # beyond these the numbers overflow (a 1e308 sd)
+            if getattr(self, name) > most:
+                raise ValueError(
+                    f"EstimatorConfig.{name} must be at most {most:g}, got {getattr(self, name)!r}"
+                )
         if not isinstance(self.robot_guards, bool):
             raise ValueError(
                 f"EstimatorConfig.robot_guards must be True or False, got {self.robot_guards!r}"

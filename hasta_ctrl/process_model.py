@@ -201,6 +201,11 @@ def leg_models(robot, legs, physics: str) -> list:
         b_fr = None
         A_c = A_s
         b_c = (None, b_s)
+    if not (np.isfinite(A_f).all() and np.isfinite(A_c).all()):  # e.g. k_l = 1e308
+        raise ValueError(
+            "the model's matrices are not finite for the leg(s) "
+            + ", ".join(f"k_l {leg.k_l:g} N/m, d_l {leg.d_l:g} N s/m" for leg in legs)
+        )
     A_c = A_c.reshape(n, 4, 4, 4)
     A0, Ak, Ad = A_c[:, 0], A_c[:, 1] - A_c[:, 0], A_c[:, 2] - A_c[:, 0]
     first = np.arange(n) * 4

@@ -102,6 +102,16 @@ def data_dir(tmp_path_factory):
     (d / "run-nomanifest.blf").write_bytes(log.read_bytes())
     (d / "badman.blf").write_bytes(log.read_bytes())
     (d / "badman.blf.json").write_text('{"schema": 1, "scenario": [')
+    man = json.loads((d / "run.blf.json").read_text())
+    for name, edit in (
+        ("man_kl", ("estimator", "k_l", 1e308)),  # an AssertionError deep in the model before
+        ("man_prior", ("estimator", "prior_log_sd_k", 1e308)),  # an OverflowError before
+        ("man_selector", (None, "selector", -1)),  # a TypeError before
+    ):
+        m = json.loads(json.dumps(man))
+        (m[edit[0]] if edit[0] else m)[edit[1]] = edit[2]
+        (d / f"{name}.blf").write_bytes(log.read_bytes())
+        (d / f"{name}.blf.json").write_text(json.dumps(m))
     _sensitivity_tables(d)
     row = "hopping/trial.txt,4279,0.97,g\n"
     (d / "dup-manifest.csv").write_text("file,k_l,E_in,ground\n" + row + row)
@@ -324,6 +334,9 @@ def test_absurd_sizes_are_refused_with_the_limit(work, argv, limit):
 BAD_TABLE_FILES = ["missing.csv", "folder.csv", "binary.csv", "empty.csv", "wrong.csv", "text.csv"]
 BAD_TEXT_FILES = ["missing.txt", "folder", "binary.txt", "empty.txt", "wrong.csv", "deep.json"]
 BAD_LOG_FILES = [
+    "man_kl.blf",
+    "man_prior.blf",
+    "man_selector.blf",
     "missing.blf",
     "folder.blf",
     "binary.blf",
