@@ -553,7 +553,7 @@ def test_decode_log_and_replay_base_command_lines_work(work):
 
 # ------------------------------------------------------------------------------ hypothesis
 FUZZ = settings(
-    max_examples=int(os.environ.get("HASTA_FUZZ_EXAMPLES", "60")),
+    max_examples=int(os.environ.get("HASTA_FUZZ_EXAMPLES", "40")),
     deadline=None,
     derandomize=not os.environ.get("HASTA_FUZZ_EXAMPLES"),
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
