@@ -5,7 +5,15 @@ from __future__ import annotations
 
 import argparse
 
-from hasta_ctrl.cli.options import integer, number
+from hasta_ctrl.cli.options import integer, number, value_list
+
+#: Most hops ``hasta adapt`` runs: each scenario (the loop and every fixed setting) keeps its 1 kHz
+#: sensor log in memory, about 0.5 s of samples per hop (10000 hops: some 5 million samples each).
+MAX_HOPS = 10_000
+#: Largest compression noise sd [m]: the leg's length scale (l = 0.0975 m).
+MAX_NOISE_M = 0.1
+#: Most leg settings: the loop runs once more with each one fixed.
+MAX_SETTINGS = 10
 
 
 def _ground(text: str) -> tuple:
@@ -44,16 +52,21 @@ def register(subparsers) -> None:
     p.add_argument("--ground", type=_ground, required=True, metavar="KG,DG", help="the ground")
     p.add_argument("--switch-to", type=_ground, metavar="KG,DG", help="the ground after the switch")
     p.add_argument(
-        "--at-hop", type=integer(low=2, high=100000), metavar="N", help="first hop on --switch-to"
+        "--at-hop", type=integer(low=2, high=MAX_HOPS), metavar="N", help="first hop on --switch-to"
     )
     p.add_argument(
-        "--hops", type=integer(low=1, high=100000), required=True, metavar="M", help="hops to run"
+        "--hops",
+        type=integer(low=1, high=MAX_HOPS),
+        required=True,
+        metavar="M",
+        help=f"hops to run, 1 to {MAX_HOPS}",
     )
     p.add_argument(
         "--settings",
         metavar="VALUES",
-        help="leg settings [N/m]: 'a,b,c' or 'start:step:stop' (default: the hardware's "
-        "3351,4279,5341)",
+        type=value_list(max_count=MAX_SETTINGS, what="leg setting"),
+        help="leg settings [N/m]: 'a,b,c' or 'start:step:stop', at most "
+        f"{MAX_SETTINGS} (default: the hardware's 3351,4279,5341)",
     )
     p.add_argument(
         "--physics",
@@ -85,7 +98,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("--seed", type=integer(low=0, high=2**63 - 1), default=0, help="noise seed (0)")
     p.add_argument(
-        "--noise", type=number(low=0), default=3e-4, metavar="M", help="compression noise (3e-4)"
+        "--noise",
+        type=number(low=0, high=MAX_NOISE_M),
+        default=3e-4,
+        metavar="M",
+        help=f"compression noise sd, at most {MAX_NOISE_M:g} m (3e-4)",
     )
     p.add_argument(
         "--bellows-tau",
@@ -103,13 +120,8 @@ def cmd_adapt(args) -> int:
     from hasta_ctrl.adapt import AdaptScenario, run_adapt
     from hasta_ctrl.atomic import Staging
     from hasta_ctrl.selector import HARDWARE_SETTINGS
-    from hasta_ctrl.study.sweep import parse_values
 
-    settings = (
-        tuple(float(k) for k in parse_values("k_l", args.settings))
-        if args.settings
-        else tuple(HARDWARE_SETTINGS)
-    )
+    settings = args.settings or tuple(HARDWARE_SETTINGS)
     scenario = AdaptScenario(
         ground=args.ground,
         hops=args.hops,
@@ -126,6 +138,11 @@ def cmd_adapt(args) -> int:
     )
     with Staging(args.out, label="--out") as stage:
         report = run_adapt(scenario)
+        if not len(report.adaptive.hops):  # nothing to report, compare or draw
+            raise ValueError(
+                f"the closed loop completed no hop on the ground {args.ground[0]:g} N/m, "
+                f"{args.ground[1]:g} N s/m: {report.adaptive.status}; nothing written"
+            )
         s = stage.path
         report.hops_frame().to_csv(s / "hops.csv", index=False, float_format="%.9g")
         report.adaptive.samples_frame().to_csv(s / "samples.csv", index=False, float_format="%.9g")
