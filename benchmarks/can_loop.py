@@ -13,7 +13,7 @@ the real boards are not on the Pi. It prints, per arrangement:
   when its command changes and every 4 ms otherwise);
 - the frame rate on the bus (every frame the controller logged, per second);
 - the CPU used by the controller's process (controller, estimator thread, logging) and by the
-  robot's process, in % of one core;
+  robot's process (over the run, from ``/proc``: not its start-up), in % of one core;
 - any safe-state trip (on a loaded machine a late period or a late reply trips the 5 ms moteus
   timeout: the run then ends 0.5 s later, as ``hasta run`` does).
 
@@ -187,7 +187,9 @@ def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch
     )
     label = f"thread, robot ({physics} physics plant) in its own process, estimator + selector"
     r = summarize(s.controller, label, s.wall_s, s.cpu_s)
-    r["robot_cpu"] = child_cpu_seconds() - child0
+    # the robot's process over the run only (its start-up, ~0.5 s of imports, and its end are
+    # not the cost of running the robot); the whole process where /proc is missing
+    r["robot_cpu"] = s.robot_cpu_s if np.isfinite(s.robot_cpu_s) else child_cpu_seconds() - child0
     r["changes"] = sum(e["kind"] == "stiffness" for e in s.controller.events)
     r["stances"] = len(s.controller.estimates)
     return r

@@ -37,8 +37,10 @@ are skipped and counted (``missed_periods`` in ``summary.json``). ``hops.csv``,
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -231,6 +233,9 @@ class HoppingController:
 
     #: The longest the final stop waits for the motor to report stopped [s].
     FINAL_STOP_S = 0.2
+    #: Real time: the interpreter's thread switch interval during a run [s] (the default
+    #: 5 ms would let a worker thread hold the loop for a whole moteus reply timeout).
+    SWITCH_INTERVAL_S = 2e-4
 
     def __init__(
         self,
@@ -599,12 +604,15 @@ class HoppingController:
             if w.seen and now - w.last_t > limit + 1e-9:
                 self._trip(reasons[node], f"no {node} frame for {(now - w.last_t) * 1e3:.1f} ms")
 
-    def _check_motor(self, st: MotorState) -> None:
+    def _check_motor(self, st: MotorState, phase: Phase) -> None:
+        """Trip on a moteus fault or timeout, or on a mode the command did not ask for:
+        ``phase`` is the controller's phase when the command went out (in real time a stop
+        sent in the start-up may be answered after the run began: stopped is right then)."""
         if st.mode == MODE_FAULT:
             self._trip(SafeReason.MOTEUS_FAULT, f"moteus fault {st.fault}")
         elif st.mode == MODE_TIMEOUT:
             self._trip(SafeReason.MOTEUS_FAULT, "moteus watchdog timeout (mode 11)")
-        elif self.phase in (Phase.FLIGHT, Phase.STANCE) and st.mode not in (
+        elif phase in (Phase.FLIGHT, Phase.STANCE) and st.mode not in (
             MODE_POSITION,
             *PREPARING_MODES,
         ):
@@ -668,6 +676,7 @@ class HoppingController:
     async def _motor_exchange(self, now: float) -> float:
         """One moteus exchange; returns its round trip (wall seconds)."""
         w0 = time.perf_counter()
+        phase = self.phase  # the reply is judged against the command it answers
         self._exchange_seq += 1
         seq = self._exchange_seq
         if self._shutdown and self._shutdown_seq is None:
@@ -705,7 +714,7 @@ class HoppingController:
         self._motor_state_seq = seq  # the exchange this state answers
         self._hop_torque_max = max(self._hop_torque_max, abs(st.torque_nm))
         if not self.latch.latched:
-            self._check_motor(st)
+            self._check_motor(st, phase)
         return time.perf_counter() - w0
 
     # -------------------------------------------------------------------- the loop
@@ -806,6 +815,17 @@ class HoppingController:
         cfg = self.config
         loop = asyncio.get_running_loop()
         installed = []
+        frozen = not self.clock.lockstep
+        switch_interval = sys.getswitchinterval()
+        if frozen:
+            # real time: what exists now (imports, tables, the estimator: ~100k objects) is
+            # moved out of the cyclic collector's reach; its full collections over them held
+            # the loop for up to 60 ms (late periods, a late moteus exchange). And a worker
+            # thread (the estimator fitting a stance) holds the interpreter for at most
+            # 0.2 ms when the loop wants it, not the default 5 ms (a whole moteus timeout).
+            gc.collect()
+            gc.freeze()
+            sys.setswitchinterval(min(switch_interval, self.SWITCH_INTERVAL_S))
         if handle_signals:
             import signal
 
@@ -851,6 +871,9 @@ class HoppingController:
             for sig, old in installed:
                 loop.remove_signal_handler(sig)
                 signal.signal(sig, old if old is not None else signal.SIG_DFL)
+            if frozen:
+                gc.unfreeze()
+                sys.setswitchinterval(switch_interval)
 
     async def _start_marker(self) -> None:
         """Mark where the run starts: a ``PI_HEARTBEAT`` with ``boot = 1`` (mode init). Every

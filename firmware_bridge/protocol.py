@@ -141,6 +141,30 @@ class Protocol:
         return out
 
     @cached_property
+    def _crc_in_byte0(self) -> dict[str, bool]:
+        """Messages whose ``crc`` signal is byte 0 as is (bits 0..7, unsigned, scale 1, offset
+        0, alone there): cantools puts the raw value there, so the CRC is written into that
+        byte instead of encoding the whole frame a second time (the same bytes)."""
+        out = {}
+        for m in self.db.messages:
+            crc = next((s for s in m.signals if s.name == "crc"), None)
+            out[m.name] = (
+                crc is not None
+                and crc.start == 0
+                and crc.length == 8
+                and crc.byte_order == "little_endian"
+                and not crc.is_signed
+                and crc.scale == 1
+                and crc.offset == 0
+                and not m.is_multiplexed()
+                and all(
+                    s is crc or (s.byte_order == "little_endian" and s.start >= 8)
+                    for s in m.signals
+                )
+            )
+        return out
+
+    @cached_property
     def _ranges(self) -> dict[str, list[tuple[str, float, float, float]]]:
         out = {}
         for m in self.db.messages:
@@ -187,8 +211,11 @@ class Protocol:
         values["crc"] = 0
         try:
             data = msg_def.encode(values, strict=True)
-            values["crc"] = e2e_crc(msg_def.frame_id, data)
-            data = msg_def.encode(values, strict=False)
+            values["crc"] = crc = e2e_crc(msg_def.frame_id, data)
+            if self._crc_in_byte0[name]:  # the second pass would change byte 0 only
+                data = bytes((crc,)) + data[1:]
+            else:
+                data = msg_def.encode(values, strict=False)
         except Exception as exc:
             if isinstance(exc, ProtocolError):
                 raise

@@ -320,6 +320,7 @@ class Session:
     manifest: dict
     wall_s: float = math.nan
     cpu_s: float = math.nan
+    robot_cpu_s: float = math.nan  # the robot's own process over the run (real time, Linux)
 
     @property
     def interrupted(self) -> str | None:
@@ -403,6 +404,14 @@ class _RobotProcess:
             raise SessionError(
                 "the simulated robot's process did not start: " + (err[-1] if err else line)
             )
+
+    def cpu_s(self) -> float:
+        """The CPU seconds the robot's process has used so far (``/proc``; NaN elsewhere)."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            return math.nan
 
     def finish(self):
         from firmware_bridge.sim.plant_physics import PlantTruth
@@ -513,6 +522,8 @@ def run_session(
         log = _LogFile(Path(log_path)) if log_path is not None else None
         started = False
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
+        robot_cpu0 = child.cpu_s() if child is not None else math.nan
+        robot_cpu = math.nan
         w0 = time.perf_counter()
         try:
             ctl = HoppingController(
@@ -529,6 +540,8 @@ def run_session(
             )
         finally:
             wall = time.perf_counter() - w0
+            if child is not None:
+                robot_cpu = child.cpu_s() - robot_cpu0
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
             cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
             if isinstance(estimator, ThreadedEstimator):
@@ -555,6 +568,7 @@ def run_session(
         man,
         wall,
         cpu,
+        robot_cpu,
     )
 
 

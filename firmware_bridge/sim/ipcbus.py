@@ -7,6 +7,14 @@ drops it unless ``receive_own_messages``); :class:`IpcBus` is a python-can bus o
 channel is the socket's path), with a file descriptor, so ``can.Notifier`` serves it from the
 asyncio event loop. Frames keep their CAN-FD, bit-rate-switch and error flags.
 
+Filtering in the hub (as a CAN controller filters in hardware): a bus tells the hub, in a
+control packet when it connects and whenever its filters change, whether it wants its own
+frames back and its python-can filters (``can_id``, ``can_mask``, optional ``extended``); the
+hub then sends it only the frames it would keep. The bus still applies the filters itself (so
+the hub's filtering changes no result, only the work: the simulated robot no longer wakes for
+the echo of each of its ~1400 frames a second, the moteus transport's bus only for moteus
+replies). A client that sends no control packet gets everything, echoes marked.
+
 Registered with python-can as ``hasta_ipc`` (entry point ``can.interface``).
 """
 
@@ -25,6 +33,10 @@ __all__ = ["IpcBus", "IpcHub"]
 
 _HEAD = struct.Struct("<dIBB")  # timestamp, arbitration id, flags, echo
 _EXT, _FD, _BRS, _ERR, _RTR, _ESI = 1, 2, 4, 8, 16, 32
+_CONTROL = 2  # the echo byte of a control packet (client -> hub): own-frames flag, filters
+_FILTER = struct.Struct("<IIb")  # can_id, can_mask, extended (-1: either)
+_MAX_FILTERS = 100  # more than this: the hub passes everything (the bus still filters)
+_PACKET_MAX = 16 + _MAX_FILTERS * _FILTER.size
 
 
 def _pack(msg: Message) -> bytes:
@@ -39,10 +51,51 @@ def _pack(msg: Message) -> bytes:
     return _HEAD.pack(msg.timestamp, msg.arbitration_id, flags, 0) + bytes(msg.data)
 
 
-class IpcHub:
-    """The bus itself: relays every packet to every client (see the module docstring)."""
+def _control_packet(receive_own: bool, filters) -> bytes:
+    """What a client wants from the hub: its own frames back or not, and its filters."""
+    rows = []
+    if filters and len(filters) <= _MAX_FILTERS:
+        for f in filters:
+            ext = f.get("extended")
+            rows.append(
+                _FILTER.pack(
+                    int(f["can_id"]) & 0xFFFFFFFF,
+                    int(f["can_mask"]) & 0xFFFFFFFF,
+                    -1 if ext is None else int(bool(ext)),
+                )
+            )
+    head = _HEAD.pack(0.0, len(rows), int(bool(receive_own)), _CONTROL)
+    return head + b"".join(rows)
 
-    def __init__(self, path: str):
+
+def _parse_control(packet: bytes):
+    """``(receive_own, filters)``: filters ``(can_id, can_mask, extended or -1)`` or None."""
+    _, n, own, _ = _HEAD.unpack_from(packet)
+    rows = [_FILTER.unpack_from(packet, _HEAD.size + i * _FILTER.size) for i in range(n)]
+    return bool(own), (tuple(rows) or None)
+
+
+def _wants(filters, aid: int, flags: int) -> bool:
+    """python-can's filter rule (``BusABC._matches_filters``) on a packet's id and flags."""
+    if filters is None:
+        return True
+    ext = flags & _EXT
+    for can_id, can_mask, want_ext in filters:
+        if want_ext >= 0 and bool(want_ext) != bool(ext):
+            continue
+        if (can_id ^ aid) & can_mask == 0:
+            return True
+    return False
+
+
+class IpcHub:
+    """The bus itself: relays every packet to every client (see the module docstring).
+
+    By default a thread of its own relays; with ``thread=False`` the owner relays by calling
+    :meth:`pump` (the simulated robot's real-time loop does, so that no second thread of its
+    process has to win the interpreter for every frame)."""
+
+    def __init__(self, path: str, *, thread: bool = True):
         self.path = path
         if os.path.exists(path):
             os.unlink(path)
@@ -50,43 +103,76 @@ class IpcHub:
         self._server.bind(path)
         self._server.listen(16)
         self._clients: list[socket.socket] = []
+        self._wants: dict[socket.socket, tuple] = {}  # (receive_own, filters) per client
         self._stop = False
         self.dropped = 0
         self._wake_r, self._wake_w = os.pipe()
-        self._thread = threading.Thread(target=self._run, name="ipc-hub", daemon=True)
-        self._thread.start()
+        self._thread = None
+        if thread:
+            self._thread = threading.Thread(target=self._run, name="ipc-hub", daemon=True)
+            self._thread.start()
 
     def _run(self) -> None:
         while not self._stop:
             ready, _, _ = select.select([self._server, self._wake_r, *self._clients], [], [])
-            for s in ready:
-                if s is self._server:
-                    conn, _ = self._server.accept()
-                    self._clients.append(conn)
-                elif s == self._wake_r:
-                    return
-                else:
-                    try:
-                        packet = s.recv(128)
-                    except OSError:
-                        packet = b""
-                    if not packet:
-                        self._clients.remove(s)
-                        s.close()
-                        continue
-                    for c in list(self._clients):
-                        data = packet if c is not s else packet[:13] + b"\x01" + packet[14:]
-                        try:  # a client that does not read loses frames (an rx overflow)
-                            c.send(data, socket.MSG_DONTWAIT)
-                        except OSError:
-                            self.dropped += 1
+            if self._wake_r in ready:
+                return
+            self._serve(ready)
+
+    def pump(self, timeout_s: float = 0.0) -> int:
+        """Relay what the clients have sent, waiting at most ``timeout_s`` for the first
+        packet (``thread=False``); the number of packets taken."""
+        if self._stop:
+            return 0
+        ready, _, _ = select.select([self._server, *self._clients], [], [], timeout_s)
+        return self._serve(ready) if ready else 0
+
+    def _serve(self, ready) -> int:
+        n = 0
+        for s in ready:
+            if s is self._server:
+                conn, _ = self._server.accept()
+                self._clients.append(conn)
+                continue
+            while True:  # every packet waiting on s
+                try:
+                    packet = s.recv(_PACKET_MAX, socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    break
+                except OSError:
+                    packet = b""
+                if not packet:
+                    self._clients.remove(s)
+                    self._wants.pop(s, None)
+                    s.close()
+                    break
+                n += 1
+                self._relay(s, packet)
+        return n
+
+    def _relay(self, s, packet: bytes) -> None:
+        if packet[13] == _CONTROL:
+            self._wants[s] = _parse_control(packet)
+            return
+        _, aid, flags, _ = _HEAD.unpack_from(packet)
+        for c in self._clients:
+            own, filters = self._wants.get(c, (True, None))
+            if (c is s and not own) or not _wants(filters, aid, flags):
+                continue
+            data = packet if c is not s else packet[:13] + b"\x01" + packet[14:]
+            try:  # a client that does not read loses frames (an rx overflow)
+                c.send(data, socket.MSG_DONTWAIT)
+            except OSError:
+                self.dropped += 1
 
     def close(self) -> None:
         self._stop = True
         os.write(self._wake_w, b"x")
-        self._thread.join(2.0)
+        if self._thread is not None:
+            self._thread.join(2.0)
         for c in self._clients:
             c.close()
+        self._clients = []
         self._server.close()
         os.close(self._wake_r)
         os.close(self._wake_w)
@@ -104,9 +190,11 @@ class IpcBus(BusABC):
         preserve_timestamps: bool = False,
         **kwargs,
     ):
+        self._sock = None
+        self._hub_filters = None
+        self.receive_own_messages = receive_own_messages
         super().__init__(channel=channel, **kwargs)
         self.channel_info = f"hasta_ipc {channel}"
-        self.receive_own_messages = receive_own_messages
         self.preserve_timestamps = preserve_timestamps
         self._hub_gone = False
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -120,6 +208,19 @@ class IpcBus(BusABC):
                     self._sock.close()
                     raise CanOperationError(f"no hasta_ipc hub at {channel}: {exc}") from None
                 time.sleep(0.01)
+        self._tell_hub()
+
+    def _apply_filters(self, filters) -> None:
+        self._hub_filters = filters
+        if self._sock is not None:
+            self._tell_hub()
+
+    def _tell_hub(self) -> None:
+        """The control packet (module docstring): own frames or not, the filters."""
+        try:
+            self._sock.send(_control_packet(self.receive_own_messages, self._hub_filters))
+        except OSError as exc:
+            raise CanOperationError(f"hasta_ipc send failed: {exc}") from None
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -155,7 +256,7 @@ class IpcBus(BusABC):
                 return None, False
             if self._hub_gone:
                 return None, False
-            packet = self._sock.recv(128)
+            packet = self._sock.recv(_PACKET_MAX)
             if not packet:
                 self._hub_gone = True
                 raise CanOperationError("the hasta_ipc hub closed")

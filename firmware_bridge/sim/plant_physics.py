@@ -267,7 +267,8 @@ class PlantPhysics:
             _, z, contact, comp = self._hanging
         else:
             pl = self._plant
-            z, contact, comp = pl.z, pl.contact, pl.leg_compression_m
+            z = pl.z  # one evaluation of the phase (Plant.leg_compression_m would redo it)
+            contact, comp = pl.contact, pl.params.robot.l - (z[0] - z[2])
         return PhysicsState(
             t=self._t,
             x_b=float(z[0]),

@@ -257,6 +257,7 @@ class SimRobot:
         self._drop_draw = False
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
+        self._pump = None
         self._stop = threading.Event()
         self.error: BaseException | None = None
         self.realtime = False
@@ -455,16 +456,22 @@ class SimRobot:
                     getattr(self, spec.node).reboot(t)
 
     # ------------------------------------------------------------------ real time
-    def start(self) -> None:
+    def start(self, *, pump=None) -> None:
         """Run on the wall clock from a thread (tick ``k`` at ``start + k * tick_s``), the
         physics from another (:class:`ThreadedPhysics`). The interpreter's thread switch
         interval is lowered to 0.2 ms meanwhile, so that no thread holds the others (the bus,
-        the controller) for the default 5 ms."""
+        the controller) for the default 5 ms.
+
+        ``pump``: the bus's relay when this thread is to run it
+        (:meth:`firmware_bridge.sim.ipcbus.IpcHub.pump` of a hub made with ``thread=False``):
+        the loop then waits for frames in ``pump(timeout_s)`` and calls ``pump(0)`` after
+        each of its own sends, so a command and its reply cross no other thread."""
         import sys
 
         if self._thread is not None:
             raise RuntimeError("the simulated robot is already running")
         self._stop.clear()
+        self._pump = pump
         self.realtime = True
         if not isinstance(self.physics, ThreadedPhysics):
             self.physics = ThreadedPhysics(self.physics)
@@ -479,11 +486,13 @@ class SimRobot:
         wall0 = time.monotonic()
         k = 0
         try:
+            pump = self._pump
             while not self._stop.is_set():
                 k += 1
                 due = wall0 + k * tick
                 while True:
-                    self.service()
+                    if self.service() and pump is not None:
+                        pump(0.0)  # the replies out now
                     left = due - time.monotonic()
                     if left <= 0 or self._stop.is_set():
                         break
@@ -491,12 +500,16 @@ class SimRobot:
                     if self._wait_frame(min(left, tick)):
                         continue
                 self.tick(t_sim0 + k * tick)
+                if pump is not None:
+                    pump(0.0)
         except BaseException as exc:  # noqa: BLE001 - reported to the owner
             self.error = exc
 
     def _wait_frame(self, timeout: float) -> bool:
         import select
 
+        if self._pump is not None:
+            return self._pump(timeout) > 0
         try:
             ready, _, _ = select.select([self.bus.fileno()], [], [], timeout)
         except (OSError, ValueError, NotImplementedError):

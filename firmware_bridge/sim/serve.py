@@ -18,6 +18,7 @@ another process reaches it with ``interface="hasta_ipc", channel=<socket>`` (``h
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -65,12 +66,19 @@ def main(argv=None) -> int:
         physics = PlantPhysics(hp, physics=args.physics, switches=switches)
     rkw = {"seed": args.seed, "k_l0": args.k_l, "compression_noise_m": args.noise}
     cfg = RobotConfig.ideal(**rkw) if args.ideal else RobotConfig(**rkw)
-    hub = IpcHub(args.socket)
+    hub = IpcHub(args.socket, thread=False)  # relayed by the robot's loop (SimRobot.start)
     robot = SimRobot(physics, args.socket, config=cfg, interface="hasta_ipc")
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
-    robot.start()
+    # Real time: nothing may stall the robot's threads once it runs. The DBC is loaded now (not
+    # at the first Pico sample: ~80 ms), and what exists so far (the imports, the plant, the
+    # DBC: ~50k objects) is moved out of the cyclic collector's reach, whose full collections
+    # over it held the interpreter for 10-20 ms (a missed 5 ms moteus reply).
+    robot.protocol.db  # noqa: B018 - loads the DBC
+    gc.collect()
+    gc.freeze()
+    robot.start(pump=hub.pump)
     print("READY", flush=True)
     done.wait(args.seconds)
     robot.close()
