@@ -45,7 +45,7 @@ import numpy as np
 from hasta_ctrl.model import PARAM_NAMES, hopper_model
 from hasta_ctrl.params import ParamBatch
 from hasta_ctrl.sim.events import first_crossing
-from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis
+from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis, _modal_sum
 from hasta_ctrl.sim.simulate import PHASE_START_TOL, SimOptions, release_state
 
 __all__ = ["SECTION_NAMES", "HopMap", "Hop", "Apex"]
@@ -230,9 +230,12 @@ class HopMap:
         return np.einsum("nij,nj->ni", A, z) + b
 
     def _operators(self):
-        """Per distinct basis, the flows' pieces as real arrays: ``e^{A s} = C0 + s C1 + sum_i
-        (Re e^{lam_i s} R_i - Im e^{lam_i s} I_i)`` with ``R_i + j I_i`` the outer product of
-        eigenvector ``i`` and row ``i`` of the inverse (folded conjugate pairs)."""
+        """Per distinct basis, the flows' pieces as real arrays, stacked for one contraction:
+        ``e^{A s} = sum_k c_k(s) O_k`` with ``O = [C0, C1, R_1..R_m, I_1..I_m]`` (flight) or
+        ``[R_1..R_m, I_1..I_m]`` (stance), ``c = [1, s, Re e^{lam_i s}, -Im e^{lam_i s}]`` (flight)
+        or ``[Re e^{lam_i s}, -Im e^{lam_i s}]``; ``C0 + s C1`` is the centre of mass's flow and
+        ``R_i + j I_i`` the outer product of eigenvector ``i`` and row ``i`` of the inverse (folded
+        conjugate pairs). Each operator is ``(distinct, terms, 16)`` (row-major ``4 x 4``)."""
         if getattr(self, "_ops", None) is None:
             fb, sb = self.flight, self.stance
             T, Tinv = fb.T, fb.Tinv
@@ -242,24 +245,31 @@ class HopMap:
             VinvT = fb.Vinv_rel @ T[:, 2:, :].astype(complex)  # (n, m, 4)
             Of = fb.W.transpose(0, 2, 1)[:, :, :, None] * VinvT[:, :, None, :]  # (n, m, 4, 4)
             Os = sb.V.transpose(0, 2, 1)[:, :, :, None] * sb.Vinv[:, :, None, :]
+            flight = np.concatenate([C0[:, None], C1[:, None], Of.real, Of.imag], axis=1)
+            stance = np.concatenate([Os.real, Os.imag], axis=1)
             self._ops = {
-                "f0": C0, "f1": C1, "fr": Of.real.copy(), "fi": Of.imag.copy(),
-                "sr": Os.real.copy(), "si": Os.imag.copy(),
-            }  # fmt: skip
+                "flight": np.ascontiguousarray(flight.reshape(len(flight), -1, 16)),
+                "stance": np.ascontiguousarray(stance.reshape(len(stance), -1, 16)),
+            }
         return self._ops
 
     def flight_flow(self, idx: np.ndarray, s: np.ndarray) -> np.ndarray:
         """``dz(s)/dz0 = e^{A_f s} = T^-1 blockdiag([[1, s], [0, 1]], e^{A_rel s}) T`` (n, 4, 4)."""
-        ops, k = self._operators(), self.fu[idx]
+        return self._flight_rows(idx, s, slice(None)).reshape(-1, 4, 4)
+
+    def _flight_rows(self, idx, s, rows):
+        """Rows ``rows`` (a slice of the 16 row-major entries) of :meth:`flight_flow`."""
+        k = self.fu[idx]
         e = np.exp(self.flight.lam[k] * s[:, None])
-        out = ops["f0"][k] + s[:, None, None] * ops["f1"][k]
-        return out + _modes(e, ops["fr"][k], ops["fi"][k])
+        c = np.concatenate([np.ones((s.size, 1)), s[:, None], e.real, -e.imag], axis=1)
+        return np.einsum("nk,nkj->nj", c, self._operators()["flight"][k, :, rows])
 
     def stance_flow(self, idx: np.ndarray, s: np.ndarray) -> np.ndarray:
         """``dz(s)/dz0 = e^{A_s s} = Re(V diag(e^{lam s}) V^-1)`` ``(n, 4, 4)``."""
-        ops, k = self._operators(), self.su[idx]
+        k = self.su[idx]
         e = np.exp(self.stance.lam[k] * s[:, None])
-        return _modes(e, ops["sr"][k], ops["si"][k])
+        c = np.concatenate([e.real, -e.imag], axis=1)
+        return np.einsum("nk,nkj->nj", c, self._operators()["stance"][k]).reshape(-1, 4, 4)
 
     def saltation_touchdown(self, idx, z_td):
         """``S_td = I + (f_s - f_f) w_td^T / (w_td^T f_f)`` at the touchdown states."""
@@ -347,11 +357,15 @@ class HopMap:
         if not gradient:
             return Apex(apex, t_best, stuck)
         idx = hop.idx
-        d_z0 = self.flight_flow(idx, t_best)[:, 0, :]
+        d_z0 = self._flight_rows(idx, t_best, slice(0, 4))  # row 0 of the flow (x_b)
         # At the touchdown end the apex moves with the touchdown time: + v_b dT_f.
         f_f = self.vector_field("flight", idx, hop.z_td)
         w = self.terms["touchdown_w"][idx]
-        dT_dz0 = -(w[:, None, :] @ self.flight_flow(idx, T))[:, 0, :] / (w * f_f).sum(1)[:, None]
+        if hop.dT_f is not None:  # the hop's Jacobian already has the touchdown time's gradient
+            dT_dz0 = hop.dT_f
+        else:
+            dT_dz0 = -np.einsum("ni,nij->nj", w, self.flight_flow(idx, T))
+            dT_dz0 = dT_dz0 / (w * f_f).sum(1)[:, None]
         end_flag = (t_best == T) & (T > 0)
         d_z0 = d_z0 + np.where(end_flag, f_f[:, 0], 0.0)[:, None] * dT_dz0
         d_theta = self._apex_theta(hop, t_best, end_flag) if theta else None
@@ -513,14 +527,6 @@ def _batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def _modes(e: np.ndarray, R: np.ndarray, I: np.ndarray) -> np.ndarray:  # noqa: E741
-    """``sum_i Re(e_i (R_i + j I_i))`` for ``e`` ``(n, m)``, ``R, I`` ``(n, m, 4, 4)``."""
-    out = e[:, 0, None, None].real * R[:, 0] - e[:, 0, None, None].imag * I[:, 0]
-    for i in range(1, e.shape[1]):
-        out = out + e[:, i, None, None].real * R[:, i] - e[:, i, None, None].imag * I[:, i]
-    return out
-
-
 def _distinct(*arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rows shared by runs, compared byte for byte over ``arrays`` (each ``(N, ...)``): returns
     ``(inverse, first)`` with ``first`` the first run of each distinct row and ``inverse`` the
@@ -533,8 +539,17 @@ def _distinct(*arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _start_error(phase: Phase, z0: np.ndarray) -> np.ndarray:
-    """Runs whose closed-form phase does not reproduce its start state (the simulator's check)."""
-    err = np.abs(phase.state(np.zeros(len(z0))) - z0)
+    """Runs whose closed-form phase does not reproduce its start state (the simulator's check).
+
+    ``phase.state(0) = P0 + 0 (P1 + 0 P2) + Re sum_i C_i e^{lam_i 0}`` is formed without the
+    exponentials: ``e^{lam 0} = 1 + 0j`` exactly where ``lam`` is finite, so each term is
+    ``Re C_i - 0 Im C_i`` (summed in the same order: the same number up to the sign of a zero,
+    and not finite exactly where the exponential form is not)."""
+    P, C, lam = phase.P, phase.C, phase.lam
+    zero = (lam.real * 0.0 + lam.imag * 0.0).sum(axis=1)  # NaN where a mode is not finite
+    state = P[:, :, 0] + 0.0 * (P[:, :, 1] + 0.0 * P[:, :, 2])
+    state = state + _modal_sum(C.real - C.imag * 0.0) + zero[:, None]
+    err = np.abs(state - z0)
     return ~(err <= PHASE_START_TOL + 1e-12 * np.abs(z0)).all(axis=1)
 
 

@@ -151,12 +151,13 @@ class Orbits:
         data["status"] = self.status
         for k in ("m_b", "m_t", "l", "g", "h0"):
             data[k] = p[k]
-        data["cycle_apexes_m"] = _joined(self.cycle_apexes)
+        memo: dict = {}  # an ok run's cycle and orbit share their apex: formatted once
+        data["cycle_apexes_m"] = _joined(self.cycle_apexes, memo)
         data["reason"] = self.reason
         data.update(
             orbit=self.orbit,
             orbit_period=self.orbit_period,
-            orbit_cycle_apexes_m=_joined(self.orbit_cycle_apexes),
+            orbit_cycle_apexes_m=_joined(self.orbit_cycle_apexes, memo),
             orbit_mu_abs_max=self.orbit_mu_abs_max,
             fixed_point_apex_m=self.fixed_point_apex_m,
             fixed_point_x_t_m=self.u[:, 0],
@@ -177,9 +178,21 @@ class Orbits:
         return pd.DataFrame(data)
 
 
-def _joined(cycles) -> list[str]:
-    """``;``-joined apexes per run (the simulation's ``cycle_apexes_m`` format)."""
-    return [";".join(f"{a:.12g}" for a in c) for c in cycles]
+def _joined(cycles, memo: dict | None = None) -> list[str]:
+    """``;``-joined apexes per run (the simulation's ``cycle_apexes_m`` format, ``.12g``);
+    ``memo`` maps apexes already formatted (by value: ``0.0`` and ``-0.0`` are never memoized,
+    NaN never matches) to their text."""
+    memo = {} if memo is None else memo
+
+    def text(a):
+        s = memo.get(a)
+        if s is None:
+            s = f"{a:.12g}"
+            if a != 0.0:
+                memo[a] = s
+        return s
+
+    return [text(c[0]) if len(c) == 1 else ";".join(map(text, c)) for c in cycles]
 
 
 def _power(m: HopMap, idx: np.ndarray, u: np.ndarray, k: int, jacobian: bool = True):
@@ -312,10 +325,13 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
     done_hops = 0
     while pending.size and done_hops < horizon[pending].max():
         J, g, a0 = jac[pending], grad[pending], apex_star[pending]
+        J0, J1, J2 = (np.ascontiguousarray(J[:, :, c]) for c in range(3))  # columns of DP
+        g0, g1, g2 = g[:, 0], g[:, 1], g[:, 2]
         block_apex = np.empty((pending.size, block))
         for j in range(block):
-            block_apex[:, j] = a0 + g[:, 0] * e[:, 0] + g[:, 1] * e[:, 1] + g[:, 2] * e[:, 2]
-            e = (J @ e[:, :, None])[:, :, 0]
+            e0, e1, e2 = e[:, 0, None], e[:, 1, None], e[:, 2, None]
+            block_apex[:, j] = a0 + g0 * e0[:, 0] + g1 * e1[:, 0] + g2 * e2[:, 0]
+            e = J0 * e0 + J1 * e1 + J2 * e2  # DP e
         seq = np.concatenate([tail, block_apex], axis=1)
         if seq.shape[1] >= nc:
             width = seq.shape[1] - nc + 1  # windows seq[:, w : w + nc]
