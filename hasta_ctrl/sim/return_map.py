@@ -154,6 +154,9 @@ class HopMap:
         self.ok = f_ok & s_ok
         self.reason = np.where(f_ok, self.stance.reason[su], self.flight.reason[fu])
         self._dterms = None
+        # Each hop's starting outcome per run (gathered per hop): a run without modes fails.
+        self._code0 = np.where(self.ok, 0, _NUMERICAL).astype(np.int8)
+        self._reason0 = np.where(self.ok, "", self.reason).astype(object)
 
     def __len__(self) -> int:
         return len(self.params)
@@ -194,8 +197,8 @@ class HopMap:
         o, t = self.options, self.terms
         n = idx.size
         zeros = np.zeros(n)
-        code = np.where(self.ok[idx], 0, _NUMERICAL).astype(np.int8)
-        reason = np.where(self.ok[idx], "", self.reason[idx]).astype(object)
+        code = self._code0[idx]
+        reason = self._reason0[idx]
 
         def fail(mask, why):
             mask = mask & (code == 0)
@@ -530,12 +533,22 @@ def _batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
 def _distinct(*arrays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rows shared by runs, compared byte for byte over ``arrays`` (each ``(N, ...)``): returns
     ``(inverse, first)`` with ``first`` the first run of each distinct row and ``inverse`` the
-    distinct row of every run."""
+    distinct row of every run. Rows are grouped by a 64-bit hash of their bytes, then checked
+    byte for byte (on a collision, by sorting the rows' bytes)."""
     n = len(arrays[0])
     key = np.ascontiguousarray(np.column_stack([np.reshape(a, (n, -1)) for a in arrays]))
-    rows = key.view(np.dtype((np.void, key.dtype.itemsize * key.shape[1])))[:, 0]
-    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
-    return inverse.reshape(n), first
+    words = key.view(np.uint64)
+    h = np.full(n, 0xCBF29CE484222325, dtype=np.uint64)
+    for j in range(words.shape[1]):  # FNV-style mix, wrapping
+        h = (h ^ words[:, j]) * np.uint64(0x100000001B3)
+        h ^= h >> np.uint64(29)
+    _, first, inverse = np.unique(h, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(n)
+    if not np.array_equal(words[first][inverse], words):
+        rows = key.view(np.dtype((np.void, key.dtype.itemsize * key.shape[1])))[:, 0]
+        _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+        inverse = inverse.reshape(n)
+    return inverse, first
 
 
 def _start_error(phase: Phase, z0: np.ndarray) -> np.ndarray:

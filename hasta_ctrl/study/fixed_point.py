@@ -30,6 +30,7 @@ its last ten apexes, within ``apex_tol_m`` of it); ``apex_std_m`` is 0 (an orbit
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from itertools import chain
 
 import numpy as np
 
@@ -179,20 +180,26 @@ class Orbits:
 
 
 def _joined(cycles, memo: dict | None = None) -> list[str]:
-    """``;``-joined apexes per run (the simulation's ``cycle_apexes_m`` format, ``.12g``);
-    ``memo`` maps apexes already formatted (by value: ``0.0`` and ``-0.0`` are never memoized,
-    NaN never matches) to their text."""
-    memo = {} if memo is None else memo
-
-    def text(a):
-        s = memo.get(a)
-        if s is None:
-            s = f"{a:.12g}"
-            if a != 0.0:
-                memo[a] = s
-        return s
-
-    return [text(c[0]) if len(c) == 1 else ";".join(map(text, c)) for c in cycles]
+    """``;``-joined apexes per run (the simulation's ``cycle_apexes_m`` format, ``.12g``).
+    ``memo`` (filled here) maps apexes already formatted to their text: an ok run's cycle and
+    its orbit's are the same apex (zeros, whose sign a key would lose, are not kept)."""
+    lens = [len(c) for c in cycles]
+    flat = np.fromiter(chain.from_iterable(cycles), float, sum(lens)).tolist()
+    fmt = "{:.12g}".format
+    if memo is None:
+        texts = list(map(fmt, flat))
+    else:
+        get = memo.get
+        texts = [get(a) or fmt(a) for a in flat]
+        memo.update(zip(flat, texts, strict=True))
+        memo.pop(0.0, None)  # 0.0 and -0.0 are one key
+    if len(texts) == len(lens) and all(n == 1 for n in lens):
+        return texts
+    out, i = [], 0
+    for n in lens:
+        out.append(texts[i] if n == 1 else ";".join(texts[i : i + n]))
+        i += n
+    return out
 
 
 def _power(m: HopMap, idx: np.ndarray, u: np.ndarray, k: int, jacobian: bool = True):
@@ -320,31 +327,31 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
     horizon = H - hop_w  # predicted hops available per run
     early[horizon < nc] = True
     pending = np.flatnonzero(horizon >= nc)
-    e = e_w[pending].copy()
-    tail = np.empty((pending.size, 0))  # the last nc - 1 predicted apexes
+    # Runs along the last axis (contiguous rows): e[i] is component i of every pending run.
+    e = np.ascontiguousarray(e_w[pending].T)
+    tail = np.empty((0, pending.size))  # the last nc - 1 predicted apexes
     done_hops = 0
     while pending.size and done_hops < horizon[pending].max():
-        J, g, a0 = jac[pending], grad[pending], apex_star[pending]
-        J0, J1, J2 = (np.ascontiguousarray(J[:, :, c]) for c in range(3))  # columns of DP
-        g0, g1, g2 = g[:, 0], g[:, 1], g[:, 2]
-        block_apex = np.empty((pending.size, block))
+        J = np.ascontiguousarray(jac[pending].transpose(2, 1, 0))  # J[c, i] = DP_ic per run
+        g, a0 = np.ascontiguousarray(grad[pending].T), apex_star[pending]
+        block_apex = np.empty((block, pending.size))
         for j in range(block):
-            e0, e1, e2 = e[:, 0, None], e[:, 1, None], e[:, 2, None]
-            block_apex[:, j] = a0 + g0 * e0[:, 0] + g1 * e1[:, 0] + g2 * e2[:, 0]
-            e = J0 * e0 + J1 * e1 + J2 * e2  # DP e
-        seq = np.concatenate([tail, block_apex], axis=1)
-        if seq.shape[1] >= nc:
-            width = seq.shape[1] - nc + 1  # windows seq[:, w : w + nc]
-            hi, lo = seq[:, :width].copy(), seq[:, :width].copy()
+            e0, e1, e2 = e
+            block_apex[j] = a0 + g[0] * e0 + g[1] * e1 + g[2] * e2
+            e = J[0] * e0 + J[1] * e1 + J[2] * e2  # DP e
+        seq = np.concatenate([tail, block_apex], axis=0)
+        if seq.shape[0] >= nc:
+            width = seq.shape[0] - nc + 1  # windows seq[w : w + nc]
+            hi, lo = seq[:width].copy(), seq[:width].copy()
             for shift in range(1, nc):
-                np.maximum(hi, seq[:, shift : shift + width], out=hi)
-                np.minimum(lo, seq[:, shift : shift + width], out=lo)
+                np.maximum(hi, seq[shift : shift + width], out=hi)
+                np.minimum(lo, seq[shift : shift + width], out=lo)
             settled = (hi - lo) <= options.apex_tol_m
             # Window w ends at predicted hop done_hops - tail + w + nc (1-based).
-            end = done_hops - tail.shape[1] + np.arange(settled.shape[1]) + nc
-            settled &= end[None, :] <= horizon[pending][:, None]
-            hit = settled.any(axis=1)
-            first = settled.argmax(axis=1)
+            end = done_hops - tail.shape[0] + np.arange(settled.shape[0]) + nc
+            settled &= end[:, None] <= horizon[pending][None, :]
+            hit = settled.any(axis=0)
+            first = settled.argmax(axis=0)
             runs = pending[hit]
             K[runs] = hop_w[runs] + end[first[hit]]
             early[runs] = end[first[hit]] == nc
@@ -353,8 +360,8 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
             keep = np.ones(pending.size, dtype=bool)
         done_hops += block
         keep &= done_hops < horizon[pending]
-        pending, e = pending[keep], e[keep]
-        tail = seq[keep, -(nc - 1) :]
+        pending, e = pending[keep], e[:, keep]
+        tail = seq[-(nc - 1) :, keep]
     return K, early
 
 
