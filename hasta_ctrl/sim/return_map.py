@@ -93,6 +93,28 @@ class Hop:
         """The simulator's status of each run's hop (``""`` when it completed)."""
         return HOP_STATUSES[self.code]
 
+    @staticmethod
+    def concat(hops: list[Hop]) -> Hop:
+        """The hops of one map's runs, one after the other (as one evaluation)."""
+        if len(hops) == 1:
+            return hops[0]
+
+        def cat(name):
+            parts = [getattr(h, name) for h in hops]
+            return None if any(p is None for p in parts) else np.concatenate(parts)
+
+        def phases(name):
+            ph = [getattr(h, name) for h in hops]
+            return Phase(*(np.concatenate([getattr(p, k) for p in ph]) for k in ("P", "C", "lam")))
+
+        arrays = ("idx", "z0", "z_td", "z_lo", "T_f", "T_s", "code", "reason")
+        return Hop(
+            *(cat(k) for k in arrays),
+            phases("flight"),
+            phases("stance"),
+            *(cat(k) for k in ("jac", "dT_f", "dT_s")),
+        )
+
     def take(self, sel) -> Hop:
         """The hop of a subset of its runs (a mask or indices into this hop)."""
         return Hop(

@@ -594,6 +594,14 @@ def _orbit_at(m: HopMap, todo: np.ndarray, last: list) -> dict:
     ``delta``), apex and phase durations first-order corrected by ``delta`` (exact to rounding).
     Only runs whose apex is sound are returned."""
     parts = []
+    if len(last) > 1:  # one evaluation of the apexes for all Newton iterations
+        last = [
+            (
+                np.concatenate([r for r, _, _ in last]),
+                Hop.concat([h for _, h, _ in last]),
+                np.concatenate([d for _, _, d in last]),
+            )
+        ]
     for runs, h, delta in last:
         ap = m.apex(h, gradient=True)
         good = ~ap.stuck & np.isfinite(ap.apex_m)
