@@ -11,7 +11,7 @@ from hasta_ctrl.model import PARAM_NAMES
 from hasta_ctrl.params import RUN_FIELDS, HopParams, ParamBatch
 from hasta_ctrl.sim.return_map import HopMap
 from hasta_ctrl.sim.simulate import SimOptions, simulate
-from hasta_ctrl.study.fixed_point import FixedPointOptions, find_orbits
+from hasta_ctrl.study.fixed_point import FixedPointOptions, _joined, find_orbits
 from hasta_ctrl.study.sweep import grid_batch
 
 #: Found with a random search (random_params(7, 400)): settles slowly (mu = 0.72), settles
@@ -164,3 +164,15 @@ def test_options_are_validated():
         find_orbits(_batch(MODEL_MD_CASE), SimOptions(fixed_hops=3))
     with pytest.raises(ValueError, match="paper's guards"):
         find_orbits(_batch(MODEL_MD_CASE), SimOptions(robot_guards=True))
+
+
+def test_cycle_texts_are_the_simulations_format():
+    """``cycle_apexes_m`` texts (formatted once, shared between columns) are ``.12g`` joins."""
+    cycles = [[], [np.float64(0.123456789012345)], [0.0], [-0.0], [np.nan], [0.1, -0.0, np.inf]]
+    cycles += [[np.float64(a)] for a in np.random.default_rng(5).random(50)]
+    want = [";".join(f"{a:.12g}" for a in c) for c in cycles]
+    memo: dict = {}
+    assert _joined(cycles) == want
+    assert _joined(cycles, memo) == want
+    assert _joined(cycles[::-1], memo) == want[::-1]  # from the memo
+    assert _joined([[-0.0], [0.0]], memo) == ["-0", "0"]

@@ -7,9 +7,11 @@ from conftest import MODEL_MD_CASE, random_params
 
 from hasta_ctrl.model import PARAM_NAMES
 from hasta_ctrl.params import RUN_FIELDS, HopParams, ParamBatch
+from hasta_ctrl.sim.modal import Phase
 from hasta_ctrl.sim.reference import _Phases
-from hasta_ctrl.sim.return_map import HopMap
+from hasta_ctrl.sim.return_map import Hop, HopMap, _distinct, _start_error
 from hasta_ctrl.sim.simulate import SimOptions, simulate
+from hasta_ctrl.sim.simulate import _start_error as simulator_start_error
 
 PERIOD_TWO = dict(k_l=7058.975333, d_l=18.047263, E_in=1.441407, k_g=3968.719021, d_g=53.065798)
 #: Central differences: step per section coordinate (x_t [m], v_b, v_t [m/s]).
@@ -216,3 +218,59 @@ def test_map_and_jacobian_agree_with_the_reference(section):
 def test_robot_guards_are_refused():
     with pytest.raises(ValueError, match="paper's guards"):
         HopMap(_runs(), SimOptions(robot_guards=True))
+
+
+def test_start_check_is_the_simulators_on_corrupted_phases(section):
+    """The start check without exponentials flags exactly the runs the simulator's check (the
+    exponential form at s = 0) flags, also where a coefficient or mode is not finite."""
+    _, m, idx, u = section
+    h = m.hop(idx, m.embed(idx, u))
+    rng = np.random.default_rng(3)
+    for phase, z0 in ((h.flight, h.z0), (h.stance, h.z_td)):
+        assert not simulator_start_error(phase, z0).any()
+        for bad in (np.nan, np.inf, -np.inf, 1e300, -0.0):
+            for where in ("P", "C_re", "C_im", "lam", "z0"):
+                P, C, lam, z = phase.P.copy(), phase.C.copy(), phase.lam.copy(), z0.copy()
+                runs = rng.choice(len(z), 3, replace=False)
+                i, j = rng.integers(4), rng.integers(C.shape[2])
+                if where == "P":
+                    P[runs, i, rng.integers(3)] = bad
+                elif where == "C_re":
+                    C[runs, i, j] = bad + 1j * C[runs, i, j].imag
+                elif where == "C_im":
+                    C[runs, i, j] = C[runs, i, j].real + 1j * bad
+                elif where == "lam":
+                    lam[runs, j] = bad
+                else:
+                    z[runs, i] = bad
+                with np.errstate(all="ignore"):
+                    got = _start_error(Phase(P=P, C=C, lam=lam), z)
+                    want = simulator_start_error(Phase(P=P, C=C, lam=lam), z)
+                np.testing.assert_array_equal(got, want, err_msg=f"{where} = {bad}")
+
+
+def test_distinct_rows_are_grouped_byte_for_byte():
+    rng = np.random.default_rng(4)
+    base = rng.standard_normal((7, 3, 2))
+    base[1, 0, 0], base[2, 0, 0] = 0.0, -0.0  # different bytes: different rows
+    base[3, 1, 1] = np.nan
+    pick = rng.integers(0, 7, 200)
+    rows, extra = base[pick], np.arange(7.0)[pick]
+    inverse, first = _distinct(rows, extra)
+    assert len(first) == len(np.unique(pick))
+    np.testing.assert_array_equal(pick[first][inverse], pick)  # same class, same row
+    assert all(first[c] == np.flatnonzero(inverse == c)[0] for c in range(len(first)))
+
+
+def test_concatenated_hops_are_the_hops_evaluated_together(section):
+    _, m, idx, u = section
+    z0 = m.embed(idx, u)
+    whole = m.hop(idx, z0, jacobian=True)
+    parts = Hop.concat(
+        [m.hop(idx[:3], z0[:3], jacobian=True), m.hop(idx[3:], z0[3:], jacobian=True)]
+    )
+    for name in ("idx", "z_lo", "T_f", "T_s", "jac", "dT_f", "dT_s"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))
+    np.testing.assert_array_equal(
+        m.apex(parts, gradient=True).d_z0, m.apex(whole, gradient=True).d_z0
+    )
