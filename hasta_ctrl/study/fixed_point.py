@@ -30,6 +30,7 @@ its last ten apexes, within ``apex_tol_m`` of it); ``apex_std_m`` is 0 (an orbit
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from itertools import chain
 
 import numpy as np
 
@@ -151,12 +152,13 @@ class Orbits:
         data["status"] = self.status
         for k in ("m_b", "m_t", "l", "g", "h0"):
             data[k] = p[k]
-        data["cycle_apexes_m"] = _joined(self.cycle_apexes)
+        memo: dict = {}  # an ok run's cycle and orbit share their apex: formatted once
+        data["cycle_apexes_m"] = _joined(self.cycle_apexes, memo)
         data["reason"] = self.reason
         data.update(
             orbit=self.orbit,
             orbit_period=self.orbit_period,
-            orbit_cycle_apexes_m=_joined(self.orbit_cycle_apexes),
+            orbit_cycle_apexes_m=_joined(self.orbit_cycle_apexes, memo),
             orbit_mu_abs_max=self.orbit_mu_abs_max,
             fixed_point_apex_m=self.fixed_point_apex_m,
             fixed_point_x_t_m=self.u[:, 0],
@@ -177,9 +179,27 @@ class Orbits:
         return pd.DataFrame(data)
 
 
-def _joined(cycles) -> list[str]:
-    """``;``-joined apexes per run (the simulation's ``cycle_apexes_m`` format)."""
-    return [";".join(f"{a:.12g}" for a in c) for c in cycles]
+def _joined(cycles, memo: dict | None = None) -> list[str]:
+    """``;``-joined apexes per run (the simulation's ``cycle_apexes_m`` format, ``.12g``).
+    ``memo`` (filled here) maps apexes already formatted to their text: an ok run's cycle and
+    its orbit's are the same apex (zeros, whose sign a key would lose, are not kept)."""
+    lens = [len(c) for c in cycles]
+    flat = np.fromiter(chain.from_iterable(cycles), float, sum(lens)).tolist()
+    fmt = "{:.12g}".format
+    if memo is None:
+        texts = list(map(fmt, flat))
+    else:
+        get = memo.get
+        texts = [get(a) or fmt(a) for a in flat]
+        memo.update(zip(flat, texts, strict=True))
+        memo.pop(0.0, None)  # 0.0 and -0.0 are one key
+    if len(texts) == len(lens) and all(n == 1 for n in lens):
+        return texts
+    out, i = [], 0
+    for n in lens:
+        out.append(texts[i] if n == 1 else ";".join(texts[i : i + n]))
+        i += n
+    return out
 
 
 def _power(m: HopMap, idx: np.ndarray, u: np.ndarray, k: int, jacobian: bool = True):
@@ -307,28 +327,31 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
     horizon = H - hop_w  # predicted hops available per run
     early[horizon < nc] = True
     pending = np.flatnonzero(horizon >= nc)
-    e = e_w[pending].copy()
-    tail = np.empty((pending.size, 0))  # the last nc - 1 predicted apexes
+    # Runs along the last axis (contiguous rows): e[i] is component i of every pending run.
+    e = np.ascontiguousarray(e_w[pending].T)
+    tail = np.empty((0, pending.size))  # the last nc - 1 predicted apexes
     done_hops = 0
     while pending.size and done_hops < horizon[pending].max():
-        J, g, a0 = jac[pending], grad[pending], apex_star[pending]
-        block_apex = np.empty((pending.size, block))
+        J = np.ascontiguousarray(jac[pending].transpose(2, 1, 0))  # J[c, i] = DP_ic per run
+        g, a0 = np.ascontiguousarray(grad[pending].T), apex_star[pending]
+        block_apex = np.empty((block, pending.size))
         for j in range(block):
-            block_apex[:, j] = a0 + g[:, 0] * e[:, 0] + g[:, 1] * e[:, 1] + g[:, 2] * e[:, 2]
-            e = (J @ e[:, :, None])[:, :, 0]
-        seq = np.concatenate([tail, block_apex], axis=1)
-        if seq.shape[1] >= nc:
-            width = seq.shape[1] - nc + 1  # windows seq[:, w : w + nc]
-            hi, lo = seq[:, :width].copy(), seq[:, :width].copy()
+            e0, e1, e2 = e
+            block_apex[j] = a0 + g[0] * e0 + g[1] * e1 + g[2] * e2
+            e = J[0] * e0 + J[1] * e1 + J[2] * e2  # DP e
+        seq = np.concatenate([tail, block_apex], axis=0)
+        if seq.shape[0] >= nc:
+            width = seq.shape[0] - nc + 1  # windows seq[w : w + nc]
+            hi, lo = seq[:width].copy(), seq[:width].copy()
             for shift in range(1, nc):
-                np.maximum(hi, seq[:, shift : shift + width], out=hi)
-                np.minimum(lo, seq[:, shift : shift + width], out=lo)
+                np.maximum(hi, seq[shift : shift + width], out=hi)
+                np.minimum(lo, seq[shift : shift + width], out=lo)
             settled = (hi - lo) <= options.apex_tol_m
             # Window w ends at predicted hop done_hops - tail + w + nc (1-based).
-            end = done_hops - tail.shape[1] + np.arange(settled.shape[1]) + nc
-            settled &= end[None, :] <= horizon[pending][:, None]
-            hit = settled.any(axis=1)
-            first = settled.argmax(axis=1)
+            end = done_hops - tail.shape[0] + np.arange(settled.shape[0]) + nc
+            settled &= end[:, None] <= horizon[pending][None, :]
+            hit = settled.any(axis=0)
+            first = settled.argmax(axis=0)
             runs = pending[hit]
             K[runs] = hop_w[runs] + end[first[hit]]
             early[runs] = end[first[hit]] == nc
@@ -337,8 +360,8 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
             keep = np.ones(pending.size, dtype=bool)
         done_hops += block
         keep &= done_hops < horizon[pending]
-        pending, e = pending[keep], e[keep]
-        tail = seq[keep, -(nc - 1) :]
+        pending, e = pending[keep], e[:, keep]
+        tail = seq[-(nc - 1) :, keep]
     return K, early
 
 
@@ -571,6 +594,14 @@ def _orbit_at(m: HopMap, todo: np.ndarray, last: list) -> dict:
     ``delta``), apex and phase durations first-order corrected by ``delta`` (exact to rounding).
     Only runs whose apex is sound are returned."""
     parts = []
+    if len(last) > 1:  # one evaluation of the apexes for all Newton iterations
+        last = [
+            (
+                np.concatenate([r for r, _, _ in last]),
+                Hop.concat([h for _, h, _ in last]),
+                np.concatenate([d for _, _, d in last]),
+            )
+        ]
     for runs, h, delta in last:
         ap = m.apex(h, gradient=True)
         good = ~ap.stuck & np.isfinite(ap.apex_m)
