@@ -379,7 +379,8 @@ class _RobotProcess:
         self.socket = str(self.dir / "bus.sock")
         self.truth = self.dir / "truth.json"
         cmd = [sys.executable, "-m", "firmware_bridge.sim.serve", "--socket", self.socket]
-        cmd += ["--seconds", "1e9", "--physics", spec.physics, "--truth", str(self.truth)]
+        cmd += ["--seconds", "1e9", "--exit-with-parent"]
+        cmd += ["--physics", spec.physics, "--truth", str(self.truth)]
         cmd += ["--k-l", repr(spec.k_l0), "--d-l", repr(spec.d_l), "--E-in", repr(spec.E_in)]
         cmd += ["--ground", f"{spec.ground[0]!r},{spec.ground[1]!r}", "--seed", str(spec.seed)]
         cmd += ["--noise", repr(spec.noise_m)]

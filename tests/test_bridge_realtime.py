@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import can
@@ -249,3 +250,38 @@ def test_ipc_bus_between_processes_keeps_fd_frames(tmp_path):
         a.shutdown()
         b.shutdown()
         hub.close()
+
+
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie (its parent, if gone, may not reap it)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_the_robot_process_ends_when_its_controller_is_killed(tmp_path):
+    """hasta run starts the robot with --exit-with-parent: a controller killed outright (no
+    chance to stop it) must not leave the simulated robot running for ever."""
+    sock = str(tmp_path / "bus.sock")
+    code = (
+        "import subprocess, sys, time\n"
+        "p = subprocess.Popen([sys.executable, '-m', 'firmware_bridge.sim.serve', '--socket', "
+        f"{sock!r}, '--seconds', '1e9', '--exit-with-parent', '--physics', 'playback', "
+        "'--n-hops', '3'], stdout=subprocess.PIPE, text=True)\n"
+        "print(p.stdout.readline().strip(), p.pid, flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        ready, pid = parent.stdout.readline().split()
+        assert ready == "READY" and _running(int(pid))
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 10.0
+    while _running(int(pid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(int(pid))

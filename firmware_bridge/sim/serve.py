@@ -1,6 +1,6 @@
 """Run the simulated robot in its own process, on a ``hasta_ipc`` bus (real time).
 
-    python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 60]
+    python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 60] [--exit-with-parent]
         [--physics robot|paper|playback] [--k-l 4279] [--d-l 35] [--E-in 0.97]
         [--ground 4420,35.2] [--switch-to KG,DG --at-hop N] [--seed 0] [--noise 3e-4]
         [--ideal] [--truth truth.json]
@@ -20,9 +20,24 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import signal
 import sys
 import threading
+
+
+def _wait(done: threading.Event, seconds: float, *, parent: int | None) -> None:
+    """Until ``done`` is set or ``seconds`` have passed; with ``parent``, also until this
+    process's parent is no longer ``parent`` (it died: the process was re-parented), checked
+    every 0.2 s, so a robot whose controller was killed does not run on for ever."""
+    import time
+
+    end = time.monotonic() + seconds
+    while not done.is_set():
+        left = end - time.monotonic()
+        if left <= 0 or (parent is not None and os.getppid() != parent):
+            return
+        done.wait(min(left, 0.2) if parent is not None else left)
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -53,6 +68,11 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=3e-4, help="compression noise sd [m]")
     ap.add_argument("--ideal", action="store_true", help="RobotConfig.ideal (hasta adapt's)")
     ap.add_argument("--truth", help="write the plant's truth here at the end (JSON)")
+    ap.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="end (as on SIGTERM) when the process that started this one is gone",
+    )
     args = ap.parse_args(argv)
     hp = HopParams.from_values(
         k_l=args.k_l, d_l=args.d_l, k_g=args.ground[0], d_g=args.ground[1], E_in=args.E_in
@@ -80,7 +100,7 @@ def main(argv=None) -> int:
     gc.freeze()
     robot.start(pump=hub.pump)
     print("READY", flush=True)
-    done.wait(args.seconds)
+    _wait(done, args.seconds, parent=os.getppid() if args.exit_with_parent else None)
     robot.close()
     hub.close()
     if args.truth and isinstance(physics, PlantPhysics):
