@@ -944,7 +944,7 @@ def simulate_robot(params, options, *, progress=None, on_phase=None, plate_mass_
     :class:`~hasta_ctrl.sim.modal.Phase`). ``plate_mass_kg`` (an array, one per run) replaces
     ``options.plate_mass_kg`` (for studies over the plate mass in one batch).
     """
-    from hasta_ctrl.sim.simulate import BatchResult, _classify_unconverged
+    from hasta_ctrl.sim.simulate import BatchResult, _classify_unconverged, mark_steady
 
     n = len(params)
     H = options.hop_limit
@@ -1017,12 +1017,7 @@ def simulate_robot(params, options, *, progress=None, on_phase=None, plate_mass_
             if jc.size:
                 cols = kc[:, None] + np.arange(-nc + 1, 1)[None, :]
                 window = led.data["apex_m"][jc[:, None], cols]
-                good = np.ptp(window, axis=1) <= options.apex_tol_m
-                g = jc[good]
-                status[g] = "ok"
-                period[g] = 1
-                apex[g] = window[good].mean(axis=1)
-                apex_std[g] = window[good].std(axis=1)
+                mark_steady(jc, window, options, status, period, apex, apex_std)
         full = (k >= H) & (status[jt] == "")
         at_limit[jt[full]] = True
         status[jt[full]] = "limit"

@@ -358,12 +358,7 @@ def _simulate(params: ParamBatch, options: SimOptions, progress, on_phase) -> Ba
         nc = options.n_converge
         if options.fixed_hops is None and k >= nc:
             window = store.data["apex_m"][done_idx, k - nc + 1 : k + 1]
-            conv = np.ptp(window, axis=1) <= options.apex_tol_m
-            ci = done_idx[conv]
-            status[ci] = "ok"
-            period[ci] = 1
-            apex[ci] = window[conv].mean(axis=1)
-            apex_std[ci] = window[conv].std(axis=1)
+            mark_steady(done_idx, window, options, status, period, apex, apex_std)
         active = idx[status[idx] == ""]
         if progress is not None:
             progress(n - active.size)
@@ -502,6 +497,18 @@ def _stack(fns):
         a=np.concatenate([f.a for f in fns]),
         lam=np.concatenate([f.lam for f in fns]),
     )
+
+
+def mark_steady(runs, window, options, status, period, apex, apex_std) -> None:
+    """The steady-state rule (``docs/model.md``): runs whose last ``n_converge`` apexes
+    (``window``, one row per run) agree within ``apex_tol_m`` are ``ok`` with period 1, their
+    steady apex the window's mean and ``apex_std_m`` its standard deviation."""
+    good = np.ptp(window, axis=1) <= options.apex_tol_m
+    g = runs[good]
+    status[g] = "ok"
+    period[g] = 1
+    apex[g] = window[good].mean(axis=1)
+    apex_std[g] = window[good].std(axis=1)
 
 
 def _classify_unconverged(active, apexes, H, options, status, period):
