@@ -394,36 +394,26 @@ def synthetic_log(
         t_s, touch, noisy, comp, hops, switches, status = physics.sampled_run(
             spells, hp, rate_hz=float(rate_hz), noise_m=float(noise_m), seed=seed
         )
-        return SyntheticLog(
-            t_s=t_s,
-            touch=touch,
-            leg_compression_m=noisy,
-            compression_true_m=comp,
-            hops=hops,
-            switch_times_s=switches,
-            status=status,
-            params=hp(spells[0]),
-            noise_m=float(noise_m),
-            rate_hz=float(rate_hz),
-            meta={"physics": "robot", "robot_guards": None},
+        meta = {"physics": "robot", "robot_guards": None}
+    else:
+        z = physics.release_state(hp(spells[0]))
+        t = 0.0
+        segments, hops, switches = [], [], []
+        status = "ok"
+        for i, s in enumerate(spells):
+            if i:
+                switches.append(t)
+            run = physics.run(hp(s), z, t, s.hops)
+            segments += run.segments
+            hops += run.hops
+            z, t, status = run.z_end, run.t_end_s, run.status
+            if status != "ok":
+                break
+        rng = np.random.default_rng(seed)
+        t_s, touch, noisy, comp = sample_segments(
+            segments, l=robot.l, rate_hz=rate_hz, noise_m=noise_m, rng=rng
         )
-    z = physics.release_state(hp(spells[0]))
-    t = 0.0
-    segments, hops, switches = [], [], []
-    status = "ok"
-    for i, s in enumerate(spells):
-        if i:
-            switches.append(t)
-        run = physics.run(hp(s), z, t, s.hops)
-        segments += run.segments
-        hops += run.hops
-        z, t, status = run.z_end, run.t_end_s, run.status
-        if status != "ok":
-            break
-    rng = np.random.default_rng(seed)
-    t_s, touch, noisy, comp = sample_segments(
-        segments, l=robot.l, rate_hz=rate_hz, noise_m=noise_m, rng=rng
-    )
+        meta = {"physics": "paper", "robot_guards": getattr(physics, "robot_guards", None)}
     return SyntheticLog(
         t_s=t_s,
         touch=touch,
@@ -435,5 +425,5 @@ def synthetic_log(
         params=hp(spells[0]),
         noise_m=float(noise_m),
         rate_hz=float(rate_hz),
-        meta={"physics": "paper", "robot_guards": getattr(physics, "robot_guards", None)},
+        meta=meta,
     )
