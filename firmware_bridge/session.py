@@ -26,6 +26,7 @@ from pathlib import Path
 
 from firmware_bridge.backend import BusConfig
 from firmware_bridge.sim.plant_physics import GroundSwitch
+from hasta_ctrl.params import require_number
 
 __all__ = [
     "MANIFEST_SCHEMA",
@@ -62,13 +63,6 @@ HOP_COLUMNS = (
     "d_g_true",
     "est_status",
 )
-
-
-def _positive(name: str, v, *, zero: bool = False) -> None:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ValueError(f"{name} must be a finite number, got {v!r}")
-    if v < 0 or (v == 0 and not zero):
-        raise ValueError(f"{name} must be {'>= 0' if zero else 'positive'}, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -117,12 +111,12 @@ class RunSpec:
         if isinstance(self.hops, bool) or not isinstance(self.hops, int) or self.hops < 1:
             raise ValueError(f"hops must be a positive integer, got {self.hops!r}")
         for name in ("E_in", "k_l0", "noise_m", "h0"):
-            _positive(name, getattr(self, name))
-        _positive("d_l", self.d_l, zero=True)
+            require_number("RunSpec", name, getattr(self, name))
+        require_number("RunSpec", "d_l", self.d_l, allow_zero=True)
         if len(self.ground) != 2:
             raise ValueError(f"ground must be (k_g, d_g), got {self.ground!r}")
         for v in self.ground:
-            _positive("ground", v)
+            require_number("RunSpec", "ground", v)
         if self.switch is not None and self.switch.hop > self.hops:
             raise ValueError(
                 f"the ground switch at hop {self.switch.hop} comes after the last hop ({self.hops})"
@@ -134,7 +128,7 @@ class RunSpec:
         if not settings:
             raise ValueError("the selector needs at least one setting")
         for k in settings:
-            _positive("settings", k)
+            require_number("RunSpec", "settings", k)
         if self.select and not any(abs(self.k_l0 - k) <= 1e-9 * k for k in settings):
             raise ValueError(
                 f"the starting stiffness {self.k_l0:g} N/m must be one of the selector's "
