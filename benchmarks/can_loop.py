@@ -2,30 +2,33 @@
 real physics (the exact plant) and the ground estimator and stiffness selector in the loop.
 
 The headline arrangement is what ``hasta run --backend sim --clock realtime`` does: the
-controller (1 kHz) with the estimator (a worker thread) and the selector (robot physics' apex
-table) in this process; the simulated robot (Pico at 1 kHz, Arduino 50 Hz, ESP32 100 Hz, the
-moteus emulation answering every command, and the plant, robot physics, behind them) in its own
-process (``python -m firmware_bridge.sim.serve``) on a ``hasta_ipc`` bus (a Unix socket), as
-the real boards are not on the Pi. It prints, per arrangement:
+controller (1 kHz) and the selector (the robot physics' apex table) in this process, the
+estimator in a process of its own (``ProcessEstimator``, nice 10), the simulated robot (Pico at
+1 kHz, Arduino 50 Hz, ESP32 100 Hz, the moteus emulation answering every command) in its own
+process (``python -m firmware_bridge.sim.serve``) on a ``hasta_ipc`` bus (a Unix socket), and
+the plant (robot physics) behind it in one more process (``ProcessPhysics``); the control loop
+and the robot's bus thread under ``SCHED_FIFO`` 50, the plant at 49, where the system permits
+it (``--rt-priority``; this machine runs as root). It prints, per arrangement:
 
 - the control period's jitter ``|period - 1 ms|`` (p50, p99, max) and the wake-up lateness;
 - the computation per period and the moteus round trip (wall clock; the motor is exchanged with
   when its command changes and every 4 ms otherwise);
 - the frame rate on the bus (every frame the controller logged, per second);
-- the CPU used by the controller's process (controller, estimator thread, logging) and by the
-  robot's process (over the run, from ``/proc``: not its start-up), in % of one core;
-- any safe-state trip (on a loaded machine a late period or a late reply trips the 5 ms moteus
-  timeout: the run then ends 0.5 s later, as ``hasta run`` does).
+- the CPU used by the controller's process and, beside it, by the robot's process (its bus
+  thread: nodes, moteus emulation, hub; not its start-up) and by the estimator's process, in %
+  of one core over the run;
+- any safe-state trip (a late period or a late reply trips the 5 ms moteus timeout: the run then
+  ends 0.5 s later, as ``hasta run`` does).
 
-Side by side: both timers alone (an empty 1 kHz loop: the machine's scheduling noise floor), the
-controller alone against a robot that plays back a recorded run (phase 1's arrangement: no
-estimator, a physics that costs nothing), and the real-physics arrangement with the paper
-physics and a ground switch (the estimator fits every stance, the selector changes the
-stiffness, the bellows move the plant's leg). The last lines are ``period_jitter_p99_ms``
-(target <= 1 ms), ``frame_rate_hz`` and ``cpu_percent`` (the controller's process) of the
-headline arrangement (robot physics).
+Side by side, in this process one after the other: both timers alone (an empty 1 kHz loop: the
+machine's scheduling noise floor); the controller alone against a robot that plays back a
+recorded run (no estimator, a physics that costs nothing); the headline arrangement with
+ordinary scheduling (``--rt-priority 0``: the baseline); the paper physics with a ground switch
+(the estimator fits every stance, the selector changes the stiffness, the bellows move the
+plant's leg); and the headline. The last lines are ``period_jitter_p99_ms`` (target <= 1 ms),
+``frame_rate_hz`` and ``cpu_percent`` (the controller's process) of the headline.
 
-    python benchmarks/can_loop.py [--seconds 10]
+    python benchmarks/can_loop.py [--seconds 10] [--rt-priority 50]
 """
 
 from __future__ import annotations
@@ -77,13 +80,16 @@ def empty_loop(timer: str, seconds: float) -> np.ndarray:
     return asyncio.run(run())
 
 
-def controller_vs_robot_process(lut, timer: str, seconds: float, log_dir: Path) -> dict:
-    """The controller here, the robot in a child process on a ``hasta_ipc`` bus."""
+def controller_vs_robot_process(
+    lut, timer: str, seconds: float, log_dir: Path, rt_priority: int
+) -> dict:
+    """The controller here, the playback robot in a child process on a ``hasta_ipc`` bus."""
     import subprocess
     import sys
 
     from firmware_bridge.backend import BusConfig, CanBackend
     from firmware_bridge.canlog import FrameLog
+    from firmware_bridge.clock import realtime_scheduling
     from firmware_bridge.controller import HoppingController
 
     sock = str(log_dir / f"bus-{timer}.sock")
@@ -100,6 +106,8 @@ def controller_vs_robot_process(lut, timer: str, seconds: float, log_dir: Path) 
             "playback",
             "--n-hops",
             str(int(seconds / 0.2) + 40),
+            "--rt-priority",
+            str(rt_priority),
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -113,7 +121,8 @@ def controller_vs_robot_process(lut, timer: str, seconds: float, log_dir: Path) 
         ctl = HoppingController(backend, lut, ControllerConfig(E_in=0.97, k_l=4279.0), log=log)
         cpu0, wall0 = cpu_seconds(), time.perf_counter()
         try:
-            asyncio.run(ctl.run(duration_s=seconds))
+            with realtime_scheduling(rt_priority) as how:
+                asyncio.run(ctl.run(duration_s=seconds))
         finally:
             wall = time.perf_counter() - wall0
             cpu = cpu_seconds() - cpu0
@@ -123,7 +132,9 @@ def controller_vs_robot_process(lut, timer: str, seconds: float, log_dir: Path) 
     finally:
         child.terminate()
         child.wait(10)
-    return summarize(ctl, timer + ", robot in its own process", wall, cpu)
+    r = summarize(ctl, timer + ", robot in its own process", wall, cpu)
+    r["scheduling"] = how
+    return r
 
 
 def summarize(ctl, label: str, wall: float, cpu: float) -> dict:
@@ -149,10 +160,14 @@ def summarize(ctl, label: str, wall: float, cpu: float) -> dict:
 
 def report(r: dict) -> None:
     trips = ", ".join(f"{s.reason.label} at {s.t:.3f} s ({s.detail})" for s in r["trips"])
+    cpu = f"CPU {100 * r['cpu'] / r['wall']:.0f} % of one core (this process)"
+    for key, who in (("robot_cpu", "robot's"), ("estimator_cpu", "estimator's")):
+        if np.isfinite(r.get(key, np.nan)):
+            cpu += f", {100 * r[key] / r['wall']:.0f} % ({who})"
     print(
         f"controller, timer={r['timer']}: {r['steps']} periods ({r['missed']} missed), "
-        f"{r['hops']} hops, {r['frames'] / r['wall']:.0f} frames/s, CPU "
-        f"{100 * r['cpu'] / r['wall']:.0f} % of one core (this process)"
+        f"{r['hops']} hops, {r['frames'] / r['wall']:.0f} frames/s, {cpu}; scheduling "
+        f"{r.get('scheduling', '?')}"
     )
     print(f"  period jitter {stats_ms(r['jitter'])}")
     print(f"  wake-up lateness {stats_ms(r['lateness'])}")
@@ -161,14 +176,9 @@ def report(r: dict) -> None:
     print(f"  safe-state trips: {trips or 'none'}")
 
 
-def child_cpu_seconds() -> float:
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return ru.ru_utime + ru.ru_stime
-
-
-def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch) -> dict:
+def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch, rt) -> dict:
     """``hasta run --backend sim --clock realtime`` for about ``seconds``: the robot (the
-    plant) in its own process, the estimator and selector here."""
+    plant) and the estimator in processes of their own, the selector here."""
     from firmware_bridge.session import RunSpec, run_session
 
     spec = RunSpec(
@@ -180,16 +190,18 @@ def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch
         ground=(2401.7, 53.3) if switch is not None else (4420.0, 35.2),
         switch=switch,
         apex_grid=table.apex_m.shape[1],
+        rt_priority=rt,
     )
-    child0 = child_cpu_seconds()
     s = run_session(
         spec, log_dir / f"plant-{physics}.blf", lut=lut, table=table, handle_signals=False
     )
     label = f"thread, robot ({physics} physics plant) in its own process, estimator + selector"
     r = summarize(s.controller, label, s.wall_s, s.cpu_s)
+    r["scheduling"] = s.scheduling
     # the robot's process over the run only (its start-up, ~0.5 s of imports, and its end are
-    # not the cost of running the robot); the whole process where /proc is missing
-    r["robot_cpu"] = s.robot_cpu_s if np.isfinite(s.robot_cpu_s) else child_cpu_seconds() - child0
+    # not the cost of running the robot); the estimator's from its start to its end
+    r["robot_cpu"] = s.robot_cpu_s
+    r["estimator_cpu"] = s.estimator_cpu_s
     r["changes"] = sum(e["kind"] == "stiffness" for e in s.controller.events)
     r["stances"] = len(s.controller.estimates)
     return r
@@ -198,8 +210,12 @@ def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each run [s]")
+    ap.add_argument(
+        "--rt-priority", type=int, default=50, help="SCHED_FIFO priority of the loops (0: none)"
+    )
     args = ap.parse_args()
     from firmware_bridge.adapters import apex_table
+    from firmware_bridge.clock import realtime_scheduling
     from firmware_bridge.sim.plant_physics import GroundSwitch
 
     lut = CompressionMap.from_table(ROOT / "data" / "compression" / "table.csv")
@@ -216,31 +232,51 @@ def main() -> None:
         for ph in ("robot", "paper")
     }
     print(f"apex tables (2 x 1875 runs) built in {time.perf_counter() - t0:.1f} s")
-    for timer in ("thread", "asyncio"):
-        per = empty_loop(timer, min(2.0, args.seconds))
-        print(f"empty 1 kHz loop, timer={timer}: period jitter {stats_ms(np.abs(per - 0.001))}")
+    for rt in (0, args.rt_priority):
+        with realtime_scheduling(rt) as how:
+            per = empty_loop("thread", min(2.0, args.seconds))
+        print(
+            f"empty 1 kHz loop, timer=thread, {how}: period jitter {stats_ms(np.abs(per - 0.001))}"
+        )
+    per = empty_loop("asyncio", min(2.0, args.seconds))
+    print(f"empty 1 kHz loop, timer=asyncio: period jitter {stats_ms(np.abs(per - 0.001))}")
+    runs = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        base = controller_vs_robot_process(lut, "thread", args.seconds, tmp)
-        base["timer"] = "thread, playback robot in its own process, no estimator (phase 1)"
-        paper = plant_run(
+        base = controller_vs_robot_process(lut, "thread", args.seconds, tmp, args.rt_priority)
+        base["timer"] = "thread, playback robot in its own process, no estimator"
+        runs.append(base)
+        plain = plant_run(
+            lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None, rt=0
+        )
+        plain["timer"] += " (baseline: ordinary scheduling)"
+        runs.append(plain)
+        runs.append(
+            plant_run(
+                lut,
+                tables["paper"],
+                args.seconds,
+                tmp,
+                physics="paper",
+                switch=GroundSwitch(3, 4420.0, 71.4),
+                rt=args.rt_priority,
+            )
+        )
+        best = plant_run(
             lut,
-            tables["paper"],
+            tables["robot"],
             args.seconds,
             tmp,
-            physics="paper",
-            switch=GroundSwitch(3, 4420.0, 71.4),
+            physics="robot",
+            switch=None,
+            rt=args.rt_priority,
         )
-        robot = plant_run(lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None)
-    for r in (base, paper, robot):
+        runs.append(best)
+    for r in runs:
         report(r)
-        if "robot_cpu" in r:
-            print(
-                f"  robot's process CPU {100 * r['robot_cpu'] / r['wall']:.0f} % of one core; "
-                f"{r['stances']} stances estimated, {r['changes']} stiffness change(s)"
-            )
+        if "stances" in r:
+            print(f"  {r['stances']} stances estimated, {r['changes']} stiffness change(s)")
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
-    best = robot
     print(f"period_jitter_p99_ms: {np.quantile(best['jitter'], 0.99) * 1e3:.3f}")
     print(f"frame_rate_hz: {best['frames'] / best['wall']:.0f}")
     print(f"cpu_percent: {100 * best['cpu'] / best['wall']:.0f}")

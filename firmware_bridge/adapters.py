@@ -17,9 +17,11 @@ Small adapters over the public APIs of ``hasta_ctrl.estimator`` and ``hasta_ctrl
   processed with it); ``"summary"`` calls it right after the update that returned a stance's
   summary, with that sample's ``k_l``. Samples whose time does not increase (a rebooted Pico)
   are not given to it (counted in ``skipped``).
-- :class:`ThreadedEstimator` runs any such estimator in a worker thread (real time: a stance's
-  fit takes milliseconds, longer than a control period); summaries come back through ``poll()``
-  in order, the rest at ``close()``.
+- :class:`ProcessEstimator` runs such an estimator in its own process
+  (:class:`~firmware_bridge.worker.WorkerProcess`) for the real-time loop: a stance's fit takes
+  milliseconds of Python, which in a thread of the controller's process would hold the
+  interpreter the 1 kHz loop needs. Samples leave in batches; summaries come back through
+  ``poll()`` in order, the rest at ``close()``.
 - :class:`SelectorAdapter` is a :class:`~firmware_bridge.hooks.StiffnessSelector`: each usable
   estimate's ``(log_mean, log_cov, t_s)`` goes to ``StiffnessSelector.step``; the decision's
   ``k_l`` is the answer (the selector keeps its own current setting, dwell and hysteresis).
@@ -33,15 +35,13 @@ what ``hasta replay`` relies on.
 from __future__ import annotations
 
 import math
-import queue
-import threading
 
 from firmware_bridge.hooks import GroundEstimate
 
 __all__ = [
     "EstimatorAdapter",
+    "ProcessEstimator",
     "SelectorAdapter",
-    "ThreadedEstimator",
     "apex_table",
     "apex_table_digest",
 ]
@@ -121,54 +121,118 @@ class EstimatorAdapter:
             },
         )
 
+    def warm(self) -> int:
+        """Run a throwaway estimator with this one's settings over a synthetic log (3 hops on
+        the prior's ground, ``hasta_ctrl.synthlog``), so that what the first stance would load
+        or build (modules, compiled functions, caches) is there before a real-time run starts;
+        this estimator is not touched. Returns the stances the throwaway one summarized."""
+        from hasta_ctrl.estimator import estimate
+        from hasta_ctrl.synthlog import PaperPhysics, RobotPhysics, synthetic_log
 
-class ThreadedEstimator:
-    """Run ``inner`` (an estimator with ``update(sample) -> GroundEstimate | None``) in a worker
-    thread: :meth:`update` queues the sample and returns None; :meth:`poll` returns the
-    summaries finished so far, in order; :meth:`close` waits for the queue and returns the
-    rest. An exception in the worker is raised again by the next :meth:`poll`."""
+        cfg = self.estimator.config
+        physics = (
+            RobotPhysics(liftoff_delay_s=cfg.liftoff_delay_s)
+            if cfg.physics == "robot"
+            else PaperPhysics(robot_guards=cfg.robot_guards, liftoff_delay_s=cfg.liftoff_delay_s)
+        )
+        log = synthetic_log(
+            [(cfg.prior_k_g, cfg.prior_d_g, 3)],
+            k_l=cfg.k_l,
+            d_l=cfg.d_l,
+            E_in=cfg.E_in,
+            noise_m=cfg.noise_m,
+            physics=physics,
+        )
+        return len(estimate(log, cfg).stances)
 
-    def __init__(self, inner):
-        self.inner = inner
-        self._in: queue.Queue = queue.Queue()
-        self._out: queue.Queue = queue.Queue()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._work, name="estimator", daemon=True)
-        self._thread.start()
+    def update_many(self, samples) -> list[GroundEstimate] | None:
+        """:meth:`update` of each sample in order; the summaries (None if there were none)."""
+        out = [r for r in map(self.update, samples) if r is not None]
+        return out or None
 
-    def _work(self) -> None:
-        while True:
-            sample = self._in.get()
-            if sample is None:
-                return
-            if self._error is not None:
-                continue
-            try:
-                r = self.inner.update(sample)
-            except BaseException as exc:  # noqa: BLE001 - handed to the controller's thread
-                self._error = exc
-                continue
-            if r is not None:
-                self._out.put(r)
+    def counts(self) -> tuple[int, list[tuple[float, float]]]:
+        """``(skipped, leg_changes)``."""
+        return self.skipped, list(self.leg_changes)
+
+
+class ProcessEstimator:
+    """An :class:`EstimatorAdapter` (``config``, ``leg_update``) run in its own process, at
+    ``nice`` lower priority (on a busy machine the control loop comes first and the estimate a
+    little later); the controller's estimator seam.
+
+    :meth:`update` queues the sample and returns None; samples leave in batches, at every change
+    of the touch sensor (the sample that ends a stance leaves at once) and every ``batch``
+    samples. :meth:`poll` returns the summaries received so far, in order (an error in the
+    estimator, or its process ending, raises ``RuntimeError`` there); :meth:`close` sends the
+    rest, waits for the estimator to finish them and returns the summaries not yet polled;
+    then :attr:`skipped` and :attr:`leg_changes` are the estimator's own. The estimator sees
+    the same samples in the same order as in this process, so its summaries are the same
+    numbers; only when they arrive depends on the machine."""
+
+    def __init__(self, config, *, leg_update: str = "tick", batch: int = 16, nice: int = 10):
+        from firmware_bridge.worker import WorkerProcess
+
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
+        if leg_update not in LEG_UPDATES:  # here, not in the worker: a clear error at once
+            raise ValueError(f"leg_update must be one of {LEG_UPDATES}, got {leg_update!r}")
+        self.batch = batch
+        self._buf: list = []
+        self._last_touch: int | None = None
+        self._ready: list[GroundEstimate] = []
+        self.skipped = 0
+        self.leg_changes: list[tuple[float, float]] = []
+        self._worker = WorkerProcess(EstimatorAdapter, config, leg_update=leg_update, nice=nice)
+        # what the first stance would load or build, now: a real-time run's first stance must
+        # not spend a second importing (CPU the control loop and the robot need)
+        self._call(self._worker.call_wait, "warm")
+        self._call(self._worker.mark_cpu)  # cpu_s: the run's, not the warm-up's
+
+    @property
+    def cpu_s(self) -> float:
+        """The CPU seconds the estimator's process used while running (NaN until closed)."""
+        return self._worker.cpu_s
 
     def update(self, sample) -> None:
-        self._in.put(sample)
+        touch = int(sample.touch)
+        edge = self._last_touch is not None and touch != self._last_touch
+        self._last_touch = touch
+        self._buf.append(sample)
+        if edge or len(self._buf) >= self.batch:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._buf:
+            batch, self._buf = self._buf, []
+            self._call(self._worker.call, "update_many", batch)
+
+    def _call(self, fn, *args, **kwargs):
+        from firmware_bridge.worker import WorkerError
+
+        try:
+            return fn(*args, **kwargs)
+        except WorkerError as exc:
+            raise RuntimeError(f"the estimator failed: {exc}") from exc
+
+    def _take(self, results) -> list[GroundEstimate]:
+        for _, estimates in results:
+            self._ready.extend(estimates)
+        out, self._ready = self._ready, []
+        return out
 
     def poll(self) -> list[GroundEstimate]:
-        if self._error is not None:
-            raise RuntimeError(f"the estimator failed: {self._error}") from self._error
-        out = []
-        while True:
-            try:
-                out.append(self._out.get_nowait())
-            except queue.Empty:
-                return out
+        if self._worker.closed:
+            return self._take(())
+        return self._take(self._call(self._worker.results))
 
     def close(self, timeout_s: float = 30.0) -> list[GroundEstimate]:
-        if self._thread.is_alive():
-            self._in.put(None)
-            self._thread.join(timeout_s)
-        return self.poll()
+        if self._worker.closed:
+            return self._take(())
+        self._flush()
+        final = self._call(self._worker.close, "counts", timeout_s)
+        if final is not None:
+            self.skipped, self.leg_changes = final
+        return self._take(self._call(self._worker.results))
 
 
 class SelectorAdapter:
@@ -193,6 +257,21 @@ class SelectorAdapter:
                 f"({', '.join(f'{s:g}' for s in cfg.settings)})"
             )
         return cls(StiffnessSelector(cfg, model, current=float(k_l0)))
+
+    def warm(self) -> None:
+        """Score the settings once on the middle of the apex model's grounds (the selector's
+        state untouched), so that what the first choice would load or build is there before a
+        real-time run starts."""
+        import numpy as np
+
+        from hasta_ctrl.selector import score_settings
+
+        cfg, model = self.selector.config, self.selector.model
+        grid = (getattr(model, "log_k_g", None), getattr(model, "log_d_g", None))
+        mean = [
+            float(np.mean(g)) if g is not None else v for g, v in zip(grid, (8.2, 3.6), strict=True)
+        ]
+        score_settings(mean, np.diag([0.01, 0.01]), cfg.settings, model, n_points=cfg.n_points)
 
     def choose(self, estimate: GroundEstimate, *, k_l_current: float) -> float:
         d = self.selector.step(estimate.log_mean, estimate.log_cov, estimate.t_s)

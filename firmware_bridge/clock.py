@@ -35,7 +35,70 @@ import threading
 import time
 from typing import Protocol
 
-__all__ = ["Clock", "LockstepClock", "LockstepError", "RealtimeClock", "World"]
+__all__ = [
+    "Clock",
+    "LockstepClock",
+    "LockstepError",
+    "RealtimeClock",
+    "World",
+    "process_cpu_s",
+    "realtime_scheduling",
+]
+
+
+def process_cpu_s(pid: int) -> float:
+    """The CPU seconds (user + system) process ``pid`` has used so far, from
+    ``/proc/<pid>/stat``; NaN where that cannot be read (not Linux, the process gone)."""
+    import os
+    from pathlib import Path
+
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
+class realtime_scheduling:  # noqa: N801 - used as a context manager, like open()
+    """Within ``with realtime_scheduling(priority) as how:``, the calling thread, and every
+    thread it starts meanwhile, runs under the kernel's real-time policy ``SCHED_FIFO`` at
+    ``priority`` (1-99): it takes a core the moment it wakes, ahead of every ordinary process,
+    as a robot's control loop is usually run (``chrt -f``; ros2_control does the same). Where
+    that is not permitted (no ``CAP_SYS_NICE``, not Linux) or ``priority`` is 0, nothing
+    changes. ``how`` says which: ``"SCHED_FIFO 50"`` or ``"normal (...why...)"``. The thread's
+    own policy comes back at the end. Processes started meanwhile inherit the policy: start
+    the ones that compute (the estimator) before."""
+
+    def __init__(self, priority: int):
+        if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
+            raise ValueError(f"the real-time priority must be an integer 0..99, got {priority!r}")
+        self.priority = priority
+        self._old = None
+
+    def __enter__(self) -> str:
+        import os
+
+        if self.priority == 0:
+            return "normal (real-time priority 0: not asked for)"
+        if not hasattr(os, "sched_setscheduler"):
+            return "normal (no real-time scheduling on this system)"
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+        except OSError as exc:
+            return f"normal (SCHED_FIFO not permitted: {exc.strerror or exc})"
+        self._old = old
+        return f"SCHED_FIFO {self.priority}"
+
+    def __exit__(self, *exc) -> None:
+        import os
+
+        if self._old is not None:
+            try:
+                os.sched_setscheduler(0, *self._old)
+            except OSError:
+                pass
+            self._old = None
 
 
 class LockstepError(RuntimeError):

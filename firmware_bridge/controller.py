@@ -523,6 +523,13 @@ class HoppingController:
                 return rec
         return None
 
+    def _estimator_failed(self, now: float, exc: Exception) -> None:
+        """The estimator (in a process of its own) failed: recorded as an ``estimator`` event;
+        the run goes on without it, at the stiffness it has (no further choice is made)."""
+        self._event(now, "estimator", f"{exc}; the stiffness stays at {self.k_l_cmd:g} N/m")
+        self.estimator = None
+        self._estimator_poll = None
+
     def _on_estimate(self, est: GroundEstimate) -> None:
         """A stance summary: into its hop's record; if usable, to the selector, whose answer
         becomes the setpoint now (not while the safe state holds the bellows)."""
@@ -757,7 +764,12 @@ class HoppingController:
         lateness = now - t_sched
         self._process_frames()
         if self._estimator_poll is not None:
-            for est in self._estimator_poll():
+            try:
+                ests = self._estimator_poll()
+            except RuntimeError as exc:  # an estimator of its own process failed
+                ests = []
+                self._estimator_failed(now, exc)
+            for est in ests:
                 self._on_estimate(est)
         if self.phase != Phase.STARTUP and not self.latch.latched:
             self._check_timeouts(now)
@@ -818,13 +830,17 @@ class HoppingController:
         frozen = not self.clock.lockstep
         switch_interval = sys.getswitchinterval()
         if frozen:
-            # real time: what exists now (imports, tables, the estimator: ~100k objects) is
-            # moved out of the cyclic collector's reach; its full collections over them held
-            # the loop for up to 60 ms (late periods, a late moteus exchange). And a worker
-            # thread (the estimator fitting a stance) holds the interpreter for at most
-            # 0.2 ms when the loop wants it, not the default 5 ms (a whole moteus timeout).
+            # real time: what exists now (imports, tables: ~100k objects) is moved out of the
+            # cyclic collector's reach, and the collector is off while the loop runs: its full
+            # collections had held the loop for up to 60 ms, and even its young collections
+            # over what a run accumulates (samples, timing rows, frames) for 4-5 ms (a late
+            # moteus exchange). What a run leaves as cycles is collected once it has ended.
+            # And a worker thread holds the interpreter for at most 0.2 ms when the loop
+            # wants it, not the default 5 ms (a whole moteus timeout).
             gc.collect()
             gc.freeze()
+            gc_was_enabled = gc.isenabled()
+            gc.disable()
             sys.setswitchinterval(min(switch_interval, self.SWITCH_INTERVAL_S))
         if handle_signals:
             import signal
@@ -873,6 +889,8 @@ class HoppingController:
                 signal.signal(sig, old if old is not None else signal.SIG_DFL)
             if frozen:
                 gc.unfreeze()
+                if gc_was_enabled:
+                    gc.enable()
                 sys.setswitchinterval(switch_interval)
 
     async def _start_marker(self) -> None:
@@ -930,7 +948,12 @@ class HoppingController:
         self._process_frames()
         close = getattr(self.estimator, "close", None)
         if close is not None:  # summaries still in the works: recorded, not applied
-            for est in close() or ():
+            try:
+                ests = close() or ()
+            except RuntimeError as exc:
+                ests = ()
+                self._estimator_failed(self.clock.now(), exc)
+            for est in ests:
                 self._on_estimate(est)
         self.phase = Phase.DONE
         self._event(

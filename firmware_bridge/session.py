@@ -76,7 +76,10 @@ class RunSpec:
     ``settings`` and ``select`` for the selector; ``noise_m`` the compression noise (the
     simulated Pico's and the estimator's); ``leg_update`` (``EstimatorAdapter``); the apex
     table's grid ``apex_grid`` and cache file ``apex_table_path``; the compression table
-    ``lut_path`` (CSV table or fitted JSON; default the shipped synthetic table)."""
+    ``lut_path`` (CSV table or fitted JSON; default the shipped synthetic table);
+    ``rt_priority``: real time, the ``SCHED_FIFO`` priority of the control loop (and of the
+    simulated robot's bus) where the system permits it, 0 for ordinary scheduling
+    (:class:`~firmware_bridge.clock.realtime_scheduling`)."""
 
     backend: str = "sim"
     bus: BusConfig = field(default_factory=BusConfig)
@@ -98,6 +101,7 @@ class RunSpec:
     apex_table_path: str | None = None
     lut_path: str | None = None
     h0: float = 0.05
+    rt_priority: int = 50
 
     def __post_init__(self):
         if self.backend not in ("sim", "can"):
@@ -138,6 +142,9 @@ class RunSpec:
             raise ValueError(f"apex_grid must be an integer, got {self.apex_grid!r}")
         if not 5 <= self.apex_grid <= 201:
             raise ValueError(f"apex_grid must be 5..201, got {self.apex_grid}")
+        rt = self.rt_priority
+        if isinstance(rt, bool) or not isinstance(rt, int) or not 0 <= rt <= 99:
+            raise ValueError(f"rt_priority must be an integer 0..99, got {rt!r}")
         if self.leg_update not in ("tick", "touchdown", "summary"):
             raise ValueError(
                 f"leg_update must be 'tick', 'touchdown' or 'summary', got {self.leg_update!r}"
@@ -315,6 +322,8 @@ class Session:
     wall_s: float = math.nan
     cpu_s: float = math.nan
     robot_cpu_s: float = math.nan  # the robot's own process over the run (real time, Linux)
+    estimator_cpu_s: float = math.nan  # the estimator's own process over the run (real time)
+    scheduling: str = "simulated time"  # the control loop's (realtime_scheduling)
 
     @property
     def interrupted(self) -> str | None:
@@ -369,6 +378,8 @@ class _RobotProcess:
         import subprocess
         import sys
 
+        from firmware_bridge.worker import child_env
+
         self.dir = Path(tempfile.mkdtemp(prefix="hasta-robot-"))
         self.socket = str(self.dir / "bus.sock")
         self.truth = self.dir / "truth.json"
@@ -377,7 +388,7 @@ class _RobotProcess:
         cmd += ["--physics", spec.physics, "--truth", str(self.truth)]
         cmd += ["--k-l", repr(spec.k_l0), "--d-l", repr(spec.d_l), "--E-in", repr(spec.E_in)]
         cmd += ["--ground", f"{spec.ground[0]!r},{spec.ground[1]!r}", "--seed", str(spec.seed)]
-        cmd += ["--noise", repr(spec.noise_m)]
+        cmd += ["--noise", repr(spec.noise_m), "--rt-priority", str(spec.rt_priority)]
         if spec.switch is not None:
             sw = spec.switch
             cmd += ["--switch-to", f"{sw.k_g!r},{sw.d_g!r}", "--at-hop", str(sw.hop)]
@@ -391,6 +402,7 @@ class _RobotProcess:
             stderr=subprocess.PIPE,
             text=True,
             start_new_session=True,
+            env=child_env(),
         )
         line = self.proc.stdout.readline().strip()
         if line != "READY":
@@ -402,11 +414,9 @@ class _RobotProcess:
 
     def cpu_s(self) -> float:
         """The CPU seconds the robot's process has used so far (``/proc``; NaN elsewhere)."""
-        try:
-            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-        except (OSError, ValueError, IndexError):
-            return math.nan
+        from firmware_bridge.clock import process_cpu_s
+
+        return process_cpu_s(self.proc.pid)
 
     def finish(self):
         from firmware_bridge.sim.plant_physics import PlantTruth
@@ -451,12 +461,12 @@ def run_session(
 
     from firmware_bridge.adapters import (
         EstimatorAdapter,
+        ProcessEstimator,
         SelectorAdapter,
-        ThreadedEstimator,
         apex_table_digest,
     )
     from firmware_bridge.backend import CanBackend
-    from firmware_bridge.clock import LockstepClock, RealtimeClock
+    from firmware_bridge.clock import LockstepClock, RealtimeClock, realtime_scheduling
     from firmware_bridge.controller import ControllerConfig, HoppingController
 
     lut = lut if lut is not None else load_lut(spec.lut_path)
@@ -470,7 +480,7 @@ def run_session(
     lut.precompression_theta(spec.E_in, spec.k_l0)  # reachable, or a clear error now
     if faults and not (spec.backend == "sim" and spec.clock == "lockstep"):
         raise ValueError("fault injection needs the simulated robot in lockstep")
-    physics = robot = child = None
+    physics = robot = child = estimator = None
     holder: dict = {}
     backend = None
     clock = LockstepClock() if spec.clock == "lockstep" else RealtimeClock()
@@ -481,13 +491,17 @@ def run_session(
             table = build_apex_table(apex_spec(spec), spec.apex_table_path, say=say)
         digest = apex_table_digest(table) if spec.select else None
         man = manifest(spec, digest)
-        inner = EstimatorAdapter(estimator_config(spec), leg_update=spec.leg_update)
-        estimator = inner if spec.clock == "lockstep" else ThreadedEstimator(inner)
+        if spec.clock == "lockstep":  # deterministic: in this thread, sample by sample
+            estimator = EstimatorAdapter(estimator_config(spec), leg_update=spec.leg_update)
+        else:  # real time: its own process, so that its fits never hold the control loop
+            estimator = ProcessEstimator(estimator_config(spec), leg_update=spec.leg_update)
         selector = (
             SelectorAdapter.build(table, k_l0=spec.k_l0, settings=spec.settings)
             if spec.select
             else None
         )
+        if selector is not None and spec.clock == "realtime":
+            selector.warm()  # its first choice must not import in the middle of a run
         if spec.backend == "sim" and spec.clock == "lockstep":
             from firmware_bridge.sim.backend import SimBackend
             from firmware_bridge.sim.faults import FaultInjector
@@ -519,6 +533,7 @@ def run_session(
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
         robot_cpu0 = child.cpu_s() if child is not None else math.nan
         robot_cpu = math.nan
+        scheduling = "simulated time"
         w0 = time.perf_counter()
         try:
             ctl = HoppingController(
@@ -530,32 +545,38 @@ def run_session(
                 selector=selector,
             )
             started = True
-            asyncio.run(
-                ctl.run(hops=spec.hops, handle_signals=handle_signals, end_after_safe_s=0.5)
-            )
+            # real time: the loop (and the clock's thread it starts) at SCHED_FIFO where
+            # permitted; the processes that compute (estimator, robot) were started before
+            with realtime_scheduling(0 if clock.lockstep else spec.rt_priority) as how:
+                if not clock.lockstep:
+                    scheduling = how
+                asyncio.run(
+                    ctl.run(hops=spec.hops, handle_signals=handle_signals, end_after_safe_s=0.5)
+                )
         finally:
             wall = time.perf_counter() - w0
             if child is not None:
                 robot_cpu = child.cpu_s() - robot_cpu0
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
             cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
-            if isinstance(estimator, ThreadedEstimator):
-                estimator.close()
             if log is not None:
                 log.finish(started, man)
     finally:
+        if isinstance(estimator, ProcessEstimator):
+            estimator.close()  # no-op after a run; ends the process after an early error
         if backend is not None:
             backend.close()
         if isinstance(clock, RealtimeClock):
             clock.close()
         if child is not None:
             physics = child.finish()
+    estimator_cpu = estimator.cpu_s if isinstance(estimator, ProcessEstimator) else math.nan
     if physics is not None and hasattr(physics, "finish_hops"):
         physics.finish_hops()
     return Session(
         spec,
         ctl,
-        inner,
+        estimator,
         selector,
         physics,
         robot,
@@ -564,6 +585,8 @@ def run_session(
         wall,
         cpu,
         robot_cpu,
+        estimator_cpu,
+        scheduling,
     )
 
 
@@ -705,6 +728,9 @@ def run_summary(session: Session, hops) -> dict:
         "physics": session.spec.physics if session.spec.backend == "sim" else None,
         "wall_s": session.wall_s,
         "cpu_s": session.cpu_s,
+        "robot_cpu_s": session.robot_cpu_s,
+        "estimator_cpu_s": session.estimator_cpu_s,
+        "scheduling": session.scheduling,
         "t_end_s": ctl.clock.now() if ctl.clock.lockstep else math.nan,
         "stiffness_changes": [{"t_s": e["t_s"], "detail": e["detail"]} for e in changes],
         "stances": len(ctl.estimates),

@@ -119,12 +119,14 @@ class IpcHub:
                 return
             self._serve(ready)
 
-    def pump(self, timeout_s: float = 0.0) -> int:
+    def pump(self, timeout_s: float = 0.0, *, wake=()) -> int:
         """Relay what the clients have sent, waiting at most ``timeout_s`` for the first
-        packet (``thread=False``); the number of packets taken."""
+        packet (``thread=False``), or until one of the file descriptors ``wake`` is readable;
+        the number of packets taken."""
         if self._stop:
             return 0
-        ready, _, _ = select.select([self._server, *self._clients], [], [], timeout_s)
+        ready, _, _ = select.select([self._server, *self._clients, *wake], [], [], timeout_s)
+        ready = [s for s in ready if s is self._server or s in self._clients]
         return self._serve(ready) if ready else 0
 
     def _serve(self, ready) -> int:

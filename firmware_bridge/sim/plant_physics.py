@@ -419,6 +419,11 @@ class PlantPhysics:
             ) from None
 
     # ------------------------------------------------------------------- after a run
+    def finish(self) -> PlantTruth:
+        """After a run: :meth:`finish_hops`, then what the plant knew (:class:`PlantTruth`)."""
+        self.finish_hops()
+        return PlantTruth.of(self)
+
     def finish_hops(self, max_s: float = 2.0) -> None:
         """Paper physics: a hop's record (its apex) is complete at the lift-off after the next
         touchdown; advance the plant (its own tendon) until the hop in progress is recorded,

@@ -8,10 +8,13 @@ ways to run it:
 - lockstep: a :class:`~firmware_bridge.clock.LockstepClock` calls :meth:`service` (act on the
   frames received, at the current simulated time) and :meth:`tick` (advance to the next tick);
 - real time: :meth:`start` runs the same two calls from a thread on the wall clock, and the
-  physics from a second thread (:class:`ThreadedPhysics`): its work (milliseconds for each new
-  leg of the plant) must not delay a moteus reply, so the bus thread hands it the tendon and
-  leg calls in order and the Pico reports the newest state the physics has published (at most
-  a few ticks old when the physics falls behind; lockstep has no such lag).
+  physics apart (:class:`ThreadedPhysics`, a second thread, or :class:`ProcessPhysics`, a
+  process of its own, which ``python -m firmware_bridge.sim.serve`` uses): its work
+  (milliseconds for each new phase of the plant) must not delay a moteus reply, so the bus
+  thread hands it the tendon and leg calls in order and the Pico reports the newest state the
+  physics has published (at most a few ticks old when the physics falls behind; lockstep has no
+  such lag). In a thread the physics still shares the interpreter lock with the bus thread; a
+  process shares nothing.
 
 One tick ``t_{k-1} -> t_k`` (:meth:`tick`): the moteus emulator integrates the motor with the
 tendon load of the current leg compression, the bellows lag and the power monitor advance, the
@@ -66,7 +69,7 @@ from firmware_bridge.sim.moteus_emu import POSITION, MoteusConfig, MoteusEmulato
 from firmware_bridge.sim.nodes import ArduinoConfig, SimArduino, SimEsp32, SimPico
 from firmware_bridge.spool import SpoolModel
 
-__all__ = ["RobotConfig", "SimRobot", "ThreadedPhysics"]
+__all__ = ["ProcessPhysics", "RobotConfig", "SimRobot", "ThreadedPhysics"]
 
 
 class ThreadedPhysics:
@@ -157,12 +160,134 @@ class ThreadedPhysics:
         self._thread.join(timeout_s)
 
 
+class _PhysicsHost:
+    """:class:`ProcessPhysics`'s object in the worker: ``factory(*args, **kwargs)`` whose calls
+    answer with what the bus side publishes."""
+
+    def __init__(self, factory, args, kwargs, *, realtime: bool = False):
+        self.inner = factory(*args, **kwargs)
+        if realtime:  # a tick waits for this process: no collector pauses while it runs
+            import gc
+
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+
+    def _running(self) -> bool:
+        return bool(getattr(self.inner, "running", True))
+
+    def snapshot(self) -> tuple:
+        return float(self.inner.t), self._running(), self.inner.state()
+
+    def advance_to(self, t_end: float) -> tuple:
+        events = self.inner.advance_to(t_end)
+        return float(t_end), events, self.inner.state(), self._running()
+
+    def release(self) -> bool:
+        self.inner.release()
+        return self._running()
+
+    def retract(self) -> bool:
+        self.inner.retract()
+        return self._running()
+
+    def set_leg(self, **kwargs) -> None:
+        self.inner.set_leg(**kwargs)
+
+    def finish(self):
+        """The inner physics' ``finish()`` (the plant's truth), None without one."""
+        fn = getattr(self.inner, "finish", None)
+        return fn() if fn is not None else None
+
+
+class ProcessPhysics:
+    """A :class:`~firmware_bridge.sim.physics.Physics` (``factory(*args, **kwargs)``) run in a
+    process of its own (:class:`~firmware_bridge.worker.WorkerProcess`), with the semantics of
+    :class:`ThreadedPhysics`: the calls are sent in order and return at once; :meth:`state` is
+    the newest state the physics has published; :meth:`advance_to` returns the contact events
+    that came since the last call. An error in the physics is raised by the next call.
+    :meth:`wait_until` waits (bounded) for the state at a time, so that the robot's sample of
+    a tick can report the state of that tick, as lockstep does. :meth:`close` ends the process
+    and returns the physics' ``finish()`` (the plant's truth,
+    :meth:`~firmware_bridge.sim.plant_physics.PlantPhysics.finish`). ``rt_priority``: the
+    process's ``SCHED_FIFO`` priority where permitted (0: ordinary scheduling)."""
+
+    def __init__(self, factory, *args, rt_priority: int = 0, **kwargs):
+        from firmware_bridge.worker import WorkerProcess
+
+        self._worker = WorkerProcess(
+            _PhysicsHost, factory, args, kwargs, realtime=rt_priority > 0, rt_priority=rt_priority
+        )
+        self._t, self._running, self._state = self._worker.call_wait("snapshot")
+        self._published_t = self._t  # the time of the newest state received
+        self._events: list = []
+
+    def _take(self, wait_s: float = 0.0) -> None:
+        for name, value in self._worker.results(wait_s):
+            if name == "advance_to":
+                self._published_t, events, self._state, self._running = value
+                self._events.extend(events)
+            elif name in ("release", "retract"):
+                self._running = value
+
+    def wait_until(self, t: float, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` [s] for the state at ``t`` (an ``advance_to(t)`` sent);
+        True when it is there (then :meth:`state` and :meth:`take_events` are up to ``t``)."""
+        self._take()
+        t_end = time.monotonic() + timeout_s
+        while self._published_t < t and (left := t_end - time.monotonic()) > 0:
+            self._take(left)
+        return self._published_t >= t
+
+    def fileno(self) -> int:
+        """Readable when the physics has published something (for ``select``)."""
+        return self._worker.fileno()
+
+    def take_events(self) -> list:
+        """The contact events received since the last call (or :meth:`advance_to`)."""
+        self._take()
+        out, self._events = self._events, []
+        return out
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    def state(self):
+        self._take()
+        return self._state
+
+    def advance_to(self, t_end: float) -> list:
+        self._t = float(t_end)
+        self._worker.call("advance_to", t_end)
+        self._take()
+        out, self._events = self._events, []
+        return out
+
+    def release(self) -> None:
+        self._worker.call("release")
+
+    def retract(self) -> None:
+        self._worker.call("retract")
+
+    def set_leg(self, **kwargs) -> None:
+        self._worker.call("set_leg", **kwargs)
+
+    def close(self, timeout_s: float = 30.0):
+        return self._worker.close("finish", timeout_s)
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     """The simulated robot: its tick, moteus id, starting leg, spool, the tendon model
     (``"spool"`` or ``"exact"``, module docstring), sensor noise, seed, the period of
-    ``set_leg`` while the bellows move, and ``status_first``: a tick's Arduino status goes out
-    before its Pico sample (default: after)."""
+    ``set_leg`` while the bellows move, ``status_first``: a tick's Arduino status goes out
+    before its Pico sample (default: after), and ``physics_wait_s``: real time, how long a tick
+    waits for a physics of its own process to publish the tick's state [s]."""
 
     tick_s: float = 0.001
     moteus_id: int = 1
@@ -175,12 +300,17 @@ class RobotConfig:
     tendon: str = "spool"
     leg_update_s: float = 0.010
     status_first: bool = False
+    physics_wait_s: float = 0.004
 
     def __post_init__(self):
         if self.tendon not in ("spool", "exact"):
             raise ValueError(f"tendon must be 'spool' or 'exact', got {self.tendon!r}")
         if not (math.isfinite(self.leg_update_s) and self.leg_update_s > 0):
             raise ValueError(f"leg_update_s must be a positive number, got {self.leg_update_s!r}")
+        if not (math.isfinite(self.physics_wait_s) and self.physics_wait_s >= 0):
+            raise ValueError(
+                f"physics_wait_s must be a non-negative number, got {self.physics_wait_s!r}"
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
 
@@ -247,6 +377,8 @@ class SimRobot:
         self._delayed: list[tuple[float, int, object]] = []
         self._seq = 0
         self.replies_sent = 0
+        self.stale_ticks = 0  # real time: ticks whose samples reported an older state
+        self._tick_due_wall = math.inf  # real time: the wall time the current tick is due
         self.frames_sent = 0
         self.frames_received = 0
         self.events = []  # physics contact events with their exact times
@@ -381,6 +513,7 @@ class SimRobot:
                 bellows_moving=self.arduino.moving,
             )
             self.events.extend(self.physics.advance_to(t))
+            self._await_physics(t)
             self._state = self.physics.state()
             self.t = t
             if t >= self._next_leg_t - 1e-9 * cfg.tick_s:
@@ -419,6 +552,36 @@ class SimRobot:
                     _, _, m = self._delayed.pop(0)
                     m.timestamp = t
                     self._transmit(m)
+
+    def _await_physics(self, t: float) -> None:
+        """Real time with a physics of its own process: wait (until
+        ``RobotConfig.physics_wait_s`` after the tick was due) until it has published its
+        state at ``t``, acting on
+        the frames that come meanwhile (a moteus command is answered while the plant computes
+        a new phase), so that the samples of tick ``t`` report the state at ``t``. A state
+        that does not come in time is counted in :attr:`stale_ticks` (the samples then report
+        the newest state there is)."""
+        wait = getattr(self.physics, "wait_until", None)
+        if wait is None or not self.realtime:
+            return
+        # from the tick's scheduled wall time: a physics that falls behind for many ticks
+        # (the plant's start at the drop) makes stale samples, never a growing lag
+        t_end = self._tick_due_wall + self.config.physics_wait_s
+        pump, fd = self._pump, self.physics.fileno()
+        while not wait(t, 0.0):
+            left = t_end - time.monotonic()
+            if left <= 0:
+                self.stale_ticks += 1
+                break
+            # asleep until a frame or the physics' answer comes (never spinning: that would
+            # take the core from the physics it waits for)
+            if pump is not None:
+                pump(left, wake=(fd,))
+            else:
+                self._wait_frame(left, wake=(fd,))
+            if self.service() and pump is not None:
+                pump(0.0)  # the replies out now
+        self.events.extend(self.physics.take_events())
 
     def _fire(self, i: int, spec, what: str, t: float, can) -> None:
         if spec.kind == "moteus_fault":
@@ -473,7 +636,7 @@ class SimRobot:
         self._stop.clear()
         self._pump = pump
         self.realtime = True
-        if not isinstance(self.physics, ThreadedPhysics):
+        if not isinstance(self.physics, ThreadedPhysics | ProcessPhysics):
             self.physics = ThreadedPhysics(self.physics)
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, 2e-4))
@@ -499,23 +662,27 @@ class SimRobot:
                     # wake at once for a frame (a moteus command wants its reply now)
                     if self._wait_frame(min(left, tick)):
                         continue
+                self._tick_due_wall = due
                 self.tick(t_sim0 + k * tick)
                 if pump is not None:
                     pump(0.0)
         except BaseException as exc:  # noqa: BLE001 - reported to the owner
             self.error = exc
 
-    def _wait_frame(self, timeout: float) -> bool:
+    def _wait_frame(self, timeout: float, *, wake=()) -> bool:
+        """Wait up to ``timeout`` for a frame (or until a file descriptor in ``wake`` is
+        readable); whether a frame came."""
         import select
 
         if self._pump is not None:
-            return self._pump(timeout) > 0
+            return self._pump(timeout, wake=wake) > 0
         try:
-            ready, _, _ = select.select([self.bus.fileno()], [], [], timeout)
+            bus_fd = self.bus.fileno()
+            ready, _, _ = select.select([bus_fd, *wake], [], [], timeout)
         except (OSError, ValueError, NotImplementedError):
             time.sleep(timeout)
             return False
-        return bool(ready)
+        return bus_fd in ready
 
     def stop(self) -> None:
         import sys

@@ -3,7 +3,7 @@
     python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 60] [--exit-with-parent]
         [--physics robot|paper|playback] [--k-l 4279] [--d-l 35] [--E-in 0.97]
         [--ground 4420,35.2] [--switch-to KG,DG --at-hop N] [--seed 0] [--noise 3e-4]
-        [--ideal] [--truth truth.json]
+        [--ideal] [--truth truth.json] [--rt-priority 50]
 
 It starts the bus hub at ``--socket``, the simulated robot (by default the exact plant with the
 robot physics, ``firmware_bridge.sim.plant_physics``; ``--physics playback`` plays back a
@@ -46,10 +46,11 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
+    from firmware_bridge.clock import realtime_scheduling
     from firmware_bridge.sim.ipcbus import IpcHub
     from firmware_bridge.sim.physics import TrajectoryPhysics
-    from firmware_bridge.sim.plant_physics import GroundSwitch, PlantPhysics, PlantTruth
-    from firmware_bridge.sim.robot import RobotConfig, SimRobot
+    from firmware_bridge.sim.plant_physics import GroundSwitch, PlantPhysics
+    from firmware_bridge.sim.robot import ProcessPhysics, RobotConfig, SimRobot
     from hasta_ctrl.atomic import atomic_path
     from hasta_ctrl.params import HopParams
 
@@ -69,6 +70,14 @@ def main(argv=None) -> int:
     ap.add_argument("--ideal", action="store_true", help="RobotConfig.ideal (hasta adapt's)")
     ap.add_argument("--truth", help="write the plant's truth here at the end (JSON)")
     ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        help="run the robot's bus thread at SCHED_FIFO with this priority where permitted "
+        "(it stands for hardware, which is never late), its physics one below; 0: ordinary "
+        "scheduling",
+    )
+    ap.add_argument(
         "--exit-with-parent",
         action="store_true",
         help="end (as on SIGTERM) when the process that started this one is gone",
@@ -77,13 +86,24 @@ def main(argv=None) -> int:
     hp = HopParams.from_values(
         k_l=args.k_l, d_l=args.d_l, k_g=args.ground[0], d_g=args.ground[1], E_in=args.E_in
     )
+    # the physics in a process of its own: its work never holds the bus thread's interpreter;
+    # real time, one priority below the bus thread (which answers the moteus commands)
+    physics_rt = max(args.rt_priority - 1, 1) if args.rt_priority else 0
     if args.physics == "playback":
-        physics = TrajectoryPhysics.from_params(hp, n_hops=args.n_hops)
+        physics = ProcessPhysics(
+            TrajectoryPhysics.from_params, hp, n_hops=args.n_hops, rt_priority=physics_rt
+        )
     else:
         switches = ()
         if args.switch_to is not None:
             switches = (GroundSwitch(args.at_hop, *args.switch_to),)
-        physics = PlantPhysics(hp, physics=args.physics, switches=switches)
+        physics = ProcessPhysics(
+            PlantPhysics,
+            hp,
+            physics=args.physics,
+            switches=switches,
+            rt_priority=physics_rt,
+        )
     rkw = {"seed": args.seed, "k_l0": args.k_l, "compression_noise_m": args.noise}
     cfg = RobotConfig.ideal(**rkw) if args.ideal else RobotConfig(**rkw)
     hub = IpcHub(args.socket, thread=False)  # relayed by the robot's loop (SimRobot.start)
@@ -98,15 +118,19 @@ def main(argv=None) -> int:
     robot.protocol.db  # noqa: B018 - loads the DBC
     gc.collect()
     gc.freeze()
-    robot.start(pump=hub.pump)
-    print("READY", flush=True)
-    _wait(done, args.seconds, parent=os.getppid() if args.exit_with_parent else None)
-    robot.close()
+    gc.disable()  # and no collection while the robot runs (its young ones took up to 5 ms)
+    # the robot's thread inherits it; this one keeps it while the robot runs, so that it
+    # never holds the interpreter lock at a lower priority than the robot's thread
+    with realtime_scheduling(args.rt_priority):
+        robot.start(pump=hub.pump)
+        print("READY", flush=True)
+        _wait(done, args.seconds, parent=os.getppid() if args.exit_with_parent else None)
+        robot.close()
     hub.close()
-    if args.truth and isinstance(physics, PlantPhysics):
-        physics.finish_hops()
+    truth = physics.close()  # the plant's truth (None for the playback)
+    if args.truth and truth is not None:
         with atomic_path(args.truth) as tmp:
-            tmp.write_text(json.dumps(PlantTruth.of(physics).to_json()) + "\n")
+            tmp.write_text(json.dumps(truth.to_json()) + "\n")
     if robot.error is not None:
         print(f"robot stopped: {robot.error}", file=sys.stderr)
         return 1

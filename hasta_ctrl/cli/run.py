@@ -129,6 +129,15 @@ def register(subparsers) -> None:
         metavar="N",
         help="the apex table's grid, N x N grounds per setting (default 49)",
     )
+    p.add_argument(
+        "--rt-priority",
+        type=integer(low=0, high=99),
+        default=50,
+        metavar="N",
+        help="real time: run the control loop (and the simulated robot's bus) under SCHED_FIFO "
+        "at priority N where the system permits it (root or CAP_SYS_NICE; otherwise it runs "
+        "at ordinary priority and says so); 0: ordinary scheduling (default 50)",
+    )
     p.add_argument("--lut", metavar="FILE", help="compression table (CSV, or a fitted lut.json)")
     p.add_argument("--log", required=True, metavar="LOG.blf", help="frame log (.blf/.asc/.log)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
@@ -218,6 +227,7 @@ def spec_from_args(args):
         apex_grid=args.apex_grid,
         apex_table_path=args.apex_table,
         lut_path=args.lut,
+        rt_priority=args.rt_priority,
         **kw,
     )
 
@@ -354,7 +364,7 @@ def _report(session, hops, log) -> None:
     else:
         timing = (
             f"control period jitter p99 {s['period_jitter_p99_s'] * 1e3:.3f} ms, "
-            f"{s['missed_periods']} missed periods"
+            f"{s['missed_periods']} missed periods, scheduling {session.scheduling}"
         )
     print(f"  {timing}; stop: {ctl.stop_reason or 'safe state'}")
 

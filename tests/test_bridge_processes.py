@@ -1,0 +1,252 @@
+"""The real-time loop's processes: the worker process (calls, results, errors, the end), the
+estimator in its own process (the same summaries as in this one), the physics in its own
+process (the same states as in this one), real-time scheduling, and a real-time run whose
+estimates equal the in-process estimator's on the same samples. Behaviour only, never how
+long anything took."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_bridge.adapters import EstimatorAdapter, ProcessEstimator
+from firmware_bridge.clock import realtime_scheduling
+from firmware_bridge.session import RunSpec, estimator_config, run_session
+from firmware_bridge.sim.plant_physics import PlantPhysics
+from firmware_bridge.sim.robot import ProcessPhysics
+from firmware_bridge.worker import WorkerError, WorkerProcess
+from hasta_ctrl.params import HopParams
+
+HP = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97)
+
+
+@pytest.fixture(autouse=True)
+def importable_here(monkeypatch):
+    """The workers import this module's classes by name (pickled by reference)."""
+    here = str(Path(__file__).resolve().parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([here, os.environ.get("PYTHONPATH", "")]))
+
+
+class Counter:
+    """A worker's object for the tests: calls are recorded in order."""
+
+    def __init__(self, start: int):
+        self.n = start
+        self.seen: list = []
+
+    def add(self, k: int) -> int:
+        self.n += k
+        self.seen.append(k)
+        return self.n
+
+    def quiet(self, k: int) -> None:
+        self.seen.append(k)
+
+    def fail(self) -> None:
+        raise ZeroDivisionError("on purpose")
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def history(self) -> list:
+        return list(self.seen)
+
+
+class Broken:
+    def __init__(self):
+        raise ValueError("cannot build this")
+
+
+def test_worker_results_come_back_in_call_order_and_close_gives_the_final_value():
+    w = WorkerProcess(Counter, 10)
+    try:
+        assert w.call_wait("pid") != os.getpid()  # another process
+        w.mark_cpu()  # the CPU account starts here
+        for k in range(1, 6):
+            w.call("add", k)
+        w.call("quiet", 99)  # None: no result message
+        got = []
+        while len(got) < 5:
+            got += w.results(wait_s=5.0)
+        assert got == [("add", 10 + k * (k + 1) // 2) for k in range(1, 6)]
+    finally:
+        final = w.close("history")
+    assert final == [1, 2, 3, 4, 5, 99]
+    assert w.closed and math.isfinite(w.cpu_s) and w.cpu_s >= 0
+    with pytest.raises(WorkerError, match="closed"):
+        w.call("add", 1)
+
+
+def test_a_failing_call_is_raised_once_and_the_calls_after_it_are_dropped():
+    w = WorkerProcess(Counter, 0)
+    try:
+        w.call("add", 1)
+        w.call("fail")
+        w.call("add", 2)  # dropped: the object's state is unknown after a failure
+        got = []
+        with pytest.raises(WorkerError, match="ZeroDivisionError: on purpose"):
+            for _ in range(100):
+                got += w.results(wait_s=0.1)
+        got += w.results()  # reported once; what came before it is kept
+        assert got == [("add", 1)]
+        assert w.results(wait_s=0.3) == []  # the call after the failure was dropped
+    finally:
+        assert w.close("history") is None  # the object failed: no final value
+
+
+def test_a_worker_that_cannot_start_says_why():
+    with pytest.raises(WorkerError, match="ValueError: cannot build this"):
+        WorkerProcess(Broken)
+
+
+def test_a_worker_whose_process_died_is_an_error_not_a_hang():
+    w = WorkerProcess(Counter, 0)
+    os.kill(w.pid, 9)
+    with pytest.raises(WorkerError, match="ended"):
+        for _ in range(100):
+            w.results(wait_s=0.1)
+    w.close()
+
+
+def _lockstep_samples(hops=6, **kw):
+    spec = RunSpec(backend="sim", clock="lockstep", hops=hops, apex_grid=5, **kw)
+    s = run_session(spec, None, handle_signals=False)
+    return spec, s.controller.sensor_log.rows
+
+
+def test_the_estimator_in_its_own_process_gives_the_same_summaries(monkeypatch):
+    spec, samples = _lockstep_samples(select=False)
+    local = EstimatorAdapter(estimator_config(spec))
+    want = [r for r in map(local.update, samples) if r is not None]
+    assert len(want) >= 5
+    remote = ProcessEstimator(estimator_config(spec), batch=7)
+    got = []
+    for s in samples:
+        assert remote.update(s) is None
+        got += remote.poll()
+    got += remote.close()
+    assert got == want  # every number, in order
+    assert remote.skipped == local.skipped
+    assert remote.leg_changes == local.leg_changes
+    assert remote.poll() == [] and remote.close() == []  # closed: nothing more, no error
+
+
+def test_the_estimators_warm_up_leaves_it_untouched():
+    spec, samples = _lockstep_samples(hops=4, select=False)
+    warmed = EstimatorAdapter(estimator_config(spec))
+    assert warmed.warm() >= 1  # its throwaway twin summarized stances
+    assert warmed.estimator.estimates == [] and warmed.leg_changes == []
+    fresh = EstimatorAdapter(estimator_config(spec))
+    for s in samples:
+        assert warmed.update(s) == fresh.update(s)
+
+
+def test_a_failing_estimator_process_is_raised_by_poll():
+    spec, samples = _lockstep_samples(hops=2, select=False)
+    remote = ProcessEstimator(estimator_config(spec), leg_update="tick")
+    remote.update(samples[0])
+    bad = {**samples[0].__dict__, "t": samples[0].t + 1e-3, "leg_compression_m": "x"}
+    remote.update(type(samples[0])(**bad))  # the estimator cannot take it
+    remote._flush()
+    with pytest.raises(RuntimeError, match="the estimator failed"):
+        for _ in range(100):
+            remote.poll()
+            threading.Event().wait(0.05)
+    remote.close()
+
+
+def test_the_physics_in_its_own_process_follows_the_same_states():
+    local = PlantPhysics(HP, physics="robot")
+    remote = ProcessPhysics(PlantPhysics, HP, physics="robot")
+    try:
+        assert remote.t == local.t and remote.running == local.running
+        ev_local, ev_remote = [], []
+        for phys in (local, remote):
+            phys.retract()  # the drop
+        for k in range(1, 400):
+            t = k * 1e-3
+            if k == 150:  # a release, then a leg change, as the robot would send them
+                local.release()
+                remote.release()
+            if k == 300:
+                local.set_leg(k_l=3351.0)
+                remote.set_leg(k_l=3351.0)
+            ev_local += local.advance_to(t)
+            ev_remote += remote.advance_to(t)
+            assert remote.wait_until(t, 30.0)
+            ev_remote += remote.take_events()
+            assert remote.state() == local.state()
+            assert remote.running == local.running
+        assert ev_remote == ev_local and len(ev_local) >= 1
+    finally:
+        truth = remote.close()
+    assert json.dumps(truth.to_json()) == json.dumps(local.finish().to_json())  # NaN-safe
+
+
+def test_realtime_scheduling_is_asked_for_and_given_back():
+    with pytest.raises(ValueError, match="0..99"):
+        realtime_scheduling(100)
+    with realtime_scheduling(0) as how:
+        assert how.startswith("normal")
+    before = os.sched_getscheduler(0)
+    seen = {}
+    with realtime_scheduling(20) as how:
+        if how == "SCHED_FIFO 20":
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+            th = threading.Thread(target=lambda: seen.update(p=os.sched_getscheduler(0)))
+            th.start()
+            th.join()
+            assert seen["p"] == os.SCHED_FIFO  # a thread started inside inherits it
+        else:
+            assert how.startswith("normal (") and os.sched_getscheduler(0) == before
+    assert os.sched_getscheduler(0) == before
+
+
+def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_samples(tmp_path):
+    spec = RunSpec(backend="sim", clock="realtime", hops=6, apex_grid=5)
+    s = run_session(spec, tmp_path / "run.blf", handle_signals=False)
+    assert s.scheduling.startswith(("SCHED_FIFO", "normal ("))
+    assert math.isfinite(s.estimator_cpu_s) and math.isfinite(s.robot_cpu_s)
+    rows = s.controller.estimates
+    assert rows, s.controller.events
+    local = EstimatorAdapter(estimator_config(spec))
+    want = [r for r in map(local.update, s.controller.sensor_log.rows) if r is not None]
+    # the summaries the run had received by its end, in order, each the in-process estimator's
+    for row, est in zip(rows, want, strict=False):
+        assert (row["k_g"], row["d_g"], row["status"]) == (est.k_g, est.d_g, est.status)
+    assert len(rows) <= len(want)
+    assert np.isfinite([r["k_g"] for r in rows if r["status"] == "ok"]).all()
+
+
+def test_a_failed_estimator_leaves_the_run_going_at_its_stiffness(monkeypatch):
+    import firmware_bridge.adapters as adapters
+
+    class FailingLater(adapters.EstimatorAdapter):
+        """In-process, with the seam of an estimator of its own process whose process fails
+        at the 300th period."""
+
+        polls = 0
+
+        def update(self, sample):
+            return None  # its summaries would come through poll()
+
+        def poll(self):
+            FailingLater.polls += 1
+            if FailingLater.polls >= 300:
+                raise RuntimeError("the estimator failed: its process ended unexpectedly")
+            return []
+
+    monkeypatch.setattr(adapters, "EstimatorAdapter", FailingLater)
+    spec = RunSpec(backend="sim", clock="lockstep", hops=4, apex_grid=5)
+    s = run_session(spec, None, handle_signals=False)
+    ev = [e for e in s.controller.events if e["kind"] == "estimator"]
+    assert len(ev) == 1 and "its process ended" in ev[0]["detail"]
+    assert "stays at 4279 N/m" in ev[0]["detail"]
+    assert sum(h.complete for h in s.controller.hops) >= 4  # the run went on
+    assert s.controller.stop_reason == "done"
