@@ -274,3 +274,41 @@ def test_concatenated_hops_are_the_hops_evaluated_together(section):
     np.testing.assert_array_equal(
         m.apex(parts, gradient=True).d_z0, m.apex(whole, gradient=True).d_z0
     )
+
+
+def test_fused_hop_and_compiled_jacobian_are_the_numpy_map_to_rounding():
+    """The compiled hop (``fused=True``) and Jacobian (``_march.c``) against the NumPy map, the
+    reference: the same outcomes and reasons, states and times to rounding, on a sample of the
+    paper grid (runs that hop, fail to lift off or never touch down again) over four hops."""
+    from hasta_ctrl.sim._compiled import kernels
+    from hasta_ctrl.study.sweep import default_grid, grid_batch
+
+    if kernels() is None or kernels().hop is None:
+        pytest.skip("the compiled kernels are not built")
+    batch = grid_batch(default_grid())
+    batch = ParamBatch(values={k: v[::5] for k, v in batch.values.items()})
+    m = HopMap(batch)
+    idx = np.arange(len(batch))
+    z = m.release()
+    codes = set()
+    for _ in range(4):
+        with np.errstate(divide="ignore", invalid="ignore"):  # failed runs' rates are 0
+            ref = m._with_jacobian(m.hop(idx, z), compiled=False)
+        fused = m.hop(idx, z, jacobian=True, fused=True)
+        jac_only = m._with_jacobian(m.hop(idx, z))
+        np.testing.assert_array_equal(fused.code, ref.code)
+        np.testing.assert_array_equal(fused.reason, ref.reason)
+        codes |= set(ref.status)
+        ok = ref.ok
+        for name in ("z_td", "z_lo", "T_f", "T_s"):
+            np.testing.assert_allclose(getattr(fused, name), getattr(ref, name), rtol=0, atol=1e-14)
+        for phase in ("flight", "stance"):
+            for part in ("P", "C", "lam"):
+                a, b = getattr(getattr(fused, phase), part), getattr(getattr(ref, phase), part)
+                np.testing.assert_allclose(a[ok], b[ok], rtol=0, atol=1e-13)
+        for got in (fused, jac_only):
+            assert _relative(ref.jac[ok], got.jac[ok]) < 1e-12
+            for name in ("dT_f", "dT_s"):
+                assert _relative(getattr(ref, name)[ok], getattr(got, name)[ok]) < 1e-12
+        z = np.where(ok[:, None], ref.z_lo, z)
+    assert {"", "no_liftoff"} <= codes

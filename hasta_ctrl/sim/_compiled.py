@@ -21,6 +21,7 @@ __all__ = [
     "MAX_MODES",
     "FlightArrays",
     "StanceArrays",
+    "HopArrays",
 ]
 
 #: Most modes per functional the kernels take (``MAXM`` in _march.c; the hopper has 1 or 2).
@@ -37,6 +38,8 @@ class Kernels:
     robot_plan: ctypes._CFuncPtr | None = None  # the robot physics' fused phase kernels
     robot_finish: ctypes._CFuncPtr | None = None
     robot_phase: ctypes._CFuncPtr | None = None
+    hop: ctypes._CFuncPtr | None = None  # the paper's hop in one pass (return_map.HopMap)
+    hop_jacobian: ctypes._CFuncPtr | None = None  # its Jacobian alone, of evaluated hops
 
 
 class FlightArrays(ctypes.Structure):
@@ -49,6 +52,20 @@ class StanceArrays(ctypes.Structure):
     """Pointers to one stance basis's arrays (``StanceArrays`` in _march.c)."""
 
     _fields_ = [(name, _PTR) for name in ("V", "Vinv", "lam", "z_eq")]
+
+
+class HopArrays(ctypes.Structure):
+    """Pointers and constants of one return map (``HopArrays`` in _march.c)."""
+
+    _fields_ = (
+        [("fu", _PTR), ("su", _PTR), ("mf", _LONG), ("ms", _LONG)]
+        + [(name, _PTR) for name in ("fT", "fTinv", "fq_eq", "fa_cm", "fops", "fW", "fVinv")]
+        + [(name, _PTR) for name in ("flam", "sV", "sVinv", "slam", "sz_eq", "sops")]
+        + [(name, _PTR) for name in ("td_w", "td_w0", "lo_w", "lo_w0", "A_f", "b_f", "A_s")]
+        + [(name, _PTR) for name in ("b_s", "code0")]
+        + [(name, _DBL) for name in ("flight_limit", "stance_limit", "start_tol", "time_tol")]
+        + [("max_iter", _LONG)]
+    )
 
 
 @cache
@@ -96,6 +113,14 @@ def kernels() -> Kernels | None:
         rf.restype = None
     else:  # an extension built before these kernels: the NumPy path is used for them
         rp = rf = rph = None
+    hop, hop_jac = getattr(lib, "hasta_hop", None), getattr(lib, "hasta_hop_jacobian", None)
+    if hop is not None and hop_jac is not None:
+        hop.argtypes = [ctypes.POINTER(HopArrays), _LONG, _PTR, _PTR, ctypes.c_int] + [_PTR] * 13
+        hop.restype = None
+        hop_jac.argtypes = [ctypes.POINTER(HopArrays), _LONG] + [_PTR] * 8
+        hop_jac.restype = None
+    else:
+        hop = hop_jac = None
     return Kernels(
         first_crossing=fc,
         square_integral=si,
@@ -103,6 +128,8 @@ def kernels() -> Kernels | None:
         robot_plan=rp,
         robot_finish=rf,
         robot_phase=rph,
+        hop=hop,
+        hop_jacobian=hop_jac,
     )
 
 

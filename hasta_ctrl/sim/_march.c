@@ -453,6 +453,250 @@ void hasta_robot_phase(long n, const long *idx, const double *z0, const unsigned
     }
 }
 
+/* ---- The paper's hop as one fused pass (hasta_ctrl/sim/return_map.py HopMap.hop, fused) ----
+ * Per run, from the flight start state z0 (x_b, v_b, x_t, v_t):
+ *   flight phase (modal.FlightBasis.start), touchdown T_f = first downward zero of
+ *   w_td . z + w0_td in (0, flight_limit], z_td = z(T_f); stance phase (StanceBasis.start),
+ *   lift-off T_s = first upward zero of w_lo . z + w0_lo in (0, stance_limit], z_lo = z(T_s);
+ * the closed-form start checks and outcome codes of HopMap._hop, and optionally the Jacobian
+ *   dT_f = -w_td^T Phi_f / (w_td . f_f),  dz_td = Phi_f + f_f dT_f^T,
+ *   dT_s = -w_lo^T Phi_s dz_td / (w_lo . f_s),  dP/dz0 = Phi_s dz_td + f_s dT_s^T
+ * with the flows e^{A s} = sum_k c_k(s) O_k of HopMap._operators. The same formulas as the
+ * NumPy path, which stays the reference: equal to rounding (NumPy's complex products may fuse
+ * multiply-adds), not bit for bit. Bases are the map's distinct ones (fu, su per run). */
+typedef struct {
+    const long *fu, *su;
+    long mf, ms;
+    const double *fT, *fTinv, *fq_eq, *fa_cm, *fops; /* flight: (nf,16) (nf,16) (nf,2) (nf) */
+    const double complex *fW, *fVinv, *flam;        /* (nf,4,mf) (nf,mf,2) (nf,mf) */
+    const double complex *sV, *sVinv, *slam;        /* stance: (ns,4,ms) (ns,ms,4) (ns,ms) */
+    const double *sz_eq, *sops;                     /* (ns,4), (ns, 2 ms, 16) */
+    const double *td_w, *td_w0, *lo_w, *lo_w0;      /* per run: (N,4) (N) (N,4) (N) */
+    const double *A_f, *b_f, *A_s, *b_s;            /* per run: (N,16) (N,4) (N,16) (N,4) */
+    const signed char *code0;                       /* per run: 0 or 3 (no modes) */
+    double flight_limit, stance_limit, start_tol, time_tol;
+    long max_iter;
+} HopArrays;
+
+static double complex cmul(double complex x, double complex y) {
+    return (creal(x) * creal(y) - cimag(x) * cimag(y)) +
+           I * (creal(x) * cimag(y) + cimag(x) * creal(y));
+}
+
+/* Does the phase (P, C) reproduce z0 at s = 0 (return_map._start_error)? 1 if not. */
+static int start_error(const double *P, const double complex *C, const double complex *lk,
+                       long m, const double *z0, double tol) {
+    double zero = 0.0;
+    for (long i = 0; i < m; ++i) zero += creal(lk[i]) * 0.0 + cimag(lk[i]) * 0.0;
+    for (long r = 0; r < 4; ++r) {
+        double st = P[3 * r] + 0.0 * (P[3 * r + 1] + 0.0 * P[3 * r + 2]);
+        double modal = 0.0;
+        for (long i = 0; i < m; ++i) modal += creal(C[r * m + i]) - cimag(C[r * m + i]) * 0.0;
+        double err = fabs(st + modal + zero - z0[r]);
+        if (!(err <= tol + 1e-12 * fabs(z0[r]))) return 1;
+    }
+    return 0;
+}
+
+/* z(s) of the phase (P, C, lam) */
+static void phase_state(const double *P, const double complex *C, const double complex *lk,
+                        long m, double s, double *z) {
+    double complex e[MAXM];
+    for (long i = 0; i < m; ++i) e[i] = cexp(lk[i] * s);
+    for (long r = 0; r < 4; ++r) {
+        double modal = 0.0;
+        for (long i = 0; i < m; ++i) modal += creal(cmul(C[r * m + i], e[i]));
+        z[r] = P[3 * r] + s * (P[3 * r + 1] + s * P[3 * r + 2]) + modal;
+    }
+}
+
+/* The functional w . z + w0 of the phase: c (3), a (m) */
+static void functional(const double *P, const double complex *C, long m, const double *w,
+                       double w0, double *c, double complex *a) {
+    for (long q = 0; q < 3; ++q) {
+        double acc = P[q] * w[0];
+        for (long j = 1; j < 4; ++j) acc = acc + P[3 * j + q] * w[j];
+        c[q] = acc;
+    }
+    c[0] += w0;
+    for (long i = 0; i < m; ++i) {
+        double complex acc = C[i] * w[0];
+        for (long j = 1; j < 4; ++j) acc = acc + C[j * m + i] * w[j];
+        a[i] = acc;
+    }
+}
+
+/* e^{A s} (row-major 4 x 4) = sum_k c_k O_k, O (terms, 16) */
+static void flow(const double *O, const double *coef, long terms, double *out) {
+    for (long j = 0; j < 16; ++j) out[j] = 0.0;
+    for (long k = 0; k < terms; ++k)
+        for (long j = 0; j < 16; ++j) out[j] += coef[k] * O[16 * k + j];
+}
+
+/* dP/dz0 (row-major 4 x 4) and the event times' gradients of run g's hop with touchdown
+ * state ztd at tf and lift-off state zlo at ts */
+static void hop_jacobian(const HopArrays *h, long g, const double *ztd, const double *zlo,
+                         double tf, double ts, double *jac, double *dT_f, double *dT_s) {
+    const long mf = h->mf, ms = h->ms, f = h->fu[g], sb = h->su[g];
+    const double complex *lf = h->flam + mf * f, *ls = h->slam + ms * sb;
+    /* the Jacobian: flows at the event times, vector fields, event-time gradients */
+    double coef[2 + 2 * MAXM], phf[16], phs[16], ff[4], fs[4];
+    coef[0] = 1.0;
+    coef[1] = tf;
+    for (long i = 0; i < mf; ++i) {
+        double complex e = cexp(lf[i] * tf);
+        coef[2 + i] = creal(e);
+        coef[2 + mf + i] = -cimag(e);
+    }
+    flow(h->fops + 16 * (2 + 2 * mf) * f, coef, 2 + 2 * mf, phf);
+    for (long i = 0; i < ms; ++i) {
+        double complex e = cexp(ls[i] * ts);
+        coef[i] = creal(e);
+        coef[ms + i] = -cimag(e);
+    }
+    flow(h->sops + 16 * 2 * ms * sb, coef, 2 * ms, phs);
+    const double *Af = h->A_f + 16 * g, *bf = h->b_f + 4 * g;
+    const double *As = h->A_s + 16 * g, *bs = h->b_s + 4 * g;
+    for (long r = 0; r < 4; ++r) {
+        ff[r] = bf[r];
+        fs[r] = bs[r];
+        for (long j = 0; j < 4; ++j) {
+            ff[r] += Af[4 * r + j] * ztd[j];
+            fs[r] += As[4 * r + j] * zlo[j];
+        }
+    }
+    const double *wt = h->td_w + 4 * g, *wl = h->lo_w + 4 * g;
+    double rate_td = 0.0, rate_lo = 0.0;
+    for (long r = 0; r < 4; ++r) {
+        rate_td += wt[r] * ff[r];
+        rate_lo += wl[r] * fs[r];
+    }
+    double gf[4], dztd[16], dzlo[16], gs[4];
+    for (long j = 0; j < 4; ++j) {
+        double acc = 0.0;
+        for (long r = 0; r < 4; ++r) acc += wt[r] * phf[4 * r + j];
+        gf[j] = -acc / rate_td;
+    }
+    for (long r = 0; r < 4; ++r)
+        for (long j = 0; j < 4; ++j) dztd[4 * r + j] = phf[4 * r + j] + ff[r] * gf[j];
+    for (long r = 0; r < 4; ++r)
+        for (long j = 0; j < 4; ++j) {
+            double acc = 0.0;
+            for (long q = 0; q < 4; ++q) acc += phs[4 * r + q] * dztd[4 * q + j];
+            dzlo[4 * r + j] = acc;
+        }
+    for (long j = 0; j < 4; ++j) {
+        double acc = 0.0;
+        for (long r = 0; r < 4; ++r) acc += wl[r] * dzlo[4 * r + j];
+        gs[j] = -acc / rate_lo;
+    }
+    for (long r = 0; r < 4; ++r)
+        for (long j = 0; j < 4; ++j) jac[4 * r + j] = dzlo[4 * r + j] + fs[r] * gs[j];
+    for (long j = 0; j < 4; ++j) {
+        dT_f[j] = gf[j];
+        dT_s[j] = gs[j];
+    }
+}
+
+/* reason codes: 0 none, 1 flight lost precision, 2 touchdown stuck, 3 lift-off stuck,
+ * 4 stance lost precision, 5 not finite at lift-off; codes as return_map.HOP_STATUSES */
+void hasta_hop(const HopArrays *h, long n, const long *idx, const double *z0, int jacobian,
+               double *z_td, double *z_lo, double *T_f, double *T_s, signed char *code,
+               signed char *why, double *fP, double complex *fC, double *sP,
+               double complex *sC, double *jac, double *dT_f, double *dT_s) {
+    const long mf = h->mf, ms = h->ms;
+    double c[3];
+    double complex a[MAXM];
+    for (long k = 0; k < n; ++k) {
+        const long g = idx[k], f = h->fu[g], sb = h->su[g];
+        const double *z = z0 + 4 * k;
+        signed char cd = h->code0[g], rs = 0;
+#define FAIL(cond, r) \
+    if ((cond) && cd == 0) { cd = 3; rs = (r); }
+        /* flight phase */
+        const double *T = h->fT + 16 * f, *Ti = h->fTinv + 16 * f, *qe = h->fq_eq + 2 * f;
+        const double complex *W = h->fW + 4 * mf * f, *Vi = h->fVinv + 2 * mf * f;
+        const double complex *lf = h->flam + mf * f;
+        double *P = fP + 12 * k;
+        double complex *C = fC + 4 * mf * k;
+        double y[4], a_cm = h->fa_cm[f];
+        for (long r = 0; r < 4; ++r) {
+            y[r] = T[4 * r] * z[0];
+            for (long j = 1; j < 4; ++j) y[r] = y[r] + T[4 * r + j] * z[j];
+        }
+        for (long i = 0; i < mf; ++i) {
+            double complex gamma = Vi[2 * i] * (y[2] - qe[0]) + Vi[2 * i + 1] * (y[3] - qe[1]);
+            for (long r = 0; r < 4; ++r) C[r * mf + i] = cmul(W[r * mf + i], gamma);
+        }
+        double Y[4][3] = {{y[0], y[1], 0.5 * a_cm}, {y[1], a_cm, 0.0}, {qe[0], 0.0, 0.0},
+                          {qe[1], 0.0, 0.0}};
+        for (long r = 0; r < 4; ++r) {
+            for (long q = 1; q < 3; ++q) {
+                double acc = Ti[4 * r] * Y[0][q];
+                for (long j = 1; j < 4; ++j) acc = acc + Ti[4 * r + j] * Y[j][q];
+                P[3 * r + q] = acc;
+            }
+            double modal = 0.0;
+            for (long i = 0; i < mf; ++i) modal += creal(C[r * mf + i]);
+            P[3 * r] = z[r] - modal; /* reproduces z0 exactly at s = 0 */
+        }
+        functional(P, C, mf, h->td_w + 4 * g, h->td_w0[g], c, a);
+        double tf = NAN;
+        int st = march(c, a, lf, mf, 0.0, h->flight_limit, -1, h->time_tol, h->max_iter, &tf, 0);
+        int found = st == 1;
+        FAIL(start_error(P, C, lf, mf, z, h->start_tol), 1);
+        FAIL(st == -1, 2);
+        if (!found && cd == 0) cd = 1;
+        if (!found) tf = 0.0;
+        double *ztd = z_td + 4 * k;
+        phase_state(P, C, lf, mf, tf, ztd);
+        /* stance phase */
+        const double complex *V = h->sV + 4 * ms * sb, *Si = h->sVinv + 4 * ms * sb;
+        const double complex *ls = h->slam + ms * sb;
+        const double *ze = h->sz_eq + 4 * sb;
+        double *Q = sP + 12 * k;
+        double complex *D = sC + 4 * ms * k;
+        double d[4];
+        for (long j = 0; j < 4; ++j) d[j] = ztd[j] - ze[j];
+        for (long i = 0; i < ms; ++i) {
+            double complex gamma = Si[4 * i] * d[0];
+            for (long j = 1; j < 4; ++j) gamma = gamma + Si[4 * i + j] * d[j];
+            for (long r = 0; r < 4; ++r) D[r * ms + i] = cmul(V[r * ms + i], gamma);
+        }
+        for (long r = 0; r < 4; ++r) {
+            Q[3 * r] = ze[r];
+            Q[3 * r + 1] = Q[3 * r + 2] = 0.0;
+        }
+        functional(Q, D, ms, h->lo_w + 4 * g, h->lo_w0[g], c, a);
+        double ts = NAN;
+        st = march(c, a, ls, ms, 0.0, h->stance_limit, +1, h->time_tol, h->max_iter, &ts, 0);
+        int lifted = st == 1;
+        FAIL(st == -1 && found, 3);
+        FAIL(found && start_error(Q, D, ls, ms, ztd, h->start_tol), 4);
+        if (found && !lifted && cd == 0) cd = 2;
+        if (!lifted) ts = 0.0;
+        double *zlo = z_lo + 4 * k;
+        phase_state(Q, D, ls, ms, ts, zlo);
+        FAIL(!(isfinite(zlo[0]) && isfinite(zlo[1]) && isfinite(zlo[2]) && isfinite(zlo[3])), 5);
+#undef FAIL
+        T_f[k] = tf;
+        T_s[k] = ts;
+        code[k] = cd;
+        why[k] = rs;
+        if (jacobian)
+            hop_jacobian(h, g, ztd, zlo, tf, ts, jac + 16 * k, dT_f + 4 * k, dT_s + 4 * k);
+    }
+}
+
+/* The Jacobian alone, of hops already evaluated (the simulator's, from HopMap._hop). */
+void hasta_hop_jacobian(const HopArrays *h, long n, const long *idx, const double *z_td,
+                        const double *z_lo, const double *T_f, const double *T_s, double *jac,
+                        double *dT_f, double *dT_s) {
+    for (long k = 0; k < n; ++k)
+        hop_jacobian(h, idx[k], z_td + 4 * k, z_lo + 4 * k, T_f[k], T_s[k], jac + 16 * k,
+                     dT_f + 4 * k, dT_s + 4 * k);
+}
+
 static struct PyModuleDef march_module = {PyModuleDef_HEAD_INIT, "_march",
                                           "Compiled event search (loaded with ctypes).", -1, NULL};
 

@@ -35,6 +35,7 @@ Only the paper's guards are supported (not ``robot_guards``).
 
 from __future__ import annotations
 
+import ctypes
 import threading
 from dataclasses import dataclass, replace
 from functools import cache
@@ -60,6 +61,18 @@ _NUDGE_S = 1e-10
 #: Hop outcomes by code: 0 completed, then the simulator's failure statuses.
 HOP_STATUSES = np.array(["", "no_touchdown", "no_liftoff", "numerical"], dtype=object)
 _NO_TOUCHDOWN, _NO_LIFTOFF, _NUMERICAL = 1, 2, 3
+#: The reasons of a ``numerical`` hop, as ``_hop`` words them, by the compiled hop's codes.
+_FUSED_REASONS = np.array(
+    [
+        "",
+        "closed-form flight lost precision (extreme parameters)",
+        "touchdown search did not converge (tangency)",
+        "lift-off search did not converge (tangency)",
+        "closed-form stance lost precision (extreme parameters)",
+        "state not finite at lift-off (extreme parameters)",
+    ],
+    dtype=object,
+)
 
 
 @dataclass(frozen=True)
@@ -209,11 +222,22 @@ class HopMap:
         return cols[:, _SECTION_ROWS, :]
 
     # -- the map -------------------------------------------------------------------------
-    def hop(self, idx: np.ndarray, z0: np.ndarray, *, jacobian: bool = False) -> Hop:
+    def hop(
+        self, idx: np.ndarray, z0: np.ndarray, *, jacobian: bool = False, fused: bool = False
+    ) -> Hop:
         """``P(z0)`` for runs ``idx`` (global indices) from flight start states ``z0`` ``(n, 4)``:
-        the simulator's hop (the same phase solutions and certified event searches)."""
+        the simulator's hop (the same phase solutions and certified event searches).
+
+        ``fused=True`` evaluates the same map, Jacobian included, in one compiled pass per run
+        (``hasta_hop`` in ``_march.c``: the same formulas and event search): equal to the
+        simulator's hop to rounding, not bit for bit (NumPy's complex products may fuse
+        multiply-adds), so it is for points that are not simulated hops (Newton's iterates).
+        Without the compiled extension it is the default evaluation."""
+        idx, z0 = np.asarray(idx), np.asarray(z0, dtype=float)
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            return self._hop(np.asarray(idx), np.asarray(z0, dtype=float), jacobian)
+            if fused and self._fused_arrays() is not None:
+                return self._hop_fused(idx, z0, jacobian)
+            return self._hop(idx, z0, jacobian)
 
     def _hop(self, idx, z0, jacobian):
         o, t = self.options, self.terms
@@ -247,6 +271,93 @@ class HopMap:
         fail(~(np.isfinite(z_lo).all(axis=1)), "state not finite at lift-off (extreme parameters)")
         hop = Hop(idx, z0, z_td, z_lo, T_f, T_s, code, reason, fl, st)
         return self._with_jacobian(hop) if jacobian else hop
+
+    def _fused_arrays(self):
+        """The compiled hop's inputs (``HopArrays``), built once per map; None without the
+        compiled extension (or with ``HASTA_NUMPY_KERNELS``) or with more modes than it takes."""
+        if getattr(self, "_fused", None) is None:
+            from hasta_ctrl.sim._compiled import MAX_MODES, HopArrays, kernels
+
+            k = kernels()
+            fb, sb = self.flight, self.stance
+            mf, ms = fb.lam.shape[1], sb.lam.shape[1]
+            if k is None or k.hop is None or k.hop_jacobian is None or max(mf, ms) > MAX_MODES:
+                self._fused = False
+                return None
+            t, ops = self.terms, self._operators()
+
+            def c(a, dtype=np.float64):
+                return np.ascontiguousarray(a, dtype=dtype)
+
+            cx = np.complex128
+            keep = {
+                "fu": c(self.fu, np.int64),
+                "su": c(self.su, np.int64),
+                "fT": c(fb.T),
+                "fTinv": c(fb.Tinv),
+                "fq_eq": c(fb.q_eq),
+                "fa_cm": c(fb.a_cm),
+                "fops": c(ops["flight"]),
+                "fW": c(fb.W, cx),
+                "fVinv": c(fb.Vinv_rel, cx),
+                "flam": c(fb.lam, cx),
+                "sV": c(sb.V, cx),
+                "sVinv": c(sb.Vinv, cx),
+                "slam": c(sb.lam, cx),
+                "sz_eq": c(sb.z_eq),
+                "sops": c(ops["stance"]),
+                "td_w": c(t["touchdown_w"]),
+                "td_w0": c(t["touchdown_w0"]),
+                "lo_w": c(t["liftoff_w"]),
+                "lo_w0": c(t["liftoff_w0"]),
+                "A_f": c(t["A_flight"]),
+                "b_f": c(t["b_flight"]),
+                "A_s": c(t["A_stance"]),
+                "b_s": c(t["b_stance"]),
+                "code0": c(self._code0, np.int8),
+            }
+            o = self.options
+            arrays = HopArrays(
+                mf=mf,
+                ms=ms,
+                flight_limit=o.flight_limit_s,
+                stance_limit=o.stance_limit_s,
+                start_tol=PHASE_START_TOL,
+                time_tol=1e-14,  # first_crossing's default, as in _hop
+                max_iter=2000,
+                **{name: a.ctypes.data for name, a in keep.items()},
+            )
+            self._fused = (k, arrays, keep)  # keep: the arrays the pointers point into
+        return self._fused or None
+
+    def _hop_fused(self, idx, z0, jacobian):
+        kernels, arrays, _ = self._fused_arrays()
+        n = idx.size
+        mf, ms = arrays.mf, arrays.ms
+        idx_c = np.ascontiguousarray(idx, dtype=np.int64)
+        z0 = np.ascontiguousarray(z0)
+        z_td, z_lo = np.empty((n, 4)), np.empty((n, 4))
+        T_f, T_s = np.empty(n), np.empty(n)
+        code, why = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.int8)
+        fP, sP = np.empty((n, 4, 3)), np.empty((n, 4, 3))
+        fC, sC = np.empty((n, 4, mf), dtype=complex), np.empty((n, 4, ms), dtype=complex)
+        jac = np.empty((n, 4, 4)) if jacobian else None
+        dT_f = np.empty((n, 4)) if jacobian else None
+        dT_s = np.empty((n, 4)) if jacobian else None
+        out = [z_td, z_lo, T_f, T_s, code, why, fP, fC, sP, sC]
+        kernels.hop(
+            ctypes.byref(arrays),
+            n,
+            idx_c.ctypes.data,
+            z0.ctypes.data,
+            int(jacobian),
+            *(a.ctypes.data for a in out),
+            *(0 if a is None else a.ctypes.data for a in (jac, dT_f, dT_s)),
+        )
+        reason = np.where(why > 0, _FUSED_REASONS[why], self._reason0[idx]).astype(object)
+        flight = Phase(fP, fC, self.flight.lam[self.fu[idx]])
+        stance = Phase(sP, sC, self.stance.lam[self.su[idx]])
+        return Hop(idx, z0, z_td, z_lo, T_f, T_s, code, reason, flight, stance, jac, dT_f, dT_s)
 
     # -- state Jacobian -----------------------------------------------------------------------
     def vector_field(self, mode: str, idx: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -319,10 +430,23 @@ class HopMap:
         rate = (w * f_s).sum(axis=1)
         return np.eye(4) + (f_f - f_s)[:, :, None] * (w / rate[:, None])[:, None, :]
 
-    def _with_jacobian(self, hop: Hop) -> Hop:
+    def _with_jacobian(self, hop: Hop, *, compiled: bool = True) -> Hop:
         """``hop`` with ``jac = Pi_lo Phi_s S_td Phi_f`` and the event times' gradients
         ``dT_f/dz0 = -w_td^T Phi_f / (w_td^T f_f)``, ``dT_s/dz0 = -w_lo^T Phi_s dz_td/dz0 /
-        (w_lo^T f_s)`` with ``dz_td/dz0 = Phi_f + f_f dT_f/dz0``."""
+        (w_lo^T f_s)`` with ``dz_td/dz0 = Phi_f + f_f dT_f/dz0``; by the compiled kernel
+        (``hasta_hop_jacobian``, the same formulas, equal to rounding) when built and
+        ``compiled``, else in NumPy (the reference)."""
+        fused = self._fused_arrays() if compiled else None
+        if fused is not None:
+            kernels, arrays, _ = fused
+            n = hop.idx.size
+            jac, dT_f, dT_s = np.empty((n, 4, 4)), np.empty((n, 4)), np.empty((n, 4))
+            inputs = [np.ascontiguousarray(hop.idx, dtype=np.int64)]
+            inputs += [np.ascontiguousarray(a) for a in (hop.z_td, hop.z_lo, hop.T_f, hop.T_s)]
+            kernels.hop_jacobian(
+                ctypes.byref(arrays), n, *(a.ctypes.data for a in inputs + [jac, dT_f, dT_s])
+            )
+            return replace(hop, jac=jac, dT_f=dT_f, dT_s=dT_s)
         idx, t = hop.idx, self.terms
         phi_f = self.flight_flow(idx, hop.T_f)
         phi_s = self.stance_flow(idx, hop.T_s)

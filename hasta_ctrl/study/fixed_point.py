@@ -210,7 +210,7 @@ def _power(m: HopMap, idx: np.ndarray, u: np.ndarray, k: int, jacobian: bool = T
     jac = np.broadcast_to(np.eye(3), (idx.size, 3, 3)).copy() if jacobian else None
     hops = []
     for _ in range(k):
-        h = m.hop(idx, z, jacobian=jacobian)
+        h = m.hop(idx, z, jacobian=jacobian, fused=True)
         ok &= h.ok
         if jacobian:
             jac = m.reduce_jacobian(h.jac) @ jac
@@ -263,7 +263,10 @@ def newton(
             if work.size == 0:
                 break
             if period == 1:
-                h = m.hop(idx[work], m.embed(idx[work], u[work]), jacobian=True)
+                # The first evaluation is the simulated hop from u0; the iterates after it are
+                # not simulated hops and take the compiled evaluation of the same map.
+                z = m.embed(idx[work], u[work])
+                h = m.hop(idx[work], z, jacobian=True, fused=first is not None)
                 if first is None:
                     first = h
                 Pu, J, ok = m.reduce(h.z_lo), m.reduce_jacobian(h.jac), h.ok
