@@ -312,3 +312,14 @@ def test_fused_hop_and_compiled_jacobian_are_the_numpy_map_to_rounding():
                 assert _relative(getattr(ref, name)[ok], getattr(got, name)[ok]) < 1e-12
         z = np.where(ok[:, None], ref.z_lo, z)
     assert {"", "no_liftoff"} <= codes
+
+
+def test_map_terms_are_the_models_bit_for_bit():
+    from hasta_ctrl.model import batch_terms
+    from hasta_ctrl.sim.return_map import MAP_TERMS, _batch_terms
+
+    theta = _runs().theta
+    ours, model = _batch_terms(theta), batch_terms(theta)
+    for name in MAP_TERMS:
+        assert ours[name].shape == model[name].shape
+        np.testing.assert_array_equal(ours[name], model[name])

@@ -654,18 +654,47 @@ def _evaluate_blocks(fn, theta: np.ndarray) -> np.ndarray:
     return table[:n]
 
 
-def _batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
-    """:func:`hasta_ctrl.model.batch_terms` (the same Function, the same numbers bit for bit),
-    evaluated block by block through one cached map: ``batch_terms`` builds a new CasADi map of
-    ``N`` runs per call, whose construction (~10 us per run, 0.06 s for the paper grid) costs
-    more than the evaluation."""
+#: The model's terms the map uses (the first outputs of ``hopper_model().terms``).
+MAP_TERMS = (
+    "A_flight",
+    "b_flight",
+    "A_stance",
+    "b_stance",
+    "touchdown_w",
+    "touchdown_w0",
+    "liftoff_w",
+    "liftoff_w0",
+)
+
+
+@cache
+def _map_terms_function():
+    """``theta -> `` the :data:`MAP_TERMS` outputs of the model's ``terms`` Function, stacked
+    into one column: the model's own expressions (``terms`` called on its symbols), so the
+    numbers are those of :func:`hasta_ctrl.model.batch_terms` bit for bit (tested), without
+    evaluating the energy terms the simulator also needs."""
+    import casadi as ca
+
     model = hopper_model()
     f = model.terms
-    sizes = [f.size1_out(i) for i in range(f.n_out())]
-    table = _evaluate_blocks(model.terms_stacked, theta)
+    names = list(f.name_out())
+    outs = f(model.theta)
+    outs = outs if isinstance(outs, list | tuple) else [outs]
+    chosen = [outs[names.index(name)] for name in MAP_TERMS]
+    sizes = [f.size1_out(names.index(name)) for name in MAP_TERMS]
+    return ca.Function("map_terms", [model.theta], [ca.densify(ca.vertcat(*chosen))]), sizes
+
+
+def _batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
+    """The :data:`MAP_TERMS` of :func:`hasta_ctrl.model.batch_terms` (the same expressions, the
+    same numbers bit for bit), evaluated block by block through one cached map:
+    ``batch_terms`` builds a new CasADi map of ``N`` runs per call, whose construction (~10 us
+    per run, 0.06 s for the paper grid) costs more than the evaluation."""
+    fn, sizes = _map_terms_function()
+    table = _evaluate_blocks(fn, theta)
     n = table.shape[0]
     out, start = {}, 0
-    for name, size in zip(f.name_out(), sizes, strict=True):
+    for name, size in zip(MAP_TERMS, sizes, strict=True):
         arr = table[:, start : start + size]
         start += size
         if size == 16:

@@ -4,8 +4,10 @@ The steady hop of ``docs/model.md`` is a fixed point ``u* = P(u*)`` of the lift-
 (:class:`hasta_ctrl.sim.return_map.HopMap`, reduced coordinates ``u = (x_t, v_b, v_t)``). Instead of
 hopping until ten apexes agree, :func:`find_orbits`:
 
-1. hops from the release (the release hop and ``warmup_hops`` more, 0 by default: the
-   simulator's own hops, so a run that fails there fails exactly as in the simulation);
+1. hops from the release (the release hop and ``warmup_hops`` more, 1 by default: the
+   simulator's own hops, so a run that fails there fails exactly as in the simulation; from
+   the state after hop 1 Newton needs fewer iterations than from the release hop's lift-off,
+   and the linearity test below, on hops 1 and 2, passes for more runs at once);
 2. solves ``P(u) = u`` by Newton, ``u <- u - (DP - I)^-1 (P(u) - u)``, with the exact Jacobian
    ``DP`` (saltation terms included), from the last lift-off state: its first evaluation is the
    simulation's next hop; a run converges when its scaled step is below ``newton_tol`` and the
@@ -50,7 +52,7 @@ _SCALE = np.array([1e-2, 1.0, 1.0])
 class FixedPointOptions:
     """Settings of the fixed-point analysis (see the module docstring)."""
 
-    warmup_hops: int = 0
+    warmup_hops: int = 1
     newton_iterations: int = 12
     newton_tol: float = 1e-7
     linear_tol: float = 0.1
@@ -445,10 +447,10 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
             idx = apply(idx, m.hop(idx, z[idx]))
         return idx
 
-    def solve(todo):
-        """Newton on P(u) = u from each run's current state; a stable fixed point replaces
-        anything found before, an unstable one only fills a blank."""
-        res = newton(m, todo, u_now[todo], iterations=fp.newton_iterations, tol=fp.newton_tol)
+    def solve(todo, start=u_now):
+        """Newton on P(u) = u from each run's current state (or its row of ``start``); a stable
+        fixed point replaces anything found before, an unstable one only fills a blank."""
+        res = newton(m, todo, start[todo], iterations=fp.newton_iterations, tol=fp.newton_tol)
         iterations[todo] += res.iterations
         found = _orbit_at(m, todo, res.last)
         stable = np.abs(found["mu"][:, 0]) < 1.0
@@ -470,13 +472,22 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
     pending = advance(active, 1 + fp.warmup_hops)
     to_sim = np.zeros(n, dtype=bool)
     budget = fp.extra_hops
+    first_round = True
     while True:
         # Newton from the current state where no stable fixed point is known yet; its first
         # evaluation is the certified hop from that state, i.e. the next simulated hop.
         todo = pending[orbit[pending] != "stable"]
         others = np.setdiff1d(pending, todo)
         if todo.size:
-            todo = apply(todo, solve(todo).first)
+            first = solve(todo).first
+            if first_round and fp.warmup_hops:
+                # A run that fails in this hop may still have an orbit (an unstable one, which
+                # it never reaches): Newton from the start of its last completed hop.
+                again = todo[~first.ok & np.isfinite(u_prev[todo]).all(axis=1)]
+                if again.size:
+                    solve(again, u_prev)
+            todo = apply(todo, first)
+        first_round = False
         pending = np.union1d(todo, advance(others, 1)) if others.size else todo
         # Runs inside a stable orbit's linear neighbourhood are decided here.
         cand = pending[orbit[pending] == "stable"]
