@@ -323,3 +323,29 @@ def test_map_terms_are_the_models_bit_for_bit():
     for name in MAP_TERMS:
         assert ours[name].shape == model[name].shape
         np.testing.assert_array_equal(ours[name], model[name])
+
+
+def test_compiled_guard_crossing_is_the_numpy_one_bit_for_bit():
+    """``HopMap._crossing`` by one compiled call and by NumPy's functional, first_crossing and
+    start check: the same numbers (touchdown and lift-off, over four hops of a grid sample)."""
+    from hasta_ctrl.sim._compiled import kernels
+    from hasta_ctrl.study.sweep import default_grid, grid_batch
+
+    if kernels() is None or kernels().phase_crossing is None:
+        pytest.skip("the compiled kernels are not built")
+    batch = grid_batch(default_grid())
+    batch = ParamBatch(values={k: v[::7] for k, v in batch.values.items()})
+    m = HopMap(batch)
+    idx = np.arange(len(batch))
+    z = m.release()
+    for _ in range(4):
+        h = m.hop(idx, z)
+        for phase, start, guard, limit, sign in (
+            (h.flight, h.z0, "touchdown", 10.0, -1),
+            (h.stance, h.z_td, "liftoff", 1.0, +1),
+        ):
+            fast = m._crossing(phase, start, idx, guard, limit, sign)
+            slow = m._crossing(phase, start, idx, guard, limit, sign, compiled=False)
+            for a, b in zip(fast, slow, strict=True):
+                np.testing.assert_array_equal(a, b)
+        idx, z = idx[h.ok], h.z_lo[h.ok]

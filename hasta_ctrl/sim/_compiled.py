@@ -40,6 +40,7 @@ class Kernels:
     robot_phase: ctypes._CFuncPtr | None = None
     hop: ctypes._CFuncPtr | None = None  # the paper's hop in one pass (return_map.HopMap)
     hop_jacobian: ctypes._CFuncPtr | None = None  # its Jacobian alone, of evaluated hops
+    phase_crossing: ctypes._CFuncPtr | None = None  # a phase's guard crossing and start check
 
 
 class FlightArrays(ctypes.Structure):
@@ -114,13 +115,17 @@ def kernels() -> Kernels | None:
     else:  # an extension built before these kernels: the NumPy path is used for them
         rp = rf = rph = None
     hop, hop_jac = getattr(lib, "hasta_hop", None), getattr(lib, "hasta_hop_jacobian", None)
-    if hop is not None and hop_jac is not None:
+    crossing = getattr(lib, "hasta_phase_crossing", None)
+    if hop is not None and hop_jac is not None and crossing is not None:
         hop.argtypes = [ctypes.POINTER(HopArrays), _LONG, _PTR, _PTR, ctypes.c_int] + [_PTR] * 13
         hop.restype = None
         hop_jac.argtypes = [ctypes.POINTER(HopArrays), _LONG] + [_PTR] * 8
         hop_jac.restype = None
+        crossing.argtypes = [_LONG, _LONG] + [_PTR] * 6 + [_DBL, ctypes.c_int, _DBL, _DBL, _LONG]
+        crossing.argtypes += [_PTR] * 4
+        crossing.restype = None
     else:
-        hop = hop_jac = None
+        hop = hop_jac = crossing = None
     return Kernels(
         first_crossing=fc,
         square_integral=si,
@@ -130,6 +135,7 @@ def kernels() -> Kernels | None:
         robot_phase=rph,
         hop=hop,
         hop_jacobian=hop_jac,
+        phase_crossing=crossing,
     )
 
 

@@ -533,6 +533,31 @@ static void flow(const double *O, const double *coef, long terms, double *out) {
         for (long j = 0; j < 16; ++j) out[j] += coef[k] * O[16 * k + j];
 }
 
+/* The first crossing of w . z + w0 by each run's phase (P, C, lam) in `direction` in (0, smax]
+ * and whether the phase reproduces its start z0 (HopMap._hop's functional, first_crossing and
+ * _start_error, for phases built by NumPy: the functional's sums are NumPy's, in its order, and
+ * a real weight times a complex coefficient is exact either way, so the numbers are those of
+ * the NumPy calls, with the compiled search that both use). */
+void hasta_phase_crossing(long n, long m, const double *P, const double complex *C,
+                          const double complex *lam, const double *z0, const double *w,
+                          const double *w0, double smax, int direction, double start_tol,
+                          double time_tol, long max_iter, double *root, unsigned char *found,
+                          unsigned char *stuck, unsigned char *bad) {
+    double c[3];
+    double complex a[MAXM];
+    for (long k = 0; k < n; ++k) {
+        const double *Pk = P + 12 * k;
+        const double complex *Ck = C + 4 * m * k, *lk = lam + m * k;
+        functional(Pk, Ck, m, w + 4 * k, w0[k], c, a);
+        double r = NAN;
+        int st = march(c, a, lk, m, 0.0, smax, direction, time_tol, max_iter, &r, 0);
+        root[k] = st == 1 ? r : NAN;
+        found[k] = st == 1;
+        stuck[k] = st == -1;
+        bad[k] = (unsigned char)start_error(Pk, Ck, lk, m, z0 + 4 * k, start_tol);
+    }
+}
+
 /* dP/dz0 (row-major 4 x 4) and the event times' gradients of run g's hop with touchdown
  * state ztd at tf and lift-off state zlo at ts */
 static void hop_jacobian(const HopArrays *h, long g, const double *ztd, const double *zlo,

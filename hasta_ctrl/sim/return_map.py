@@ -240,9 +240,7 @@ class HopMap:
             return self._hop(idx, z0, jacobian)
 
     def _hop(self, idx, z0, jacobian):
-        o, t = self.options, self.terms
-        n = idx.size
-        zeros = np.zeros(n)
+        o = self.options
         code = self._code0[idx]
         reason = self._reason0[idx]
 
@@ -251,26 +249,64 @@ class HopMap:
             code[mask], reason[mask] = _NUMERICAL, why
 
         fl = self.flight.start(self.fu[idx], z0)
-        td = fl.functional(t["touchdown_w"][idx], t["touchdown_w0"][idx])
-        T_f, found, stuck = first_crossing(td, zeros, np.full(n, o.flight_limit_s), -1)
-        fail(_start_error(fl, z0), "closed-form flight lost precision (extreme parameters)")
+        T_f, found, stuck, lost = self._crossing(fl, z0, idx, "touchdown", o.flight_limit_s, -1)
+        fail(lost, "closed-form flight lost precision (extreme parameters)")
         fail(stuck, "touchdown search did not converge (tangency)")
         code[~found & (code == 0)] = _NO_TOUCHDOWN
         T_f = np.where(found, T_f, 0.0)
         z_td = fl.state(T_f)
 
         st = self.stance.start(self.su[idx], z_td)
-        lo = st.functional(t["liftoff_w"][idx], t["liftoff_w0"][idx])
-        T_s, lifted, stuck = first_crossing(lo, zeros, np.full(n, o.stance_limit_s), +1)
+        T_s, lifted, stuck, lost = self._crossing(st, z_td, idx, "liftoff", o.stance_limit_s, +1)
         fail(stuck & found, "lift-off search did not converge (tangency)")
-        lost = _start_error(st, z_td) & found
-        fail(lost, "closed-form stance lost precision (extreme parameters)")
+        fail(lost & found, "closed-form stance lost precision (extreme parameters)")
         code[found & ~lifted & (code == 0)] = _NO_LIFTOFF
         T_s = np.where(lifted, T_s, 0.0)
         z_lo = st.state(T_s)
         fail(~(np.isfinite(z_lo).all(axis=1)), "state not finite at lift-off (extreme parameters)")
         hop = Hop(idx, z0, z_td, z_lo, T_f, T_s, code, reason, fl, st)
         return self._with_jacobian(hop) if jacobian else hop
+
+    def _crossing(self, phase, z0, idx, guard, s_max, direction, *, compiled=True):
+        """First crossing of ``guard`` (``touchdown`` or ``liftoff``) by ``phase`` in
+        ``(0, s_max]``: ``(s, found, stuck, lost)``, ``lost`` where the phase does not reproduce
+        its start ``z0`` (:func:`_start_error`). The functional, the certified search and the
+        check as in NumPy (``functional``, ``first_crossing``, ``_start_error``); by one compiled
+        call (``hasta_phase_crossing``, the same numbers) when built and ``compiled``."""
+        w, w0 = self.terms[guard + "_w"][idx], self.terms[guard + "_w0"][idx]
+        n, m = phase.lam.shape
+        fused = self._fused_arrays() if compiled else None
+        if fused is None:
+            fn = phase.functional(w, w0)
+            s, found, stuck = first_crossing(fn, np.zeros(n), np.full(n, s_max), direction)
+            return s, found, stuck, _start_error(phase, z0)
+        arrays = [
+            np.ascontiguousarray(a, dtype=dt)
+            for a, dt in (
+                (phase.P, np.float64),
+                (phase.C, np.complex128),
+                (phase.lam, np.complex128),
+                (z0, np.float64),
+                (w, np.float64),
+                (w0, np.float64),
+            )
+        ]
+        s = np.empty(n)
+        flags = np.empty((3, n), dtype=np.uint8)
+        fused[0].phase_crossing(
+            n,
+            m,
+            *(a.ctypes.data for a in arrays),
+            float(s_max),
+            int(direction),
+            PHASE_START_TOL,
+            1e-14,  # first_crossing's defaults
+            2000,
+            s.ctypes.data,
+            *(f.ctypes.data for f in flags),
+        )
+        found, stuck, lost = flags.astype(bool)
+        return s, found, stuck, lost
 
     def _fused_arrays(self):
         """The compiled hop's inputs (``HopArrays``), built once per map; None without the
@@ -281,7 +317,7 @@ class HopMap:
             k = kernels()
             fb, sb = self.flight, self.stance
             mf, ms = fb.lam.shape[1], sb.lam.shape[1]
-            if k is None or k.hop is None or k.hop_jacobian is None or max(mf, ms) > MAX_MODES:
+            if k is None or k.phase_crossing is None or max(mf, ms) > MAX_MODES:
                 self._fused = False
                 return None
             t, ops = self.terms, self._operators()
