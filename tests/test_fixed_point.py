@@ -176,3 +176,31 @@ def test_cycle_texts_are_the_simulations_format():
     assert _joined(cycles, memo) == want
     assert _joined(cycles[::-1], memo) == want[::-1]  # from the memo
     assert _joined([[-0.0], [0.0]], memo) == ["-0", "0"]
+
+
+@pytest.mark.parametrize(
+    "options",
+    [SimOptions(), SimOptions(max_hops=25, toe_clearance=False)],
+    ids=["default", "hop-limit"],
+)
+def test_runs_left_to_the_simulation_get_its_own_answer(options):
+    """With no hops to spare and no linear neighbourhood accepted, every run that hops is left
+    to the simulation (its hops so far re-evaluated, then more): status, reason, hops, steady
+    apex and spread and cycle are ``simulate``'s bit for bit (ok, no_liftoff, period_2 and, at
+    a hop limit of 25, not_converged)."""
+    grid = grid_batch({"k_l": [3000, 5000], "d_l": [20, 40], "E_in": [1.0, 2.25],
+                       "k_g": [2400, 5400], "d_g": [15, 75]})  # fmt: skip
+    runs = [grid.run(i) for i in range(len(grid))]
+    runs += [HopParams.from_values(**c) for c in (PERIOD_TWO, UNSTABLE, SLOW)]
+    batch = ParamBatch.from_params(runs + random_params(5, 12))
+    orbits = find_orbits(batch, options, FixedPointOptions(extra_hops=0, linear_tol=1e-30))
+    sim = simulate(batch, options)
+    by_sim = orbits.decided_by == "simulation"
+    assert by_sim.sum() >= 20
+    expected = {"ok", "period_2"} if options.max_hops == 300 else {"ok", "not_converged"}
+    assert expected <= set(sim.status[by_sim])
+    np.testing.assert_array_equal(orbits.status, sim.status)
+    for name in ("reason", "hops", "apex_m", "apex_std_m"):
+        np.testing.assert_array_equal(getattr(orbits, name)[by_sim], getattr(sim, name)[by_sim])
+    for i in np.flatnonzero(by_sim):
+        np.testing.assert_array_equal(orbits.cycle_apexes[i], sim.cycle_apexes(i))

@@ -23,7 +23,9 @@ hopping until ten apexes agree, :func:`find_orbits`:
    within ``apex_tol_m``) within the hop limit; ``hops`` is that predicted hop count.
    A run the analysis cannot decide this way hops on (``extra_hops`` more, in rounds of
    ``round_hops``, failures decided on the way) and is finally simulated (``decided_by =
-   "simulation"``), so that ``status`` always means what ``hasta sweep`` means by it.
+   "simulation"``: its hops so far, which are the simulator's, re-evaluated for their apexes,
+   then more hops, judged by the simulation's rules; :func:`_simulation_of`), so that
+   ``status`` always means what ``hasta sweep`` means by it.
 
 ``apex_m`` of an ``ok`` run is the apex of the exact orbit (the simulation reports the mean of
 its last ten apexes, within ``apex_tol_m`` of it); ``apex_std_m`` is 0 (an orbit has no spread).
@@ -37,8 +39,9 @@ from itertools import chain
 import numpy as np
 
 from hasta_ctrl.params import ParamBatch
+from hasta_ctrl.sim.events import maximum_on_interval
 from hasta_ctrl.sim.return_map import Hop, HopMap
-from hasta_ctrl.sim.simulate import SimOptions, simulate
+from hasta_ctrl.sim.simulate import SimOptions, _classify_unconverged, mark_steady
 
 __all__ = ["FixedPointOptions", "Orbits", "NewtonResult", "find_orbits", "newton", "ORBIT_COLUMNS"]
 
@@ -243,6 +246,7 @@ def newton(
     period: int = 1,
     iterations: int = 12,
     tol: float = 1e-7,
+    z0: np.ndarray | None = None,
 ) -> NewtonResult:
     """Newton on ``P^period(u) = u`` from ``u0`` ``(n, 3)`` for runs ``idx``.
 
@@ -250,7 +254,8 @@ def newton(
     below ``tol``; ``u`` is then the point after that step (quadratic convergence: its error is
     of the order of the step squared). A run whose iterate leaves the map's domain (a hop fails)
     or whose step is not finite stops unconverged. For period 1 the first evaluation, the hop
-    from ``u0``, is returned as ``first``.
+    from ``u0`` (from the full states ``z0`` when given: a simulated lift-off state, whose
+    ``x_b`` is ``x_t + l`` only to rounding), is returned as ``first``.
     """
     n = idx.size
     u = np.array(u0, dtype=float)
@@ -267,7 +272,10 @@ def newton(
             if period == 1:
                 # The first evaluation is the simulated hop from u0; the iterates after it are
                 # not simulated hops and take the compiled evaluation of the same map.
-                z = m.embed(idx[work], u[work])
+                if first is None and z0 is not None:
+                    z = z0[work]  # the simulated state itself (x_b = x_t + l only to rounding)
+                else:
+                    z = m.embed(idx[work], u[work])
                 h = m.hop(idx[work], z, jacobian=True, fused=first is not None)
                 if first is None:
                     first = h
@@ -427,9 +435,12 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
     u_now = np.full((n, 3), np.nan)
     hop_count = np.zeros(n, dtype=int)  # hops completed (0 = the release hop done)
 
+    history = []  # (runs, start states, hop number) of every simulated hop that completed
+
     def apply(idx, h):
         """Take the certified hop ``h`` of runs ``idx`` as their next simulated hop (failures
         get the simulation's status); returns the runs still hopping."""
+        history.append((idx[h.ok], h.z0[h.ok], hop_count[idx[h.ok]]))
         failed = ~h.ok
         status[idx[failed]] = h.status[failed]
         reason[idx[failed]] = h.reason[failed]
@@ -450,7 +461,14 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
     def solve(todo, start=u_now):
         """Newton on P(u) = u from each run's current state (or its row of ``start``); a stable
         fixed point replaces anything found before, an unstable one only fills a blank."""
-        res = newton(m, todo, start[todo], iterations=fp.newton_iterations, tol=fp.newton_tol)
+        res = newton(
+            m,
+            todo,
+            start[todo],
+            iterations=fp.newton_iterations,
+            tol=fp.newton_tol,
+            z0=z[todo] if start is u_now else None,  # the simulated states: hop exactly there
+        )
         iterations[todo] += res.iterations
         found = _orbit_at(m, todo, res.last)
         stable = np.abs(found["mu"][:, 0]) < 1.0
@@ -524,26 +542,17 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
         budget -= step
         pending = advance(pending, step - 1)  # the round's last hop is the next Newton's first
 
-    # Whatever is still open is simulated (the simulation's own status, apex and hops).
+    # Whatever is still open is simulated (the simulation's own status, apex and hops, bit for
+    # bit: the hops so far and more, by the simulator's hop and rules).
     rest = np.flatnonzero(status == "")
     if rest.size and fp.fallback:
         decided[rest] = "simulation"
-        last = np.full((rest.size, 4), np.nan)
-
-        def on_phase(sub, mode, t0, phase, duration):  # keep each run's last lift-off state
-            if mode == 1:
-                last[sub] = phase.state(duration)
-
-        r = simulate(_subset(params, rest), options, on_phase=on_phase)
-        lifted = r.status != "no_liftoff"
-        u_now[rest[lifted]] = m.reduce(last[lifted])
-        status[rest] = r.status
-        reason[rest] = r.reason
-        hops[rest] = r.hops
-        apex[rest] = r.apex_m
-        apex_std[rest] = r.apex_std_m
-        for j, i in enumerate(rest):
-            cycle[i] = list(r.cycle_apexes(j))
+        r = _simulation_of(m, options, rest, history, z[rest], hop_count[rest])
+        z[rest], u_now[rest] = r["last"], m.reduce(r["last"])
+        status[rest], reason[rest], hops[rest] = r["status"], r["reason"], r["hops"]
+        apex[rest], apex_std[rest] = r["apex"], r["apex_std"]
+        for i, c in zip(rest, r["cycle"], strict=True):
+            cycle[i] = c
         # A run the simulation settled without a known stable orbit: Newton from its last state.
         settled = rest[(status[rest] == "ok") & (orbit[rest] != "stable")]
         if settled.size:
@@ -643,6 +652,105 @@ def _orbit_at(m: HopMap, todo: np.ndarray, last: list) -> dict:
         out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     out["mu"] = _multipliers(out["jac"])
     return out
+
+
+#: The map's reasons for a hop that failed in flight (before any apex search).
+_FLIGHT_FAILURES = (
+    "closed-form flight lost precision (extreme parameters)",
+    "touchdown search did not converge (tangency)",
+)
+
+
+def _simulated_apex(m: HopMap, h: Hop, options: SimOptions):
+    """The simulator's apex of each hop of ``h`` (``maximum_on_interval`` of ``x_b`` over the
+    flight, and of ``x_t`` with ``toe_clearance``, as :func:`hasta_ctrl.sim.simulate.simulate`
+    calls it: the same numbers) and whether a search got stuck; NaN without a touchdown."""
+    found = (h.code != 1) & ~np.isin(h.reason, _FLIGHT_FAILURES)  # 1: no_touchdown
+    unit = np.eye(4)
+    stuck = np.zeros(h.T_f.size, dtype=bool)
+    best = None
+    for row in [0, 2] if options.toe_clearance else [0]:
+        top, st = maximum_on_interval(
+            h.flight.functional(unit[row]), h.flight.functional(unit[row + 1]), h.T_f
+        )
+        stuck |= st
+        best = top if best is None else best
+    apex = np.where(found, best - m.params["l"][h.idx], np.nan)
+    return apex, stuck & found
+
+
+def _simulation_of(m: HopMap, options: SimOptions, runs, history, z, done):
+    """What ``hasta sweep`` reports for ``runs`` (status, reason, hops, steady apex, its spread,
+    cycle) and each run's last lift-off state, from the simulator's own hops: the certified
+    hops made so far (``history``, re-evaluated in one batch for their apexes) and more from
+    each run's state ``z`` after ``done`` hops, judged hop by hop by the simulation's rules
+    (:func:`~hasta_ctrl.sim.simulate.mark_steady`; the period-k check at the hop limit)."""
+    n, H, nc = runs.size, options.hop_limit, int(options.n_converge)
+    pos = np.full(m.params["l"].size, -1)
+    pos[runs] = np.arange(n)
+    apexes = np.full((n, H + 1), np.nan)
+    status = np.full(n, "", dtype=object)
+    reason = np.full(n, "", dtype=object)
+    hops, period = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
+    apex, apex_std = np.full(n, np.nan), np.full(n, np.nan)
+    stuck = np.zeros((n, H + 1), dtype=bool)
+    last = np.array(z, dtype=float)  # the last lift-off state (the current one, then updated)
+    # The hops made so far (all completed): their apexes, in one evaluation.
+    parts = [(pos[r], z0, k) for r, z0, k in history if r.size]
+    parts = [(j[j >= 0], z0[j >= 0], k[j >= 0]) for j, z0, k in parts]
+    if parts:
+        j, z0, k = (np.concatenate(a) for a in zip(*parts, strict=True))
+        if j.size:
+            apexes[j, k], stuck[j, k] = _simulated_apex(m, m.hop(runs[j], z0), options)
+    # The simulation's rules over those hops, hop by hop.
+    for k in range(int(done.max(initial=0))):
+        at = np.flatnonzero((status == "") & (done > k))
+        bad = at[stuck[at, k]]
+        status[bad], reason[bad] = "numerical", "apex search did not converge (tangency)"
+        at = at[~stuck[at, k]]
+        if k >= 1:
+            hops[at] = k
+        if k >= nc:
+            mark_steady(at, apexes[at, k - nc + 1 : k + 1], options, status, period, apex, apex_std)
+    # Then hop on from each run's current state.
+    active = np.flatnonzero((status == "") & (done <= H))
+    state = np.array(z, dtype=float)
+    for k in range(int(done.min(initial=H + 1)), H + 1):
+        act = active[done[active] <= k]
+        if act.size == 0:
+            if active.size == 0:
+                break
+            continue
+        h = m.hop(runs[act], state[act])
+        a, st = _simulated_apex(m, h, options)
+        apexes[act, k] = a
+        code, why = h.status.astype(object), h.reason.astype(object)
+        code[st], why[st] = "numerical", "apex search did not converge (tangency)"
+        ok = code == ""
+        status[act[~ok]], reason[act[~ok]] = code[~ok], why[~ok]
+        up = act[ok]
+        state[up] = last[up] = h.z_lo[ok]
+        if k >= 1:
+            hops[up] = k
+        if k >= nc:
+            mark_steady(up, apexes[up, k - nc + 1 : k + 1], options, status, period, apex, apex_std)
+        active = active[status[active] == ""]
+    # Hop limit reached: period-k or not converged, as the simulation classifies them.
+    at_limit = np.flatnonzero(status == "")
+    _classify_unconverged(at_limit, apexes, H, options, status, period)
+    cycle = []
+    for j in range(n):
+        p, last_hop = int(period[j]), int(hops[j])
+        cycle.append([float(x) for x in apexes[j, last_hop - p + 1 : last_hop + 1]] if p else [])
+    return {
+        "status": status.astype(str),
+        "reason": reason.astype(str),
+        "hops": hops,
+        "apex": apex,
+        "apex_std": apex_std,
+        "cycle": cycle,
+        "last": last,
+    }
 
 
 def _subset(params: ParamBatch, idx: np.ndarray) -> ParamBatch:
