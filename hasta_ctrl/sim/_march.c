@@ -550,7 +550,7 @@ void hasta_phase_crossing(long n, long m, const double *P, const double complex 
         const double complex *Ck = C + 4 * m * k, *lk = lam + m * k;
         functional(Pk, Ck, m, w + 4 * k, w0[k], c, a);
         double r = NAN;
-        int st = march(c, a, lk, m, 0.0, smax, direction, time_tol, max_iter, &r, 0);
+        int st = march(c, a, lk, m, 0.0, smax, direction, time_tol, max_iter, &r, 1);
         root[k] = st == 1 ? r : NAN;
         found[k] = st == 1;
         stuck[k] = st == -1;
@@ -667,7 +667,7 @@ void hasta_hop(const HopArrays *h, long n, const long *idx, const double *z0, in
         }
         functional(P, C, mf, h->td_w + 4 * g, h->td_w0[g], c, a);
         double tf = NAN;
-        int st = march(c, a, lf, mf, 0.0, h->flight_limit, -1, h->time_tol, h->max_iter, &tf, 0);
+        int st = march(c, a, lf, mf, 0.0, h->flight_limit, -1, h->time_tol, h->max_iter, &tf, 1);
         int found = st == 1;
         FAIL(start_error(P, C, lf, mf, z, h->start_tol), 1);
         FAIL(st == -1, 2);
@@ -694,7 +694,7 @@ void hasta_hop(const HopArrays *h, long n, const long *idx, const double *z0, in
         }
         functional(Q, D, ms, h->lo_w + 4 * g, h->lo_w0[g], c, a);
         double ts = NAN;
-        st = march(c, a, ls, ms, 0.0, h->stance_limit, +1, h->time_tol, h->max_iter, &ts, 0);
+        st = march(c, a, ls, ms, 0.0, h->stance_limit, +1, h->time_tol, h->max_iter, &ts, 1);
         int lifted = st == 1;
         FAIL(st == -1 && found, 3);
         FAIL(found && start_error(Q, D, ls, ms, ztd, h->start_tol), 4);
