@@ -753,10 +753,6 @@ def _simulation_of(m: HopMap, options: SimOptions, runs, history, z, done):
     }
 
 
-def _subset(params: ParamBatch, idx: np.ndarray) -> ParamBatch:
-    return ParamBatch(values={k: v[idx] for k, v in params.values.items()})
-
-
 def _periodic_orbits(m, options, fp, idx, u_now, orbit, period, cycle, rho, iterations):
     """Newton on ``P^k(u) = u`` (``k = 2..max_period``) from each run's last hop state, for runs
     without a stable fixed point of ``P``; a stable solution of least period ``k`` gives
