@@ -75,6 +75,7 @@ Physics and tendon schedules (``physics``, ``robot_guards``):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -116,6 +117,10 @@ ESTIMATE_COLUMNS = (
 )
 
 _SQRT12 = math.sqrt(12.0)
+#: The starting grid's cost (a broad prior) uses every this-many-th compression sample, each
+#: weighted by the ratio of the counts: the grid only ranks starting points for Gauss-Newton,
+#: which then fits every sample.
+COARSE_EVERY = 3
 #: A ground prior narrower than this (sd of log k_g, log d_g) is tested for a change at its own
 #: linearization; a broader one (the map not linear over it) at the MAP's.
 TIGHT_LOG_SD = (0.01, 0.03)
@@ -301,13 +306,15 @@ class _MapSpec:
     """An episode's measurement function: ``fn(W) -> (c, ev, z_c, ok, t_td, t_end)``, the
     compression samples ``ts, cs``, the edges' intervals (pseudo-measurements of the events'
     times, the touchdown first), the edge that ends the last contact (-1: the end is the
-    touchdown plus the delay)."""
+    touchdown plus the delay); ``coarse``: the same map at every ``COARSE_EVERY``-th
+    compression sample only (the starting grid's cost)."""
 
     fn: object
     ts: np.ndarray
     cs: np.ndarray
     edges: tuple
     end_edge: int
+    coarse: object = None
 
 
 class GroundEstimator:
@@ -381,7 +388,6 @@ class GroundEstimator:
         time, inside a flight or a stance alike (the bellows moving during a hop: call it at
         every change, e.g. every control tick); ``t_s`` may not lie before the end of the last
         processed episode. The pre-compression ``p = sqrt(2 E_in / k_l)`` follows."""
-        import dataclasses
 
         changes = {k: v for k, v in (("k_l", k_l), ("d_l", d_l), ("E_in", E_in)) if v is not None}
         new = dataclasses.replace(self.config, **changes)  # validates the leg
@@ -735,10 +741,13 @@ class GroundEstimator:
             if not cfg.robot_guards:
                 edges += ((ep.t_last_touch, ep.t_off),)
 
-            def fn(W, m=m):
+            def fn(W, m=m, ts=ts):
                 return self._paper_map(W, m, ep, ts, t_close)
 
-            return _MapSpec(fn, ts, cs, edges, -1 if cfg.robot_guards else 1)
+            def coarse(W, m=m, ts=ts[::COARSE_EVERY]):
+                return self._paper_map(W, m, ep, ts, t_close)
+
+            return _MapSpec(fn, ts, cs, edges, -1 if cfg.robot_guards else 1, coarse)
         delay = cfg.liftoff_delay_s
         if self._robot:
             times, touch = ep.times, ep.touch
@@ -771,7 +780,13 @@ class GroundEstimator:
         def fn(W, prog=prog):
             return evaluate(prog, W)
 
-        return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge)
+        # the same chain on fewer samples (its guard events' warm starts shared)
+        sub = dataclasses.replace(prog, ts=prog.ts[::COARSE_EVERY], warm=prog.warm)
+
+        def coarse(W, prog=sub):
+            return evaluate(prog, W)
+
+        return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge, coarse)
 
     def _paper_map(self, W: np.ndarray, m, ep: _Episode, ts: np.ndarray, t_close: float):
         """The paper physics' exact hybrid map on one leg ``m`` for each row of ``W`` (n, 6):
@@ -841,6 +856,8 @@ class GroundEstimator:
         steps = np.array([1e-7, 1e-6, 1e-7, 1e-6] + plate + [1e-6, 1e-6])
         linear = np.array([1e-4, 1e-3, 1e-4, 1e-3] + [x * 1e3 for x in plate] + [1e-3, 1e-3])
         end_edge = spec.end_edge
+        y_coarse = y[:n_c][::COARSE_EVERY]  # the starting grid's samples, each for COARSE_EVERY
+        coarse_weight = n_c / max(len(y_coarse), 1)
 
         def extrapolate(ev, step):
             """The map at ``x + step`` from its linearization at ``x``."""
@@ -975,11 +992,13 @@ class GroundEstimator:
             W[:, nz + 1] += grid[:, 1] * sd[nz + 1]
             W[:, 1] += grid[:, 2] * sd[3]
             W[:, 3] += grid[:, 2] * sd[3]
-            c, evt, _, ok, _, _ = spec.fn(W)
-            r = y[None, :] - np.concatenate([c, evt], axis=1) * scale[None, :]
+            c, evt, _, ok, _, _ = spec.coarse(W)
+            r_c = y_coarse[None, :] - c * scale[0]
+            r_e = y[None, n_c:] - evt * scale[None, n_c:]
             d = W - x0_[None, :]
             Pinv = np.linalg.pinv(P0_, hermitian=True)
-            J = np.where(ok, np.einsum("ni,ij,nj->n", d, Pinv, d) + (r * r).sum(axis=1), np.inf)
+            misfit = coarse_weight * (r_c * r_c).sum(axis=1) + (r_e * r_e).sum(axis=1)
+            J = np.where(ok, np.einsum("ni,ij,nj->n", d, Pinv, d) + misfit, np.inf)
             if np.isfinite(J).any():
                 out.insert(0, W[int(np.argmin(J))])
             return out

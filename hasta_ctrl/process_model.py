@@ -55,6 +55,8 @@ MAX_EVENT_OFFSET_S = 0.05
 #: Known times (a leg change, a tendon switch) this close to a sensor interval's end are at it [s].
 _SAME_INSTANT_S = 1e-9
 _W_C = np.array([-1.0, 0.0, 1.0, 0.0])  # c = l - (x_b - x_t) = l + w_c . z
+_W_XT = np.array([0.0, 0.0, 1.0, 0.0])  # the toe's height x_t
+_W_LIFT = np.array([1.0, 0.0, -1.0, 0.0])  # the leg's length x_b - x_t
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,7 @@ class LegModel:
         self.b_s = b_contact[RELEASED]  # the paper's stance offset
         self._basis_view = FlightBasisView(flight, i)
         self._flight_cache: dict = {}
+        self._flight_rows: dict = {}
 
     # -- free (flight) --------------------------------------------------------------------
     def flight(self, z: np.ndarray, tendon: int = RETRACTED) -> FlightPhase:
@@ -128,11 +131,16 @@ class LegModel:
         if hit is None:
             if len(self._flight_cache) > 256:
                 self._flight_cache.clear()
-            Phi, gamma = self.flight_linear(dt * np.arange(n))
-            H = -(Phi[:, 0, :] - Phi[:, 2, :]) / noise_m
-            U, S, Vt = np.linalg.svd(H, full_matrices=False)
+            # the rows of the first n samples of a longer uniform grid (kept per (dt, noise);
+            # row j depends on j dt only, so a prefix is the n-sample grid's rows exactly)
+            grid = self._flight_rows.get(key[:1] + key[2:])
+            if grid is None or len(grid[0]) < n:
+                Phi, gamma = self.flight_linear(dt * np.arange(max(2 * n, 256)))
+                grid = (gamma[:, 0] - gamma[:, 2], -(Phi[:, 0, :] - Phi[:, 2, :]) / noise_m)
+                self._flight_rows[key[:1] + key[2:]] = grid
+            U, S, Vt = np.linalg.svd(grid[1][:n], full_matrices=False)
             keep = S > S[0] * 1e-10
-            hit = (gamma[:, 0] - gamma[:, 2], U[:, keep], S[keep, None] * Vt[keep])
+            hit = (grid[0][:n], U[:, keep], S[keep, None] * Vt[keep])
             self._flight_cache[key] = hit
         return hit
 
@@ -304,6 +312,23 @@ class FlightPhase:
         dpoly = (self.v_cm + m.fl_a * s)[:, None] * m.fl_Tinv[:, 0] + m.fl_a * m.fl_Tinv[:, 1]
         return z, dpoly + ((ge * m.fl_lam) @ m.fl_W.T).real
 
+    def functional(self, w: np.ndarray):
+        """``w . z(s)`` for ``w`` (4,) or one per row (n, 4), in the form
+        :meth:`functional_rate` evaluates:
+        ``c0 + c1 s + c2 s^2 + Re sum_j a_j (exp(lam_j s) - 1)`` (the same closed form)."""
+        m = self.m
+        w0, w1 = w @ m.fl_Tinv[:, 0], w @ m.fl_Tinv[:, 1]
+        a = self.gamma * (w @ m.fl_W)
+        c0 = self.z0 @ w if w.ndim == 1 else np.einsum("ni,ni->n", w, self.z0)
+        return (c0, self.v_cm * w0 + m.fl_a * w1, 0.5 * m.fl_a * w0, a, a * m.fl_lam)
+
+    def functional_rate(self, f, s: np.ndarray):
+        """``(w . z(s), w . dz/ds)`` at one time per row, ``f`` from :meth:`functional`."""
+        c0, c1, c2, a, al = f
+        em = np.expm1(self.m.fl_lam * s[:, None])
+        value = c0 + (c1 + c2 * s) * s + (a * em).real.sum(axis=1)
+        return value, c1 + 2.0 * c2 * s + (al * (em + 1.0)).real.sum(axis=1)
+
     def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
         """``w . z(s) + offset`` at times ``s`` (n, k)."""
         m = self.m
@@ -347,18 +372,13 @@ class StancePhase:
         state ``z0`` (n, 4); ``basis``: their ``(lam, V, Vinv, z_eq)`` if already known
         (:func:`contact_bases`), else computed here."""
         n = len(z0)
-        with np.errstate(all="ignore"):
-            try:
-                lam, V, Vinv, z_eq = (basis if basis is not None else contact_bases(A, [b])[0])[:4]
-                self.lam, self.z_eq = lam[rows], z_eq[0][rows]
-                gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
-                V = V[rows]
-            except np.linalg.LinAlgError:
-                self.lam = np.full((n, 4), np.nan + 0j)
-                self.z_eq = np.full((n, 4), np.nan)
-                V = np.full((n, 4, 4), np.nan + 0j)
-                gamma = np.full((n, 4), np.nan + 0j)
-            self.C = V * gamma[:, None, :]  # column i: V_i gamma_i
+        if basis is not None:  # from the episode map (its caller ignores floating errors)
+            lam, V, Vinv, z_eq = basis[:4]
+            self.lam, self.z_eq = lam[rows], z_eq[0][rows]
+            gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
+            self.C = V[rows] * gamma[:, None, :]
+        else:
+            self._init_unbased(A, b, z0, n, rows)
         self.ok = (
             np.isfinite(self.C).all(axis=(1, 2))
             & np.isfinite(self.z_eq).all(axis=1)
@@ -369,6 +389,20 @@ class StancePhase:
             self._order, self._w, self._lam = (x[rows] for x in folded)
         else:
             self._order, self._w, self._lam = folded
+
+    def _init_unbased(self, A, b, z0, n, rows):
+        with np.errstate(all="ignore"):
+            try:
+                lam, V, Vinv, z_eq = contact_bases(A, [b])[0]
+                self.lam, self.z_eq = lam[rows], z_eq[0][rows]
+                gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
+                V = V[rows]
+            except np.linalg.LinAlgError:
+                self.lam = np.full((n, 4), np.nan + 0j)
+                self.z_eq = np.full((n, 4), np.nan)
+                V = np.full((n, 4, 4), np.nan + 0j)
+                gamma = np.full((n, 4), np.nan + 0j)
+            self.C = V * gamma[:, None, :]  # column i: V_i gamma_i
 
     def state(self, s: np.ndarray) -> np.ndarray:
         e = np.exp(self.lam * s[:, None])
@@ -386,6 +420,23 @@ class StancePhase:
             self.z_eq + np.einsum("nij,nj->ni", self.C, e).real,
             np.einsum("nij,nj->ni", self.C, self.lam * e).real,
         )
+
+    def functional(self, w: np.ndarray):
+        """``w . z(s)`` for ``w`` (4,) or one per row (n, 4), in the form
+        :meth:`functional_rate` evaluates: ``w . z_eq + Re sum_j a_j exp(lam_j s)`` over the
+        folded modes (a conjugate pair once, doubled)."""
+        if w.ndim == 1:
+            a, c0 = w @ self.C, self.z_eq @ w
+        else:
+            a, c0 = np.einsum("ni,nij->nj", w, self.C), np.einsum("ni,ni->n", w, self.z_eq)
+        a = a[np.arange(len(a))[:, None], self._order] * self._w
+        return c0, a, a * self._lam
+
+    def functional_rate(self, f, s: np.ndarray):
+        """``(w . z(s), w . dz/ds)`` at one time per row, ``f`` from :meth:`functional`."""
+        c0, a, al = f
+        e = np.exp(self._lam * s[:, None])
+        return c0 + (a * e).real.sum(axis=1), (al * e).real.sum(axis=1)
 
     def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
         """``w . z(s) + offset`` at times ``s`` (n, k)."""
@@ -436,7 +487,8 @@ class EpisodeProgram:
     end_edge: int
     delay_s: float
     t_plate: float
-    #: the last solved time of each guard event (first row), the next evaluation's start
+    #: the last solved time of each guard event (first row, by step index), the next
+    #: evaluation's start; and ``"contact_legs"``, the legs in contact (from the steps)
     warm: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -554,10 +606,8 @@ def episode_program(
     )
 
 
-def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
-    """The contact bases of every leg the episode is in contact with, for the grounds given,
-    from one batched eigendecomposition: ``{leg index: (lam, V, Vinv, (z_eq retracted,
-    z_eq released))}`` (``z_eq`` NaN for a tendon state the physics has not)."""
+def _contact_legs(prog: EpisodeProgram) -> tuple:
+    """The legs (indices into ``prog.legs``) the episode is in contact with (from its steps)."""
     contact, legs = False, set()
     leg_i = prog.leg0
     for st in prog.steps:
@@ -571,18 +621,38 @@ def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
             leg_i = st.leg
     if contact:
         legs.add(leg_i)
-    legs = sorted(legs)
+    return tuple(sorted(legs))
+
+
+def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
+    """The contact bases of every leg the episode is in contact with, for the grounds given,
+    from one batched eigendecomposition: ``{leg index: (lam, V, Vinv, (z_eq retracted,
+    z_eq released))}`` (``z_eq`` NaN for a tendon state the physics has not)."""
+    legs = prog.warm.get("contact_legs")
+    if legs is None:
+        legs = prog.warm["contact_legs"] = _contact_legs(prog)
     if not legs:
         return {}
     g = len(log_k)
-    A = np.concatenate([prog.legs[i].contact_matrices(log_k, log_d) for i in legs])
-    nan = np.full(4, np.nan)
-    b = [
-        np.concatenate([np.broadcast_to(_or(prog.legs[i].b_contact[t], nan), (g, 4)) for i in legs])
-        for t in (RETRACTED, RELEASED)
-    ]
-    lam, V, Vinv, z_eq = contact_bases(A, b)[0]
+    ms = [prog.legs[i] for i in legs]
+    A = ms[0].contact_matrices(log_k, log_d)
+    if len(ms) > 1:
+        A = np.concatenate([A] + [m.contact_matrices(log_k, log_d) for m in ms[1:]])
+    lam, V = np.linalg.eig(A)
+    Vinv = np.linalg.inv(V)
+    # z_eq = -A^-1 b for each tendon state the physics has (one solve for both)
+    have = [t for t in (RETRACTED, RELEASED) if ms[0].b_contact[t] is not None]
+    B = np.stack(
+        [np.concatenate([np.broadcast_to(m.b_contact[t], (g, 4)) for m in ms]) for t in have],
+        axis=-1,
+    )
+    sol = -np.linalg.solve(A, B)
+    z_eq = [np.full((len(A), 4), np.nan)] * 2
+    for j, t in enumerate(have):
+        z_eq[t] = sol[..., j]
     folded = _fold(lam)
+    if len(ms) == 1:
+        return {legs[0]: (lam, V, Vinv, tuple(z_eq), folded)}
     out = {}
     for j, i in enumerate(legs):
         sl = slice(j * g, (j + 1) * g)
@@ -633,28 +703,44 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
         lam, V, Vinv, z_eqs, fold = bases[leg_i]
         return StancePhase(None, None, z, rows, basis=(lam, V, Vinv, [z_eqs[tendon]], fold))
 
-    def guard(ph, kind, s, r0):
-        """The guard of ``kind`` and its rate at offsets ``s`` of phase ``ph``."""
-        zz, dz = ph.state_rate(s)
+    def guard_form(ph, kind):
+        """The guard of ``kind`` as a linear functional of the state in phase ``ph``."""
         if kind == "start":
-            rr = r0 * np.exp(-kappa * s) if robot else 0.0
-            return zz[:, 2] - rr, dz[:, 2] + (kappa * rr if robot else 0.0)
+            return ph.functional(_W_XT)
+        if kind == "end":  # F_g = -k_g x_t - d_g v_t, one ground per row
+            w = np.zeros((n, 4))
+            w[:, 2], w[:, 3] = -k_g, -d_g
+            return ph.functional(w)
+        return ph.functional(_W_LIFT)  # lift: x_b - x_t - l
+
+    def guard(ph, kind, form, s, r0):
+        """The guard of ``kind`` and its rate at offsets ``s`` of phase ``ph``."""
+        g, gp = ph.functional_rate(form, s)
+        if kind == "start":
+            if robot:
+                rr = r0 * np.exp(-kappa * s)
+                return g - rr, gp + kappa * rr
+            return g, gp
         if kind == "end":
-            return -k_g * zz[:, 2] - d_g * zz[:, 3], -k_g * dz[:, 2] - d_g * dz[:, 3]
-        return zz[:, 0] - zz[:, 2] - prog.legs[0].l, dz[:, 0] - dz[:, 2]  # lift
+            return g, gp
+        return g - prog.legs[0].l, gp  # lift
 
     def _safe(x):
         return np.where(np.abs(x) > 1e-9, x, np.where(x < 0, -1e-9, 1e-9))
+
+    def _clip(x):
+        return np.minimum(np.maximum(x, -5e-3), 5e-3)
 
     def newton(ph, kind, s0, r0):
         """Newton on the guard of ``kind`` in phase ``ph`` from offsets ``s0``. Rows whose guard
         does not cross near there (a point far from the data: the toe never reaches the plate,
         the force never vanishes) take the guard's closest approach instead (Newton on its
         rate): the map goes on continuously, and the data's misfit says how far off it is."""
+        form = guard_form(ph, kind)
         s = s0
         for _ in range(NEWTON_ITERATIONS):
-            g, gp = guard(ph, kind, s, r0)
-            step = np.clip(g / _safe(gp), -5e-3, 5e-3)
+            g, gp = guard(ph, kind, form, s, r0)
+            step = _clip(g / _safe(gp))
             s = s - step
             good = np.abs(step) <= NEWTON_TOL_S
             if good.all():
@@ -662,9 +748,9 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
         bad = ~good
         s2 = s0.copy()
         for _ in range(NEWTON_ITERATIONS):
-            _, gp = guard(ph, kind, s2, r0)
-            _, gp2 = guard(ph, kind, s2 + 1e-6, r0)
-            step = np.clip(gp / _safe((gp2 - gp) / 1e-6), -5e-3, 5e-3)
+            _, gp = guard(ph, kind, form, s2, r0)
+            _, gp2 = guard(ph, kind, form, s2 + 1e-6, r0)
+            step = _clip(gp / _safe((gp2 - gp) / 1e-6))
             s2 = s2 - step
             near = np.abs(step) <= 1e-9
             if near[bad].all():
