@@ -349,6 +349,12 @@ class GroundEstimator:
         self._hop = 0
         self._keep_ground = None
         self._thresholds: dict = {}
+        # the Jacobians' forward-difference steps, the map's linear range (both per component
+        # of w) and the offsets of one batched evaluation (xi and xi + steps_j e_j)
+        plate = [1e-7] if self._robot else []
+        steps = np.array([1e-7, 1e-6, 1e-7, 1e-6] + plate + [1e-6, 1e-6])
+        linear = np.array([1e-4, 1e-3, 1e-4, 1e-3] + [x * 1e3 for x in plate] + [1e-3, 1e-3])
+        self._steps = (steps, linear, np.vstack([np.zeros(self._nw), np.diag(steps)]))
         self.estimates: list = []
         self._model_for([config.leg])
 
@@ -780,11 +786,12 @@ class GroundEstimator:
         def fn(W, prog=prog):
             return evaluate(prog, W)
 
-        # the same chain on fewer samples (its guard events' warm starts shared)
-        sub = dataclasses.replace(prog, ts=prog.ts[::COARSE_EVERY], warm=prog.warm)
+        sub = []  # the same chain on fewer samples (its guard events' warm starts shared)
 
-        def coarse(W, prog=sub):
-            return evaluate(prog, W)
+        def coarse(W, prog=prog):
+            if not sub:  # built on first use (only a broad prior needs it)
+                sub.append(dataclasses.replace(prog, ts=prog.ts[::COARSE_EVERY], warm=prog.warm))
+            return evaluate(sub[0], W)
 
         return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge, coarse)
 
@@ -852,9 +859,7 @@ class GroundEstimator:
         mid = np.array([0.5 * (lo + hi) for lo, hi in spec.edges])
         y = np.concatenate([cs / cfg.noise_m, mid / sig])
         scale = np.concatenate([np.full(n_c, 1.0 / cfg.noise_m), 1.0 / sig])
-        plate = [1e-7] if self._robot else []
-        steps = np.array([1e-7, 1e-6, 1e-7, 1e-6] + plate + [1e-6, 1e-6])
-        linear = np.array([1e-4, 1e-3, 1e-4, 1e-3] + [x * 1e3 for x in plate] + [1e-3, 1e-3])
+        steps, linear, offsets = self._steps
         end_edge = spec.end_edge
         y_coarse = y[:n_c][::COARSE_EVERY]  # the starting grid's samples, each for COARSE_EVERY
         coarse_weight = n_c / max(len(y_coarse), 1)
@@ -872,7 +877,7 @@ class GroundEstimator:
 
         def evaluate_at(xi):
             """The map at ``xi`` and its Jacobians (forward differences, one batch)."""
-            W = np.vstack([xi, xi + np.diag(steps)])
+            W = xi + offsets  # xi and xi + steps_j e_j
             c, evt, z_c, ok, tau_td, tau_end = spec.fn(W)
             h = np.concatenate([c, evt], axis=1) * scale[None, :]
             if not ok.all():

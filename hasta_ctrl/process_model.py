@@ -370,9 +370,19 @@ class StancePhase:
     def __init__(self, A, b, z0: np.ndarray, rows: np.ndarray, basis=None):
         """``A`` (g, 4, 4) distinct contact matrices, ``rows`` (n,) the matrix of each start
         state ``z0`` (n, 4); ``basis``: their ``(lam, V, Vinv, z_eq)`` if already known
-        (:func:`contact_bases`), else computed here."""
+        (:func:`contact_bases`), else computed here; with ``rows`` None, ``basis`` is already
+        one row per start state, with the folded modes and the grounds' validity."""
         n = len(z0)
-        if basis is not None:  # from the episode map (its caller ignores floating errors)
+        if basis is not None and rows is None:
+            # from the episode map, per row already (its caller ignores floating errors):
+            # (lam, V, Vinv, z_eq, (order, weight, lam folded), ok of the ground)
+            self.lam, V, Vinv, self.z_eq, folded, ground_ok = basis
+            gamma = np.einsum("nij,nj->ni", Vinv, (z0 - self.z_eq).astype(complex))
+            self.C = V * gamma[:, None, :]
+            self.ok = np.isfinite(self.C).all(axis=(1, 2)) & ground_ok
+            self._order, self._w, self._lam = folded
+            return
+        if basis is not None:
             lam, V, Vinv, z_eq = basis[:4]
             self.lam, self.z_eq = lam[rows], z_eq[0][rows]
             gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
@@ -488,7 +498,9 @@ class EpisodeProgram:
     delay_s: float
     t_plate: float
     #: the last solved time of each guard event (first row, by step index), the next
-    #: evaluation's start; and ``"contact_legs"``, the legs in contact (from the steps)
+    #: evaluation's start; after a Jacobian's batch (row 0 and one coordinate moved in each
+    #: other row), ``("lin", step index)``: its row 0, time and gradient, each next Jacobian
+    #: row's start; and ``"contact_legs"``, the legs in contact (from the steps)
     warm: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -695,13 +707,33 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
     contact, tendon, leg_i = False, RETRACTED, prog.leg0
     rows, pick = _ground_rows(lk, ld)
     bases = _contact_segments(prog, lk[pick], ld[pick])
+    # a Jacobian's batch (forward differences): row 0 and one coordinate moved in each other
+    steps = np.diagonal(W[1:] - W[0]) if n == W.shape[1] + 1 else None
+    jac = steps is not None and np.count_nonzero(W[1:] - W[0]) == n - 1 and steps.all()
+
+    per_row: dict = {}  # the contact bases gathered to the rows, per (leg, tendon)
 
     def phase():
         leg = prog.legs[leg_i]
         if not contact:
             return leg.flight(z, tendon)
-        lam, V, Vinv, z_eqs, fold = bases[leg_i]
-        return StancePhase(None, None, z, rows, basis=(lam, V, Vinv, [z_eqs[tendon]], fold))
+        key = (leg_i, tendon)
+        if key not in per_row:
+            if leg_i not in per_row:  # the tendon changes only the equilibrium (b)
+                lam, V, Vinv, _, fold = bases[leg_i]
+                lam_r = lam[rows]
+                per_row[leg_i] = (
+                    lam_r,
+                    V[rows],
+                    Vinv[rows],
+                    tuple(x[rows] for x in fold),
+                    (lam_r.real < 0).all(axis=1),
+                )
+            lam_r, V_r, Vinv_r, fold_r, decays = per_row[leg_i]
+            z_eq = bases[leg_i][3][tendon][rows]
+            ok_r = decays & np.isfinite(z_eq).all(axis=1)
+            per_row[key] = (lam_r, V_r, Vinv_r, z_eq, fold_r, ok_r)
+        return StancePhase(None, None, z, None, basis=per_row[key])
 
     def guard_form(ph, kind):
         """The guard of ``kind`` as a linear functional of the state in phase ``ph``."""
@@ -726,7 +758,9 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
         return g - prog.legs[0].l, gp  # lift
 
     def _safe(x):
-        return np.where(np.abs(x) > 1e-9, x, np.where(x < 0, -1e-9, 1e-9))
+        """``x`` where ``|x| > 1e-9``, else ``-1e-9`` for a negative ``x`` and ``1e-9``
+        otherwise (also for NaN)."""
+        return np.where(x < 0, np.minimum(x, -1e-9), np.fmax(x, 1e-9))
 
     def _clip(x):
         return np.minimum(np.maximum(x, -5e-3), 5e-3)
@@ -761,8 +795,8 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
     def advance(ph, T):
         """Fill the samples in [cur, T) from ``ph`` and move the state to ``T``."""
         nonlocal z, r
-        j0 = int(np.searchsorted(ts, np.fmin.reduce(cur), side="left"))
-        j1 = int(np.searchsorted(ts, np.fmax.reduce(T), side="left"))
+        j0 = int(ts.searchsorted(np.fmin.reduce(cur)))
+        j1 = int(ts.searchsorted(np.fmax.reduce(T)))
         if j1 > j0:
             tw = ts[j0:j1]
             S = tw[None, :] - cur[:, None]
@@ -785,15 +819,22 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             T = t_td + prog.delay_s
         elif st.kind in GUARDS:
             mid = 0.5 * (st.lo + st.hi)
-            # the last solution, if inside the sensor's interval (nearby points: it is close)
+            # the last solution, if inside the sensor's interval (nearby points: it is close);
+            # for a Jacobian's batch after another, each row's own linear prediction from it
             start = prog.warm.get(i_step, mid)
+            lin = prog.warm.get(("lin", i_step)) if jac else None
+            if lin is not None:
+                start = lin[1] + (W - lin[0]) @ lin[2]
             s, good = newton(ph, st.kind, np.maximum(start - cur, 0.0), r)
             T = cur + s
             ok &= good & (np.abs(T - mid) < MAX_EVENT_OFFSET_S)
             if ok[0] and st.lo < T[0] <= st.hi:
                 prog.warm[i_step] = float(T[0])
+                if jac and good.all():
+                    prog.warm[("lin", i_step)] = (W[0].copy(), T[0], (T[1:] - T[0]) / steps)
             else:
                 prog.warm.pop(i_step, None)
+                prog.warm.pop(("lin", i_step), None)
         else:
             T = np.full(n, st.t)
         # A point whose event falls on the other side of a known-time event (e.g. a touchdown
