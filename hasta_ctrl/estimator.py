@@ -887,6 +887,14 @@ class GroundEstimator:
             G[:nz, :] = ((z_c[1:] - z_c[0]) / steps[:, None]).T
             return h[0], Hj, z_c[0], G, tau_td[0], tau_end[0]
 
+        inverses: dict = {}  # the priors' pseudo-inverses (a prior is shared by several fits)
+
+        def pinv(P):
+            key = id(P)
+            if key not in inverses:
+                inverses[key] = (P, np.linalg.pinv(P, hermitian=True))
+            return inverses[key][1]
+
         def cost(xi, hi, x0_, P0inv):
             d = xi - x0_
             r = y - hi
@@ -904,7 +912,7 @@ class GroundEstimator:
             point iterating towards the old ground), else at the last linearization."""
             from filterpy.kalman import update
 
-            P0inv = _Lazy(lambda: np.linalg.pinv(P0_, hermitian=True))
+            P0inv = _Lazy(lambda: pinv(P0_))
             xi = start.copy()
             ev = evaluate_at(xi)
             if ev is None:
@@ -1001,7 +1009,7 @@ class GroundEstimator:
             r_c = y_coarse[None, :] - c * scale[0]
             r_e = y[None, n_c:] - evt * scale[None, n_c:]
             d = W - x0_[None, :]
-            Pinv = np.linalg.pinv(P0_, hermitian=True)
+            Pinv = pinv(P0_)
             misfit = coarse_weight * (r_c * r_c).sum(axis=1) + (r_e * r_e).sum(axis=1)
             J = np.where(ok, np.einsum("ni,ij,nj->n", d, Pinv, d) + misfit, np.inf)
             if np.isfinite(J).any():

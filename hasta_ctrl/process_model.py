@@ -56,6 +56,13 @@ MAX_EVENT_OFFSET_S = 0.05
 _SAME_INSTANT_S = 1e-9
 _W_C = np.array([-1.0, 0.0, 1.0, 0.0])  # c = l - (x_b - x_t) = l + w_c . z
 _W_XT = np.array([0.0, 0.0, 1.0, 0.0])  # the toe's height x_t
+#: :meth:`StancePhase.values_window` and :meth:`FlightPhase.values_window` split
+#: ``exp(lam (t_j - t_i))`` into a factor per sample and one per row when the rows' start
+#: times spread by at most this many decay times (the row factor at most e^30: no overflow)
+_SPLIT_DECAYS = 30.0
+#: ... and (contact) when the rows have at most this many distinct grounds (a Jacobian's batch
+#: has 3; the product evaluates every row on every ground)
+_SPLIT_GROUNDS = 4
 _W_LIFT = np.array([1.0, 0.0, -1.0, 0.0])  # the leg's length x_b - x_t
 
 
@@ -338,6 +345,25 @@ class FlightPhase:
         poly = (self.v_cm[:, None] * s + 0.5 * m.fl_a * s * s) * w0 + m.fl_a * s * w1
         return (self.z0 @ w + offset)[:, None] + poly + (e * a[:, None, :]).real.sum(axis=2)
 
+    def values_window(self, w: np.ndarray, offset: float, tw: np.ndarray, cur: np.ndarray):
+        """``w . z(tw_j - cur_i) + offset`` (n, k) for sample times ``tw`` (k,) from each row's
+        phase start ``cur`` (n,), the modes' ``exp(lam (tw_j - cur_i))`` split as
+        ``exp(lam (tw_j - t0)) exp(lam (t0 - cur_i))``, ``t0 = min cur`` (one matrix product);
+        meaningful where ``tw_j >= cur_i``; None when the rows' starts spread too far."""
+        m = self.m
+        lam = m.fl_lam
+        t0 = np.fmin.reduce(cur)
+        if not (np.fmax.reduce(cur) - t0) * np.max(-lam.real, initial=0.0) <= _SPLIT_DECAYS:
+            return None
+        w0, w1 = w @ m.fl_Tinv[:, 0], w @ m.fl_Tinv[:, 1]
+        a = self.gamma * (w @ m.fl_W)[None, :]  # (n, modes)
+        S = tw[None, :] - cur[:, None]
+        poly = (self.v_cm[:, None] * S + 0.5 * m.fl_a * S * S) * w0 + m.fl_a * S * w1
+        E = np.exp(np.multiply.outer(tw - t0, lam))  # (k, modes)
+        # Re sum_j a_j (exp(lam_j s) - 1), the row factors folded into a
+        modal = ((a * np.exp(lam * (t0 - cur)[:, None])) @ E.T).real - a.real.sum(axis=1)[:, None]
+        return (self.z0 @ w + offset)[:, None] + poly + modal
+
 
 def _fold(lam: np.ndarray):
     """A conjugate pair contributes ``2 Re(a e^{lam s})`` of its upper member: the order of the
@@ -375,13 +401,15 @@ class StancePhase:
         n = len(z0)
         if basis is not None and rows is None:
             # from the episode map, per row already (its caller ignores floating errors):
-            # (lam, V, Vinv, z_eq, (order, weight, lam folded), ok of the ground)
-            self.lam, V, Vinv, self.z_eq, folded, ground_ok = basis
+            # (lam, V, Vinv, z_eq, (order, weight, lam folded), ok of the ground,
+            # (the distinct grounds' folded lam, each row's ground))
+            self.lam, V, Vinv, self.z_eq, folded, ground_ok, self._by_ground = basis
             gamma = np.einsum("nij,nj->ni", Vinv, (z0 - self.z_eq).astype(complex))
             self.C = V * gamma[:, None, :]
             self.ok = np.isfinite(self.C).all(axis=(1, 2)) & ground_ok
             self._order, self._w, self._lam = folded
             return
+        self._by_ground = None
         if basis is not None:
             lam, V, Vinv, z_eq = basis[:4]
             self.lam, self.z_eq = lam[rows], z_eq[0][rows]
@@ -454,6 +482,29 @@ class StancePhase:
         a = a[np.arange(len(a))[:, None], self._order] * self._w
         e = np.exp(self._lam[:, None, :] * s[:, :, None])
         return (self.z_eq @ w + offset)[:, None] + (e * a[:, None, :]).real.sum(axis=2)
+
+    def values_window(self, w: np.ndarray, offset: float, tw: np.ndarray, cur: np.ndarray):
+        """``w . z(tw_j - cur_i) + offset`` (n, k) for sample times ``tw`` (k,) from each row's
+        phase start ``cur`` (n,), with ``exp(lam (tw_j - cur_i)) = exp(lam (tw_j - t0))
+        exp(lam (t0 - cur_i))``, ``t0 = min cur``: exponentials per distinct ground and sample
+        and per row instead of per row and sample, summed over the modes by one matrix
+        product. Meaningful where ``tw_j >= cur_i``; None when the rows' starts spread too far
+        for the split (the row factor could overflow) or the rows have many grounds (then use
+        :meth:`values`)."""
+        if self._by_ground is None or len(self._by_ground[0]) > _SPLIT_GROUNDS:
+            return None
+        lam_g, rows = self._by_ground
+        t0 = np.fmin.reduce(cur)
+        if not (np.fmax.reduce(cur) - t0) * np.max(-lam_g.real, initial=0.0) <= _SPLIT_DECAYS:
+            return None
+        a = w @ self.C
+        a = a[np.arange(len(a))[:, None], self._order] * self._w
+        a = a * np.exp(self._lam * (t0 - cur)[:, None])  # the row factors
+        g, k = len(lam_g), len(tw)
+        E = np.exp(np.multiply.outer(tw - t0, lam_g))  # (k, grounds, modes)
+        full = (a @ E.reshape(k * g, -1).T).reshape(len(a), k, g)  # every row on every ground
+        modal = full[np.arange(len(a)), :, rows].real if g > 1 else full[:, :, 0].real
+        return (self.z_eq @ w + offset)[:, None] + modal
 
 
 # ------------------------------------------------------------------------------ episodes
@@ -705,6 +756,7 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
     t_td = np.full(n, np.nan)
     t_end = np.full(n, np.nan)
     contact, tendon, leg_i = False, RETRACTED, prog.leg0
+    td_set = False
     rows, pick = _ground_rows(lk, ld)
     bases = _contact_segments(prog, lk[pick], ld[pick])
     # a Jacobian's batch (forward differences): row 0 and one coordinate moved in each other
@@ -732,7 +784,8 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             lam_r, V_r, Vinv_r, fold_r, decays = per_row[leg_i]
             z_eq = bases[leg_i][3][tendon][rows]
             ok_r = decays & np.isfinite(z_eq).all(axis=1)
-            per_row[key] = (lam_r, V_r, Vinv_r, z_eq, fold_r, ok_r)
+            by_ground = (bases[leg_i][4][2], rows)
+            per_row[key] = (lam_r, V_r, Vinv_r, z_eq, fold_r, ok_r, by_ground)
         return StancePhase(None, None, z, None, basis=per_row[key])
 
     def guard_form(ph, kind):
@@ -776,9 +829,9 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             g, gp = guard(ph, kind, form, s, r0)
             step = _clip(g / _safe(gp))
             s = s - step
-            good = np.abs(step) <= NEWTON_TOL_S
-            if good.all():
-                return s, good
+            if np.abs(step).max() <= NEWTON_TOL_S:  # every row (a NaN is not converged)
+                return s, np.ones(n, dtype=bool)
+        good = np.abs(step) <= NEWTON_TOL_S
         bad = ~good
         s2 = s0.copy()
         for _ in range(NEWTON_ITERATIONS):
@@ -801,7 +854,9 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             tw = ts[j0:j1]
             S = tw[None, :] - cur[:, None]
             mask = (S >= 0) & (tw[None, :] < T[:, None])
-            vals = ph.values(_W_C, prog.legs[0].l, np.where(mask, S, 0.0))
+            vals = ph.values_window(_W_C, prog.legs[0].l, tw, cur)
+            if vals is None:
+                vals = ph.values(_W_C, prog.legs[0].l, np.where(mask, S, 0.0))
             c[:, j0:j1] = np.where(mask, vals, c[:, j0:j1])
         s = T - cur
         zz = ph.state(s)
@@ -828,8 +883,9 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             s, good = newton(ph, st.kind, np.maximum(start - cur, 0.0), r)
             T = cur + s
             ok &= good & (np.abs(T - mid) < MAX_EVENT_OFFSET_S)
-            if ok[0] and st.lo < T[0] <= st.hi:
-                prog.warm[i_step] = float(T[0])
+            T0 = float(T[0])
+            if ok[0] and st.lo < T0 <= st.hi:
+                prog.warm[i_step] = T0
                 if jac and good.all():
                     prog.warm[("lin", i_step)] = (W[0].copy(), T[0], (T[1:] - T[0]) / steps)
             else:
@@ -847,8 +903,8 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             ev[:, st.edge] = T
         if st.kind == "start":
             contact = True
-            if np.isnan(t_td).all():
-                t_td = T.copy()
+            if not td_set:  # the first contact start is the touchdown
+                t_td, td_set = T.copy(), True
             if not robot:
                 tendon = RELEASED
         elif st.kind in ("end", "lift", "timer"):
