@@ -91,6 +91,8 @@ class LegModel:
         self.A0, self.Ak, self.Ad = A0, Ak, Ad
         self.b_contact = b_contact  # (RETRACTED, RELEASED) offsets of the contact mode
         self.b_s = b_contact[RELEASED]  # the paper's stance offset
+        # the offsets present (retracted, released), one column each (the map's one solve)
+        self.b_contact_columns = np.stack([b for b in b_contact if b is not None], axis=-1)
         self._basis_view = FlightBasisView(flight, i)
         self._flight_cache: dict = {}
         self._flight_rows: dict = {}
@@ -120,7 +122,7 @@ class LegModel:
         # d z(s) / d z0 = I + Tinv_0 (d v_cm / d z0) s + Re W diag(e) Vinv T[2:]
         G = self.fl_Vinv @ T[2:]  # (modes, 4): d gamma / d z0
         Phi = np.eye(4)[None] + s[:, None, None] * (Tinv[:, 0][:, None] * T[1][None, :])[None]
-        Phi = Phi + np.einsum("im,nm,mj->nij", self.fl_W, e, G).real
+        Phi = Phi + ((self.fl_W[None, :, :] * e[:, None, :]) @ G).real
         return Phi, gamma
 
     def uniform_flight(self, s: np.ndarray, noise_m: float):
@@ -295,7 +297,11 @@ class FlightPhase:
         y0 = z0 @ m.fl_T.T
         self.v_cm = y0[:, 1]
         self.gamma = (y0[:, 2:] - q_eq) @ m.fl_Vinv.T  # (n, modes)
-        self.ok = np.isfinite(z0).all(axis=1)
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Rows with a finite start state."""
+        return np.isfinite(self.z0).all(axis=1)
 
     def state(self, s: np.ndarray) -> np.ndarray:
         m = self.m
@@ -369,7 +375,7 @@ def _fold(lam: np.ndarray):
     """A conjugate pair contributes ``2 Re(a e^{lam s})`` of its upper member: the order of the
     terms kept, their weights (2 for a pair, 1 for a real mode) and eigenvalues (half the
     exponentials in :meth:`StancePhase.values`)."""
-    weight = np.where(lam.imag > 0, 2.0, np.where(lam.imag < 0, 0.0, 1.0))
+    weight = np.sign(lam.imag) + 1.0  # 2 (upper member of a pair), 1 (real), 0 (lower)
     order = np.argsort(weight == 0, axis=1, kind="stable")
     m = max(int((weight > 0).sum(axis=1).max()), 1) if len(lam) else 1
     rows = np.arange(len(weight))[:, None]
@@ -404,7 +410,7 @@ class StancePhase:
             # (lam, V, Vinv, z_eq, (order, weight, lam folded), ok of the ground,
             # (the distinct grounds' folded lam, each row's ground))
             self.lam, V, Vinv, self.z_eq, folded, ground_ok, self._by_ground = basis
-            gamma = np.einsum("nij,nj->ni", Vinv, (z0 - self.z_eq).astype(complex))
+            gamma = np.einsum("nij,nj->ni", Vinv, z0 - self.z_eq)
             self.C = V * gamma[:, None, :]
             self.ok = np.isfinite(self.C).all(axis=(1, 2)) & ground_ok
             self._order, self._w, self._lam = folded
@@ -705,10 +711,10 @@ def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
     Vinv = np.linalg.inv(V)
     # z_eq = -A^-1 b for each tendon state the physics has (one solve for both)
     have = [t for t in (RETRACTED, RELEASED) if ms[0].b_contact[t] is not None]
-    B = np.stack(
-        [np.concatenate([np.broadcast_to(m.b_contact[t], (g, 4)) for m in ms]) for t in have],
-        axis=-1,
-    )
+    if len(ms) == 1:
+        B = np.broadcast_to(ms[0].b_contact_columns, (g, 4, len(have)))
+    else:
+        B = np.concatenate([np.broadcast_to(m.b_contact_columns, (g, 4, len(have))) for m in ms])
     sol = -np.linalg.solve(A, B)
     z_eq = [np.full((len(A), 4), np.nan)] * 2
     for j, t in enumerate(have):
@@ -746,7 +752,7 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
     lk, ld = W[:, nz], W[:, nz + 1]
     k_g, d_g = np.exp(lk), np.exp(ld)
     kappa = np.exp(lk - ld)
-    z = W[:, :4].copy()
+    z = W[:, :4]  # read only (each phase's state is a new array)
     r = W[:, 4] * np.exp(-kappa * (prog.t_a - prog.t_plate)) if robot else np.zeros(n)
     cur = np.full(n, prog.t_a)
     ts = prog.ts
