@@ -75,6 +75,7 @@ Physics and tendon schedules (``physics``, ``robot_guards``):
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -758,8 +759,10 @@ class GroundEstimator:
         if self._robot:
             times, touch = ep.times, ep.touch
             due = ep.t_b + delay
-            later = [t for t in times + [t_close] if t >= due - 1e-9]
-            t_retract = later[0] if later and later[0] <= due + 1e-6 else due
+            # the first sample at or after the timer (times increase; t_close is after them)
+            i = bisect.bisect_left(times, due - 1e-9)
+            first = times[i] if i < len(times) else (t_close if t_close >= due - 1e-9 else None)
+            t_retract = first if first is not None and first <= due + 1e-6 else due
         else:
             times = ep.times or ep.t
             touch = ep.touch or [True] * len(times)

@@ -94,6 +94,13 @@ class LegModel:
         # the offsets present (retracted, released), one column each (the map's one solve)
         self.b_contact_columns = np.stack([b for b in b_contact if b is not None], axis=-1)
         self._basis_view = FlightBasisView(flight, i)
+        # flight_linear's constant terms: the modes of z0 = 0 (y0 = 0), d gamma / d z0 (modes,
+        # 4) and the centre of mass's drift Tinv_0 (d v_cm / d z0)
+        self._fl_linear_terms = (
+            -self.fl_q_eq @ self.fl_Vinv.T,
+            self.fl_Vinv @ self.fl_T[2:],
+            self.fl_Tinv[:, 0][:, None] * self.fl_T[1][None, :],
+        )
         self._flight_cache: dict = {}
         self._flight_rows: dict = {}
 
@@ -114,14 +121,13 @@ class LegModel:
         s = np.asarray(s, dtype=float)
         # gamma(s) = z(s) from z0 = 0; column j of Phi(s) = z(s) from e_j minus gamma(s); the
         # lean form is linear in z0, so both come from its terms evaluated once
-        T, Tinv, a = self.fl_T, self.fl_Tinv, self.fl_a
-        gamma_modes = -self.fl_q_eq @ self.fl_Vinv.T  # modes of z0 = 0 (y0 = 0)
+        Tinv, a = self.fl_Tinv, self.fl_a
+        gamma_modes, G, drift = self._fl_linear_terms
         e = np.expm1(self.fl_lam[None, :] * s[:, None])  # (N, modes)
         poly = (0.5 * a * s * s)[:, None] * Tinv[:, 0] + (a * s)[:, None] * Tinv[:, 1]
         gamma = poly + ((gamma_modes[None, :] * e) @ self.fl_W.T).real
         # d z(s) / d z0 = I + Tinv_0 (d v_cm / d z0) s + Re W diag(e) Vinv T[2:]
-        G = self.fl_Vinv @ T[2:]  # (modes, 4): d gamma / d z0
-        Phi = np.eye(4)[None] + s[:, None, None] * (Tinv[:, 0][:, None] * T[1][None, :])[None]
+        Phi = np.eye(4)[None] + s[:, None, None] * drift[None]
         Phi = Phi + ((self.fl_W[None, :, :] * e[:, None, :]) @ G).real
         return Phi, gamma
 
@@ -587,11 +593,11 @@ def episode_program(
     time order, the first covering ``t_a``; ``t_retract``: the retraction's time (robot physics:
     the first sample at or after ``t_b + delay_s``)."""
     times = list(times)
-    touch = [bool(x) for x in touch]
+    on = np.asarray(touch, dtype=bool)
+    touch = on.tolist()
     edges = [(t_a, t_b, "start")]
-    for j in range(1, len(times)):
-        if touch[j] != touch[j - 1]:
-            edges.append((times[j - 1], times[j], "start" if touch[j] else "end"))
+    for j in (np.flatnonzero(on[1:] != on[:-1]) + 1).tolist():  # the touch sensor's edges
+        edges.append((times[j - 1], times[j], "start" if touch[j] else "end"))
     if touch[-1]:
         edges.append((times[-1], t_close, "end"))
     if physics == "paper":
