@@ -794,7 +794,7 @@ class GroundEstimator:
         def coarse(W, prog=prog):
             if not sub:  # built on first use (only a broad prior needs it)
                 sub.append(dataclasses.replace(prog, ts=prog.ts[::COARSE_EVERY], warm=prog.warm))
-            return evaluate(sub[0], W)
+            return evaluate(sub[0], W, rank_only=True)
 
         return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge, coarse)
 

@@ -48,6 +48,9 @@ __all__ = [
 RETRACTED, RELEASED = 0, 1
 #: Newton iterations for a guard event (from inside the edge interval it needs 3-4).
 NEWTON_ITERATIONS = 8
+#: Newton iterations for a guard event when only ranking candidate points (`evaluate`'s
+#: ``rank_only``; from inside the edge interval a crossing needs 3-4).
+RANK_NEWTON_ITERATIONS = 5
 #: A guard event is accepted when Newton's last step is below this [s].
 NEWTON_TOL_S = 1e-11
 #: A guard event further than this from the middle of its sensor interval is not the data's [s].
@@ -740,18 +743,22 @@ def _or(x, default):
     return default if x is None else x
 
 
-def evaluate(prog: EpisodeProgram, W: np.ndarray):
+def evaluate(prog: EpisodeProgram, W: np.ndarray, *, rank_only: bool = False):
     """The episode map for each row of ``W`` (m, n_w): ``w = [x_b, v_b, x_t, v_t, (r),
     log k_g, log d_g]`` with the hopper's state at ``t_a`` and (robot physics) the plate height
     at ``t_plate``. Returns ``(c, ev, z_close, ok, t_touchdown, t_end)``: the compressions at
     ``prog.ts`` (m, k), the guard events' times at the edges (m, n_edges), the state
     ``[x_b, v_b, x_t, v_t, (r)]`` at ``t_close``, a validity mask (finite, events solved and in
-    order), the touchdown and the last contact end."""
+    order), the touchdown and the last contact end.
+
+    ``rank_only``: for ranking candidate points only (a grid of starting points): a row whose
+    guard event Newton does not find within :data:`RANK_NEWTON_ITERATIONS` is not ok (no
+    closest approach: such a point's events are not the data's)."""
     with np.errstate(all="ignore"):
-        return _evaluate(prog, W)
+        return _evaluate(prog, W, rank_only)
 
 
-def _evaluate(prog: EpisodeProgram, W: np.ndarray):
+def _evaluate(prog: EpisodeProgram, W: np.ndarray, rank_only: bool = False):
     n = W.shape[0]
     nz = prog.n_z
     robot = prog.physics == "robot"
@@ -837,13 +844,15 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
         rate): the map goes on continuously, and the data's misfit says how far off it is."""
         form = guard_form(ph, kind)
         s = s0
-        for _ in range(NEWTON_ITERATIONS):
+        for _ in range(RANK_NEWTON_ITERATIONS if rank_only else NEWTON_ITERATIONS):
             g, gp = guard(ph, kind, form, s, r0)
             step = _clip(g / _safe(gp))
             s = s - step
             if np.abs(step).max() <= NEWTON_TOL_S:  # every row (a NaN is not converged)
                 return s, np.ones(n, dtype=bool)
         good = np.abs(step) <= NEWTON_TOL_S
+        if rank_only:
+            return s, good
         bad = ~good
         s2 = s0.copy()
         for _ in range(NEWTON_ITERATIONS):
