@@ -929,9 +929,9 @@ class GroundEstimator:
                 h, Hj, *_ = ev
                 z, Hc = _compress(y - h + Hj @ xi, Hj)
                 dof = len(z)
-                nu = z - Hc @ x0_
-                S = Hc @ P0_ @ Hc.T + np.eye(dof)
                 if iterations == 1 or suspect:  # the innovation of this linearization
+                    nu = z - Hc @ x0_
+                    S = Hc @ P0_ @ Hc.T + np.eye(dof)
                     nis = float(nu @ np.linalg.solve(S, nu))
                     if test and nis > self._threshold(dof):
                         if tight or iterations > 1 and not suspect:
