@@ -986,7 +986,8 @@ class GroundEstimator:
         def starts_for(x0_, P0_):
             """Starting points for a broad prior (the first stance, a new ground): the best
             point of a coarse grid over the prior (+-2 sd in the ground, and at the first stance
-            +-1 sd in the touchdown speed; one batched evaluation of the map, no Jacobian),
+            +-1 sd in the touchdown speed; one batched rank-only evaluation of the map on every
+            COARSE_EVERY-th compression sample, no Jacobian),
             then the prior mean and points one standard deviation away in the ground, tried
             only if the first fit is a wrong minimum."""
             sd = np.sqrt(np.diag(P0_))

@@ -112,6 +112,70 @@ def test_estimate_converges_through_bounces_and_follows_a_change(bounce_log):
         assert abs(s.t_touchdown_s - t) < 3e-4  # then well inside it
 
 
+def test_episode_map_fast_forms_equal_the_direct_ones(bounce_log, monkeypatch):
+    """The map's shortcuts change no number beyond rounding: the samples' exponentials split
+    into per-sample and per-row factors (flights; a Jacobian's few grounds) against the direct
+    form, a Jacobian batch started from the previous batch's per-row linear prediction against
+    a cold start, and a rank-only evaluation (a grid of starts) against the full one where it
+    finds the events (and not ok where it does not)."""
+    import dataclasses
+
+    from hasta_ctrl import process_model as pm
+
+    est = GroundEstimator(EstimatorConfig(**LEG, physics="robot"))
+    caught = []  # each fit's prior mean at t_a and its map
+    inner = est._stance_update
+
+    def spy(x0, P0, ep, t_close, spec):
+        caught.append((x0.copy(), spec))
+        return inner(x0, P0, ep, t_close, spec)
+
+    est._stance_update = spy
+    log = bounce_log
+    for t, touch, c in zip(log.t_s, log.touch, log.leg_compression_m, strict=True):
+        est.update((float(t), bool(touch), float(c)))
+    rng = np.random.default_rng(5)
+    steps = np.array([1e-7, 1e-6, 1e-7, 1e-6, 1e-7, 1e-6, 1e-6])
+    offsets = np.vstack([np.zeros(7), np.diag(steps)])
+    checked = grid_dropped = 0
+    for x, spec in caught:
+        prog = spec.fn.__defaults__[0]
+        sub = spec.coarse.__defaults__[0]
+        # the map from the prior mean, then from a Gauss-Newton-sized step away
+        cold = dataclasses.replace(prog, warm={})
+        first = evaluate(cold, x + offsets)
+        if not first[3].all():
+            continue
+        step = np.concatenate([1e-5 * rng.standard_normal(5), 2e-3 * rng.standard_normal(2)])
+        if not any(isinstance(k, tuple) for k in cold.warm):  # no batch linearization kept
+            continue
+        warm_second = evaluate(cold, x + step + offsets)  # rows started from the prediction
+        fresh = evaluate(dataclasses.replace(prog, warm={}), x + step + offsets)
+        for a, b in zip(warm_second, fresh, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+        with monkeypatch.context() as mp:  # the direct exponentials
+            mp.setattr(pm.StancePhase, "values_window", lambda self, *a: None)
+            mp.setattr(pm.FlightPhase, "values_window", lambda self, *a: None)
+            direct = evaluate(dataclasses.replace(prog, warm={}), x + step + offsets)
+        for a, b in zip(fresh, direct, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+        # a grid over the ground, coarse samples: rank-only equals full where it finds events
+        grid = np.repeat(x[None, :], 25, axis=0)
+        g = np.linspace(-2.0, 2.0, 5)
+        grid[:, 5] += 0.4 * np.repeat(g, 5)
+        grid[:, 6] += 0.7 * np.tile(g, 5)
+        full = evaluate(dataclasses.replace(sub, warm={}), grid)
+        rank = evaluate(dataclasses.replace(sub, warm={}), grid, rank_only=True)
+        found = rank[3]
+        assert not (found & ~full[3]).any()
+        for a, b in zip(rank[:3], full[:3], strict=True):
+            np.testing.assert_allclose(a[found], b[found], rtol=1e-12, atol=1e-15)
+        grid_dropped += int((full[3] & ~found).sum())
+        checked += 1
+    assert checked >= 12
+    assert grid_dropped > 0  # far grid points whose events only a closest approach gives
+
+
 def test_streaming_equals_batch_and_a_log_with_gaps(bounce_log):
     log = bounce_log
     cfg = EstimatorConfig(**LEG, physics="robot")
