@@ -75,6 +75,8 @@ Physics and tendon schedules (``physics``, ``robot_guards``):
 
 from __future__ import annotations
 
+import bisect
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -116,6 +118,10 @@ ESTIMATE_COLUMNS = (
 )
 
 _SQRT12 = math.sqrt(12.0)
+#: The starting grid's cost (a broad prior) uses every this-many-th compression sample, each
+#: weighted by the ratio of the counts: the grid only ranks starting points for Gauss-Newton,
+#: which then fits every sample.
+COARSE_EVERY = 3
 #: A ground prior narrower than this (sd of log k_g, log d_g) is tested for a change at its own
 #: linearization; a broader one (the map not linear over it) at the MAP's.
 TIGHT_LOG_SD = (0.01, 0.03)
@@ -301,13 +307,15 @@ class _MapSpec:
     """An episode's measurement function: ``fn(W) -> (c, ev, z_c, ok, t_td, t_end)``, the
     compression samples ``ts, cs``, the edges' intervals (pseudo-measurements of the events'
     times, the touchdown first), the edge that ends the last contact (-1: the end is the
-    touchdown plus the delay)."""
+    touchdown plus the delay); ``coarse``: the same map at every ``COARSE_EVERY``-th
+    compression sample only (the starting grid's cost)."""
 
     fn: object
     ts: np.ndarray
     cs: np.ndarray
     edges: tuple
     end_edge: int
+    coarse: object = None
 
 
 class GroundEstimator:
@@ -342,6 +350,12 @@ class GroundEstimator:
         self._hop = 0
         self._keep_ground = None
         self._thresholds: dict = {}
+        # the Jacobians' forward-difference steps, the map's linear range (both per component
+        # of w) and the offsets of one batched evaluation (xi and xi + steps_j e_j)
+        plate = [1e-7] if self._robot else []
+        steps = np.array([1e-7, 1e-6, 1e-7, 1e-6] + plate + [1e-6, 1e-6])
+        linear = np.array([1e-4, 1e-3, 1e-4, 1e-3] + [x * 1e3 for x in plate] + [1e-3, 1e-3])
+        self._steps = (steps, linear, np.vstack([np.zeros(self._nw), np.diag(steps)]))
         self.estimates: list = []
         self._model_for([config.leg])
 
@@ -381,7 +395,6 @@ class GroundEstimator:
         time, inside a flight or a stance alike (the bellows moving during a hop: call it at
         every change, e.g. every control tick); ``t_s`` may not lie before the end of the last
         processed episode. The pre-compression ``p = sqrt(2 E_in / k_l)`` follows."""
-        import dataclasses
 
         changes = {k: v for k, v in (("k_l", k_l), ("d_l", d_l), ("E_in", E_in)) if v is not None}
         new = dataclasses.replace(self.config, **changes)  # validates the leg
@@ -735,16 +748,21 @@ class GroundEstimator:
             if not cfg.robot_guards:
                 edges += ((ep.t_last_touch, ep.t_off),)
 
-            def fn(W, m=m):
+            def fn(W, m=m, ts=ts):
                 return self._paper_map(W, m, ep, ts, t_close)
 
-            return _MapSpec(fn, ts, cs, edges, -1 if cfg.robot_guards else 1)
+            def coarse(W, m=m, ts=ts[::COARSE_EVERY]):
+                return self._paper_map(W, m, ep, ts, t_close)
+
+            return _MapSpec(fn, ts, cs, edges, -1 if cfg.robot_guards else 1, coarse)
         delay = cfg.liftoff_delay_s
         if self._robot:
             times, touch = ep.times, ep.touch
             due = ep.t_b + delay
-            later = [t for t in times + [t_close] if t >= due - 1e-9]
-            t_retract = later[0] if later and later[0] <= due + 1e-6 else due
+            # the first sample at or after the timer (times increase; t_close is after them)
+            i = bisect.bisect_left(times, due - 1e-9)
+            first = times[i] if i < len(times) else (t_close if t_close >= due - 1e-9 else None)
+            t_retract = first if first is not None and first <= due + 1e-6 else due
         else:
             times = ep.times or ep.t
             touch = ep.touch or [True] * len(times)
@@ -771,7 +789,14 @@ class GroundEstimator:
         def fn(W, prog=prog):
             return evaluate(prog, W)
 
-        return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge)
+        sub = []  # the same chain on fewer samples (its guard events' warm starts shared)
+
+        def coarse(W, prog=prog):
+            if not sub:  # built on first use (only a broad prior needs it)
+                sub.append(dataclasses.replace(prog, ts=prog.ts[::COARSE_EVERY], warm=prog.warm))
+            return evaluate(sub[0], W, rank_only=True)
+
+        return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge, coarse)
 
     def _paper_map(self, W: np.ndarray, m, ep: _Episode, ts: np.ndarray, t_close: float):
         """The paper physics' exact hybrid map on one leg ``m`` for each row of ``W`` (n, 6):
@@ -837,10 +862,10 @@ class GroundEstimator:
         mid = np.array([0.5 * (lo + hi) for lo, hi in spec.edges])
         y = np.concatenate([cs / cfg.noise_m, mid / sig])
         scale = np.concatenate([np.full(n_c, 1.0 / cfg.noise_m), 1.0 / sig])
-        plate = [1e-7] if self._robot else []
-        steps = np.array([1e-7, 1e-6, 1e-7, 1e-6] + plate + [1e-6, 1e-6])
-        linear = np.array([1e-4, 1e-3, 1e-4, 1e-3] + [x * 1e3 for x in plate] + [1e-3, 1e-3])
+        steps, linear, offsets = self._steps
         end_edge = spec.end_edge
+        y_coarse = y[:n_c][::COARSE_EVERY]  # the starting grid's samples, each for COARSE_EVERY
+        coarse_weight = n_c / max(len(y_coarse), 1)
 
         def extrapolate(ev, step):
             """The map at ``x + step`` from its linearization at ``x``."""
@@ -855,7 +880,7 @@ class GroundEstimator:
 
         def evaluate_at(xi):
             """The map at ``xi`` and its Jacobians (forward differences, one batch)."""
-            W = np.vstack([xi, xi + np.diag(steps)])
+            W = xi + offsets  # xi and xi + steps_j e_j
             c, evt, z_c, ok, tau_td, tau_end = spec.fn(W)
             h = np.concatenate([c, evt], axis=1) * scale[None, :]
             if not ok.all():
@@ -864,6 +889,14 @@ class GroundEstimator:
             G = np.eye(nw)  # d[z_c, log k_g, log d_g] / dw
             G[:nz, :] = ((z_c[1:] - z_c[0]) / steps[:, None]).T
             return h[0], Hj, z_c[0], G, tau_td[0], tau_end[0]
+
+        inverses: dict = {}  # the priors' pseudo-inverses (a prior is shared by several fits)
+
+        def pinv(P):
+            key = id(P)
+            if key not in inverses:
+                inverses[key] = (P, np.linalg.pinv(P, hermitian=True))
+            return inverses[key][1]
 
         def cost(xi, hi, x0_, P0inv):
             d = xi - x0_
@@ -882,7 +915,7 @@ class GroundEstimator:
             point iterating towards the old ground), else at the last linearization."""
             from filterpy.kalman import update
 
-            P0inv = _Lazy(lambda: np.linalg.pinv(P0_, hermitian=True))
+            P0inv = _Lazy(lambda: pinv(P0_))
             xi = start.copy()
             ev = evaluate_at(xi)
             if ev is None:
@@ -896,9 +929,9 @@ class GroundEstimator:
                 h, Hj, *_ = ev
                 z, Hc = _compress(y - h + Hj @ xi, Hj)
                 dof = len(z)
-                nu = z - Hc @ x0_
-                S = Hc @ P0_ @ Hc.T + np.eye(dof)
                 if iterations == 1 or suspect:  # the innovation of this linearization
+                    nu = z - Hc @ x0_
+                    S = Hc @ P0_ @ Hc.T + np.eye(dof)
                     nis = float(nu @ np.linalg.solve(S, nu))
                     if test and nis > self._threshold(dof):
                         if tight or iterations > 1 and not suspect:
@@ -953,7 +986,8 @@ class GroundEstimator:
         def starts_for(x0_, P0_):
             """Starting points for a broad prior (the first stance, a new ground): the best
             point of a coarse grid over the prior (+-2 sd in the ground, and at the first stance
-            +-1 sd in the touchdown speed; one batched evaluation of the map, no Jacobian),
+            +-1 sd in the touchdown speed; one batched rank-only evaluation of the map on every
+            COARSE_EVERY-th compression sample, no Jacobian),
             then the prior mean and points one standard deviation away in the ground, tried
             only if the first fit is a wrong minimum."""
             sd = np.sqrt(np.diag(P0_))
@@ -975,11 +1009,13 @@ class GroundEstimator:
             W[:, nz + 1] += grid[:, 1] * sd[nz + 1]
             W[:, 1] += grid[:, 2] * sd[3]
             W[:, 3] += grid[:, 2] * sd[3]
-            c, evt, _, ok, _, _ = spec.fn(W)
-            r = y[None, :] - np.concatenate([c, evt], axis=1) * scale[None, :]
+            c, evt, _, ok, _, _ = spec.coarse(W)
+            r_c = y_coarse[None, :] - c * scale[0]
+            r_e = y[None, n_c:] - evt * scale[None, n_c:]
             d = W - x0_[None, :]
-            Pinv = np.linalg.pinv(P0_, hermitian=True)
-            J = np.where(ok, np.einsum("ni,ij,nj->n", d, Pinv, d) + (r * r).sum(axis=1), np.inf)
+            Pinv = pinv(P0_)
+            misfit = coarse_weight * (r_c * r_c).sum(axis=1) + (r_e * r_e).sum(axis=1)
+            J = np.where(ok, np.einsum("ni,ij,nj->n", d, Pinv, d) + misfit, np.inf)
             if np.isfinite(J).any():
                 out.insert(0, W[int(np.argmin(J))])
             return out

@@ -48,6 +48,9 @@ __all__ = [
 RETRACTED, RELEASED = 0, 1
 #: Newton iterations for a guard event (from inside the edge interval it needs 3-4).
 NEWTON_ITERATIONS = 8
+#: Newton iterations for a guard event when only ranking candidate points (`evaluate`'s
+#: ``rank_only``; from inside the edge interval a crossing needs 3-4).
+RANK_NEWTON_ITERATIONS = 5
 #: A guard event is accepted when Newton's last step is below this [s].
 NEWTON_TOL_S = 1e-11
 #: A guard event further than this from the middle of its sensor interval is not the data's [s].
@@ -55,6 +58,15 @@ MAX_EVENT_OFFSET_S = 0.05
 #: Known times (a leg change, a tendon switch) this close to a sensor interval's end are at it [s].
 _SAME_INSTANT_S = 1e-9
 _W_C = np.array([-1.0, 0.0, 1.0, 0.0])  # c = l - (x_b - x_t) = l + w_c . z
+_W_XT = np.array([0.0, 0.0, 1.0, 0.0])  # the toe's height x_t
+#: :meth:`StancePhase.values_window` and :meth:`FlightPhase.values_window` split
+#: ``exp(lam (t_j - t_i))`` into a factor per sample and one per row when the rows' start
+#: times spread by at most this many decay times (the row factor at most e^30: no overflow)
+_SPLIT_DECAYS = 30.0
+#: ... and (contact) when the rows have at most this many distinct grounds (a Jacobian's batch
+#: has 3; the product evaluates every row on every ground)
+_SPLIT_GROUNDS = 4
+_W_LIFT = np.array([1.0, 0.0, -1.0, 0.0])  # the leg's length x_b - x_t
 
 
 @dataclass(frozen=True)
@@ -82,8 +94,18 @@ class LegModel:
         self.A0, self.Ak, self.Ad = A0, Ak, Ad
         self.b_contact = b_contact  # (RETRACTED, RELEASED) offsets of the contact mode
         self.b_s = b_contact[RELEASED]  # the paper's stance offset
+        # the offsets present (retracted, released), one column each (the map's one solve)
+        self.b_contact_columns = np.stack([b for b in b_contact if b is not None], axis=-1)
         self._basis_view = FlightBasisView(flight, i)
+        # flight_linear's constant terms: the modes of z0 = 0 (y0 = 0), d gamma / d z0 (modes,
+        # 4) and the centre of mass's drift Tinv_0 (d v_cm / d z0)
+        self._fl_linear_terms = (
+            -self.fl_q_eq @ self.fl_Vinv.T,
+            self.fl_Vinv @ self.fl_T[2:],
+            self.fl_Tinv[:, 0][:, None] * self.fl_T[1][None, :],
+        )
         self._flight_cache: dict = {}
+        self._flight_rows: dict = {}
 
     # -- free (flight) --------------------------------------------------------------------
     def flight(self, z: np.ndarray, tendon: int = RETRACTED) -> FlightPhase:
@@ -102,15 +124,14 @@ class LegModel:
         s = np.asarray(s, dtype=float)
         # gamma(s) = z(s) from z0 = 0; column j of Phi(s) = z(s) from e_j minus gamma(s); the
         # lean form is linear in z0, so both come from its terms evaluated once
-        T, Tinv, a = self.fl_T, self.fl_Tinv, self.fl_a
-        gamma_modes = -self.fl_q_eq @ self.fl_Vinv.T  # modes of z0 = 0 (y0 = 0)
+        Tinv, a = self.fl_Tinv, self.fl_a
+        gamma_modes, G, drift = self._fl_linear_terms
         e = np.expm1(self.fl_lam[None, :] * s[:, None])  # (N, modes)
         poly = (0.5 * a * s * s)[:, None] * Tinv[:, 0] + (a * s)[:, None] * Tinv[:, 1]
         gamma = poly + ((gamma_modes[None, :] * e) @ self.fl_W.T).real
         # d z(s) / d z0 = I + Tinv_0 (d v_cm / d z0) s + Re W diag(e) Vinv T[2:]
-        G = self.fl_Vinv @ T[2:]  # (modes, 4): d gamma / d z0
-        Phi = np.eye(4)[None] + s[:, None, None] * (Tinv[:, 0][:, None] * T[1][None, :])[None]
-        Phi = Phi + np.einsum("im,nm,mj->nij", self.fl_W, e, G).real
+        Phi = np.eye(4)[None] + s[:, None, None] * drift[None]
+        Phi = Phi + ((self.fl_W[None, :, :] * e[:, None, :]) @ G).real
         return Phi, gamma
 
     def uniform_flight(self, s: np.ndarray, noise_m: float):
@@ -128,11 +149,16 @@ class LegModel:
         if hit is None:
             if len(self._flight_cache) > 256:
                 self._flight_cache.clear()
-            Phi, gamma = self.flight_linear(dt * np.arange(n))
-            H = -(Phi[:, 0, :] - Phi[:, 2, :]) / noise_m
-            U, S, Vt = np.linalg.svd(H, full_matrices=False)
+            # the rows of the first n samples of a longer uniform grid (kept per (dt, noise);
+            # row j depends on j dt only, so a prefix is the n-sample grid's rows exactly)
+            grid = self._flight_rows.get(key[:1] + key[2:])
+            if grid is None or len(grid[0]) < n:
+                Phi, gamma = self.flight_linear(dt * np.arange(max(2 * n, 256)))
+                grid = (gamma[:, 0] - gamma[:, 2], -(Phi[:, 0, :] - Phi[:, 2, :]) / noise_m)
+                self._flight_rows[key[:1] + key[2:]] = grid
+            U, S, Vt = np.linalg.svd(grid[1][:n], full_matrices=False)
             keep = S > S[0] * 1e-10
-            hit = (gamma[:, 0] - gamma[:, 2], U[:, keep], S[keep, None] * Vt[keep])
+            hit = (grid[0][:n], U[:, keep], S[keep, None] * Vt[keep])
             self._flight_cache[key] = hit
         return hit
 
@@ -280,7 +306,11 @@ class FlightPhase:
         y0 = z0 @ m.fl_T.T
         self.v_cm = y0[:, 1]
         self.gamma = (y0[:, 2:] - q_eq) @ m.fl_Vinv.T  # (n, modes)
-        self.ok = np.isfinite(z0).all(axis=1)
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Rows with a finite start state."""
+        return np.isfinite(self.z0).all(axis=1)
 
     def state(self, s: np.ndarray) -> np.ndarray:
         m = self.m
@@ -304,6 +334,23 @@ class FlightPhase:
         dpoly = (self.v_cm + m.fl_a * s)[:, None] * m.fl_Tinv[:, 0] + m.fl_a * m.fl_Tinv[:, 1]
         return z, dpoly + ((ge * m.fl_lam) @ m.fl_W.T).real
 
+    def functional(self, w: np.ndarray):
+        """``w . z(s)`` for ``w`` (4,) or one per row (n, 4), in the form
+        :meth:`functional_rate` evaluates:
+        ``c0 + c1 s + c2 s^2 + Re sum_j a_j (exp(lam_j s) - 1)`` (the same closed form)."""
+        m = self.m
+        w0, w1 = w @ m.fl_Tinv[:, 0], w @ m.fl_Tinv[:, 1]
+        a = self.gamma * (w @ m.fl_W)
+        c0 = self.z0 @ w if w.ndim == 1 else np.einsum("ni,ni->n", w, self.z0)
+        return (c0, self.v_cm * w0 + m.fl_a * w1, 0.5 * m.fl_a * w0, a, a * m.fl_lam)
+
+    def functional_rate(self, f, s: np.ndarray):
+        """``(w . z(s), w . dz/ds)`` at one time per row, ``f`` from :meth:`functional`."""
+        c0, c1, c2, a, al = f
+        em = np.expm1(self.m.fl_lam * s[:, None])
+        value = c0 + (c1 + c2 * s) * s + (a * em).real.sum(axis=1)
+        return value, c1 + 2.0 * c2 * s + (al * (em + 1.0)).real.sum(axis=1)
+
     def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
         """``w . z(s) + offset`` at times ``s`` (n, k)."""
         m = self.m
@@ -313,12 +360,31 @@ class FlightPhase:
         poly = (self.v_cm[:, None] * s + 0.5 * m.fl_a * s * s) * w0 + m.fl_a * s * w1
         return (self.z0 @ w + offset)[:, None] + poly + (e * a[:, None, :]).real.sum(axis=2)
 
+    def values_window(self, w: np.ndarray, offset: float, tw: np.ndarray, cur: np.ndarray):
+        """``w . z(tw_j - cur_i) + offset`` (n, k) for sample times ``tw`` (k,) from each row's
+        phase start ``cur`` (n,), the modes' ``exp(lam (tw_j - cur_i))`` split as
+        ``exp(lam (tw_j - t0)) exp(lam (t0 - cur_i))``, ``t0 = min cur`` (one matrix product);
+        meaningful where ``tw_j >= cur_i``; None when the rows' starts spread too far."""
+        m = self.m
+        lam = m.fl_lam
+        t0 = np.fmin.reduce(cur)
+        if not (np.fmax.reduce(cur) - t0) * np.max(-lam.real, initial=0.0) <= _SPLIT_DECAYS:
+            return None
+        w0, w1 = w @ m.fl_Tinv[:, 0], w @ m.fl_Tinv[:, 1]
+        a = self.gamma * (w @ m.fl_W)[None, :]  # (n, modes)
+        S = tw[None, :] - cur[:, None]
+        poly = (self.v_cm[:, None] * S + 0.5 * m.fl_a * S * S) * w0 + m.fl_a * S * w1
+        E = np.exp(np.multiply.outer(tw - t0, lam))  # (k, modes)
+        # Re sum_j a_j (exp(lam_j s) - 1), the row factors folded into a
+        modal = ((a * np.exp(lam * (t0 - cur)[:, None])) @ E.T).real - a.real.sum(axis=1)[:, None]
+        return (self.z0 @ w + offset)[:, None] + poly + modal
+
 
 def _fold(lam: np.ndarray):
     """A conjugate pair contributes ``2 Re(a e^{lam s})`` of its upper member: the order of the
     terms kept, their weights (2 for a pair, 1 for a real mode) and eigenvalues (half the
     exponentials in :meth:`StancePhase.values`)."""
-    weight = np.where(lam.imag > 0, 2.0, np.where(lam.imag < 0, 0.0, 1.0))
+    weight = np.sign(lam.imag) + 1.0  # 2 (upper member of a pair), 1 (real), 0 (lower)
     order = np.argsort(weight == 0, axis=1, kind="stable")
     m = max(int((weight > 0).sum(axis=1).max()), 1) if len(lam) else 1
     rows = np.arange(len(weight))[:, None]
@@ -345,20 +411,27 @@ class StancePhase:
     def __init__(self, A, b, z0: np.ndarray, rows: np.ndarray, basis=None):
         """``A`` (g, 4, 4) distinct contact matrices, ``rows`` (n,) the matrix of each start
         state ``z0`` (n, 4); ``basis``: their ``(lam, V, Vinv, z_eq)`` if already known
-        (:func:`contact_bases`), else computed here."""
+        (:func:`contact_bases`), else computed here; with ``rows`` None, ``basis`` is already
+        one row per start state, with the folded modes and the grounds' validity."""
         n = len(z0)
-        with np.errstate(all="ignore"):
-            try:
-                lam, V, Vinv, z_eq = (basis if basis is not None else contact_bases(A, [b])[0])[:4]
-                self.lam, self.z_eq = lam[rows], z_eq[0][rows]
-                gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
-                V = V[rows]
-            except np.linalg.LinAlgError:
-                self.lam = np.full((n, 4), np.nan + 0j)
-                self.z_eq = np.full((n, 4), np.nan)
-                V = np.full((n, 4, 4), np.nan + 0j)
-                gamma = np.full((n, 4), np.nan + 0j)
-            self.C = V * gamma[:, None, :]  # column i: V_i gamma_i
+        if basis is not None and rows is None:
+            # from the episode map, per row already (its caller ignores floating errors):
+            # (lam, V, Vinv, z_eq, (order, weight, lam folded), ok of the ground,
+            # (the distinct grounds' folded lam, each row's ground))
+            self.lam, V, Vinv, self.z_eq, folded, ground_ok, self._by_ground = basis
+            gamma = np.einsum("nij,nj->ni", Vinv, z0 - self.z_eq)
+            self.C = V * gamma[:, None, :]
+            self.ok = np.isfinite(self.C).all(axis=(1, 2)) & ground_ok
+            self._order, self._w, self._lam = folded
+            return
+        self._by_ground = None
+        if basis is not None:
+            lam, V, Vinv, z_eq = basis[:4]
+            self.lam, self.z_eq = lam[rows], z_eq[0][rows]
+            gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
+            self.C = V[rows] * gamma[:, None, :]
+        else:
+            self._init_unbased(A, b, z0, n, rows)
         self.ok = (
             np.isfinite(self.C).all(axis=(1, 2))
             & np.isfinite(self.z_eq).all(axis=1)
@@ -369,6 +442,20 @@ class StancePhase:
             self._order, self._w, self._lam = (x[rows] for x in folded)
         else:
             self._order, self._w, self._lam = folded
+
+    def _init_unbased(self, A, b, z0, n, rows):
+        with np.errstate(all="ignore"):
+            try:
+                lam, V, Vinv, z_eq = contact_bases(A, [b])[0]
+                self.lam, self.z_eq = lam[rows], z_eq[0][rows]
+                gamma = np.einsum("nij,nj->ni", Vinv[rows], (z0 - self.z_eq).astype(complex))
+                V = V[rows]
+            except np.linalg.LinAlgError:
+                self.lam = np.full((n, 4), np.nan + 0j)
+                self.z_eq = np.full((n, 4), np.nan)
+                V = np.full((n, 4, 4), np.nan + 0j)
+                gamma = np.full((n, 4), np.nan + 0j)
+            self.C = V * gamma[:, None, :]  # column i: V_i gamma_i
 
     def state(self, s: np.ndarray) -> np.ndarray:
         e = np.exp(self.lam * s[:, None])
@@ -387,12 +474,52 @@ class StancePhase:
             np.einsum("nij,nj->ni", self.C, self.lam * e).real,
         )
 
+    def functional(self, w: np.ndarray):
+        """``w . z(s)`` for ``w`` (4,) or one per row (n, 4), in the form
+        :meth:`functional_rate` evaluates: ``w . z_eq + Re sum_j a_j exp(lam_j s)`` over the
+        folded modes (a conjugate pair once, doubled)."""
+        if w.ndim == 1:
+            a, c0 = w @ self.C, self.z_eq @ w
+        else:
+            a, c0 = np.einsum("ni,nij->nj", w, self.C), np.einsum("ni,ni->n", w, self.z_eq)
+        a = a[np.arange(len(a))[:, None], self._order] * self._w
+        return c0, a, a * self._lam
+
+    def functional_rate(self, f, s: np.ndarray):
+        """``(w . z(s), w . dz/ds)`` at one time per row, ``f`` from :meth:`functional`."""
+        c0, a, al = f
+        e = np.exp(self._lam * s[:, None])
+        return c0 + (a * e).real.sum(axis=1), (al * e).real.sum(axis=1)
+
     def values(self, w: np.ndarray, offset: float, s: np.ndarray) -> np.ndarray:
         """``w . z(s) + offset`` at times ``s`` (n, k)."""
         a = w @ self.C  # (n, 4): the functional's modal coefficients
         a = a[np.arange(len(a))[:, None], self._order] * self._w
         e = np.exp(self._lam[:, None, :] * s[:, :, None])
         return (self.z_eq @ w + offset)[:, None] + (e * a[:, None, :]).real.sum(axis=2)
+
+    def values_window(self, w: np.ndarray, offset: float, tw: np.ndarray, cur: np.ndarray):
+        """``w . z(tw_j - cur_i) + offset`` (n, k) for sample times ``tw`` (k,) from each row's
+        phase start ``cur`` (n,), with ``exp(lam (tw_j - cur_i)) = exp(lam (tw_j - t0))
+        exp(lam (t0 - cur_i))``, ``t0 = min cur``: exponentials per distinct ground and sample
+        and per row instead of per row and sample, summed over the modes by one matrix
+        product. Meaningful where ``tw_j >= cur_i``; None when the rows' starts spread too far
+        for the split (the row factor could overflow) or the rows have many grounds (then use
+        :meth:`values`)."""
+        if self._by_ground is None or len(self._by_ground[0]) > _SPLIT_GROUNDS:
+            return None
+        lam_g, rows = self._by_ground
+        t0 = np.fmin.reduce(cur)
+        if not (np.fmax.reduce(cur) - t0) * np.max(-lam_g.real, initial=0.0) <= _SPLIT_DECAYS:
+            return None
+        a = w @ self.C
+        a = a[np.arange(len(a))[:, None], self._order] * self._w
+        a = a * np.exp(self._lam * (t0 - cur)[:, None])  # the row factors
+        g, k = len(lam_g), len(tw)
+        E = np.exp(np.multiply.outer(tw - t0, lam_g))  # (k, grounds, modes)
+        full = (a @ E.reshape(k * g, -1).T).reshape(len(a), k, g)  # every row on every ground
+        modal = full[np.arange(len(a)), :, rows].real if g > 1 else full[:, :, 0].real
+        return (self.z_eq @ w + offset)[:, None] + modal
 
 
 # ------------------------------------------------------------------------------ episodes
@@ -436,7 +563,10 @@ class EpisodeProgram:
     end_edge: int
     delay_s: float
     t_plate: float
-    #: the last solved time of each guard event (first row), the next evaluation's start
+    #: the last solved time of each guard event (first row, by step index), the next
+    #: evaluation's start; after a Jacobian's batch (row 0 and one coordinate moved in each
+    #: other row), ``("lin", step index)``: its row 0, time and gradient, each next Jacobian
+    #: row's start; and ``"contact_legs"``, the legs in contact (from the steps)
     warm: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -466,11 +596,11 @@ def episode_program(
     time order, the first covering ``t_a``; ``t_retract``: the retraction's time (robot physics:
     the first sample at or after ``t_b + delay_s``)."""
     times = list(times)
-    touch = [bool(x) for x in touch]
+    on = np.asarray(touch, dtype=bool)
+    touch = on.tolist()
     edges = [(t_a, t_b, "start")]
-    for j in range(1, len(times)):
-        if touch[j] != touch[j - 1]:
-            edges.append((times[j - 1], times[j], "start" if touch[j] else "end"))
+    for j in (np.flatnonzero(on[1:] != on[:-1]) + 1).tolist():  # the touch sensor's edges
+        edges.append((times[j - 1], times[j], "start" if touch[j] else "end"))
     if touch[-1]:
         edges.append((times[-1], t_close, "end"))
     if physics == "paper":
@@ -554,10 +684,8 @@ def episode_program(
     )
 
 
-def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
-    """The contact bases of every leg the episode is in contact with, for the grounds given,
-    from one batched eigendecomposition: ``{leg index: (lam, V, Vinv, (z_eq retracted,
-    z_eq released))}`` (``z_eq`` NaN for a tendon state the physics has not)."""
+def _contact_legs(prog: EpisodeProgram) -> tuple:
+    """The legs (indices into ``prog.legs``) the episode is in contact with (from its steps)."""
     contact, legs = False, set()
     leg_i = prog.leg0
     for st in prog.steps:
@@ -571,18 +699,38 @@ def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
             leg_i = st.leg
     if contact:
         legs.add(leg_i)
-    legs = sorted(legs)
+    return tuple(sorted(legs))
+
+
+def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
+    """The contact bases of every leg the episode is in contact with, for the grounds given,
+    from one batched eigendecomposition: ``{leg index: (lam, V, Vinv, (z_eq retracted,
+    z_eq released))}`` (``z_eq`` NaN for a tendon state the physics has not)."""
+    legs = prog.warm.get("contact_legs")
+    if legs is None:
+        legs = prog.warm["contact_legs"] = _contact_legs(prog)
     if not legs:
         return {}
     g = len(log_k)
-    A = np.concatenate([prog.legs[i].contact_matrices(log_k, log_d) for i in legs])
-    nan = np.full(4, np.nan)
-    b = [
-        np.concatenate([np.broadcast_to(_or(prog.legs[i].b_contact[t], nan), (g, 4)) for i in legs])
-        for t in (RETRACTED, RELEASED)
-    ]
-    lam, V, Vinv, z_eq = contact_bases(A, b)[0]
+    ms = [prog.legs[i] for i in legs]
+    A = ms[0].contact_matrices(log_k, log_d)
+    if len(ms) > 1:
+        A = np.concatenate([A] + [m.contact_matrices(log_k, log_d) for m in ms[1:]])
+    lam, V = np.linalg.eig(A)
+    Vinv = np.linalg.inv(V)
+    # z_eq = -A^-1 b for each tendon state the physics has (one solve for both)
+    have = [t for t in (RETRACTED, RELEASED) if ms[0].b_contact[t] is not None]
+    if len(ms) == 1:
+        B = np.broadcast_to(ms[0].b_contact_columns, (g, 4, len(have)))
+    else:
+        B = np.concatenate([np.broadcast_to(m.b_contact_columns, (g, 4, len(have))) for m in ms])
+    sol = -np.linalg.solve(A, B)
+    z_eq = [np.full((len(A), 4), np.nan)] * 2
+    for j, t in enumerate(have):
+        z_eq[t] = sol[..., j]
     folded = _fold(lam)
+    if len(ms) == 1:
+        return {legs[0]: (lam, V, Vinv, tuple(z_eq), folded)}
     out = {}
     for j, i in enumerate(legs):
         sl = slice(j * g, (j + 1) * g)
@@ -595,25 +743,29 @@ def _or(x, default):
     return default if x is None else x
 
 
-def evaluate(prog: EpisodeProgram, W: np.ndarray):
+def evaluate(prog: EpisodeProgram, W: np.ndarray, *, rank_only: bool = False):
     """The episode map for each row of ``W`` (m, n_w): ``w = [x_b, v_b, x_t, v_t, (r),
     log k_g, log d_g]`` with the hopper's state at ``t_a`` and (robot physics) the plate height
     at ``t_plate``. Returns ``(c, ev, z_close, ok, t_touchdown, t_end)``: the compressions at
     ``prog.ts`` (m, k), the guard events' times at the edges (m, n_edges), the state
     ``[x_b, v_b, x_t, v_t, (r)]`` at ``t_close``, a validity mask (finite, events solved and in
-    order), the touchdown and the last contact end."""
+    order), the touchdown and the last contact end.
+
+    ``rank_only``: for ranking candidate points only (a grid of starting points): a row whose
+    guard event Newton does not find within :data:`RANK_NEWTON_ITERATIONS` is not ok (no
+    closest approach: such a point's events are not the data's)."""
     with np.errstate(all="ignore"):
-        return _evaluate(prog, W)
+        return _evaluate(prog, W, rank_only)
 
 
-def _evaluate(prog: EpisodeProgram, W: np.ndarray):
+def _evaluate(prog: EpisodeProgram, W: np.ndarray, rank_only: bool = False):
     n = W.shape[0]
     nz = prog.n_z
     robot = prog.physics == "robot"
     lk, ld = W[:, nz], W[:, nz + 1]
     k_g, d_g = np.exp(lk), np.exp(ld)
     kappa = np.exp(lk - ld)
-    z = W[:, :4].copy()
+    z = W[:, :4]  # read only (each phase's state is a new array)
     r = W[:, 4] * np.exp(-kappa * (prog.t_a - prog.t_plate)) if robot else np.zeros(n)
     cur = np.full(n, prog.t_a)
     ts = prog.ts
@@ -623,48 +775,90 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
     t_td = np.full(n, np.nan)
     t_end = np.full(n, np.nan)
     contact, tendon, leg_i = False, RETRACTED, prog.leg0
+    td_set = False
     rows, pick = _ground_rows(lk, ld)
     bases = _contact_segments(prog, lk[pick], ld[pick])
+    # a Jacobian's batch (forward differences): row 0 and one coordinate moved in each other
+    steps = np.diagonal(W[1:] - W[0]) if n == W.shape[1] + 1 else None
+    jac = steps is not None and np.count_nonzero(W[1:] - W[0]) == n - 1 and steps.all()
+
+    per_row: dict = {}  # the contact bases gathered to the rows, per (leg, tendon)
 
     def phase():
         leg = prog.legs[leg_i]
         if not contact:
             return leg.flight(z, tendon)
-        lam, V, Vinv, z_eqs, fold = bases[leg_i]
-        return StancePhase(None, None, z, rows, basis=(lam, V, Vinv, [z_eqs[tendon]], fold))
+        key = (leg_i, tendon)
+        if key not in per_row:
+            if leg_i not in per_row:  # the tendon changes only the equilibrium (b)
+                lam, V, Vinv, _, fold = bases[leg_i]
+                lam_r = lam[rows]
+                per_row[leg_i] = (
+                    lam_r,
+                    V[rows],
+                    Vinv[rows],
+                    tuple(x[rows] for x in fold),
+                    (lam_r.real < 0).all(axis=1),
+                )
+            lam_r, V_r, Vinv_r, fold_r, decays = per_row[leg_i]
+            z_eq = bases[leg_i][3][tendon][rows]
+            ok_r = decays & np.isfinite(z_eq).all(axis=1)
+            by_ground = (bases[leg_i][4][2], rows)
+            per_row[key] = (lam_r, V_r, Vinv_r, z_eq, fold_r, ok_r, by_ground)
+        return StancePhase(None, None, z, None, basis=per_row[key])
 
-    def guard(ph, kind, s, r0):
-        """The guard of ``kind`` and its rate at offsets ``s`` of phase ``ph``."""
-        zz, dz = ph.state_rate(s)
+    def guard_form(ph, kind):
+        """The guard of ``kind`` as a linear functional of the state in phase ``ph``."""
         if kind == "start":
-            rr = r0 * np.exp(-kappa * s) if robot else 0.0
-            return zz[:, 2] - rr, dz[:, 2] + (kappa * rr if robot else 0.0)
+            return ph.functional(_W_XT)
+        if kind == "end":  # F_g = -k_g x_t - d_g v_t, one ground per row
+            w = np.zeros((n, 4))
+            w[:, 2], w[:, 3] = -k_g, -d_g
+            return ph.functional(w)
+        return ph.functional(_W_LIFT)  # lift: x_b - x_t - l
+
+    def guard(ph, kind, form, s, r0):
+        """The guard of ``kind`` and its rate at offsets ``s`` of phase ``ph``."""
+        g, gp = ph.functional_rate(form, s)
+        if kind == "start":
+            if robot:
+                rr = r0 * np.exp(-kappa * s)
+                return g - rr, gp + kappa * rr
+            return g, gp
         if kind == "end":
-            return -k_g * zz[:, 2] - d_g * zz[:, 3], -k_g * dz[:, 2] - d_g * dz[:, 3]
-        return zz[:, 0] - zz[:, 2] - prog.legs[0].l, dz[:, 0] - dz[:, 2]  # lift
+            return g, gp
+        return g - prog.legs[0].l, gp  # lift
 
     def _safe(x):
-        return np.where(np.abs(x) > 1e-9, x, np.where(x < 0, -1e-9, 1e-9))
+        """``x`` where ``|x| > 1e-9``, else ``-1e-9`` for a negative ``x`` and ``1e-9``
+        otherwise (also for NaN)."""
+        return np.where(x < 0, np.minimum(x, -1e-9), np.fmax(x, 1e-9))
+
+    def _clip(x):
+        return np.minimum(np.maximum(x, -5e-3), 5e-3)
 
     def newton(ph, kind, s0, r0):
         """Newton on the guard of ``kind`` in phase ``ph`` from offsets ``s0``. Rows whose guard
         does not cross near there (a point far from the data: the toe never reaches the plate,
         the force never vanishes) take the guard's closest approach instead (Newton on its
         rate): the map goes on continuously, and the data's misfit says how far off it is."""
+        form = guard_form(ph, kind)
         s = s0
-        for _ in range(NEWTON_ITERATIONS):
-            g, gp = guard(ph, kind, s, r0)
-            step = np.clip(g / _safe(gp), -5e-3, 5e-3)
+        for _ in range(RANK_NEWTON_ITERATIONS if rank_only else NEWTON_ITERATIONS):
+            g, gp = guard(ph, kind, form, s, r0)
+            step = _clip(g / _safe(gp))
             s = s - step
-            good = np.abs(step) <= NEWTON_TOL_S
-            if good.all():
-                return s, good
+            if np.abs(step).max() <= NEWTON_TOL_S:  # every row (a NaN is not converged)
+                return s, np.ones(n, dtype=bool)
+        good = np.abs(step) <= NEWTON_TOL_S
+        if rank_only:
+            return s, good
         bad = ~good
         s2 = s0.copy()
         for _ in range(NEWTON_ITERATIONS):
-            _, gp = guard(ph, kind, s2, r0)
-            _, gp2 = guard(ph, kind, s2 + 1e-6, r0)
-            step = np.clip(gp / _safe((gp2 - gp) / 1e-6), -5e-3, 5e-3)
+            _, gp = guard(ph, kind, form, s2, r0)
+            _, gp2 = guard(ph, kind, form, s2 + 1e-6, r0)
+            step = _clip(gp / _safe((gp2 - gp) / 1e-6))
             s2 = s2 - step
             near = np.abs(step) <= 1e-9
             if near[bad].all():
@@ -675,13 +869,15 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
     def advance(ph, T):
         """Fill the samples in [cur, T) from ``ph`` and move the state to ``T``."""
         nonlocal z, r
-        j0 = int(np.searchsorted(ts, np.fmin.reduce(cur), side="left"))
-        j1 = int(np.searchsorted(ts, np.fmax.reduce(T), side="left"))
+        j0 = int(ts.searchsorted(np.fmin.reduce(cur)))
+        j1 = int(ts.searchsorted(np.fmax.reduce(T)))
         if j1 > j0:
             tw = ts[j0:j1]
             S = tw[None, :] - cur[:, None]
             mask = (S >= 0) & (tw[None, :] < T[:, None])
-            vals = ph.values(_W_C, prog.legs[0].l, np.where(mask, S, 0.0))
+            vals = ph.values_window(_W_C, prog.legs[0].l, tw, cur)
+            if vals is None:
+                vals = ph.values(_W_C, prog.legs[0].l, np.where(mask, S, 0.0))
             c[:, j0:j1] = np.where(mask, vals, c[:, j0:j1])
         s = T - cur
         zz = ph.state(s)
@@ -699,15 +895,23 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             T = t_td + prog.delay_s
         elif st.kind in GUARDS:
             mid = 0.5 * (st.lo + st.hi)
-            # the last solution, if inside the sensor's interval (nearby points: it is close)
+            # the last solution, if inside the sensor's interval (nearby points: it is close);
+            # for a Jacobian's batch after another, each row's own linear prediction from it
             start = prog.warm.get(i_step, mid)
+            lin = prog.warm.get(("lin", i_step)) if jac else None
+            if lin is not None:
+                start = lin[1] + (W - lin[0]) @ lin[2]
             s, good = newton(ph, st.kind, np.maximum(start - cur, 0.0), r)
             T = cur + s
             ok &= good & (np.abs(T - mid) < MAX_EVENT_OFFSET_S)
-            if ok[0] and st.lo < T[0] <= st.hi:
-                prog.warm[i_step] = float(T[0])
+            T0 = float(T[0])
+            if ok[0] and st.lo < T0 <= st.hi:
+                prog.warm[i_step] = T0
+                if jac and good.all():
+                    prog.warm[("lin", i_step)] = (W[0].copy(), T[0], (T[1:] - T[0]) / steps)
             else:
                 prog.warm.pop(i_step, None)
+                prog.warm.pop(("lin", i_step), None)
         else:
             T = np.full(n, st.t)
         # A point whose event falls on the other side of a known-time event (e.g. a touchdown
@@ -720,8 +924,8 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray):
             ev[:, st.edge] = T
         if st.kind == "start":
             contact = True
-            if np.isnan(t_td).all():
-                t_td = T.copy()
+            if not td_set:  # the first contact start is the touchdown
+                t_td, td_set = T.copy(), True
             if not robot:
                 tendon = RELEASED
         elif st.kind in ("end", "lift", "timer"):
