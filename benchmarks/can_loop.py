@@ -18,7 +18,9 @@ it (``--rt-priority``; this machine runs as root). It prints, per arrangement:
   thread: nodes, moteus emulation, hub; not its start-up) and by the estimator's process, in %
   of one core over the run;
 - any safe-state trip (a late period or a late reply trips the 5 ms moteus timeout: the run then
-  ends 0.5 s later, as ``hasta run`` does).
+  ends 0.5 s later, as ``hasta run`` does);
+- the share of the CPUs' time the hypervisor took meanwhile (``steal`` in ``/proc/stat``: on a
+  virtual machine no priority inside it helps against that).
 
 Side by side, in this process one after the other: both timers alone (an empty 1 kHz loop: the
 machine's scheduling noise floor); the controller alone against a robot that plays back a
@@ -52,6 +54,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def cpu_seconds() -> float:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
+
+
+def steal_s() -> float:
+    """CPU seconds the hypervisor has taken from this machine's CPUs so far (``steal`` in
+    ``/proc/stat``; NaN elsewhere): time no process here could run, whatever its priority."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
 
 
 def stats_ms(a) -> str:
@@ -88,7 +100,7 @@ def controller_vs_robot_process(
     import sys
 
     from firmware_bridge.backend import BusConfig, CanBackend
-    from firmware_bridge.canlog import FrameLog
+    from firmware_bridge.canlog import ProcessFrameLog
     from firmware_bridge.clock import realtime_scheduling
     from firmware_bridge.controller import HoppingController
 
@@ -117,7 +129,7 @@ def controller_vs_robot_process(
             raise RuntimeError("the robot process did not start")
         clock = RealtimeClock(timer=timer)
         backend = CanBackend(BusConfig(interface="hasta_ipc", channel=sock), clock=clock).open()
-        log = FrameLog(log_dir / f"ipc-{timer}.blf")
+        log = ProcessFrameLog(log_dir / f"ipc-{timer}.blf")  # as hasta run in real time
         ctl = HoppingController(backend, lut, ControllerConfig(E_in=0.97, k_l=4279.0), log=log)
         cpu0, wall0 = cpu_seconds(), time.perf_counter()
         try:
@@ -174,6 +186,9 @@ def report(r: dict) -> None:
     print(f"  computation per period {stats_ms(r['compute'])}")
     print(f"  moteus round trip {stats_ms(r['rtt'])}")
     print(f"  safe-state trips: {trips or 'none'}")
+    if np.isfinite(r.get("steal", np.nan)):
+        share = 100 * r["steal"] / (r["span"] * os.cpu_count())
+        print(f"  stolen by the hypervisor meanwhile: {share:.1f} % of the CPUs' time")
 
 
 def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch, rt) -> dict:
@@ -241,28 +256,36 @@ def main() -> None:
     per = empty_loop("asyncio", min(2.0, args.seconds))
     print(f"empty 1 kHz loop, timer=asyncio: period jitter {stats_ms(np.abs(per - 0.001))}")
     runs = []
+
+    def measured(fn, *a, **kw) -> dict:
+        s0, w0 = steal_s(), time.perf_counter()
+        r = fn(*a, **kw)
+        r["steal"], r["span"] = steal_s() - s0, time.perf_counter() - w0
+        runs.append(r)
+        return r
+
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        base = controller_vs_robot_process(lut, "thread", args.seconds, tmp, args.rt_priority)
+        base = measured(
+            controller_vs_robot_process, lut, "thread", args.seconds, tmp, args.rt_priority
+        )
         base["timer"] = "thread, playback robot in its own process, no estimator"
-        runs.append(base)
-        plain = plant_run(
-            lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None, rt=0
+        plain = measured(
+            plant_run, lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None, rt=0
         )
         plain["timer"] += " (baseline: ordinary scheduling)"
-        runs.append(plain)
-        runs.append(
-            plant_run(
-                lut,
-                tables["paper"],
-                args.seconds,
-                tmp,
-                physics="paper",
-                switch=GroundSwitch(3, 4420.0, 71.4),
-                rt=args.rt_priority,
-            )
+        measured(
+            plant_run,
+            lut,
+            tables["paper"],
+            args.seconds,
+            tmp,
+            physics="paper",
+            switch=GroundSwitch(3, 4420.0, 71.4),
+            rt=args.rt_priority,
         )
-        best = plant_run(
+        best = measured(
+            plant_run,
             lut,
             tables["robot"],
             args.seconds,
@@ -271,7 +294,6 @@ def main() -> None:
             switch=None,
             rt=args.rt_priority,
         )
-        runs.append(best)
     for r in runs:
         report(r)
         if "stances" in r:

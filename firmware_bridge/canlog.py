@@ -24,6 +24,7 @@ from firmware_bridge.protocol import Protocol, ProtocolError, is_robot_node_id
 __all__ = [
     "DecodedLog",
     "FrameLog",
+    "ProcessFrameLog",
     "LOG_SUFFIXES",
     "classify",
     "decode_log",
@@ -72,6 +73,75 @@ class FrameLog:
         if not self.closed:
             self._writer.stop()
             self.closed = True
+
+
+class _FrameLogHost(FrameLog):
+    """:class:`FrameLog` in a worker: frames come in batches."""
+
+    def write_many(self, msgs) -> None:
+        for m in msgs:
+            self.write(m)
+
+
+class ProcessFrameLog:
+    """A :class:`FrameLog` written by a process of its own (real time): the loop hands the
+    frames over in batches (every 32 frames, or 10 ms after the oldest one waiting) and never
+    waits for the file (a BLF container's compression and write, or the page cache writing
+    back, had held a 1 kHz loop for up to 20 ms). The frames and their order are the same; a
+    file that cannot be written raises :class:`LogError` at the next batch or at
+    :meth:`close`, which writes what is left and ends the file."""
+
+    BATCH = 32
+    MAX_WAIT_S = 0.010
+
+    def __init__(self, path: str | Path):
+        import time
+
+        from firmware_bridge.worker import WorkerError, WorkerProcess
+
+        self.path = check_log_path(path)
+        self._clock = time.monotonic
+        self._buf: list = []
+        self._t_first = 0.0
+        self.frames = 0
+        self.closed = False
+        try:
+            self._worker = WorkerProcess(_FrameLogHost, self.path)
+        except WorkerError as exc:
+            raise LogError(f"{self.path}: cannot write ({exc})") from None
+
+    def write(self, msg) -> None:
+        if not self._buf:
+            self._t_first = self._clock()
+        self._buf.append(msg)
+        self.frames += 1
+        if len(self._buf) >= self.BATCH or self._clock() - self._t_first >= self.MAX_WAIT_S:
+            self._flush()
+
+    def _flush(self) -> None:
+        from firmware_bridge.worker import WorkerError
+
+        batch, self._buf = self._buf, []
+        try:
+            if batch:
+                self._worker.call("write_many", batch)
+            self._worker.results()  # a failed write is raised here
+        except WorkerError as exc:
+            raise LogError(f"{self.path}: cannot write ({exc})") from None
+
+    def close(self) -> None:
+        from firmware_bridge.worker import WorkerError
+
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self._flush()
+        finally:
+            try:
+                self._worker.close("close")
+            except WorkerError as exc:
+                raise LogError(f"{self.path}: cannot write ({exc})") from None
 
 
 def sample_from(decoded, k_l: float = math.nan) -> SensorSample:

@@ -228,11 +228,14 @@ class HoppingController:
     ``sinks`` get every sample; ``estimator`` (a
     :class:`~firmware_bridge.hooks.GroundEstimator`) gets them too and is asked for a summary
     after each stance; ``selector`` (a :class:`~firmware_bridge.hooks.StiffnessSelector`)
-    chooses the stiffness from that summary. ``log`` is the frame log (:class:`FrameLog`).
+    chooses the stiffness from that summary. ``log`` is the frame log (:class:`FrameLog`, or
+    :class:`~firmware_bridge.canlog.ProcessFrameLog` in real time).
     """
 
     #: The longest the final stop waits for the motor to report stopped [s].
     FINAL_STOP_S = 0.2
+    #: How long the start waits for its marker's echo [s].
+    START_MARKER_WAIT_S = 0.5
     #: Real time: the interpreter's thread switch interval during a run [s] (the default
     #: 5 ms would let a worker thread hold the loop for a whole moteus reply timeout).
     SWITCH_INTERVAL_S = 2e-4
@@ -897,7 +900,13 @@ class HoppingController:
         """Mark where the run starts: a ``PI_HEARTBEAT`` with ``boot = 1`` (mode init). Every
         frame the bus delivered before its echo is stale: logged, not acted on. The frames after
         it are the run's (the first period takes them), which is how a replay of the log finds
-        the samples the controller saw (``firmware_bridge.replay``)."""
+        the samples the controller saw (``firmware_bridge.replay``). What the bus holds already
+        is taken (logged) first: a full receive buffer would drop the echo (the robot's bus
+        hub drops what a client's socket cannot take)."""
+        for msg in self.backend.drain():  # stale: before the marker
+            self.frames_seen += 1
+            if self.log is not None:
+                self.log.write(msg)
         self._send(
             "PI_HEARTBEAT",
             {
@@ -909,7 +918,10 @@ class HoppingController:
             },
         )
         self._hb_counter = 0 if self._hb_counter >= 14 else self._hb_counter + 1
-        deadline = self.clock.now() + 0.05
+        # the echo comes after everything the bus delivered since it was opened (real time:
+        # a second or two of the robot's frames while the estimator, the log and the loop
+        # started), so the wait is generous; nothing runs meanwhile
+        deadline = self.clock.now() + self.START_MARKER_WAIT_S
         while True:
             frames = self.backend.drain()
             for i, msg in enumerate(frames):

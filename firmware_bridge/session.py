@@ -333,10 +333,11 @@ class Session:
 
 
 class _LogFile:
-    """The frame log, written beside its path and renamed into place at the end."""
+    """The frame log, written beside its path and renamed into place at the end (real time:
+    by a process of its own, :class:`~firmware_bridge.canlog.ProcessFrameLog`)."""
 
-    def __init__(self, path: Path):
-        from firmware_bridge.canlog import FrameLog, check_log_path
+    def __init__(self, path: Path, *, realtime: bool = False):
+        from firmware_bridge.canlog import FrameLog, ProcessFrameLog, check_log_path
 
         self.path = check_log_path(path)
         from hasta_ctrl.atomic import default_mode
@@ -348,7 +349,7 @@ class _LogFile:
         self.tmp = Path(tmp)
         os.chmod(self.tmp, default_mode())
         try:
-            self.log = FrameLog(self.tmp)
+            self.log = (ProcessFrameLog if realtime else FrameLog)(self.tmp)
         except BaseException:
             self.tmp.unlink(missing_ok=True)
             raise
@@ -528,7 +529,9 @@ def run_session(
             backend = CanBackend(
                 BusConfig(interface="hasta_ipc", channel=child.socket), clock=clock
             ).open()
-        log = _LogFile(Path(log_path)) if log_path is not None else None
+        log = (
+            _LogFile(Path(log_path), realtime=not clock.lockstep) if log_path is not None else None
+        )
         started = False
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
         robot_cpu0 = child.cpu_s() if child is not None else math.nan
@@ -597,7 +600,9 @@ def hop_table(session: Session):
     hop), ``k_g_true``, ``d_g_true`` (the ground under the hop's touchdown), ``k_l_true`` (the
     leg then) and the plant's exact touchdown time ``t_touchdown_true_s`` (robot time; the
     touch sample comes up to one tick later). A controller hop is matched to the plant's
-    touchdown within the tick before its touch sample."""
+    touchdown within the tick before its touch sample (real time: within the ten ticks before:
+    a tick's sample reports the newest state the robot's plant has published, a few ticks old
+    at a touchdown, whose new phase takes the plant a millisecond or more)."""
     import numpy as np
     import pandas as pd
 
@@ -611,14 +616,15 @@ def hop_table(session: Session):
     phys = session.physics
     if phys is not None and n:
         tick = phys.tick_s
+        window = tick if session.spec.clock == "lockstep" else 10 * tick
         tds = phys.touchdowns  # (t, k_g, d_g, k_l) of touchdown 1, 2, ...
         t_td = np.array([td[0] for td in tds])
         apexes = {h.hop: h.apex_m for h in phys.hops}
         for i, t_sample in enumerate(df["t_pico_s"].to_numpy(dtype=float)):
             if not len(t_td):
                 break
-            j = int(np.argmin(np.abs(t_td - (t_sample - 0.5 * tick))))
-            if t_sample - tick - 1e-9 <= t_td[j] <= t_sample + 1e-9:
+            j = int(np.argmin(np.abs(t_td - (t_sample - 0.5 * window))))
+            if t_sample - window - 1e-9 <= t_td[j] <= t_sample + 1e-9:
                 ttd[i], kg[i], dg[i], kl[i] = tds[j]
                 apex[i] = apexes.get(j + 1, np.nan)  # plant hop j + 1 starts at touchdown j + 1
     df["apex_m"] = apex

@@ -250,3 +250,40 @@ def test_a_failed_estimator_leaves_the_run_going_at_its_stiffness(monkeypatch):
     assert "stays at 4279 N/m" in ev[0]["detail"]
     assert sum(h.complete for h in s.controller.hops) >= 4  # the run went on
     assert s.controller.stop_reason == "done"
+
+
+def test_the_frame_log_written_by_its_own_process_holds_every_frame_in_order(tmp_path):
+    import can
+
+    from firmware_bridge.canlog import FrameLog, LogError, ProcessFrameLog
+
+    msgs = [
+        can.Message(
+            timestamp=1.0 + 1e-3 * k,
+            arbitration_id=0x100 + k % 7,
+            data=bytes([k % 256, (3 * k) % 256]),
+            is_extended_id=False,
+            is_fd=k % 2 == 0,
+        )
+        for k in range(1000)
+    ]
+    local, remote = FrameLog(tmp_path / "a.blf"), ProcessFrameLog(tmp_path / "b.blf")
+    for m in msgs:
+        local.write(m)
+        remote.write(m)
+    local.close()
+    remote.close()
+    remote.close()  # once only
+    assert remote.frames == local.frames == len(msgs)
+    a = list(can.LogReader(str(tmp_path / "a.blf")))
+    b = list(can.LogReader(str(tmp_path / "b.blf")))
+    assert len(b) == len(a) == len(msgs)
+    for x, y in zip(a, b, strict=True):
+        assert (x.timestamp, x.arbitration_id, bytes(x.data), x.is_fd) == (
+            y.timestamp,
+            y.arbitration_id,
+            bytes(y.data),
+            y.is_fd,
+        )
+    with pytest.raises(LogError):
+        ProcessFrameLog(tmp_path / "no-such-folder" / "c.blf")

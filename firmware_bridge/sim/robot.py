@@ -12,9 +12,9 @@ ways to run it:
   process of its own, which ``python -m firmware_bridge.sim.serve`` uses): its work
   (milliseconds for each new phase of the plant) must not delay a moteus reply, so the bus
   thread hands it the tendon and leg calls in order and the Pico reports the newest state the
-  physics has published (at most a few ticks old when the physics falls behind; lockstep has no
-  such lag). In a thread the physics still shares the interpreter lock with the bus thread; a
-  process shares nothing.
+  physics has published (the tick's own as a rule; a few ticks old when the plant computes a
+  new phase, at a touchdown; lockstep has no such lag). In a thread the physics still shares
+  the interpreter lock with the bus thread; a process shares nothing.
 
 One tick ``t_{k-1} -> t_k`` (:meth:`tick`): the moteus emulator integrates the motor with the
 tendon load of the current leg compression, the bellows lag and the power monitor advance, the
@@ -286,8 +286,8 @@ class RobotConfig:
     """The simulated robot: its tick, moteus id, starting leg, spool, the tendon model
     (``"spool"`` or ``"exact"``, module docstring), sensor noise, seed, the period of
     ``set_leg`` while the bellows move, ``status_first``: a tick's Arduino status goes out
-    before its Pico sample (default: after), and ``physics_wait_s``: real time, how long a tick
-    waits for a physics of its own process to publish the tick's state [s]."""
+    before its Pico sample (default: after), and ``physics_wait_s``: real time, how long after
+    it was due a tick waits for a physics of its own process to publish the tick's state [s]."""
 
     tick_s: float = 0.001
     moteus_id: int = 1
@@ -300,7 +300,7 @@ class RobotConfig:
     tendon: str = "spool"
     leg_update_s: float = 0.010
     status_first: bool = False
-    physics_wait_s: float = 0.004
+    physics_wait_s: float = 0.0002
 
     def __post_init__(self):
         if self.tendon not in ("spool", "exact"):
@@ -379,6 +379,7 @@ class SimRobot:
         self.replies_sent = 0
         self.stale_ticks = 0  # real time: ticks whose samples reported an older state
         self._tick_due_wall = math.inf  # real time: the wall time the current tick is due
+        self._requested_t = -math.inf  # real time: the time the plant was last sent to
         self.frames_sent = 0
         self.frames_received = 0
         self.events = []  # physics contact events with their exact times
@@ -512,7 +513,9 @@ class SimRobot:
                 torque_constant=cfg.moteus.torque_constant_nm_per_a,
                 bellows_moving=self.arduino.moving,
             )
-            self.events.extend(self.physics.advance_to(t))
+            pipelined = self.realtime and hasattr(self.physics, "wait_until")
+            if not (pipelined and self._requested_t >= t - 1e-9 * cfg.tick_s):
+                self.events.extend(self.physics.advance_to(t))
             self._await_physics(t)
             self._state = self.physics.state()
             self.t = t
@@ -552,20 +555,24 @@ class SimRobot:
                     _, _, m = self._delayed.pop(0)
                     m.timestamp = t
                     self._transmit(m)
+            if pipelined:  # the plant computes the next tick while this one's frames go out
+                self._requested_t = t + cfg.tick_s
+                self.events.extend(self.physics.advance_to(self._requested_t))
 
     def _await_physics(self, t: float) -> None:
-        """Real time with a physics of its own process: wait (until
-        ``RobotConfig.physics_wait_s`` after the tick was due) until it has published its
-        state at ``t``, acting on
-        the frames that come meanwhile (a moteus command is answered while the plant computes
-        a new phase), so that the samples of tick ``t`` report the state at ``t``. A state
-        that does not come in time is counted in :attr:`stale_ticks` (the samples then report
-        the newest state there is)."""
+        """Real time with a physics of its own process: the state at ``t`` was asked for at the
+        end of the previous tick and is usually there; wait for it at most
+        ``RobotConfig.physics_wait_s`` after the tick was due (asleep, acting on the frames that
+        come meanwhile). A state that has not come then (the plant computing a new phase, a
+        millisecond or more at a touchdown) is counted in :attr:`stale_ticks`, and the tick's
+        samples report the newest state there is: a robot that waited longer would fall
+        behind real time, and it could not catch up (every tick costs a round trip to the
+        plant)."""
         wait = getattr(self.physics, "wait_until", None)
         if wait is None or not self.realtime:
             return
-        # from the tick's scheduled wall time: a physics that falls behind for many ticks
-        # (the plant's start at the drop) makes stale samples, never a growing lag
+        # from the tick's scheduled wall time: a plant that falls behind makes stale samples,
+        # never a growing lag
         t_end = self._tick_due_wall + self.config.physics_wait_s
         pump, fd = self._pump, self.physics.fileno()
         while not wait(t, 0.0):
