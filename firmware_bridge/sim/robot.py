@@ -72,7 +72,23 @@ from firmware_bridge.spool import SpoolModel
 __all__ = ["ProcessPhysics", "RobotConfig", "SimRobot", "ThreadedPhysics"]
 
 
-class ThreadedPhysics:
+class _Published:
+    """What a physics run apart has published: its time (the last ``advance_to``) and whether
+    it runs."""
+
+    _t: float
+    _running: bool
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+
+class ThreadedPhysics(_Published):
     """A :class:`~firmware_bridge.sim.physics.Physics` run in its own thread (real time): the
     calls are queued in order and return at once; :meth:`state` is the newest state the
     thread has published; :meth:`advance_to` returns the contact events that came since the
@@ -121,14 +137,6 @@ class ThreadedPhysics:
     def _check(self) -> None:
         if self._error is not None:
             raise self._error
-
-    @property
-    def t(self) -> float:
-        return self._t
-
-    @property
-    def running(self) -> bool:
-        return self._running
 
     def state(self):
         self._check()
@@ -200,7 +208,7 @@ class _PhysicsHost:
         return fn() if fn is not None else None
 
 
-class ProcessPhysics:
+class ProcessPhysics(_Published):
     """A :class:`~firmware_bridge.sim.physics.Physics` (``factory(*args, **kwargs)``) run in a
     process of its own (:class:`~firmware_bridge.worker.WorkerProcess`), with the semantics of
     :class:`ThreadedPhysics`: the calls are sent in order and return at once; :meth:`state` is
@@ -248,14 +256,6 @@ class ProcessPhysics:
         self._take()
         out, self._events = self._events, []
         return out
-
-    @property
-    def t(self) -> float:
-        return self._t
-
-    @property
-    def running(self) -> bool:
-        return self._running
 
     def state(self):
         self._take()

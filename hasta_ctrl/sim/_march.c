@@ -558,6 +558,20 @@ void hasta_phase_crossing(long n, long m, const double *P, const double complex 
     }
 }
 
+/* A state Jacobian phi (4x4, row-major) carried through a guard event: the event time's
+ * gradient g = -(w^T phi) / rate with rate = w . f (f the field before the event), and the
+ * saltation out = phi + f g^T. */
+static void saltation(const double *w, const double *phi, const double *f, double rate,
+                      double *g, double *out) {
+    for (long j = 0; j < 4; ++j) {
+        double acc = 0.0;
+        for (long r = 0; r < 4; ++r) acc += w[r] * phi[4 * r + j];
+        g[j] = -acc / rate;
+    }
+    for (long r = 0; r < 4; ++r)
+        for (long j = 0; j < 4; ++j) out[4 * r + j] = phi[4 * r + j] + f[r] * g[j];
+}
+
 /* dP/dz0 (row-major 4 x 4) and the event times' gradients of run g's hop with touchdown
  * state ztd at tf and lift-off state zlo at ts */
 static void hop_jacobian(const HopArrays *h, long g, const double *ztd, const double *zlo,
@@ -597,26 +611,14 @@ static void hop_jacobian(const HopArrays *h, long g, const double *ztd, const do
         rate_lo += wl[r] * fs[r];
     }
     double gf[4], dztd[16], dzlo[16], gs[4];
-    for (long j = 0; j < 4; ++j) {
-        double acc = 0.0;
-        for (long r = 0; r < 4; ++r) acc += wt[r] * phf[4 * r + j];
-        gf[j] = -acc / rate_td;
-    }
-    for (long r = 0; r < 4; ++r)
-        for (long j = 0; j < 4; ++j) dztd[4 * r + j] = phf[4 * r + j] + ff[r] * gf[j];
+    saltation(wt, phf, ff, rate_td, gf, dztd); /* through the touchdown */
     for (long r = 0; r < 4; ++r)
         for (long j = 0; j < 4; ++j) {
             double acc = 0.0;
             for (long q = 0; q < 4; ++q) acc += phs[4 * r + q] * dztd[4 * q + j];
             dzlo[4 * r + j] = acc;
         }
-    for (long j = 0; j < 4; ++j) {
-        double acc = 0.0;
-        for (long r = 0; r < 4; ++r) acc += wl[r] * dzlo[4 * r + j];
-        gs[j] = -acc / rate_lo;
-    }
-    for (long r = 0; r < 4; ++r)
-        for (long j = 0; j < 4; ++j) jac[4 * r + j] = dzlo[4 * r + j] + fs[r] * gs[j];
+    saltation(wl, dzlo, fs, rate_lo, gs, jac); /* through the lift-off */
     for (long j = 0; j < 4; ++j) {
         dT_f[j] = gf[j];
         dT_s[j] = gs[j];
