@@ -179,7 +179,6 @@ class ProcessEstimator:
         self.batch = batch
         self._buf: list = []
         self._last_touch: int | None = None
-        self._ready: list[GroundEstimate] = []
         self.skipped = 0
         self.leg_changes: list[tuple[float, float]] = []
         self._worker = WorkerProcess(EstimatorAdapter, config, leg_update=leg_update, nice=nice)
@@ -214,25 +213,21 @@ class ProcessEstimator:
         except WorkerError as exc:
             raise RuntimeError(f"the estimator failed: {exc}") from exc
 
-    def _take(self, results) -> list[GroundEstimate]:
-        for _, estimates in results:
-            self._ready.extend(estimates)
-        out, self._ready = self._ready, []
-        return out
+    def _summaries(self) -> list[GroundEstimate]:
+        """The summaries of the ``update_many`` results received, in order."""
+        return [est for _, ests in self._call(self._worker.results) for est in ests]
 
     def poll(self) -> list[GroundEstimate]:
-        if self._worker.closed:
-            return self._take(())
-        return self._take(self._call(self._worker.results))
+        return [] if self._worker.closed else self._summaries()
 
     def close(self, timeout_s: float = 30.0) -> list[GroundEstimate]:
         if self._worker.closed:
-            return self._take(())
+            return []
         self._flush()
         final = self._call(self._worker.close, "counts", timeout_s)
         if final is not None:
             self.skipped, self.leg_changes = final
-        return self._take(self._call(self._worker.results))
+        return self._summaries()
 
 
 class SelectorAdapter:
@@ -259,18 +254,18 @@ class SelectorAdapter:
         return cls(StiffnessSelector(cfg, model, current=float(k_l0)))
 
     def warm(self) -> None:
-        """Score the settings once on the middle of the apex model's grounds (the selector's
-        state untouched), so that what the first choice would load or build is there before a
-        real-time run starts."""
+        """Score the settings once on the middle of the apex model's grounds (the estimator's
+        prior ground for a model without a grid), the selector's state untouched, so that what
+        the first choice would load or build is there before a real-time run starts."""
         import numpy as np
 
+        from hasta_ctrl.estimator import EstimatorConfig
         from hasta_ctrl.selector import score_settings
 
         cfg, model = self.selector.config, self.selector.model
+        prior = (math.log(EstimatorConfig.prior_k_g), math.log(EstimatorConfig.prior_d_g))
         grid = (getattr(model, "log_k_g", None), getattr(model, "log_d_g", None))
-        mean = [
-            float(np.mean(g)) if g is not None else v for g, v in zip(grid, (8.2, 3.6), strict=True)
-        ]
+        mean = [float(np.mean(g)) if g is not None else v for g, v in zip(grid, prior, strict=True)]
         score_settings(mean, np.diag([0.01, 0.01]), cfg.settings, model, n_points=cfg.n_points)
 
     def choose(self, estimate: GroundEstimate, *, k_l_current: float) -> float:

@@ -41,22 +41,9 @@ __all__ = [
     "LockstepError",
     "RealtimeClock",
     "World",
-    "process_cpu_s",
+    "collector_paused",
     "realtime_scheduling",
 ]
-
-
-def process_cpu_s(pid: int) -> float:
-    """The CPU seconds (user + system) process ``pid`` has used so far, from
-    ``/proc/<pid>/stat``; NaN where that cannot be read (not Linux, the process gone)."""
-    import os
-    from pathlib import Path
-
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return math.nan
 
 
 class realtime_scheduling:  # noqa: N801 - used as a context manager, like open()
@@ -99,6 +86,30 @@ class realtime_scheduling:  # noqa: N801 - used as a context manager, like open(
             except OSError:
                 pass
             self._old = None
+
+
+class collector_paused:  # noqa: N801 - used as a context manager, like open()
+    """Within ``with collector_paused():``, Python's cyclic garbage collector never runs: what
+    exists at the start is collected once and moved out of its reach (``gc.freeze()``), then
+    the collector is off; at the end both are undone. For a loop that must not be late: full
+    collections had held the 1 kHz loop for up to 60 ms, young ones over what a run
+    accumulates for 4-5 ms. What the loop leaves as cycles is collected after it."""
+
+    def __enter__(self) -> collector_paused:
+        import gc
+
+        gc.collect()
+        gc.freeze()
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import gc
+
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
 
 
 class LockstepError(RuntimeError):

@@ -37,7 +37,6 @@ are skipped and counted (``missed_periods`` in ``summary.json``). ``hops.csv``,
 from __future__ import annotations
 
 import asyncio
-import gc
 import json
 import math
 import sys
@@ -49,6 +48,7 @@ import can
 
 from firmware_bridge.backend import BusError
 from firmware_bridge.canlog import FrameLog, classify, sample_from
+from firmware_bridge.clock import collector_paused
 from firmware_bridge.hooks import GroundEstimate, SensorSample
 from firmware_bridge.protocol import (
     MalformedFrame,
@@ -378,15 +378,19 @@ class HoppingController:
             self._next_heartbeat = now  # tell the nodes at once
 
     # ----------------------------------------------------------------- frames in
+    def _log_frame(self, msg) -> None:
+        """Every frame the bus delivers: counted and written to the log, before anything else."""
+        self.frames_seen += 1
+        if self.log is not None:
+            self.log.write(msg)
+
     def _process_frames(self) -> None:
         now = self.clock.now()
         frames = self.backend.drain()
         if self._carry:
             frames, self._carry = self._carry + frames, []
         for msg in frames:
-            self.frames_seen += 1
-            if self.log is not None:
-                self.log.write(msg)
+            self._log_frame(msg)
             kind = classify(msg, (self.config.moteus_id,))
             if kind == "error":
                 aid = msg.arbitration_id
@@ -526,12 +530,20 @@ class HoppingController:
                 return rec
         return None
 
-    def _estimator_failed(self, now: float, exc: Exception) -> None:
-        """The estimator (in a process of its own) failed: recorded as an ``estimator`` event;
-        the run goes on without it, at the stiffness it has (no further choice is made)."""
-        self._event(now, "estimator", f"{exc}; the stiffness stays at {self.k_l_cmd:g} N/m")
-        self.estimator = None
-        self._estimator_poll = None
+    def _take_estimates(self, fetch, now: float) -> None:
+        """The summaries ``fetch()`` (the estimator's ``poll`` or ``close``) hands out, each to
+        :meth:`_on_estimate`. If it raises ``RuntimeError`` (an estimator of its own process
+        failed), that is recorded as an ``estimator`` event and the run goes on without it, at
+        the stiffness it has (no further choice is made)."""
+        try:
+            ests = fetch() or ()
+        except RuntimeError as exc:
+            self._event(now, "estimator", f"{exc}; the stiffness stays at {self.k_l_cmd:g} N/m")
+            self.estimator = None
+            self._estimator_poll = None
+            return
+        for est in ests:
+            self._on_estimate(est)
 
     def _on_estimate(self, est: GroundEstimate) -> None:
         """A stance summary: into its hop's record; if usable, to the selector, whose answer
@@ -767,13 +779,7 @@ class HoppingController:
         lateness = now - t_sched
         self._process_frames()
         if self._estimator_poll is not None:
-            try:
-                ests = self._estimator_poll()
-            except RuntimeError as exc:  # an estimator of its own process failed
-                ests = []
-                self._estimator_failed(now, exc)
-            for est in ests:
-                self._on_estimate(est)
+            self._take_estimates(self._estimator_poll, now)
         if self.phase != Phase.STARTUP and not self.latch.latched:
             self._check_timeouts(now)
         if self._stop_requested is not None and not self._shutdown:
@@ -833,17 +839,11 @@ class HoppingController:
         frozen = not self.clock.lockstep
         switch_interval = sys.getswitchinterval()
         if frozen:
-            # real time: what exists now (imports, tables: ~100k objects) is moved out of the
-            # cyclic collector's reach, and the collector is off while the loop runs: its full
-            # collections had held the loop for up to 60 ms, and even its young collections
-            # over what a run accumulates (samples, timing rows, frames) for 4-5 ms (a late
-            # moteus exchange). What a run leaves as cycles is collected once it has ended.
-            # And a worker thread holds the interpreter for at most 0.2 ms when the loop
-            # wants it, not the default 5 ms (a whole moteus timeout).
-            gc.collect()
-            gc.freeze()
-            gc_was_enabled = gc.isenabled()
-            gc.disable()
+            # real time: no collector pauses while the loop runs (what exists now, imports and
+            # tables, ~100k objects, out of its reach; clock.collector_paused). And a worker
+            # thread holds the interpreter for at most 0.2 ms when the loop wants it, not the
+            # default 5 ms (a whole moteus timeout).
+            paused = collector_paused().__enter__()
             sys.setswitchinterval(min(switch_interval, self.SWITCH_INTERVAL_S))
         if handle_signals:
             import signal
@@ -891,9 +891,7 @@ class HoppingController:
                 loop.remove_signal_handler(sig)
                 signal.signal(sig, old if old is not None else signal.SIG_DFL)
             if frozen:
-                gc.unfreeze()
-                if gc_was_enabled:
-                    gc.enable()
+                paused.__exit__(None, None, None)
                 sys.setswitchinterval(switch_interval)
 
     async def _start_marker(self) -> None:
@@ -904,9 +902,7 @@ class HoppingController:
         is taken (logged) first: a full receive buffer would drop the echo (the robot's bus
         hub drops what a client's socket cannot take)."""
         for msg in self.backend.drain():  # stale: before the marker
-            self.frames_seen += 1
-            if self.log is not None:
-                self.log.write(msg)
+            self._log_frame(msg)
         self._send(
             "PI_HEARTBEAT",
             {
@@ -925,9 +921,7 @@ class HoppingController:
         while True:
             frames = self.backend.drain()
             for i, msg in enumerate(frames):
-                self.frames_seen += 1
-                if self.log is not None:
-                    self.log.write(msg)
+                self._log_frame(msg)
                 if is_start_marker(msg, self.protocol):
                     self.start_marker_seen = True
                     self._carry = frames[i + 1 :]
@@ -960,13 +954,7 @@ class HoppingController:
         self._process_frames()
         close = getattr(self.estimator, "close", None)
         if close is not None:  # summaries still in the works: recorded, not applied
-            try:
-                ests = close() or ()
-            except RuntimeError as exc:
-                ests = ()
-                self._estimator_failed(self.clock.now(), exc)
-            for est in ests:
-                self._on_estimate(est)
+            self._take_estimates(close, self.clock.now())
         self.phase = Phase.DONE
         self._event(
             self.clock.now(), "stopped", self.latch.state.reason.label if self.latch.state else ""

@@ -415,9 +415,11 @@ class _RobotProcess:
 
     def cpu_s(self) -> float:
         """The CPU seconds the robot's process has used so far (``/proc``; NaN elsewhere)."""
-        from firmware_bridge.clock import process_cpu_s
-
-        return process_cpu_s(self.proc.pid)
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            return math.nan
 
     def finish(self):
         from firmware_bridge.sim.plant_physics import PlantTruth

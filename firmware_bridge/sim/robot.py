@@ -175,11 +175,9 @@ class _PhysicsHost:
     def __init__(self, factory, args, kwargs, *, realtime: bool = False):
         self.inner = factory(*args, **kwargs)
         if realtime:  # a tick waits for this process: no collector pauses while it runs
-            import gc
+            from firmware_bridge.clock import collector_paused
 
-            gc.collect()
-            gc.freeze()
-            gc.disable()
+            collector_paused().__enter__()  # for the process's life
 
     def _running(self) -> bool:
         return bool(getattr(self.inner, "running", True))
@@ -513,10 +511,11 @@ class SimRobot:
                 torque_constant=cfg.moteus.torque_constant_nm_per_a,
                 bellows_moving=self.arduino.moving,
             )
-            pipelined = self.realtime and hasattr(self.physics, "wait_until")
+            pipelined = self.realtime and isinstance(self.physics, ProcessPhysics)
             if not (pipelined and self._requested_t >= t - 1e-9 * cfg.tick_s):
                 self.events.extend(self.physics.advance_to(t))
-            self._await_physics(t)
+            if pipelined:
+                self._await_physics(t)
             self._state = self.physics.state()
             self.t = t
             if t >= self._next_leg_t - 1e-9 * cfg.tick_s:
@@ -568,14 +567,11 @@ class SimRobot:
         samples report the newest state there is: a robot that waited longer would fall
         behind real time, and it could not catch up (every tick costs a round trip to the
         plant)."""
-        wait = getattr(self.physics, "wait_until", None)
-        if wait is None or not self.realtime:
-            return
         # from the tick's scheduled wall time: a plant that falls behind makes stale samples,
         # never a growing lag
         t_end = self._tick_due_wall + self.config.physics_wait_s
         pump, fd = self._pump, self.physics.fileno()
-        while not wait(t, 0.0):
+        while not self.physics.wait_until(t, 0.0):
             left = t_end - time.monotonic()
             if left <= 0:
                 self.stale_ticks += 1
@@ -586,8 +582,7 @@ class SimRobot:
                 pump(left, wake=(fd,))
             else:
                 self._wait_frame(left, wake=(fd,))
-            if self.service() and pump is not None:
-                pump(0.0)  # the replies out now
+            self._service_and_reply()
         self.events.extend(self.physics.take_events())
 
     def _fire(self, i: int, spec, what: str, t: float, can) -> None:
@@ -661,8 +656,7 @@ class SimRobot:
                 k += 1
                 due = wall0 + k * tick
                 while True:
-                    if self.service() and pump is not None:
-                        pump(0.0)  # the replies out now
+                    self._service_and_reply()
                     left = due - time.monotonic()
                     if left <= 0 or self._stop.is_set():
                         break
@@ -675,6 +669,11 @@ class SimRobot:
                     pump(0.0)
         except BaseException as exc:  # noqa: BLE001 - reported to the owner
             self.error = exc
+
+    def _service_and_reply(self) -> None:
+        """Act on the frames received; with the bus hub relayed here, send the replies at once."""
+        if self.service() and self._pump is not None:
+            self._pump(0.0)
 
     def _wait_frame(self, timeout: float, *, wake=()) -> bool:
         """Wait up to ``timeout`` for a frame (or until a file descriptor in ``wake`` is

@@ -18,7 +18,6 @@ another process reaches it with ``interface="hasta_ipc", channel=<socket>`` (``h
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import os
 import signal
@@ -46,7 +45,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
-    from firmware_bridge.clock import realtime_scheduling
+    from firmware_bridge.clock import collector_paused, realtime_scheduling
     from firmware_bridge.sim.ipcbus import IpcHub
     from firmware_bridge.sim.physics import TrajectoryPhysics
     from firmware_bridge.sim.plant_physics import GroundSwitch, PlantPhysics
@@ -112,16 +111,13 @@ def main(argv=None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     # Real time: nothing may stall the robot's threads once it runs. The DBC is loaded now (not
-    # at the first Pico sample: ~80 ms), and what exists so far (the imports, the plant, the
-    # DBC: ~50k objects) is moved out of the cyclic collector's reach, whose full collections
-    # over it held the interpreter for 10-20 ms (a missed 5 ms moteus reply).
+    # at the first Pico sample: ~80 ms), and the collector does not run while the robot does
+    # (full collections over what exists, ~50k objects, had held the interpreter for 10-20 ms,
+    # young ones up to 5 ms: a missed 5 ms moteus reply).
     robot.protocol.db  # noqa: B018 - loads the DBC
-    gc.collect()
-    gc.freeze()
-    gc.disable()  # and no collection while the robot runs (its young ones took up to 5 ms)
-    # the robot's thread inherits it; this one keeps it while the robot runs, so that it
-    # never holds the interpreter lock at a lower priority than the robot's thread
-    with realtime_scheduling(args.rt_priority):
+    # the robot's thread inherits the scheduling; this one keeps it while the robot runs, so
+    # that it never holds the interpreter lock at a lower priority than the robot's thread
+    with collector_paused(), realtime_scheduling(args.rt_priority):
         robot.start(pump=hub.pump)
         print("READY", flush=True)
         _wait(done, args.seconds, parent=os.getppid() if args.exit_with_parent else None)
