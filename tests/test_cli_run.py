@@ -69,6 +69,8 @@ BAD = [
     (["--E-in", "-1"], "--E-in: must be greater than 0"),
     (["--E-in", "80"], "outside what the table reaches"),
     (["--clock", "sometimes"], "invalid choice"),
+    (["--rt-priority", "100"], "--rt-priority: must be between 0 and 99"),
+    (["--rt-priority", "nan"], "--rt-priority: expected an integer"),
     (["--log", "{tmp}/run.csv"], "the log must be .blf, .asc, .log"),
     (["--log", "{tmp}/missing/run.blf"], "does not exist"),
     (["--apex-table", "{tmp}/missing/a.npz"], "does not exist"),
