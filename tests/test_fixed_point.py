@@ -204,3 +204,62 @@ def test_runs_left_to_the_simulation_get_its_own_answer(options):
         np.testing.assert_array_equal(getattr(orbits, name)[by_sim], getattr(sim, name)[by_sim])
     for i in np.flatnonzero(by_sim):
         np.testing.assert_array_equal(orbits.cycle_apexes[i], sim.cycle_apexes(i))
+
+
+def test_runs_settled_among_the_hops_made_get_the_simulations_hop_count():
+    """Five paper-grid runs (multipliers 0.005-0.08) enter their orbit's linear neighbourhood
+    only after their apexes already agree: the hops made are judged too, so they are decided
+    without simulating, with the simulation's status and hop count and the orbit's apex."""
+    runs = [
+        dict(k_l=3000, d_l=40, k_g=4000, d_g=50, E_in=1.0),
+        dict(k_l=3000, d_l=40, k_g=4200, d_g=55, E_in=1.0),
+        dict(k_l=4000, d_l=30, k_g=3000, d_g=75, E_in=2.25),
+        dict(k_l=5000, d_l=30, k_g=3600, d_g=65, E_in=1.56),
+        dict(k_l=5000, d_l=30, k_g=3000, d_g=60, E_in=2.25),
+    ]
+    batch = _batch(*runs)
+    orbits = find_orbits(batch)
+    sim = simulate(batch)
+    assert list(orbits.decided_by) == ["fixed_point"] * 5
+    np.testing.assert_array_equal(orbits.status, sim.status)
+    np.testing.assert_array_equal(orbits.hops, sim.hops)
+    np.testing.assert_allclose(orbits.apex_m, sim.apex_m, rtol=0, atol=1e-9)
+    assert (sim.hops >= 15).all()
+
+
+def test_newton_step_solve_is_lapacks_to_rounding():
+    """The adjugate solve of Newton's 3 x 3 systems against LAPACK; NaN where singular."""
+    from hasta_ctrl.study.fixed_point import _solve
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(500, 3, 3)) - 2 * np.eye(3)  # like J - I
+    b = rng.normal(size=(500, 3))
+    x = _solve(A, b)
+    ref = np.linalg.solve(A, b[..., None])[..., 0]
+    cond = np.linalg.cond(A)
+    assert (np.abs(x - ref).max(axis=1) <= 1e-14 * cond * np.abs(ref).max(axis=1)).all()
+    bad = A[:3].copy()
+    bad[0] = 0.0
+    bad[1, 2] = bad[1, 0]  # two equal rows
+    bad[2, 1, 1] = np.nan
+    assert np.isnan(_solve(bad, b[:3])).all()
+
+
+def test_newtons_predicted_error_stop_keeps_the_fixed_point():
+    """Stopping on the predicted error (quadratic rate) moves the fixed points by less than
+    the bound it promises, with fewer map evaluations than stopping on the step alone."""
+    batch = ParamBatch.from_params(
+        [HopParams.from_values(**c) for c in (MODEL_MD_CASE, SLOW, OSCILLATING)]
+        + random_params(11, 12)
+    )
+    strict = find_orbits(batch, fp=FixedPointOptions(newton_error_tol=1e-300))
+    quick = find_orbits(batch)
+    both = (strict.orbit == "stable") & (quick.orbit == "stable")
+    assert both.sum() >= 8
+    scale = np.array([1e-2, 1.0, 1.0])
+    err = np.abs((quick.u - strict.u) / scale)[both].max()
+    assert err <= 1e-11
+    np.testing.assert_allclose(
+        quick.fixed_point_apex_m[both], strict.fixed_point_apex_m[both], rtol=0, atol=1e-12
+    )
+    assert quick.iterations[both].sum() < strict.iterations[both].sum()

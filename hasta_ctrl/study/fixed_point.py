@@ -5,14 +5,16 @@ The steady hop of ``docs/model.md`` is a fixed point ``u* = P(u*)`` of the lift-
 hopping until ten apexes agree, :func:`find_orbits`:
 
 1. hops from the release (the release hop and ``warmup_hops`` more, 1 by default: the
-   simulator's own hops, so a run that fails there fails exactly as in the simulation; from
-   the state after hop 1 Newton needs fewer iterations than from the release hop's lift-off,
-   and the linearity test below, on hops 1 and 2, passes for more runs at once);
+   simulator's hop, evaluated by the compiled hop, equal to rounding, so a run that fails there
+   fails as in the simulation; from the state after hop 1 Newton needs fewer iterations than
+   from the release hop's lift-off, and the linearity test below, on hops 1 and 2, passes for
+   more runs at once);
 2. solves ``P(u) = u`` by Newton, ``u <- u - (DP - I)^-1 (P(u) - u)``, with the exact Jacobian
    ``DP`` (saltation terms included), from the last lift-off state: its first evaluation is the
-   simulation's next hop; a run converges when its scaled step is below ``newton_tol`` and the
-   step is then applied (error of the order of its square); the eigenvalues of ``DP`` at
-   ``u*`` are the Floquet multipliers ``mu``;
+   simulation's next hop; a run converges when its scaled step is below ``newton_tol``, or below
+   ``100 newton_tol`` with the error left after it predicted (quadratic rate) below
+   ``newton_error_tol``, and the step is then applied (error of the order of its square); the
+   eigenvalues of ``DP`` at the last iterate are the Floquet multipliers ``mu``;
 3. classifies the orbit (``orbit``): ``stable`` (every ``|mu| < 1``), ``unstable`` (a
    ``|mu| > 1``: the simulation can never settle there), ``period_k`` (no stable fixed point of
    ``P``, but one of ``P^k``, ``k = 2..max_period``, of least period ``k``), ``none``;
@@ -21,11 +23,12 @@ hopping until ten apexes agree, :func:`find_orbits`:
    <= linear_tol |e_w|``, ``e = u - u*``: the run is inside the orbit's linear neighbourhood, so
    the simulated hops converge to it) and the linearised apex sequence settles (ten apexes
    within ``apex_tol_m``) within the hop limit; ``hops`` is that predicted hop count.
-   A run the analysis cannot decide this way hops on (``extra_hops`` more, in rounds of
-   ``round_hops``, failures decided on the way) and is finally simulated (``decided_by =
-   "simulation"``: its hops so far, which are the simulator's, re-evaluated for their apexes,
-   then more hops, judged by the simulation's rules; :func:`_simulation_of`), so that
-   ``status`` always means what ``hasta sweep`` means by it.
+   A run whose first predicted window already agrees has its hops made judged too (their
+   apexes evaluated in one batch, :func:`_hops_with_history`). A run the analysis cannot
+   decide this way hops on (``extra_hops`` more, in rounds of ``round_hops``, failures decided
+   on the way) and is finally simulated (``decided_by = "simulation"``: hopped again from its
+   release by the simulator's own hop and judged by the simulation's rules, bit for bit;
+   :func:`_simulation_of`), so that ``status`` always means what ``hasta sweep`` means by it.
 
 ``apex_m`` of an ``ok`` run is the apex of the exact orbit (the simulation reports the mean of
 its last ten apexes, within ``apex_tol_m`` of it); ``apex_std_m`` is 0 (an orbit has no spread).
@@ -58,6 +61,7 @@ class FixedPointOptions:
     warmup_hops: int = 1
     newton_iterations: int = 12
     newton_tol: float = 1e-7
+    newton_error_tol: float = 1e-12
     linear_tol: float = 0.1
     round_hops: int = 3
     extra_hops: int = 12
@@ -246,12 +250,15 @@ def newton(
     period: int = 1,
     iterations: int = 12,
     tol: float = 1e-7,
+    error_tol: float = 0.0,
     z0: np.ndarray | None = None,
 ) -> NewtonResult:
     """Newton on ``P^period(u) = u`` from ``u0`` ``(n, 3)`` for runs ``idx``.
 
-    A run converges when its scaled Newton step (``x_t`` in 1 cm, velocities in 1 m/s) falls
-    below ``tol``; ``u`` is then the point after that step (quadratic convergence: its error is
+    A run converges when its scaled Newton step ``s_k`` (``x_t`` in 1 cm, velocities in 1 m/s)
+    falls below ``tol``, or below ``100 tol`` when the error left after it, predicted from the
+    observed quadratic rate (``e_{k+1} = C s_k^2`` with ``C = s_k / s_{k-1}^2``), is below
+    ``error_tol``; ``u`` is then the point after that step (quadratic convergence: its error is
     of the order of the step squared). A run whose iterate leaves the map's domain (a hop fails)
     or whose step is not finite stops unconverged. For period 1 the first evaluation, the hop
     from ``u0`` (from the full states ``z0`` when given: a simulated lift-off state, whose
@@ -262,6 +269,7 @@ def newton(
     converged = np.zeros(n, dtype=bool)
     used = np.zeros(n, dtype=int)
     work = np.arange(n)
+    prev = np.full(n, np.inf)  # each run's last scaled step
     eye = np.eye(3)
     first = None
     last = []
@@ -270,13 +278,13 @@ def newton(
             if work.size == 0:
                 break
             if period == 1:
-                # The first evaluation is the simulated hop from u0; the iterates after it are
-                # not simulated hops and take the compiled evaluation of the same map.
+                # The first evaluation is the hop from u0 (from z0 when given: the simulated
+                # state itself, x_b = x_t + l only to rounding), so it is the next simulated hop.
                 if first is None and z0 is not None:
-                    z = z0[work]  # the simulated state itself (x_b = x_t + l only to rounding)
+                    z = z0[work]
                 else:
                     z = m.embed(idx[work], u[work])
-                h = m.hop(idx[work], z, jacobian=True, fused=first is not None)
+                h = m.hop(idx[work], z, jacobian=True, fused=True)
                 if first is None:
                     first = h
                 Pu, J, ok = m.reduce(h.z_lo), m.reduce_jacobian(h.jac), h.ok
@@ -291,7 +299,9 @@ def newton(
             used[work] += 1
             u[work[good]] += step[good]
             size = np.abs(step / _SCALE).max(axis=1)
-            done = good & (size <= tol)
+            quadratic = (size <= 100 * tol) & (size**3 <= error_tol * prev[work] ** 2)
+            done = good & ((size <= tol) | quadratic)
+            prev[work] = size
             converged[work[done]] = True
             if period == 1 and done.any():
                 last.append((work[done], h.take(done), step[done]))
@@ -301,17 +311,31 @@ def newton(
 
 
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched ``A x = b`` with singular systems answered by NaN (not an exception)."""
-    out = np.full_like(b, np.nan)
-    try:
-        return np.linalg.solve(A, b[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        for i in range(A.shape[0]):
-            try:
-                out[i] = np.linalg.solve(A[i], b[i])
-            except np.linalg.LinAlgError:
-                pass
-    return out
+    """Batched ``A x = b`` for ``3 x 3`` systems by the adjugate, ``x = adj(A) b / det(A)``
+    (Cramer's rule; Newton's ``(J - I) x = -F`` is well conditioned away from a multiplier at
+    1, where any method loses the step). Singular or non-finite systems give NaN rather than an
+    exception. Several times faster than LAPACK's per-matrix ``gesv`` at these sizes, and the
+    same to rounding (tested)."""
+    A = np.moveaxis(A, 0, -1)  # A[i, j] is the (n,) column of entries (i, j)
+    # Columns of adj(A): the cross products of the rows (r1 x r2, r2 x r0, r0 x r1).
+    k00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    k10 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    k20 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    k01 = A[2, 1] * A[0, 2] - A[2, 2] * A[0, 1]
+    k11 = A[2, 2] * A[0, 0] - A[2, 0] * A[0, 2]
+    k21 = A[2, 0] * A[0, 1] - A[2, 1] * A[0, 0]
+    k02 = A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]
+    k12 = A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]
+    k22 = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    det = A[0, 0] * k00 + A[0, 1] * k10 + A[0, 2] * k20
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    x = np.empty_like(b)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        x[:, 0] = (k00 * b0 + k01 * b1 + k02 * b2) / det
+        x[:, 1] = (k10 * b0 + k11 * b1 + k12 * b2) / det
+        x[:, 2] = (k20 * b0 + k21 * b1 + k22 * b2) / det
+    x[~((det != 0) & np.isfinite(det))] = np.nan
+    return x
 
 
 def _multipliers(jac: np.ndarray) -> np.ndarray:
@@ -325,24 +349,30 @@ def _multipliers(jac: np.ndarray) -> np.ndarray:
     return out
 
 
-def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block: int = 24):
+def _predicted_hops(
+    jac, grad, e_w, hop_w, options: SimOptions, apex_star, block: int = 24, made=None
+):
     """Hop at which the simulation's rule (``n_converge`` apexes within ``apex_tol_m``) first
     holds on the linearised sequence ``e_{j+1} = DP e_j``, ``apex = apex* + grad . e``, where
     ``e_w`` is the start state of hop ``hop_w + 1``; 0 where it does not hold within the hop
-    limit. Also flags runs whose first predicted window already agrees: the simulation may have
-    settled earlier, among hops not predicted."""
+    limit. Without ``made``, also flags runs whose first predicted window already agrees: the
+    simulation may have settled earlier, among hops not predicted. ``made`` ``(n, L)``, the
+    apexes of the last ``L < n_converge`` hops made (hops ``hop_w - L + 1 .. hop_w``, the rule
+    already checked on every window ending among them), starts the windows with them."""
     n = e_w.shape[0]
     nc, H = int(options.n_converge), int(options.max_hops)
+    L = 0 if made is None else made.shape[1]
     K = np.zeros(n, dtype=int)
     early = np.zeros(n, dtype=bool)
     if n == 0:
         return K, early
     horizon = H - hop_w  # predicted hops available per run
-    early[horizon < nc] = True
-    pending = np.flatnonzero(horizon >= nc)
+    early[horizon < nc - L] = True
+    pending = np.flatnonzero(horizon >= nc - L)
     # Runs along the last axis (contiguous rows): e[i] is component i of every pending run.
     e = np.ascontiguousarray(e_w[pending].T)
-    tail = np.empty((0, pending.size))  # the last nc - 1 predicted apexes
+    # The last nc - 1 apexes of the sequence so far (made, then predicted).
+    tail = np.empty((0, pending.size)) if made is None else np.ascontiguousarray(made[pending].T)
     done_hops = 0
     while pending.size and done_hops < horizon[pending].max():
         J = np.ascontiguousarray(jac[pending].transpose(2, 1, 0))  # J[c, i] = DP_ic per run
@@ -367,7 +397,7 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
             first = settled.argmax(axis=0)
             runs = pending[hit]
             K[runs] = hop_w[runs] + end[first[hit]]
-            early[runs] = end[first[hit]] == nc
+            early[runs] = (end[first[hit]] == nc) & (made is None)
             keep = ~hit
         else:
             keep = np.ones(pending.size, dtype=bool)
@@ -376,6 +406,42 @@ def _predicted_hops(jac, grad, e_w, hop_w, options: SimOptions, apex_star, block
         pending, e = pending[keep], e[:, keep]
         tail = seq[-(nc - 1) :, keep]
     return K, early
+
+
+def _hops_with_history(m, options, runs, history, jac, grad, e_w, hop_w, apex_star):
+    """The simulation's hop count for stable runs already inside their orbit's linear
+    neighbourhood whose first predicted window agrees (the rule may have held among the hops
+    made): the apexes of the hops made (from ``history``, evaluated in one batch: the
+    simulator's apex of each hop, to rounding) judged window by window, then the predicted
+    apexes after them (:func:`_predicted_hops` with the last hops' apexes). 0 where an apex
+    search got stuck or the rule does not hold within the hop limit (the simulation decides)."""
+    n, nc, tol = runs.size, int(options.n_converge), options.apex_tol_m
+    pos = np.full(len(m), -1)
+    pos[runs] = np.arange(n)
+    W = int(hop_w.max()) + 1
+    apexes = np.full((n, W), np.nan)
+    stuck = np.zeros(n, dtype=bool)
+    parts = [(pos[r], z0, k) for r, z0, k in history if r.size]
+    j, z0, k = (np.concatenate(a) for a in zip(*parts, strict=True))
+    sel = j >= 0
+    j, z0, k = j[sel], z0[sel], k[sel]
+    a, st = _simulated_apex(m, m.hop(runs[j], z0, fused=True), options)
+    apexes[j, k] = a
+    np.logical_or.at(stuck, j, st)
+    K = np.zeros(n, dtype=int)
+    open_ = ~stuck
+    for end in range(nc, W):  # windows ending at hop `end` (hops end - nc + 1 .. end)
+        hit = open_ & (end <= hop_w) & (np.ptp(apexes[:, end - nc + 1 : end + 1], axis=1) <= tol)
+        K[hit] = end
+        open_ &= ~hit
+    for w in np.unique(hop_w[open_]):
+        at = np.flatnonzero(open_ & (hop_w == w))
+        L = min(nc - 1, int(w))  # windows never hold hop 0's apex
+        made = apexes[at, w - L + 1 : w + 1]
+        K[at], _ = _predicted_hops(
+            jac[at], grad[at], e_w[at], hop_w[at], options, apex_star[at], made=made
+        )
+    return K
 
 
 def find_orbits(
@@ -428,13 +494,12 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
     orbit_cycle = [[] for _ in range(n)]
     orbit_rho = nan.copy()
 
-    # Hop from the release (hop 0) and warm up: the simulator's own hops.
+    # Hop from the release (hop 0) and warm up: the simulator's hops (compiled, to rounding).
     active = np.flatnonzero(m.ok)
     z = m.release()
     u_prev = np.full((n, 3), np.nan)
     u_now = np.full((n, 3), np.nan)
     hop_count = np.zeros(n, dtype=int)  # hops completed (0 = the release hop done)
-
     history = []  # (runs, start states, hop number) of every simulated hop that completed
 
     def apply(idx, h):
@@ -455,7 +520,7 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
         for _ in range(k_hops):
             if idx.size == 0:
                 break
-            idx = apply(idx, m.hop(idx, z[idx]))
+            idx = apply(idx, m.hop(idx, z[idx], fused=True))
         return idx
 
     def solve(todo, start=u_now):
@@ -467,6 +532,7 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
             start[todo],
             iterations=fp.newton_iterations,
             tol=fp.newton_tol,
+            error_tol=fp.newton_error_tol,
             z0=z[todo] if start is u_now else None,  # the simulated states: hop exactly there
         )
         iterations[todo] += res.iterations
@@ -524,7 +590,20 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
                 options,
                 orbit_apex[lin],
             )
-            good = (K > 0) & ~early
+            if early.any():
+                # The apexes may have settled among the hops made: the rule over those too.
+                K[early] = _hops_with_history(
+                    m,
+                    options,
+                    lin[early],
+                    history,
+                    jac_star[lin[early]],
+                    grad_star[lin[early]],
+                    u_now[lin[early]] - u_star[lin[early]],
+                    hop_count[lin[early]] - 1,
+                    orbit_apex[lin[early]],
+                )
+            good = K > 0
             done = lin[good]
             status[done] = "ok"
             hops[done] = K[good]
@@ -532,8 +611,8 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
             apex_std[done] = 0.0
             for i in done:
                 cycle[i] = [orbit_apex[i]]
-            # Settling too slow for the hop limit, or possibly before the predicted hops: the
-            # simulation's own answer is needed.
+            # Settling too slow for the hop limit (or an apex search stuck among the hops
+            # made): the simulation's own answer is needed.
             to_sim[lin[~good]] = True
             pending = pending[(status[pending] == "") & ~to_sim[pending]]
         if pending.size == 0 or budget <= 0:
@@ -543,11 +622,11 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
         pending = advance(pending, step - 1)  # the round's last hop is the next Newton's first
 
     # Whatever is still open is simulated (the simulation's own status, apex and hops, bit for
-    # bit: the hops so far and more, by the simulator's hop and rules).
+    # bit: hopped again from the release by the simulator's hop and rules).
     rest = np.flatnonzero(status == "")
     if rest.size and fp.fallback:
         decided[rest] = "simulation"
-        r = _simulation_of(m, options, rest, history, z[rest], hop_count[rest])
+        r = _simulation_of(m, options, rest)
         z[rest], u_now[rest] = r["last"], m.reduce(r["last"])
         status[rest], reason[rest], hops[rest] = r["status"], r["reason"], r["hops"]
         apex[rest], apex_std[rest] = r["apex"], r["apex_std"]
@@ -612,9 +691,10 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
 
 def _orbit_at(m: HopMap, todo: np.ndarray, last: list) -> dict:
     """The fixed points Newton converged to, from each run's last (certified) iterate ``u_i``
-    and last step ``delta`` (``u* = u_i + delta``, error of order ``delta^2``, below
-    ``newton_tol^2``): multipliers and reduced Jacobian at ``u_i`` (relative error of order
-    ``delta``), apex and phase durations first-order corrected by ``delta`` (exact to rounding).
+    and last step ``delta`` (``u* = u_i + delta``, error of order ``delta^2``: below
+    ``newton_tol^2`` or the predicted ``newton_error_tol``): multipliers and reduced Jacobian at
+    ``u_i`` (relative error of order ``delta``, at most ``100 newton_tol``), apex and phase
+    durations first-order corrected by ``delta`` (exact to rounding).
     Only runs whose apex is sound are returned."""
     parts = []
     if len(last) > 1:  # one evaluation of the apexes for all Newton iterations
@@ -679,56 +759,33 @@ def _simulated_apex(m: HopMap, h: Hop, options: SimOptions):
     return apex, stuck & found
 
 
-def _simulation_of(m: HopMap, options: SimOptions, runs, history, z, done):
+def _simulation_of(m: HopMap, options: SimOptions, runs):
     """What ``hasta sweep`` reports for ``runs`` (status, reason, hops, steady apex, its spread,
-    cycle) and each run's last lift-off state, from the simulator's own hops: the certified
-    hops made so far (``history``, re-evaluated in one batch for their apexes) and more from
-    each run's state ``z`` after ``done`` hops, judged hop by hop by the simulation's rules
-    (:func:`~hasta_ctrl.sim.simulate.mark_steady`; the period-k check at the hop limit)."""
+    cycle) and each run's last lift-off state: the runs hopped again from their release by the
+    simulator's own hop (:meth:`HopMap.hop`, the simulator's formulas: the same numbers bit for
+    bit, where the analysis's hops are the compiled evaluation, equal to rounding), judged hop
+    by hop by the simulation's rules (:func:`~hasta_ctrl.sim.simulate.mark_steady`; the period-k
+    check at the hop limit)."""
     n, H, nc = runs.size, options.hop_limit, int(options.n_converge)
-    pos = np.full(m.params["l"].size, -1)
-    pos[runs] = np.arange(n)
     apexes = np.full((n, H + 1), np.nan)
     status = np.full(n, "", dtype=object)
     reason = np.full(n, "", dtype=object)
     hops, period = np.zeros(n, dtype=int), np.zeros(n, dtype=int)
     apex, apex_std = np.full(n, np.nan), np.full(n, np.nan)
-    stuck = np.zeros((n, H + 1), dtype=bool)
-    last = np.array(z, dtype=float)  # the last lift-off state (the current one, then updated)
-    # The hops made so far (all completed): their apexes, in one evaluation.
-    parts = [(pos[r], z0, k) for r, z0, k in history if r.size]
-    parts = [(j[j >= 0], z0[j >= 0], k[j >= 0]) for j, z0, k in parts]
-    if parts:
-        j, z0, k = (np.concatenate(a) for a in zip(*parts, strict=True))
-        if j.size:
-            apexes[j, k], stuck[j, k] = _simulated_apex(m, m.hop(runs[j], z0), options)
-    # The simulation's rules over those hops, hop by hop.
-    for k in range(int(done.max(initial=0))):
-        at = np.flatnonzero((status == "") & (done > k))
-        bad = at[stuck[at, k]]
-        status[bad], reason[bad] = "numerical", "apex search did not converge (tangency)"
-        at = at[~stuck[at, k]]
-        if k >= 1:
-            hops[at] = k
-        if k >= nc:
-            mark_steady(at, apexes[at, k - nc + 1 : k + 1], options, status, period, apex, apex_std)
-    # Then hop on from each run's current state.
-    active = np.flatnonzero((status == "") & (done <= H))
-    state = np.array(z, dtype=float)
-    for k in range(int(done.min(initial=H + 1)), H + 1):
-        act = active[done[active] <= k]
-        if act.size == 0:
-            if active.size == 0:
-                break
-            continue
-        h = m.hop(runs[act], state[act])
+    state = m.release()[runs]
+    last = state.copy()  # the last lift-off state
+    active = np.arange(n)
+    for k in range(H + 1):
+        if active.size == 0:
+            break
+        h = m.hop(runs[active], state[active])
         a, st = _simulated_apex(m, h, options)
-        apexes[act, k] = a
+        apexes[active, k] = a
         code, why = h.status.astype(object), h.reason.astype(object)
         code[st], why[st] = "numerical", "apex search did not converge (tangency)"
         ok = code == ""
-        status[act[~ok]], reason[act[~ok]] = code[~ok], why[~ok]
-        up = act[ok]
+        status[active[~ok]], reason[active[~ok]] = code[~ok], why[~ok]
+        up = active[ok]
         state[up] = last[up] = h.z_lo[ok]
         if k >= 1:
             hops[up] = k
