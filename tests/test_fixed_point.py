@@ -263,3 +263,26 @@ def test_newtons_predicted_error_stop_keeps_the_fixed_point():
         quick.fixed_point_apex_m[both], strict.fixed_point_apex_m[both], rtol=0, atol=1e-12
     )
     assert quick.iterations[both].sum() < strict.iterations[both].sum()
+
+
+#: Found in random_params(101, 6000): its hops 0-2 obey the orbit's linearisation to 9 %, but
+#: the map's Jacobian at the start of hop 2 is 55 % off the orbit's and the apexes then stall
+#: (a nonlinear transient): the simulation settles at hop 45, a one-step test predicted 38.
+TRANSIENT = dict(m_b=2.852596, m_t=0.337411, k_l=5255.55469, d_l=9.763577, k_g=3208.93259,
+                 d_g=14.968113, E_in=2.215739, h0=0.018575)  # fmt: skip
+
+
+@pytest.mark.parametrize("max_hops", [300, 40])
+def test_a_nonlinear_transient_is_not_taken_for_the_linear_neighbourhood(max_hops):
+    """The linear neighbourhood needs the map's Jacobian near the orbit's too: the run's hop
+    count, and at a hop limit of 40 its status (not_converged), are the simulation's."""
+    options = SimOptions(max_hops=max_hops)
+    batch = _batch(TRANSIENT)
+    orbits = find_orbits(batch, options)
+    sim = simulate(batch, options)
+    assert sim.status[0] == ("ok" if max_hops == 300 else "not_converged")
+    assert orbits.status[0] == sim.status[0]
+    if max_hops == 300:
+        assert sim.hops[0] >= 44
+        assert orbits.hops[0] == sim.hops[0]
+        assert orbits.decided_by[0] == "fixed_point"

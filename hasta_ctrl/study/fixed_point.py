@@ -20,8 +20,9 @@ hopping until ten apexes agree, :func:`find_orbits`:
    ``P``, but one of ``P^k``, ``k = 2..max_period``, of least period ``k``), ``none``;
 4. decides the run's ``status`` in the simulation's vocabulary (``ok``, ``no_liftoff``, ...):
    ``ok`` when the orbit is stable, the last hops obey its linearisation (``|e_w - DP e_{w-1}|
-   <= linear_tol |e_w|``, ``e = u - u*``: the run is inside the orbit's linear neighbourhood, so
-   the simulated hops converge to it) and the linearised apex sequence settles (ten apexes
+   <= linear_tol |e_w|``, ``e = u - u*``, and the map's Jacobian at the start of the last hop is
+   within ``linear_tol`` of ``DP``: the run is inside the orbit's linear neighbourhood, so the
+   simulated hops converge to it) and the linearised apex sequence settles (ten apexes
    within ``apex_tol_m``) within the hop limit; ``hops`` is that predicted hop count.
    A run whose first predicted window already agrees has its hops made judged too (their
    apexes evaluated in one batch, :func:`_hops_with_history`). A run the analysis cannot
@@ -377,11 +378,17 @@ def _predicted_hops(
     while pending.size and done_hops < horizon[pending].max():
         J = np.ascontiguousarray(jac[pending].transpose(2, 1, 0))  # J[c, i] = DP_ic per run
         g, a0 = np.ascontiguousarray(grad[pending].T), apex_star[pending]
-        block_apex = np.empty((block, pending.size))
+        E = np.empty((block, 3, pending.size))  # the predicted e of each hop of the block
+        tmp = np.empty_like(e)
         for j in range(block):
-            e0, e1, e2 = e
-            block_apex[j] = a0 + g[0] * e0 + g[1] * e1 + g[2] * e2
-            e = J[0] * e0 + J[1] * e1 + J[2] * e2  # DP e
+            E[j] = e
+            nxt = J[0] * e[0]  # DP e, summed in the order J_0 e_0 + J_1 e_1 + J_2 e_2
+            nxt += np.multiply(J[1], e[1], out=tmp)
+            nxt += np.multiply(J[2], e[2], out=tmp)
+            e = nxt
+        block_apex = a0 + g[0] * E[:, 0]
+        block_apex += g[1] * E[:, 1]
+        block_apex += g[2] * E[:, 2]
         seq = np.concatenate([tail, block_apex], axis=0)
         if seq.shape[0] >= nc:
             width = seq.shape[0] - nc + 1  # windows seq[w : w + nc]
@@ -498,6 +505,8 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
     active = np.flatnonzero(m.ok)
     z = m.release()
     u_prev = np.full((n, 3), np.nan)
+    # DP at the start of each run's last hop, where that hop was made with its Jacobian
+    jac_prev = np.full((n, 3, 3), np.nan)
     u_now = np.full((n, 3), np.nan)
     hop_count = np.zeros(n, dtype=int)  # hops completed (0 = the release hop done)
     history = []  # (runs, start states, hop number) of every simulated hop that completed
@@ -512,15 +521,17 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
         idx = idx[h.ok]
         z[idx] = h.z_lo[h.ok]
         u_prev[idx] = u_now[idx]
+        jac_prev[idx] = np.nan if h.jac is None else m.reduce_jacobian(h.jac[h.ok])
         u_now[idx] = m.reduce(h.z_lo[h.ok])
         hop_count[idx] += 1
         return idx
 
-    def advance(idx, k_hops):
-        for _ in range(k_hops):
+    def advance(idx, k_hops, jacobian=False):
+        """``k_hops`` simulated hops of runs ``idx`` (the last with its Jacobian if asked)."""
+        for k in range(k_hops):
             if idx.size == 0:
                 break
-            idx = apply(idx, m.hop(idx, z[idx], fused=True))
+            idx = apply(idx, m.hop(idx, z[idx], fused=True, jacobian=jacobian and k == k_hops - 1))
         return idx
 
     def solve(todo, start=u_now):
@@ -572,16 +583,20 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
                     solve(again, u_prev)
             todo = apply(todo, first)
         first_round = False
-        pending = np.union1d(todo, advance(others, 1)) if others.size else todo
+        pending = np.union1d(todo, advance(others, 1, jacobian=True)) if others.size else todo
         # Runs inside a stable orbit's linear neighbourhood are decided here.
         cand = pending[orbit[pending] == "stable"]
         if cand.size:
             e_w = u_now[cand] - u_star[cand]
             e_p = u_prev[cand] - u_star[cand]
-            pred = np.einsum("nij,nj->ni", jac_star[cand], e_p)
+            J = jac_star[cand]
             size = np.abs(e_w / _SCALE).max(axis=1)
-            miss = np.abs((e_w - pred) / _SCALE).max(axis=1)
-            lin = cand[(miss <= fp.linear_tol * size) | (size <= 1e-12)]
+            miss = np.abs((e_w - np.einsum("nij,nj->ni", J, e_p)) / _SCALE).max(axis=1)
+            # ... and DP at the start of the last hop is within linear_tol of DP at the orbit:
+            # the map is nearly linear from there on (one step can agree by chance)
+            bend = np.abs(jac_prev[cand] - J).max(axis=(1, 2)) / np.abs(J).max(axis=(1, 2))
+            linear = (miss <= fp.linear_tol * size) & (bend <= fp.linear_tol)
+            lin = cand[linear | (size <= 1e-12)]
             K, early = _predicted_hops(
                 jac_star[lin],
                 grad_star[lin],
@@ -609,8 +624,8 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
             hops[done] = K[good]
             apex[done] = orbit_apex[done]
             apex_std[done] = 0.0
-            for i in done:
-                cycle[i] = [orbit_apex[i]]
+            for i, a in zip(done.tolist(), orbit_apex[done].tolist(), strict=True):
+                cycle[i] = [a]
             # Settling too slow for the hop limit (or an apex search stuck among the hops
             # made): the simulation's own answer is needed.
             to_sim[lin[~good]] = True
@@ -641,7 +656,8 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
         decided[rest] = "none"
 
     # Periodic orbits of P^k where no stable fixed point of P was found.
-    periodic_status = np.array([s.startswith("period_") or s == "not_converged" for s in status])
+    periods = [f"period_{k}" for k in range(2, int(options.max_period) + 1)]
+    periodic_status = np.isin(status, periods + ["not_converged"])
     want = np.flatnonzero(m.ok & (orbit != "stable") & periodic_status & periodic)
     _periodic_orbits(
         m, options, fp, want, u_now, orbit, orbit_period, orbit_cycle, orbit_rho, iterations
@@ -649,13 +665,13 @@ def _find_orbits(params, options, fp, sensitivities, periodic):
     p1 = np.flatnonzero(orbit == "stable")
     orbit_period[p1] = 1
     orbit_rho[p1] = np.abs(mu[p1, 0])
-    for i in p1:
-        orbit_cycle[i] = [orbit_apex[i]]
+    for i, a in zip(p1.tolist(), orbit_apex[p1].tolist(), strict=True):
+        orbit_cycle[i] = [a]
     unstable = np.flatnonzero(orbit == "unstable")
     orbit_rho[unstable] = np.abs(mu[unstable, 0])
     orbit_period[unstable] = 1
-    for i in unstable:
-        orbit_cycle[i] = [orbit_apex[i]]
+    for i, a in zip(unstable.tolist(), orbit_apex[unstable].tolist(), strict=True):
+        orbit_cycle[i] = [a]
 
     sens = None
     if sensitivities:
