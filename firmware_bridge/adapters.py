@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 
+from firmware_bridge.canlog import TendonSwitch
 from firmware_bridge.hooks import GroundEstimate
 
 __all__ = [
@@ -75,6 +76,13 @@ class EstimatorAdapter:
         if math.isfinite(k_l) and k_l != self.k_l:
             self.estimator.set_leg(k_l=k_l, t_s=t if at_t else None)
             self.leg_changes.append((t, float(k_l)))
+
+    def tendon(self, switch: TendonSwitch) -> None:
+        """A tendon switch the controller reported (``canlog.TendonSwitch``): to the
+        estimator where it models reported switches (``EstimatorConfig.tendon_reports``),
+        else ignored (the estimator keeps the robot's schedule)."""
+        if self.estimator.config.tendon_reports:
+            self.estimator.tendon(switch.kind, switch.t)
 
     def update(self, sample) -> GroundEstimate | None:
         t = float(sample.t)
@@ -146,8 +154,14 @@ class EstimatorAdapter:
         return len(estimate(log, cfg).stances)
 
     def update_many(self, samples) -> list[GroundEstimate] | None:
-        """:meth:`update` of each sample in order; the summaries (None if there were none)."""
-        out = [r for r in map(self.update, samples) if r is not None]
+        """:meth:`update` of each sample in order (:meth:`tendon` of each tendon switch among
+        them); the summaries (None if there were none)."""
+        out = []
+        for s in samples:
+            if isinstance(s, TendonSwitch):
+                self.tendon(s)
+            elif (r := self.update(s)) is not None:
+                out.append(r)
         return out or None
 
     def counts(self) -> tuple[int, list[tuple[float, float]]]:
@@ -191,6 +205,11 @@ class ProcessEstimator:
     def cpu_s(self) -> float:
         """The CPU seconds the estimator's process used while running (NaN until closed)."""
         return self._worker.cpu_s
+
+    def tendon(self, switch: TendonSwitch) -> None:
+        """Sent at once, in its place among the samples (:meth:`EstimatorAdapter.tendon`)."""
+        self._buf.append(switch)
+        self._flush()
 
     def update(self, sample) -> None:
         touch = int(sample.touch)

@@ -30,6 +30,8 @@ __all__ = [
     "decode_log",
     "decode_log_to_folder",
     "sample_from",
+    "TendonSwitch",
+    "TendonTracker",
 ]
 
 #: Formats that keep CAN-FD frames intact (python-can's CSV writer drops the FD flags).
@@ -159,6 +161,50 @@ def sample_from(decoded, k_l: float = math.nan) -> SensorSample:
         pressure_3_kpa=float(s["pressure_3"]),
         k_l=k_l,
     )
+
+
+@dataclass(frozen=True)
+class TendonSwitch:
+    """For the estimator: the tendon's ``kind`` switch (``"release"`` or ``"retract"``) took
+    effect at ``t`` [s, the Pico's clock]."""
+
+    kind: str
+    t: float
+
+
+class TendonTracker:
+    """When the tendon switches the controller reports (``PI_TENDON``, real time) took effect,
+    from the bus's frames in bus order (the controller's, or a log's: the same answer): after a
+    ``PI_TENDON`` frame, its moteus command (the next command on the bus) and that command's
+    reply (the next reply); the switch took effect at the Pico sample after the last one on the
+    bus before the reply. That is exact for the simulated robot, which takes a command between
+    two samples and acts from the next; a real moteus acts on receipt, up to one sample period
+    earlier. Feed every frame with :meth:`pico`, :meth:`tendon` or :meth:`moteus`."""
+
+    def __init__(self):
+        self._counter: int | None = None  # the last Pico sample on the bus
+        self._kind: str | None = None  # the switch waiting for its command's reply
+        self._sent = False
+
+    def pico(self, counter: int) -> None:
+        self._counter = int(counter)
+
+    def tendon(self, retract: int) -> None:
+        """A ``PI_TENDON`` frame (its ``retract`` signal: 0 release, 1 retract)."""
+        self._kind, self._sent = ("release", "retract")[int(retract)], False
+
+    def moteus(self, kind: str) -> TendonSwitch | None:
+        """A moteus frame (``classify``'s ``moteus_command`` or ``moteus_reply``); the switch
+        it completes, if any."""
+        if self._kind is None:
+            return None
+        if kind == "moteus_command":
+            self._sent = True
+        elif kind == "moteus_reply" and self._sent:
+            done, self._kind = self._kind, None
+            if self._counter is not None:
+                return TendonSwitch(done, (self._counter + 1) / 1000.0)
+        return None
 
 
 def classify(msg, moteus_ids=(1,), source_id: int = 0) -> str:

@@ -47,7 +47,7 @@ from pathlib import Path
 import can
 
 from firmware_bridge.backend import BusError
-from firmware_bridge.canlog import FrameLog, classify, sample_from
+from firmware_bridge.canlog import FrameLog, TendonTracker, classify, sample_from
 from firmware_bridge.clock import collector_paused
 from firmware_bridge.hooks import GroundEstimate, SensorSample
 from firmware_bridge.protocol import (
@@ -179,6 +179,9 @@ class HopRecord:
     p_cmd_m: float
     E_in_cmd_j: float
     release_latency_s: float = math.nan
+    # real time: the Pico times the tendon's release and retraction took effect (PI_TENDON)
+    t_release_pico_s: float = math.nan
+    t_retract_pico_s: float = math.nan
     stance_s: float = math.nan
     flight_s: float = math.nan
     max_compression_m: float = math.nan
@@ -323,6 +326,10 @@ class HoppingController:
         self._motor_state_seq = -1
         self._shutdown_seq: int | None = None
         self.start_marker_seen = False
+        # real time: the tendon switches reported (PI_TENDON) and when they took effect
+        self._tendon = TendonTracker()
+        self._tendon_state: str | None = None  # "release" or "retract": the last reported
+        self._td_counter = 0
 
     # ------------------------------------------------------------------ public API
     def theta_hold(self, k_l: float) -> float:
@@ -398,7 +405,12 @@ class HoppingController:
                 self._trip(SafeReason.BUS_ERROR, what)
                 continue
             if kind in ("moteus_command", "moteus_reply"):
-                continue  # the moteus transport handles its own traffic
+                # the moteus transport handles its own traffic; here only a reported tendon
+                # switch's reply, which says when the switch took effect
+                switch = self._tendon.moteus(kind)
+                if switch is not None:
+                    self._on_tendon(switch)
+                continue
             if kind == "unknown":
                 self._trip(
                     SafeReason.UNKNOWN_FRAME,
@@ -415,6 +427,7 @@ class HoppingController:
                 continue
             t_rx = self.clock.frame_time(msg)
             if dec.name == "PICO_SAMPLE":
+                self._tendon.pico(dec["counter"])
                 self._on_pico(dec, t_rx, now)
             elif dec.name == "ARDUINO_STATUS":
                 self._on_node("arduino", dec, now)
@@ -425,6 +438,8 @@ class HoppingController:
             elif dec.name == "ESP32_POWER":
                 self._on_node("esp32", dec, now)
                 self._on_power(dec)
+            elif dec.name == "PI_TENDON":  # our own report, in its place on the bus
+                self._tendon.tendon(dec["retract"])
             # PI_HEARTBEAT and ARDUINO_SETPOINT are our own frames, seen again on the bus.
 
     def _on_node(self, node: str, dec, now: float) -> None:
@@ -481,6 +496,15 @@ class HoppingController:
             self._touchdown(sample, t_pico + self._pico_offset)
         elif falling and self.phase in (Phase.STANCE, Phase.FLIGHT) and self.hops:
             self._stance_end(sample)
+
+    def _on_tendon(self, switch) -> None:
+        """A reported tendon switch took effect (``canlog.TendonSwitch``): into the hop's record
+        and to the estimator (if it takes switches: ``tendon``, hooks.py)."""
+        if self.hops:
+            setattr(self.hops[-1], f"t_{switch.kind}_pico_s", switch.t)
+        tell = getattr(self.estimator, "tendon", None) if self.estimator is not None else None
+        if tell is not None:
+            tell(switch)
 
     # ------------------------------------------------------------------ the hop
     def _touchdown(self, sample: SensorSample, t_sample: float) -> None:
@@ -689,6 +713,26 @@ class HoppingController:
             self._next_setpoint = now + cfg.setpoint_period_s
             self._setpoint_dirty = False
 
+    def _report_tendon(self, command) -> None:
+        """Real time: a ``PI_TENDON`` frame just before the moteus command that switches the
+        tendon (a stance command after a flight one: release; a flight one after a stance one:
+        retract), so that the estimator learns when the switch took effect
+        (:class:`~firmware_bridge.canlog.TendonTracker`) and a replay of the log too."""
+        if command == ("stop",):
+            return
+        stance = bool(command[0])
+        if stance == (self._tendon_state == "release"):
+            return
+        if not stance and self._tendon_state is None:
+            return  # the first flight hold: nothing was released
+        self._tendon_state = "release" if stance else "retract"
+        self._send(
+            "PI_TENDON",
+            {"counter": self._td_counter, "boot": 0, "retract": 0 if stance else 1,
+             "hop": self.hop % 65536},
+        )  # fmt: skip
+        self._td_counter = 0 if self._td_counter >= 14 else self._td_counter + 1
+
     def _motor_command_key(self):
         """What the motor is to do now; a change is sent at once, not at the next period."""
         if self.latch.latched or self._shutdown or self.theta_cmd is None:
@@ -809,6 +853,7 @@ class HoppingController:
             if self._motor_task is not None:
                 due = False  # still waiting (the reply timeout bounds it)
             elif due:
+                self._report_tendon(command)
                 self._motor_task = asyncio.ensure_future(self._motor_exchange(now))
         if due:
             self._last_motor_command = command

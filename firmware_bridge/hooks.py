@@ -98,8 +98,10 @@ class SampleSink(Protocol):
 class GroundEstimator(Protocol):
     """A streaming ground estimator: :meth:`update` per sample, returning the stance's
     :class:`GroundEstimate` when this sample ended a stance, else None. Optionally ``poll()``
-    (summaries completed beside the loop, in order) and ``close()`` (end of the run: the
-    summaries still in the works, in order)."""
+    (summaries completed beside the loop, in order), ``close()`` (end of the run: the
+    summaries still in the works, in order) and ``tendon(switch)`` (real time: a
+    ``canlog.TendonSwitch``, when a tendon switch took effect, in its place among the
+    samples)."""
 
     def update(self, sample: SensorSample) -> GroundEstimate | None: ...
 

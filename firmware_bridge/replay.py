@@ -8,9 +8,11 @@ were stale and not acted on. From there every valid ``PICO_SAMPLE`` becomes the 
 ``k_l`` from the last valid ``ARDUINO_STATUS`` before it after the marker), and goes, in order,
 to a fresh :class:`~firmware_bridge.adapters.EstimatorAdapter` with the run's settings; every
 usable summary to a fresh :class:`~firmware_bridge.adapters.SelectorAdapter` on the same apex
-table. The run's settings come from its manifest, ``<log>.json`` beside the log (written by
-``hasta run``); the apex table is loaded from the file the run used, or built again from its
-description, and must have the run's SHA-256.
+table. A real-time run's reported tendon switches (``PI_TENDON``) go to the estimator in their
+place, timed from the frames around them as the controller timed them
+(:class:`~firmware_bridge.canlog.TendonTracker`). The run's settings come from its manifest,
+``<log>.json`` beside the log (written by ``hasta run``); the apex table is loaded from the
+file the run used, or built again from its description, and must have the run's SHA-256.
 
 Both are deterministic, so the replayed estimates and choices are the online ones, bit for bit
 (tested). The log's own record of the choices, the ``ARDUINO_SETPOINT`` frames, is compared
@@ -104,7 +106,7 @@ def replay_log(log_path: str | Path, *, manifest: dict | None = None, table=None
     import pandas as pd
 
     from firmware_bridge.adapters import EstimatorAdapter, SelectorAdapter
-    from firmware_bridge.canlog import LOG_SUFFIXES, classify, sample_from
+    from firmware_bridge.canlog import LOG_SUFFIXES, TendonTracker, classify, sample_from
     from firmware_bridge.controller import is_start_marker
     from firmware_bridge.protocol import Protocol, ProtocolError
     from firmware_bridge.session import _attach_decisions, _estimate_columns
@@ -142,8 +144,16 @@ def replay_log(log_path: str | Path, *, manifest: dict | None = None, table=None
         raise ReplayError(f"{log_path}: no start marker (a PI_HEARTBEAT with boot = 1)")
     rows, k_l, n_samples = [], math.nan, 0
     setpoints, last_sp = [], None
+    tendon = TendonTracker()  # the controller's own account of its reported tendon switches
+    any_moteus = tuple(range(1, 128))
     for msg in messages[start + 1 :]:
-        if classify(msg) != "robot":
+        kind = classify(msg, any_moteus)
+        if kind in ("moteus_command", "moteus_reply"):
+            switch = tendon.moteus(kind)
+            if switch is not None:
+                estimator.tendon(switch)
+            continue
+        if kind != "robot":
             continue
         try:
             dec = proto.decode(msg)
@@ -157,7 +167,10 @@ def replay_log(log_path: str | Path, *, manifest: dict | None = None, table=None
                 if last_sp is not None and k != last_sp:
                     setpoints.append(k)
                 last_sp = k
+        elif dec.name == "PI_TENDON":
+            tendon.tendon(dec["retract"])
         elif dec.name == "PICO_SAMPLE":
+            tendon.pico(dec["counter"])
             sample = sample_from(dec, k_l)
             n_samples += 1
             est = estimator.update(sample)

@@ -185,8 +185,9 @@ def estimator_config(spec: RunSpec):
     """The estimator's settings for this run: the leg (``k_l0``, ``d_l``, ``E_in``), the
     physics it models (the robot physics on the bus and for the simulated robot's robot
     physics, as ``hasta adapt``; the paper physics with the robot's tendon schedule for the
-    simulated robot's paper physics), the controller's lift-off delay, the compression noise;
-    everything else the estimator's defaults."""
+    simulated robot's paper physics), the controller's lift-off delay, the compression noise,
+    the tendon's reported switches in real time (robot physics); everything else the
+    estimator's defaults."""
     from firmware_bridge.controller import ControllerConfig
     from hasta_ctrl.estimator import EstimatorConfig
 
@@ -199,6 +200,9 @@ def estimator_config(spec: RunSpec):
         robot_guards=physics == "paper",
         noise_m=spec.noise_m,
         liftoff_delay_s=ControllerConfig().liftoff_delay_s,
+        # in real time the tendon's commands act a sample or more after the one they are
+        # decided on: the controller reports when (PI_TENDON); lockstep keeps the schedule
+        tendon_reports=physics == "robot" and spec.clock == "realtime",
     )
 
 

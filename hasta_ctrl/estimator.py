@@ -156,6 +156,11 @@ class EstimatorConfig:
     rate per stance). ``plate_sd_m`` (robot physics): prior standard deviation of the plate's
     height when the filter (re)starts; ``stance_limit_s`` (robot physics): an episode whose toe
     is still on the plate this long after the retraction is given up (``no_liftoff``).
+    ``tendon_reports`` (robot physics): the tendon's release and retraction take effect when
+    :meth:`GroundEstimator.tendon` says (a robot whose commands act some time after the sample
+    they are decided on, as in real time), not at the robot's schedule; an episode waits for
+    its retraction's report up to ``liftoff_delay_s`` after the schedule's, then takes the
+    schedule's.
     """
 
     k_l: float
@@ -177,6 +182,7 @@ class EstimatorConfig:
     physics: str = "paper"
     plate_sd_m: float = 2e-3
     stance_limit_s: float = 1.0
+    tendon_reports: bool = False
 
     def __post_init__(self):
         LegParams(k_l=self.k_l, d_l=self.d_l)  # validates k_l > 0, d_l >= 0
@@ -199,6 +205,12 @@ class EstimatorConfig:
                 raise ValueError(
                     f"EstimatorConfig.{name} must be at most {most:g}, got {getattr(self, name)!r}"
                 )
+        if not isinstance(self.tendon_reports, bool):
+            raise ValueError(
+                f"EstimatorConfig.tendon_reports must be True or False, got {self.tendon_reports!r}"
+            )
+        if self.tendon_reports and self.physics != "robot":
+            raise ValueError("EstimatorConfig.tendon_reports applies to the robot physics only")
         if not isinstance(self.robot_guards, bool):
             raise ValueError(
                 f"EstimatorConfig.robot_guards must be True or False, got {self.robot_guards!r}"
@@ -300,6 +312,8 @@ class _Episode:
     t_off: float = math.nan  # first sample with touch off
     times: list = field(default_factory=list)  # every sample of the episode (robot physics)
     touch: list = field(default_factory=list)
+    t_release: float = math.nan  # reported tendon switches (EstimatorConfig.tendon_reports)
+    t_retract: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -496,11 +510,36 @@ class GroundEstimator:
             self._phase = "contact"
         return None
 
+    def tendon(self, kind: str, t: float) -> None:
+        """The tendon's ``kind`` switch (``"release"`` or ``"retract"``) took effect at ``t``
+        [s, the samples' clock] (robot physics with ``EstimatorConfig.tendon_reports``). It
+        belongs to the episode open now (the first report of each kind counts); with none open
+        (the estimator waits for a flight, or gave the episode up) it is ignored."""
+        if kind not in ("release", "retract"):
+            raise ValueError(f"tendon kind must be 'release' or 'retract', got {kind!r}")
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"tendon time must be finite, got {t!r}")
+        if not self.config.tendon_reports:
+            raise ValueError("tendon reports need EstimatorConfig(tendon_reports=True)")
+        ep = self._episode
+        if ep is None or t < ep.t_b - 1e-9:
+            return
+        name = "t_" + kind
+        if math.isnan(getattr(ep, name)):
+            setattr(ep, name, t)
+
     def _update_robot(self, ep: _Episode, t: float, touch: bool, c: float):
         """Robot physics: the episode ends at the first touch-off sample at or after the
-        retraction (the first sample ``liftoff_delay_s`` after the touch onset)."""
+        retraction (the first sample ``liftoff_delay_s`` after the touch onset, or the reported
+        one: :meth:`tendon`)."""
         cfg = self.config
         due = ep.t_b + cfg.liftoff_delay_s - 1e-9
+        if cfg.tendon_reports:
+            if not math.isnan(ep.t_retract):
+                due = ep.t_retract - 1e-9
+            elif t < due + cfg.liftoff_delay_s:
+                due = math.inf  # the retraction's report is still to come
         if not touch and t >= due:
             ep.t_off = t
             return self._close_episode(t, c)
@@ -763,6 +802,8 @@ class GroundEstimator:
             i = bisect.bisect_left(times, due - 1e-9)
             first = times[i] if i < len(times) else (t_close if t_close >= due - 1e-9 else None)
             t_retract = first if first is not None and first <= due + 1e-6 else due
+            if cfg.tendon_reports and not math.isnan(ep.t_retract):
+                t_retract = ep.t_retract
         else:
             times = ep.times or ep.t
             touch = ep.touch or [True] * len(times)
@@ -780,6 +821,7 @@ class GroundEstimator:
             ts=ts,
             t_close=t_close,
             t_retract=t_retract,
+            t_release=ep.t_release if cfg.tendon_reports else math.nan,
             legs=[(a, m) for a, _, m in pieces],
             t_plate=self._t_plate,
         )

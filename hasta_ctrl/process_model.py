@@ -588,13 +588,15 @@ def episode_program(
     t_retract: float,
     legs: list,
     t_plate: float = math.nan,
+    t_release: float = math.nan,
 ):
     """The chain of one episode, or a string saying why the data cannot be ordered.
 
     ``times``, ``touch``: every sample of the episode (from the touch onset ``t_b`` on, before
     ``t_close``); ``ts`` the ones with a compression; ``legs``: ``(t_from, LegModel)`` pieces in
     time order, the first covering ``t_a``; ``t_retract``: the retraction's time (robot physics:
-    the first sample at or after ``t_b + delay_s``)."""
+    the first sample at or after ``t_b + delay_s``, or as reported); ``t_release``: the
+    release's (robot physics; NaN: at the touch onset ``t_b``)."""
     times = list(times)
     on = np.asarray(touch, dtype=bool)
     touch = on.tolist()
@@ -621,7 +623,8 @@ def episode_program(
         known = []
     else:
         events = [Step(kind, lo=lo, hi=hi, edge=i) for i, (lo, hi, kind) in enumerate(edges)]
-        known = [Step("release", t=t_b), Step("retract", t=t_retract)]
+        t_rel = t_b if math.isnan(t_release) else t_release
+        known = [Step("release", t=t_rel), Step("retract", t=t_retract)]
     leg_list = [m for _, m in legs]
     for i, (t_from, _m) in enumerate(legs[1:], start=1):
         if t_a < t_from < t_close:

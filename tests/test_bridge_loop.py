@@ -269,3 +269,32 @@ def test_estimator_and_selector_seams(traj, lut):
     # chosen in the period of the sample that ended stance 2 (lockstep: its own time)
     assert change["t_s"] == pytest.approx(rec.summaries[1][1].t, abs=1e-12)
     assert [r["t_applied_s"] for r in ctl.estimates][1] == pytest.approx(change["t_s"])
+
+
+def test_tendon_tracker_times_a_switch_from_the_frames_around_its_reply():
+    """PI_TENDON, then its moteus command, then that command's reply: the switch took effect at
+    the Pico sample after the last one before the reply; a reply before the command (the
+    previous exchange's) and frames without a report do nothing."""
+    from firmware_bridge.canlog import TendonSwitch, TendonTracker
+
+    tr = TendonTracker()
+    tr.pico(100)
+    assert tr.moteus("moteus_reply") is None and tr.moteus("moteus_command") is None
+    tr.tendon(0)
+    tr.pico(101)
+    assert tr.moteus("moteus_reply") is None  # the previous exchange's reply
+    assert tr.moteus("moteus_command") is None
+    tr.pico(102)
+    assert tr.moteus("moteus_reply") == TendonSwitch("release", 0.103)
+    tr.pico(103)
+    assert tr.moteus("moteus_reply") is None  # one answer per report
+    tr.tendon(1)
+    assert tr.moteus("moteus_command") is None
+    assert tr.moteus("moteus_reply") == TendonSwitch("retract", 0.104)
+
+
+def test_lockstep_reports_no_tendon_switches(normal):
+    """Lockstep keeps the robot's schedule, which is exact there: no PI_TENDON frame."""
+    _, _, frames = normal
+    ids = {m.arbitration_id for m in frames}
+    assert 0x030 in ids and 0x021 not in ids

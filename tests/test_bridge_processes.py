@@ -209,19 +209,28 @@ def test_realtime_scheduling_is_asked_for_and_given_back():
 
 
 def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_samples(tmp_path):
-    spec = RunSpec(backend="sim", clock="realtime", hops=6, apex_grid=5)
+    """The run's summaries are the in-process estimator's on the run's own samples and
+    reported tendon switches (as its log holds them: ``hasta replay``), and with the switches'
+    times the estimates are near the truth (4420, 35.2): the robot's commands act a sample or
+    more after the sample they are decided on, which the robot's schedule would miss."""
+    from firmware_bridge.replay import replay_log
+
+    spec = RunSpec(backend="sim", clock="realtime", hops=8, apex_grid=5)
+    assert estimator_config(spec).tendon_reports
     s = run_session(spec, tmp_path / "run.blf", handle_signals=False)
     assert s.scheduling.startswith(("SCHED_FIFO", "normal ("))
     assert math.isfinite(s.estimator_cpu_s) and math.isfinite(s.robot_cpu_s)
     rows = s.controller.estimates
-    assert rows, s.controller.events
-    local = EstimatorAdapter(estimator_config(spec))
-    want = [r for r in map(local.update, s.controller.sensor_log.rows) if r is not None]
-    # the summaries the run had received by its end, in order, each the in-process estimator's
-    for row, est in zip(rows, want, strict=False):
-        assert (row["k_g"], row["d_g"], row["status"]) == (est.k_g, est.d_g, est.status)
+    assert len(rows) >= 5, s.controller.events
+    want = replay_log(tmp_path / "run.blf").estimates
     assert len(rows) <= len(want)
-    assert np.isfinite([r["k_g"] for r in rows if r["status"] == "ok"]).all()
+    # the summaries the run had received by its end, in order, each the in-process estimator's
+    for row, (_, est) in zip(rows, want.iterrows(), strict=False):
+        assert (row["k_g"], row["d_g"], row["status"]) == (est.k_g, est.d_g, est.status)
+    ok = [r for r in rows[1:] if r["status"] == "ok"]  # from the 2nd stance on
+    assert len(ok) >= 4
+    assert np.median([abs(r["k_g"] / 4420 - 1) for r in ok]) < 0.03
+    assert np.median([abs(r["d_g"] / 35.2 - 1) for r in ok]) < 0.10
 
 
 def test_a_failed_estimator_leaves_the_run_going_at_its_stiffness(monkeypatch):

@@ -51,6 +51,7 @@ def test_messages_are_what_the_docs_say():
     by_name = {m.name: m for m in PROTO.db.messages}
     assert set(by_name) == {
         "PI_HEARTBEAT",
+        "PI_TENDON",
         "PICO_SAMPLE",
         "ARDUINO_SETPOINT",
         "ARDUINO_STATUS",
@@ -58,7 +59,7 @@ def test_messages_are_what_the_docs_say():
     }
     assert by_name["PICO_SAMPLE"].is_fd and by_name["PICO_SAMPLE"].length == 16
     assert PROTO.cycle_time_s("PICO_SAMPLE") == pytest.approx(0.001)
-    for name in ("PI_HEARTBEAT", "ARDUINO_SETPOINT", "ARDUINO_STATUS", "ESP32_POWER"):
+    for name in ("PI_HEARTBEAT", "PI_TENDON", "ARDUINO_SETPOINT", "ARDUINO_STATUS", "ESP32_POWER"):
         assert not by_name[name].is_fd and by_name[name].length == 8
     for m in PROTO.db.messages:
         assert not m.is_extended_frame and 0x20 <= m.frame_id <= 0x7F

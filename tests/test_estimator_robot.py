@@ -303,3 +303,49 @@ def test_general_map_equals_the_paper_fast_path(robot_guards):
         assert fast[3].all() and general[3].all()
         for a, b in zip(fast[:3] + fast[4:], general[:3] + general[4:], strict=True):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def _with_reports(log, cfg, lag_s):
+    """The estimator over ``log`` told the tendon's switches: the robot's schedule (the touch
+    onset sample, the first sample ``liftoff_delay_s`` later) plus ``lag_s``."""
+    est = GroundEstimator(cfg)
+    rows, open_, onset, retracted, prev = [], False, math.nan, False, None
+    samples = zip(log.t_s.tolist(), log.touch.tolist(), log.leg_compression_m.tolist(), strict=True)
+    for t, touch, c in samples:
+        if open_ and not retracted and t >= onset + cfg.liftoff_delay_s - 1e-9:
+            est.tendon("retract", t + lag_s)
+            retracted = True
+        r = est.update((t, bool(touch), c))
+        if r is not None:
+            rows.append(r.row())
+            open_ = False
+        elif not open_ and touch and prev is False:
+            open_, onset, retracted = True, t, False
+            est.tendon("release", t + lag_s)
+        prev = bool(touch)
+    return rows
+
+
+def test_tendon_reports_replace_the_schedule(bounce_log):
+    """Reported tendon switches at the schedule's own times give the schedule's estimates, number
+    for number; reported 1 ms later they are what the estimator uses."""
+    import pandas as pd
+
+    cfg = EstimatorConfig(**LEG, physics="robot")
+    reported = EstimatorConfig(**LEG, physics="robot", tendon_reports=True)
+    want = pd.DataFrame([s.row() for s in estimate(bounce_log, cfg).stances])
+    same = pd.DataFrame(_with_reports(bounce_log, reported, 0.0))
+    pd.testing.assert_frame_equal(same, want, check_dtype=False)
+    late = pd.DataFrame(_with_reports(bounce_log, reported, 1e-3))
+    assert len(late) == len(want)
+    ok = (want.status == "ok") & (late.status == "ok")
+    assert ok.sum() >= 10
+    assert (late.k_g[ok] != want.k_g[ok]).all()
+    with pytest.raises(ValueError, match="tendon_reports"):
+        GroundEstimator(cfg).tendon("release", 1.0)
+    with pytest.raises(ValueError, match="robot physics only"):
+        EstimatorConfig(**LEG, tendon_reports=True)
+    est = GroundEstimator(reported)
+    for bad in (("hold", 1.0), ("release", math.nan)):
+        with pytest.raises(ValueError):
+            est.tendon(*bad)
