@@ -219,6 +219,14 @@ def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch
     r["estimator_cpu"] = s.estimator_cpu_s
     r["changes"] = sum(e["kind"] == "stiffness" for e in s.controller.events)
     r["stances"] = len(s.controller.estimates)
+    r["ticks"], r["stale"] = s.robot_ticks, s.robot_stale_ticks
+    # the estimates against the simulated ground (no switch: from the 6th stance on)
+    if switch is None:
+        ok = [e for e in s.controller.estimates[5:] if e["status"] == "ok"]
+        if ok:
+            r["k_g_err"] = float(np.median([e["k_g"] / spec.ground[0] - 1 for e in ok]))
+            r["d_g_err"] = float(np.median([e["d_g"] / spec.ground[1] - 1 for e in ok]))
+            r["nis"] = float(np.median([e["nis"] for e in s.controller.estimates[5:]]))
     return r
 
 
@@ -298,6 +306,16 @@ def main() -> None:
         report(r)
         if "stances" in r:
             print(f"  {r['stances']} stances estimated, {r['changes']} stiffness change(s)")
+            if r.get("ticks"):
+                print(
+                    f"  the robot's ticks: {r['ticks']}, of which {r['stale']} "
+                    f"({r['stale'] / r['ticks']:.0%}) reported an older state (its plant late)"
+                )
+            if "k_g_err" in r:
+                print(
+                    f"  estimates from the 6th stance, median error vs the simulated ground: k_g "
+                    f"{r['k_g_err']:+.2%}, d_g {r['d_g_err']:+.2%}; NIS median {r['nis']:.1f}"
+                )
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
     print(f"period_jitter_p99_ms: {np.quantile(best['jitter'], 0.99) * 1e3:.3f}")
     print(f"frame_rate_hz: {best['frames'] / best['wall']:.0f}")

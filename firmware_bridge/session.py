@@ -328,6 +328,10 @@ class Session:
     robot_cpu_s: float = math.nan  # the robot's own process over the run (real time, Linux)
     estimator_cpu_s: float = math.nan  # the estimator's own process over the run (real time)
     scheduling: str = "simulated time"  # the control loop's (realtime_scheduling)
+    # real time, simulated robot: its ticks, and those whose samples reported an older state
+    # (its plant was late: SimRobot.stale_ticks)
+    robot_ticks: int = 0
+    robot_stale_ticks: int = 0
 
     @property
     def interrupted(self) -> str | None:
@@ -388,9 +392,12 @@ class _RobotProcess:
         self.dir = Path(tempfile.mkdtemp(prefix="hasta-robot-"))
         self.socket = str(self.dir / "bus.sock")
         self.truth = self.dir / "truth.json"
+        self.counts_path = self.dir / "counts.json"
+        self.counts: dict = {}  # the robot's ticks and stale ticks, after finish()
         cmd = [sys.executable, "-m", "firmware_bridge.sim.serve", "--socket", self.socket]
         cmd += ["--seconds", "1e9", "--exit-with-parent"]
         cmd += ["--physics", spec.physics, "--truth", str(self.truth)]
+        cmd += ["--counts", str(self.counts_path)]
         cmd += ["--k-l", repr(spec.k_l0), "--d-l", repr(spec.d_l), "--E-in", repr(spec.E_in)]
         cmd += ["--ground", f"{spec.ground[0]!r},{spec.ground[1]!r}", "--seed", str(spec.seed)]
         cmd += ["--noise", repr(spec.noise_m), "--rt-priority", str(spec.rt_priority)]
@@ -434,6 +441,8 @@ class _RobotProcess:
             _, err = self.proc.communicate(timeout=60)
             if self.proc.returncode not in (0, None) and err.strip():
                 raise SessionError(f"the simulated robot failed: {err.strip().splitlines()[-1]}")
+            if self.counts_path.is_file():
+                self.counts = json.loads(self.counts_path.read_text())
             if not self.truth.is_file():
                 return None
             return PlantTruth.from_json(json.loads(self.truth.read_text()))
@@ -488,6 +497,7 @@ def run_session(
     if faults and not (spec.backend == "sim" and spec.clock == "lockstep"):
         raise ValueError("fault injection needs the simulated robot in lockstep")
     physics = robot = child = estimator = None
+    counts: dict = {}
     holder: dict = {}
     backend = None
     clock = LockstepClock() if spec.clock == "lockstep" else RealtimeClock()
@@ -579,6 +589,7 @@ def run_session(
             clock.close()
         if child is not None:
             physics = child.finish()
+            counts = child.counts
     estimator_cpu = estimator.cpu_s if isinstance(estimator, ProcessEstimator) else math.nan
     if physics is not None and hasattr(physics, "finish_hops"):
         physics.finish_hops()
@@ -596,6 +607,8 @@ def run_session(
         robot_cpu,
         estimator_cpu,
         scheduling,
+        counts.get("ticks", 0),
+        counts.get("stale_ticks", 0),
     )
 
 
@@ -743,6 +756,8 @@ def run_summary(session: Session, hops) -> dict:
         "robot_cpu_s": session.robot_cpu_s,
         "estimator_cpu_s": session.estimator_cpu_s,
         "scheduling": session.scheduling,
+        "robot_ticks": session.robot_ticks,
+        "robot_stale_ticks": session.robot_stale_ticks,
         "t_end_s": ctl.clock.now() if ctl.clock.lockstep else math.nan,
         "stiffness_changes": [{"t_s": e["t_s"], "detail": e["detail"]} for e in changes],
         "stances": len(ctl.estimates),

@@ -220,6 +220,7 @@ def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_sample
     s = run_session(spec, tmp_path / "run.blf", handle_signals=False)
     assert s.scheduling.startswith(("SCHED_FIFO", "normal ("))
     assert math.isfinite(s.estimator_cpu_s) and math.isfinite(s.robot_cpu_s)
+    assert s.robot_ticks > 1000 and 0 <= s.robot_stale_ticks <= s.robot_ticks
     rows = s.controller.estimates
     assert len(rows) >= 5, s.controller.events
     want = replay_log(tmp_path / "run.blf").estimates

@@ -375,6 +375,7 @@ class SimRobot:
         self._delayed: list[tuple[float, int, object]] = []
         self._seq = 0
         self.replies_sent = 0
+        self.ticks = 0
         self.stale_ticks = 0  # real time: ticks whose samples reported an older state
         self._tick_due_wall = math.inf  # real time: the wall time the current tick is due
         self._requested_t = -math.inf  # real time: the time the plant was last sent to
@@ -502,6 +503,7 @@ class SimRobot:
         with self._lock:
             t_prev = self.t
             cfg = self.config
+            self.ticks += 1
             self.moteus.advance_to(t)
             self.arduino.advance_to(t)
             self.esp32.advance_to(

@@ -68,6 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=3e-4, help="compression noise sd [m]")
     ap.add_argument("--ideal", action="store_true", help="RobotConfig.ideal (hasta adapt's)")
     ap.add_argument("--truth", help="write the plant's truth here at the end (JSON)")
+    ap.add_argument("--counts", help="write the robot's tick counts here at the end (JSON)")
     ap.add_argument(
         "--rt-priority",
         type=int,
@@ -124,6 +125,10 @@ def main(argv=None) -> int:
         robot.close()
     hub.close()
     truth = physics.close()  # the plant's truth (None for the playback)
+    if args.counts:
+        with atomic_path(args.counts) as tmp:
+            counts = {"ticks": robot.ticks, "stale_ticks": robot.stale_ticks}
+            tmp.write_text(json.dumps(counts) + "\n")
     if args.truth and truth is not None:
         with atomic_path(args.truth) as tmp:
             tmp.write_text(json.dumps(truth.to_json()) + "\n")
