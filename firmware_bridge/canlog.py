@@ -176,12 +176,15 @@ class TendonTracker:
     """When the tendon switches the controller reports (``PI_TENDON``, real time) took effect,
     from the bus's frames in bus order (the controller's, or a log's: the same answer): after a
     ``PI_TENDON`` frame, its moteus command (the next command on the bus) and that command's
-    reply (the next reply); the switch took effect at the Pico sample after the last one on the
-    bus before the reply. That is exact for the simulated robot, which takes a command between
-    two samples and acts from the next; a real moteus acts on receipt, up to one sample period
-    earlier. Feed every frame with :meth:`pico`, :meth:`tendon` or :meth:`moteus`."""
+    reply (the next reply); the switch took effect ``lag`` Pico samples after the last one on
+    the bus before the reply. With ``lag = 1`` (the next sample) that is exact for a robot that
+    takes a command between two samples and acts from the next (the simulated robot with
+    ``RobotConfig.pipeline_ticks = 1``; its ``pipeline_ticks`` in general); a real moteus acts
+    on receipt, up to one sample period earlier. Feed every frame with :meth:`pico`,
+    :meth:`tendon` or :meth:`moteus`."""
 
-    def __init__(self):
+    def __init__(self, lag: int = 1):
+        self.lag = int(lag)
         self._counter: int | None = None  # the last Pico sample on the bus
         self._kind: str | None = None  # the switch waiting for its command's reply
         self._sent = False
@@ -203,7 +206,7 @@ class TendonTracker:
         elif kind == "moteus_reply" and self._sent:
             done, self._kind = self._kind, None
             if self._counter is not None:
-                return TendonSwitch(done, (self._counter + 1) / 1000.0)
+                return TendonSwitch(done, (self._counter + self.lag) / 1000.0)
         return None
 
 

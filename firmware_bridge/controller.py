@@ -110,7 +110,10 @@ class ControllerConfig:
     acceleration limits of the release and retract moves (the moteus trajectory planner; a
     14 V / 10 A supply cannot feed full-torque moves),
     the moteus limits and the period of the motor's keep-alive exchange, the node periods, the
-    time the nodes get to appear, the safety limits."""
+    time the nodes get to appear, the safety limits; ``tendon_lag_samples``: real time, how
+    many Pico samples after the last one before moteus's reply a tendon switch takes effect
+    (1 for a robot that acts from the next sample; the simulated robot's ``pipeline_ticks``).
+    """
 
     E_in: float = 0.97
     k_l: float = 4279.0
@@ -130,6 +133,7 @@ class ControllerConfig:
     setpoint_period_s: float = 0.050
     startup_timeout_s: float = 0.5
     safety: SafetyLimits = field(default_factory=SafetyLimits)
+    tendon_lag_samples: int = 1
 
     def __post_init__(self):
         for name in (
@@ -152,6 +156,9 @@ class ControllerConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        lag = self.tendon_lag_samples
+        if isinstance(lag, bool) or not isinstance(lag, int) or not 1 <= lag <= 100:
+            raise ValueError(f"tendon_lag_samples must be an integer in 1..100, got {lag!r}")
         if not (math.isfinite(self.release_margin_rev) and self.release_margin_rev >= 0):
             raise ValueError("release_margin_rev must be >= 0")
         if not (isinstance(self.moteus_id, int) and 1 <= self.moteus_id < 0x20):
@@ -327,7 +334,7 @@ class HoppingController:
         self._shutdown_seq: int | None = None
         self.start_marker_seen = False
         # real time: the tendon switches reported (PI_TENDON) and when they took effect
-        self._tendon = TendonTracker()
+        self._tendon = TendonTracker(lag=cfg.tendon_lag_samples)
         self._tendon_state: str | None = None  # "release" or "retract": the last reported
         self._td_counter = 0
 

@@ -144,7 +144,8 @@ def replay_log(log_path: str | Path, *, manifest: dict | None = None, table=None
         raise ReplayError(f"{log_path}: no start marker (a PI_HEARTBEAT with boot = 1)")
     rows, k_l, n_samples = [], math.nan, 0
     setpoints, last_sp = [], None
-    tendon = TendonTracker()  # the controller's own account of its reported tendon switches
+    # the controller's own account of its reported tendon switches
+    tendon = TendonTracker(lag=int(man.get("tendon_lag_samples", 1)))
     any_moteus = tuple(range(1, 128))
     for msg in messages[start + 1 :]:
         kind = classify(msg, any_moteus)

@@ -206,6 +206,19 @@ def estimator_config(spec: RunSpec):
     )
 
 
+#: Real time: how many ticks ahead the simulated robot's plant computes
+#: (``RobotConfig.pipeline_ticks``; its commands act that many samples after the one they are
+#: taken after).
+SIM_PIPELINE_TICKS = 3
+
+
+def tendon_lag_samples(spec: RunSpec) -> int:
+    """Real time: how many Pico samples after the last one before moteus's reply a tendon
+    switch takes effect (``ControllerConfig.tendon_lag_samples``): the simulated robot's
+    pipeline, 1 on the robot (which acts on receipt, before the next sample)."""
+    return SIM_PIPELINE_TICKS if spec.backend == "sim" else 1
+
+
 def apex_spec(spec: RunSpec) -> dict:
     return {
         "physics": spec.table_physics,
@@ -290,6 +303,7 @@ def manifest(spec: RunSpec, table_digest: str | None) -> dict:
         "E_in": spec.E_in,
         "estimator": est_fields,
         "leg_update": spec.leg_update,
+        "tendon_lag_samples": tendon_lag_samples(spec),
         "selector": sel,
         "apex_table": None
         if sel is None
@@ -398,6 +412,7 @@ class _RobotProcess:
         cmd += ["--seconds", "1e9", "--exit-with-parent"]
         cmd += ["--physics", spec.physics, "--truth", str(self.truth)]
         cmd += ["--counts", str(self.counts_path)]
+        cmd += ["--pipeline-ticks", str(SIM_PIPELINE_TICKS)]
         cmd += ["--k-l", repr(spec.k_l0), "--d-l", repr(spec.d_l), "--E-in", repr(spec.E_in)]
         cmd += ["--ground", f"{spec.ground[0]!r},{spec.ground[1]!r}", "--seed", str(spec.seed)]
         cmd += ["--noise", repr(spec.noise_m), "--rt-priority", str(spec.rt_priority)]
@@ -492,7 +507,9 @@ def run_session(
             raise ValueError(
                 f"stiffness {k:g} N/m is outside the compression table [{lo:g}, {hi:g}] N/m"
             )
-    ctl_cfg = ControllerConfig(E_in=spec.E_in, k_l=spec.k_l0)
+    ctl_cfg = ControllerConfig(
+        E_in=spec.E_in, k_l=spec.k_l0, tendon_lag_samples=tendon_lag_samples(spec)
+    )
     lut.precompression_theta(spec.E_in, spec.k_l0)  # reachable, or a clear error now
     if faults and not (spec.backend == "sim" and spec.clock == "lockstep"):
         raise ValueError("fault injection needs the simulated robot in lockstep")

@@ -12,9 +12,11 @@ ways to run it:
   process of its own, which ``python -m firmware_bridge.sim.serve`` uses): its work
   (milliseconds for each new phase of the plant) must not delay a moteus reply, so the bus
   thread hands it the tendon and leg calls in order and the Pico reports the newest state the
-  physics has published (the tick's own as a rule; a few ticks old when the plant computes a
-  new phase, at a touchdown; lockstep has no such lag). In a thread the physics still shares
-  the interpreter lock with the bus thread; a process shares nothing.
+  physics has published (a few ticks old when the plant computes a new phase, at a touchdown;
+  lockstep has no such lag). A process of its own computes ``RobotConfig.pipeline_ticks``
+  ticks ahead, and each tick reports its own state (a command then acts that many ticks after
+  the tick it was taken after). In a thread the physics still shares the interpreter lock with
+  the bus thread; a process shares nothing.
 
 One tick ``t_{k-1} -> t_k`` (:meth:`tick`): the moteus emulator integrates the motor with the
 tendon load of the current leg compression, the bellows lag and the power monitor advance, the
@@ -227,12 +229,16 @@ class ProcessPhysics(_Published):
         self._t, self._running, self._state = self._worker.call_wait("snapshot")
         self._published_t = self._t  # the time of the newest state received
         self._events: list = []
+        self._by_t: dict = {}  # the states received for the times asked (the last few)
 
     def _take(self, wait_s: float = 0.0) -> None:
         for name, value in self._worker.results(wait_s):
             if name == "advance_to":
                 self._published_t, events, self._state, self._running = value
                 self._events.extend(events)
+                self._by_t[round(self._published_t, 9)] = self._state
+                if len(self._by_t) > 64:
+                    del self._by_t[next(iter(self._by_t))]
             elif name in ("release", "retract"):
                 self._running = value
 
@@ -258,6 +264,11 @@ class ProcessPhysics(_Published):
     def state(self):
         self._take()
         return self._state
+
+    def state_at(self, t: float):
+        """The state published for time ``t`` (an ``advance_to(t)`` sent), else the newest."""
+        self._take()
+        return self._by_t.get(round(float(t), 9), self._state)
 
     def advance_to(self, t_end: float) -> list:
         self._t = float(t_end)
@@ -285,7 +296,11 @@ class RobotConfig:
     (``"spool"`` or ``"exact"``, module docstring), sensor noise, seed, the period of
     ``set_leg`` while the bellows move, ``status_first``: a tick's Arduino status goes out
     before its Pico sample (default: after), and ``physics_wait_s``: real time, how long after
-    it was due a tick waits for a physics of its own process to publish the tick's state [s]."""
+    it was due a tick waits for a physics of its own process to publish the tick's state [s],
+    ``pipeline_ticks``: real time, how many ticks ahead of the robot such a physics computes
+    (a command the robot takes between ticks ``k`` and ``k + 1`` acts from tick
+    ``k + pipeline_ticks``; more ticks give the plant more time for a new phase, fewer stale
+    samples, and a longer command latency)."""
 
     tick_s: float = 0.001
     moteus_id: int = 1
@@ -299,6 +314,7 @@ class RobotConfig:
     leg_update_s: float = 0.010
     status_first: bool = False
     physics_wait_s: float = 0.0002
+    pipeline_ticks: int = 1
 
     def __post_init__(self):
         if self.tendon not in ("spool", "exact"):
@@ -308,6 +324,14 @@ class RobotConfig:
         if not (math.isfinite(self.physics_wait_s) and self.physics_wait_s >= 0):
             raise ValueError(
                 f"physics_wait_s must be a non-negative number, got {self.physics_wait_s!r}"
+            )
+        if (
+            isinstance(self.pipeline_ticks, bool)
+            or not isinstance(self.pipeline_ticks, int)
+            or not 1 <= self.pipeline_ticks <= 100
+        ):
+            raise ValueError(
+                f"pipeline_ticks must be an integer in 1..100, got {self.pipeline_ticks!r}"
             )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
@@ -518,7 +542,9 @@ class SimRobot:
                 self.events.extend(self.physics.advance_to(t))
             if pipelined:
                 self._await_physics(t)
-            self._state = self.physics.state()
+                self._state = self.physics.state_at(t)  # the tick's own (the plant is ahead)
+            else:
+                self._state = self.physics.state()
             self.t = t
             if t >= self._next_leg_t - 1e-9 * cfg.tick_s:
                 self._follow_bellows()
@@ -556,9 +582,12 @@ class SimRobot:
                     _, _, m = self._delayed.pop(0)
                     m.timestamp = t
                     self._transmit(m)
-            if pipelined:  # the plant computes the next tick while this one's frames go out
-                self._requested_t = t + cfg.tick_s
-                self.events.extend(self.physics.advance_to(self._requested_t))
+            if pipelined:  # the plant computes the next ticks while this one's frames go out
+                for j in range(1, cfg.pipeline_ticks + 1):
+                    t_next = t + j * cfg.tick_s
+                    if t_next > self._requested_t + 1e-9 * cfg.tick_s:
+                        self._requested_t = t_next
+                        self.events.extend(self.physics.advance_to(t_next))
 
     def _await_physics(self, t: float) -> None:
         """Real time with a physics of its own process: the state at ``t`` was asked for at the

@@ -70,6 +70,12 @@ def main(argv=None) -> int:
     ap.add_argument("--truth", help="write the plant's truth here at the end (JSON)")
     ap.add_argument("--counts", help="write the robot's tick counts here at the end (JSON)")
     ap.add_argument(
+        "--pipeline-ticks",
+        type=int,
+        default=1,
+        help="how many ticks ahead its plant computes (RobotConfig.pipeline_ticks)",
+    )
+    ap.add_argument(
         "--rt-priority",
         type=int,
         default=0,
@@ -105,6 +111,7 @@ def main(argv=None) -> int:
             rt_priority=physics_rt,
         )
     rkw = {"seed": args.seed, "k_l0": args.k_l, "compression_noise_m": args.noise}
+    rkw["pipeline_ticks"] = args.pipeline_ticks
     cfg = RobotConfig.ideal(**rkw) if args.ideal else RobotConfig(**rkw)
     hub = IpcHub(args.socket, thread=False)  # relayed by the robot's loop (SimRobot.start)
     robot = SimRobot(physics, args.socket, config=cfg, interface="hasta_ipc")
