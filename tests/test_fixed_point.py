@@ -286,3 +286,18 @@ def test_a_nonlinear_transient_is_not_taken_for_the_linear_neighbourhood(max_hop
         assert sim.hops[0] >= 44
         assert orbits.hops[0] == sim.hops[0]
         assert orbits.decided_by[0] == "fixed_point"
+
+
+def test_newtons_predicted_error_stop_needs_an_observed_rate():
+    """A first step below 100 newton_tol is not taken as converged: the quadratic-rate stop
+    needs a previous step to estimate the rate from (a second step, near rounding, follows)."""
+    from hasta_ctrl.study.fixed_point import newton
+
+    batch = _batch(MODEL_MD_CASE)
+    orbits = find_orbits(batch)
+    m = HopMap(batch)
+    idx = np.array([0])
+    start = orbits.u[:1] + np.array([[1e-8, 0.0, 0.0]])  # 1e-6 in Newton's scaled units
+    res = newton(m, idx, start, tol=1e-7, error_tol=1e-12)
+    assert res.converged[0] and res.iterations[0] == 2
+    np.testing.assert_allclose(res.u[0], orbits.u[0], rtol=0, atol=1e-13)

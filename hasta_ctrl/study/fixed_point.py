@@ -270,7 +270,7 @@ def newton(
     converged = np.zeros(n, dtype=bool)
     used = np.zeros(n, dtype=int)
     work = np.arange(n)
-    prev = np.full(n, np.inf)  # each run's last scaled step
+    prev = np.full(n, np.nan)  # each run's last scaled step (NaN: no rate yet)
     eye = np.eye(3)
     first = None
     last = []
