@@ -128,7 +128,7 @@ class ControllerConfig:
     max_torque_nm: float = 2.0
     motor_period_s: float = 0.004
     watchdog_timeout_s: float = 0.05
-    reply_timeout_s: float = 0.005
+    reply_timeout_s: float = 0.010
     heartbeat_period_s: float = 0.010
     setpoint_period_s: float = 0.050
     startup_timeout_s: float = 0.5
