@@ -68,6 +68,7 @@ from firmware_bridge.tendon import (
     MotorState,
     TendonMotor,
 )
+from hasta_ctrl.params import require_integer
 
 __all__ = [
     "ControllerConfig",
@@ -156,9 +157,7 @@ class ControllerConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-        lag = self.tendon_lag_samples
-        if isinstance(lag, bool) or not isinstance(lag, int) or not 1 <= lag <= 100:
-            raise ValueError(f"tendon_lag_samples must be an integer in 1..100, got {lag!r}")
+        require_integer("ControllerConfig", "tendon_lag_samples", self.tendon_lag_samples, 1, 100)
         if not (math.isfinite(self.release_margin_rev) and self.release_margin_rev >= 0):
             raise ValueError("release_margin_rev must be >= 0")
         if not (isinstance(self.moteus_id, int) and 1 <= self.moteus_id < 0x20):

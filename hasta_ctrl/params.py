@@ -80,6 +80,13 @@ def require_number(owner: str, name: str, value, *, allow_zero: bool = False) ->
         raise ParameterError(f"{owner}.{name} must be {kind}, got {value!r}")
 
 
+def require_integer(owner: str, name: str, value, lo: int, hi: int) -> None:
+    """Refuse (``ParameterError``, naming ``owner.name``) a setting that is not an integer in
+    ``lo..hi``; booleans and floats (``3.0``) are not integers."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ParameterError(f"{owner}.{name} must be an integer in {lo}..{hi}, got {value!r}")
+
+
 def _check_finite(obj, name: str) -> float:
     value = getattr(obj, name)
     if isinstance(value, bool) or not isinstance(value, int | float):

@@ -298,3 +298,44 @@ def test_lockstep_reports_no_tendon_switches(normal):
     _, _, frames = normal
     ids = {m.arbitration_id for m in frames}
     assert 0x030 in ids and 0x021 not in ids
+
+
+@pytest.mark.parametrize("bad", [0, 101, 2.0, True, "3", None])
+def test_tendon_lag_and_pipeline_ticks_are_validated(bad):
+    """The controller's tendon lag and the simulated robot's pipeline: integers in 1..100."""
+    from hasta_ctrl.params import ParameterError
+
+    with pytest.raises(
+        ParameterError, match=r"ControllerConfig.tendon_lag_samples must be an integer in 1..100"
+    ):
+        ControllerConfig(tendon_lag_samples=bad)
+    with pytest.raises(
+        ParameterError, match=r"RobotConfig.pipeline_ticks must be an integer in 1..100"
+    ):
+        RobotConfig(pipeline_ticks=bad)
+    assert ControllerConfig(tendon_lag_samples=3).tendon_lag_samples == 3
+    assert RobotConfig(pipeline_ticks=3).pipeline_ticks == 3
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--pipeline-ticks", "0"], "RobotConfig.pipeline_ticks must be an integer in 1..100"),
+        (["--noise", "-1"], "RobotConfig.compression_noise_m must be a non-negative number"),
+        (["--k-l", "-5"], "k_l must be positive"),
+        (["--switch-to", "4000,30", "--at-hop", "0"], "hop must be an integer >= 1"),
+    ],
+)
+def test_the_simulated_robot_process_refuses_bad_settings_in_one_line(tmp_path, args, words):
+    """``python -m firmware_bridge.sim.serve`` checks every setting before a process starts:
+    one line on stderr naming it, exit 2, no bus socket created."""
+    import subprocess
+    import sys
+
+    sock = tmp_path / "bus.sock"
+    cmd = [sys.executable, "-m", "firmware_bridge.sim.serve", "--socket", str(sock), *args]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], r.stderr
+    assert r.stdout == "" and not sock.exists()

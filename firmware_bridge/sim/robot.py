@@ -70,6 +70,7 @@ from firmware_bridge.sim.faults import CAN_ERR_BUSOFF, CAN_ERR_PROT, FaultInject
 from firmware_bridge.sim.moteus_emu import POSITION, MoteusConfig, MoteusEmulator
 from firmware_bridge.sim.nodes import ArduinoConfig, SimArduino, SimEsp32, SimPico
 from firmware_bridge.spool import SpoolModel
+from hasta_ctrl.params import require_integer, require_number
 
 __all__ = ["ProcessPhysics", "RobotConfig", "SimRobot", "ThreadedPhysics"]
 
@@ -325,14 +326,10 @@ class RobotConfig:
             raise ValueError(
                 f"physics_wait_s must be a non-negative number, got {self.physics_wait_s!r}"
             )
-        if (
-            isinstance(self.pipeline_ticks, bool)
-            or not isinstance(self.pipeline_ticks, int)
-            or not 1 <= self.pipeline_ticks <= 100
-        ):
-            raise ValueError(
-                f"pipeline_ticks must be an integer in 1..100, got {self.pipeline_ticks!r}"
-            )
+        require_integer("RobotConfig", "pipeline_ticks", self.pipeline_ticks, 1, 100)
+        require_number(
+            "RobotConfig", "compression_noise_m", self.compression_noise_m, allow_zero=True
+        )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
 

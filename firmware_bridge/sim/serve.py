@@ -17,7 +17,6 @@ another process reaches it with ``interface="hasta_ipc", channel=<socket>`` (``h
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -51,9 +50,12 @@ def main(argv=None) -> int:
     from firmware_bridge.sim.plant_physics import GroundSwitch, PlantPhysics
     from firmware_bridge.sim.robot import ProcessPhysics, RobotConfig, SimRobot
     from hasta_ctrl.atomic import atomic_path
+    from hasta_ctrl.cli import HastaParser
     from hasta_ctrl.params import HopParams
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = HastaParser(
+        prog="python -m firmware_bridge.sim.serve", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("--socket", required=True, help="path of the bus socket to create")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--physics", choices=("robot", "paper", "playback"), default="robot")
@@ -89,9 +91,18 @@ def main(argv=None) -> int:
         help="end (as on SIGTERM) when the process that started this one is gone",
     )
     args = ap.parse_args(argv)
-    hp = HopParams.from_values(
-        k_l=args.k_l, d_l=args.d_l, k_g=args.ground[0], d_g=args.ground[1], E_in=args.E_in
-    )
+    rkw = {"seed": args.seed, "k_l0": args.k_l, "compression_noise_m": args.noise}
+    rkw["pipeline_ticks"] = args.pipeline_ticks
+    try:  # every setting checked before a process starts: one line and exit 2 if refused
+        hp = HopParams.from_values(
+            k_l=args.k_l, d_l=args.d_l, k_g=args.ground[0], d_g=args.ground[1], E_in=args.E_in
+        )
+        cfg = RobotConfig.ideal(**rkw) if args.ideal else RobotConfig(**rkw)
+        switches = ()
+        if args.switch_to is not None:
+            switches = (GroundSwitch(args.at_hop, *args.switch_to),)
+    except ValueError as exc:
+        ap.error(str(exc))
     # the physics in a process of its own: its work never holds the bus thread's interpreter;
     # real time, one priority below the bus thread (which answers the moteus commands)
     physics_rt = max(args.rt_priority - 1, 1) if args.rt_priority else 0
@@ -100,9 +111,6 @@ def main(argv=None) -> int:
             TrajectoryPhysics.from_params, hp, n_hops=args.n_hops, rt_priority=physics_rt
         )
     else:
-        switches = ()
-        if args.switch_to is not None:
-            switches = (GroundSwitch(args.at_hop, *args.switch_to),)
         physics = ProcessPhysics(
             PlantPhysics,
             hp,
@@ -110,9 +118,6 @@ def main(argv=None) -> int:
             switches=switches,
             rt_priority=physics_rt,
         )
-    rkw = {"seed": args.seed, "k_l0": args.k_l, "compression_noise_m": args.noise}
-    rkw["pipeline_ticks"] = args.pipeline_ticks
-    cfg = RobotConfig.ideal(**rkw) if args.ideal else RobotConfig(**rkw)
     hub = IpcHub(args.socket, thread=False)  # relayed by the robot's loop (SimRobot.start)
     robot = SimRobot(physics, args.socket, config=cfg, interface="hasta_ipc")
     done = threading.Event()
