@@ -203,6 +203,28 @@ void hasta_square_integral(long n, long m, const double complex *a, const double
  * numbers are those of the per-functional kernels above. */
 #define NS 6
 
+/* The flight phase's coordinates y = T z (centre of mass and leg oscillator) and its polynomial
+ * part: rows 1, 2 of P = T^-1 Y (the parabola of the centre of mass, the oscillator's
+ * equilibrium); shared by the robot kernels and the hop kernel (the same numbers). */
+static void flight_coords(const double *T, const double *z, double *y) {
+    for (long r = 0; r < 4; ++r) {
+        y[r] = T[4 * r] * z[0];
+        for (long j = 1; j < 4; ++j) y[r] = y[r] + T[4 * r + j] * z[j];
+    }
+}
+
+static void flight_poly(const double *Ti, const double *y, const double *qe, double a_cm,
+                        double *P) {
+    double Y[4][3] = {{y[0], y[1], 0.5 * a_cm}, {y[1], a_cm, 0.0}, {qe[0], 0.0, 0.0},
+                      {qe[1], 0.0, 0.0}};
+    for (long r = 0; r < 4; ++r)
+        for (long q = 1; q < 3; ++q) {
+            double acc = Ti[4 * r] * Y[0][q];
+            for (long j = 1; j < 4; ++j) acc = acc + Ti[4 * r + j] * Y[j][q];
+            P[3 * r + q] = acc;
+        }
+}
+
 static long form(const double *P, const double complex *C, const double complex *lk, long m,
                  const double *w, double *c, double complex *a, double complex *ac,
                  double complex *lc) {
@@ -413,23 +435,14 @@ void hasta_robot_phase(long n, const long *idx, const double *z0, const unsigned
         const double *T = b->T + g * 16, *Ti = b->Tinv + g * 16, *qe = b->q_eq + g * 2;
         const double complex *W = b->W + g * 4 * mf, *Vi = b->Vinv + g * mf * 2;
         double y[4], a_cm = b->a_cm[g];
-        for (long r = 0; r < 4; ++r) {
-            y[r] = T[4 * r] * z[0];
-            for (long j = 1; j < 4; ++j) y[r] = y[r] + T[4 * r + j] * z[j];
-        }
+        flight_coords(T, z, y);
         for (long i = 0; i < mf; ++i) {
             double complex gamma = Vi[i * 2] * (y[2] - qe[0]) + Vi[i * 2 + 1] * (y[3] - qe[1]);
             for (long r = 0; r < 4; ++r) Ck[r * M + i] = W[r * mf + i] * gamma;
             lk[i] = b->lam[g * mf + i];
         }
-        double Y[4][3] = {{y[0], y[1], 0.5 * a_cm}, {y[1], a_cm, 0.0}, {qe[0], 0.0, 0.0},
-                          {qe[1], 0.0, 0.0}};
+        flight_poly(Ti, y, qe, a_cm, Pk);
         for (long r = 0; r < 4; ++r) {
-            for (long q = 1; q < 3; ++q) {
-                double acc = Ti[4 * r] * Y[0][q];
-                for (long j = 1; j < 4; ++j) acc = acc + Ti[4 * r + j] * Y[j][q];
-                Pk[3 * r + q] = acc;
-            }
             double complex modal = 0.0;
             for (long i = 0; i < mf; ++i) modal = i ? modal + Ck[r * M + i] : Ck[r * M];
             Pk[3 * r] = z[r] - creal(modal); /* reproduces z0 exactly at s = 0 */
@@ -647,22 +660,13 @@ void hasta_hop(const HopArrays *h, long n, const long *idx, const double *z0, in
         double *P = fP + 12 * k;
         double complex *C = fC + 4 * mf * k;
         double y[4], a_cm = h->fa_cm[f];
-        for (long r = 0; r < 4; ++r) {
-            y[r] = T[4 * r] * z[0];
-            for (long j = 1; j < 4; ++j) y[r] = y[r] + T[4 * r + j] * z[j];
-        }
+        flight_coords(T, z, y);
         for (long i = 0; i < mf; ++i) {
             double complex gamma = Vi[2 * i] * (y[2] - qe[0]) + Vi[2 * i + 1] * (y[3] - qe[1]);
             for (long r = 0; r < 4; ++r) C[r * mf + i] = cmul(W[r * mf + i], gamma);
         }
-        double Y[4][3] = {{y[0], y[1], 0.5 * a_cm}, {y[1], a_cm, 0.0}, {qe[0], 0.0, 0.0},
-                          {qe[1], 0.0, 0.0}};
+        flight_poly(Ti, y, qe, a_cm, P);
         for (long r = 0; r < 4; ++r) {
-            for (long q = 1; q < 3; ++q) {
-                double acc = Ti[4 * r] * Y[0][q];
-                for (long j = 1; j < 4; ++j) acc = acc + Ti[4 * r + j] * Y[j][q];
-                P[3 * r + q] = acc;
-            }
             double modal = 0.0;
             for (long i = 0; i < mf; ++i) modal += creal(C[r * mf + i]);
             P[3 * r] = z[r] - modal; /* reproduces z0 exactly at s = 0 */
