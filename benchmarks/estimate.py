@@ -18,7 +18,10 @@ estimator):
 * coverage of the 95 % intervals (``+-1.96 sd`` in log space) for ``k_g`` and ``d_g`` (90-98 %);
 * speed: mean wall time of ``update(sample)`` for samples that do not end a stance (vs the 1 ms
   sample period) and of the ones that end a stance (the per-stance summary, vs the mean hop
-  period), and the CPU time of the whole stream vs the logs' duration.
+  period), and the CPU time of the whole stream vs the logs' duration; beside it, the baseline
+  in the same process: every sample also fed to an estimator with the NumPy episode map
+  (``map_backend="numpy"``), its stance-ending updates timed right after the compiled one's,
+  and the largest relative difference of their estimates.
 
 The closed-loop targets (``hasta adapt``, robot physics, ``hasta_ctrl.adapt``): ``--loops``
 (8) scenarios, each two grounds (the first two: (5400, 15) and (4800, 65), where the best
@@ -38,6 +41,7 @@ regret after the switch against every fixed setting.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
@@ -45,6 +49,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from hasta_ctrl.estimator import EstimatorConfig, GroundEstimator
+from hasta_ctrl.process_model import compiled_episode_map
 from hasta_ctrl.synthlog import GroundSpell, PaperPhysics, RobotPhysics, synthetic_log
 
 K_G = np.arange(2400.0, 5400.0 + 1, 200.0)
@@ -81,7 +86,7 @@ def draw_run(rng, mode: str):
             return log, (k_l, d_l, e_in), n1
 
 
-def run_set(runs: int, seed: int, mode: str) -> None:
+def run_set(runs: int, seed: int, mode: str, baseline: bool = True) -> None:
     rng = np.random.default_rng(seed)
     label, options = MODES[mode]
     err_new, err_first = [], []
@@ -90,15 +95,20 @@ def run_set(runs: int, seed: int, mode: str) -> None:
     cover = {"k_g": [], "d_g": []}
     t_sample, t_summary, cpu, duration, hop_periods = [], [], 0.0, 0.0, []
     cpu_summary, cpu_new, cpu_known = [], [], []
+    compare = baseline and compiled_episode_map()
+    cpu_base, base_diff = [], []
     changes_detected, missed = 0, 0
     for _ in range(runs):
         log, (k_l, d_l, e_in), n1 = draw_run(rng, mode)
         cfg = EstimatorConfig(k_l=k_l, d_l=d_l, E_in=e_in, **options)
         est = GroundEstimator(cfg)
+        # the baseline side by side: the same samples through the NumPy episode map, each
+        # stance-ending sample timed right after the compiled estimator's
+        base = GroundEstimator(dataclasses.replace(cfg, map_backend="numpy")) if compare else None
         samples = list(
             zip(log.t_s.tolist(), log.touch.tolist(), log.leg_compression_m.tolist(), strict=True)
         )
-        c0 = time.process_time()
+        c0, base_cpu = time.process_time(), 0.0
         for s in samples:
             t0, c1 = time.perf_counter(), time.process_time()
             r = est.update(s)
@@ -109,7 +119,15 @@ def run_set(runs: int, seed: int, mode: str) -> None:
                 t_summary.append(dt)
                 cpu_summary.append(time.process_time() - c1)
                 (cpu_new if (r.change or r.hop == 0) else cpu_known).append(cpu_summary[-1])
-        cpu += time.process_time() - c0
+            if base is not None:
+                c2 = time.process_time()
+                rb = base.update(s)
+                base_cpu += time.process_time() - c2
+                if rb is not None:
+                    cpu_base.append((cpu_summary[-1], time.process_time() - c2))
+                    if r is not None and math.isfinite(r.k_g) and math.isfinite(rb.k_g):
+                        base_diff.append(max(abs(r.k_g / rb.k_g - 1), abs(r.d_g / rb.d_g - 1)))
+        cpu += time.process_time() - c0 - base_cpu
         duration += log.t_s[-1] - log.t_s[0]
         td = np.array([h.t_touchdown_s for h in log.hops])
         hop_periods += list(np.diff(td[np.isfinite(td)]))
@@ -198,6 +216,18 @@ def run_set(runs: int, seed: int, mode: str) -> None:
         f"{hop / np.mean(cpu_known):.0f}x; first stance on a new ground "
         f"{np.mean(cpu_new) * 1e3:.2f} ms mean ({len(cpu_new)} stances)"
     )
+    if not compiled_episode_map():
+        print("episode map: NumPy (the compiled kernel is not built)")
+    elif cpu_base:
+        pairs = np.array(cpu_base)
+        print(
+            f"episode map compiled vs NumPy (baseline), side by side on the same "
+            f"{len(pairs)} stances: per-stance summary CPU {pairs[:, 0].mean() * 1e3:.2f} ms vs "
+            f"{pairs[:, 1].mean() * 1e3:.2f} ms -> {hop / pairs[:, 0].mean():.0f}x vs "
+            f"{hop / pairs[:, 1].mean():.0f}x real time, ratio "
+            f"{pairs[:, 1].mean() / pairs[:, 0].mean():.2f}; estimates differ by at most "
+            f"{max(base_diff, default=0.0):.1e} (relative)"
+        )
 
 
 def selector_set(seed: int) -> None:

@@ -83,7 +83,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hasta_ctrl.params import LegParams, RobotParams, require_number
-from hasta_ctrl.process_model import LegKey, episode_program, evaluate, leg_models
+from hasta_ctrl.process_model import (
+    LegKey,
+    compiled_episode_map,
+    episode_program,
+    evaluate,
+    leg_models,
+)
 
 __all__ = [
     "EstimatorConfig",
@@ -160,7 +166,11 @@ class EstimatorConfig:
     :meth:`GroundEstimator.tendon` says (a robot whose commands act some time after the sample
     they are decided on, as in real time), not at the robot's schedule; an episode waits for
     its retraction's report up to ``liftoff_delay_s`` after the schedule's, then takes the
-    schedule's.
+    schedule's. ``map_backend``: the episode map's implementation
+    (:func:`hasta_ctrl.process_model.evaluate`): ``"auto"`` (the compiled kernel where it is
+    built, else NumPy), ``"numpy"`` or ``"compiled"``; the two agree to rounding, except that
+    without the compiled kernel the paper physics on one leg takes a NumPy fast path whose
+    events are a fixed number of Newton steps (not converged to 1e-11 s).
     """
 
     k_l: float
@@ -183,6 +193,7 @@ class EstimatorConfig:
     plate_sd_m: float = 2e-3
     stance_limit_s: float = 1.0
     tendon_reports: bool = False
+    map_backend: str = "auto"
 
     def __post_init__(self):
         LegParams(k_l=self.k_l, d_l=self.d_l)  # validates k_l > 0, d_l >= 0
@@ -223,6 +234,16 @@ class EstimatorConfig:
             raise ValueError(
                 "EstimatorConfig.robot_guards applies to the paper physics only (the robot "
                 "physics always has the robot's touch sensor and tendon timer)"
+            )
+        if self.map_backend not in ("auto", "numpy", "compiled"):
+            raise ValueError(
+                "EstimatorConfig.map_backend must be one of auto, numpy, compiled, got "
+                f"{self.map_backend!r}"
+            )
+        if self.map_backend == "compiled" and not compiled_episode_map():
+            raise ValueError(
+                "EstimatorConfig.map_backend is 'compiled' but the compiled episode map is not "
+                "built (hasta_ctrl/sim/_march.c: reinstall with a C compiler)"
             )
         if not (0.5 < self.change_quantile < 1.0):
             raise ValueError(
@@ -781,7 +802,11 @@ class GroundEstimator:
         cfg = self.config
         ts, cs = np.asarray(ep.t), np.asarray(ep.c)
         pieces = self._pieces(ep.t_a, t_close)
-        if not self._robot and len(pieces) == 1:  # the paper physics on one leg: fast path
+        compiled = cfg.map_backend != "numpy" and compiled_episode_map()
+        backend = "compiled" if compiled else "numpy"
+        if not self._robot and len(pieces) == 1 and not compiled:
+            # the paper physics on one leg, without the compiled episode map: the NumPy fast
+            # path (its guard events by a fixed number of Newton steps, not to convergence)
             m = pieces[0][2]
             edges = ((ep.t_a, ep.t_b),)
             if not cfg.robot_guards:
@@ -829,14 +854,14 @@ class GroundEstimator:
             return prog
 
         def fn(W, prog=prog):
-            return evaluate(prog, W)
+            return evaluate(prog, W, backend=backend)
 
         sub = []  # the same chain on fewer samples (its guard events' warm starts shared)
 
         def coarse(W, prog=prog):
             if not sub:  # built on first use (only a broad prior needs it)
                 sub.append(dataclasses.replace(prog, ts=prog.ts[::COARSE_EVERY], warm=prog.warm))
-            return evaluate(sub[0], W, rank_only=True)
+            return evaluate(sub[0], W, rank_only=True, backend=backend)
 
         return _MapSpec(fn, ts, cs, prog.edges, prog.end_edge, coarse)
 

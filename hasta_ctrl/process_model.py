@@ -25,7 +25,10 @@ event (a contact start ``x_t - r = 0``, a contact end ``F_g = 0``, the paper's l
 ``x_b - x_t = l``) is solved by Newton's method on the closed form, started inside the sensor's
 edge interval; each known-time event ends its phase there. The map is exact where its events
 keep the data's order (a contact too short for the sensor to see is not in the data and not in
-the map).
+the map). :func:`evaluate` runs the map in C (``hasta_episode`` in ``hasta_ctrl/sim/_march.c``:
+the same formulas, checks and order, row by row; the contact modes' eigendecompositions stay
+NumPy's) where the extension is built, else in NumPy (:func:`_evaluate`, the reference); the two
+agree to rounding (tests).
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ __all__ = [
     "EpisodeProgram",
     "episode_program",
     "evaluate",
+    "compiled_episode_map",
 ]
 
 RETRACTED, RELEASED = 0, 1
@@ -106,6 +110,7 @@ class LegModel:
         )
         self._flight_cache: dict = {}
         self._flight_rows: dict = {}
+        self._episode_arrays = None  # _episode_flight's, built on first use
 
     # -- free (flight) --------------------------------------------------------------------
     def flight(self, z: np.ndarray, tendon: int = RETRACTED) -> FlightPhase:
@@ -161,6 +166,24 @@ class LegModel:
             hit = (grid[0][:n], U[:, keep], S[keep, None] * Vt[keep])
             self._flight_cache[key] = hit
         return hit
+
+    def _episode_flight(self):
+        """This leg's flight arrays for the compiled episode map (``hasta_episode``): ``T``,
+        ``Tinv`` (1, 4, 4), ``q_eq`` (1, 2 tendon states, 2; NaN for a state the physics has
+        not), ``a_cm`` (1,), ``W`` (1, 4, modes), ``Vinv`` (1, modes, 2), ``lam`` (1, modes);
+        built once."""
+        if self._episode_arrays is None:
+            q_rel = _or(self.fl_q_eq_released, np.full(2, np.nan))
+            self._episode_arrays = (
+                np.ascontiguousarray(self.fl_T[None], dtype=float),
+                np.ascontiguousarray(self.fl_Tinv[None], dtype=float),
+                np.ascontiguousarray([[self.fl_q_eq, q_rel]], dtype=float),
+                np.array([self.fl_a], dtype=float),
+                np.ascontiguousarray(self.fl_W[None], dtype=complex),
+                np.ascontiguousarray(self.fl_Vinv[None], dtype=complex),
+                np.ascontiguousarray(self.fl_lam[None], dtype=complex),
+            )
+        return self._episode_arrays
 
     # -- contact (stance) ---------------------------------------------------------------
     def contact_matrices(self, log_k, log_d):
@@ -705,10 +728,11 @@ def _contact_legs(prog: EpisodeProgram) -> tuple:
     return tuple(sorted(legs))
 
 
-def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
+def _contact_segments(prog: EpisodeProgram, log_k, log_d, *, fold: bool = True) -> dict:
     """The contact bases of every leg the episode is in contact with, for the grounds given,
     from one batched eigendecomposition: ``{leg index: (lam, V, Vinv, (z_eq retracted,
-    z_eq released))}`` (``z_eq`` NaN for a tendon state the physics has not)."""
+    z_eq released), folded modes)}`` (``z_eq`` NaN for a tendon state the physics has not;
+    the folded modes (:func:`_fold`) None without ``fold``)."""
     legs = prog.warm.get("contact_legs")
     if legs is None:
         legs = prog.warm["contact_legs"] = _contact_legs(prog)
@@ -731,14 +755,14 @@ def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
     z_eq = [np.full((len(A), 4), np.nan)] * 2
     for j, t in enumerate(have):
         z_eq[t] = sol[..., j]
-    folded = _fold(lam)
+    folded = _fold(lam) if fold else None
     if len(ms) == 1:
         return {legs[0]: (lam, V, Vinv, tuple(z_eq), folded)}
     out = {}
     for j, i in enumerate(legs):
         sl = slice(j * g, (j + 1) * g)
-        fold = tuple(x[sl] for x in folded)
-        out[i] = (lam[sl], V[sl], Vinv[sl], (z_eq[0][sl], z_eq[1][sl]), fold)
+        fold_j = tuple(x[sl] for x in folded) if fold else None
+        out[i] = (lam[sl], V[sl], Vinv[sl], (z_eq[0][sl], z_eq[1][sl]), fold_j)
     return out
 
 
@@ -746,7 +770,9 @@ def _or(x, default):
     return default if x is None else x
 
 
-def evaluate(prog: EpisodeProgram, W: np.ndarray, *, rank_only: bool = False):
+def evaluate(
+    prog: EpisodeProgram, W: np.ndarray, *, rank_only: bool = False, backend: str = "auto"
+):
     """The episode map for each row of ``W`` (m, n_w): ``w = [x_b, v_b, x_t, v_t, (r),
     log k_g, log d_g]`` with the hopper's state at ``t_a`` and (robot physics) the plate height
     at ``t_plate``. Returns ``(c, ev, z_close, ok, t_touchdown, t_end)``: the compressions at
@@ -756,9 +782,189 @@ def evaluate(prog: EpisodeProgram, W: np.ndarray, *, rank_only: bool = False):
 
     ``rank_only``: for ranking candidate points only (a grid of starting points): a row whose
     guard event Newton does not find within :data:`RANK_NEWTON_ITERATIONS` is not ok (no
-    closest approach: such a point's events are not the data's)."""
+    closest approach: such a point's events are not the data's).
+
+    ``backend``: ``"auto"`` (the compiled kernel ``hasta_episode`` of ``_march.c`` where it is
+    built, else NumPy), ``"numpy"`` (:func:`_evaluate`, the reference) or ``"compiled"``; the
+    two give the same map to rounding (tests)."""
+    from hasta_ctrl.sim._compiled import select
+
+    kern = select(backend, 1)
     with np.errstate(all="ignore"):
+        if kern is not None and kern.episode is not None:
+            return _evaluate_compiled(kern.episode, prog, W, rank_only)
+        if backend == "compiled":
+            raise RuntimeError("the compiled episode map is not built (hasta_ctrl/sim/_march.c)")
         return _evaluate(prog, W, rank_only)
+
+
+def compiled_episode_map() -> bool:
+    """Whether :func:`evaluate` runs the compiled kernel (``backend="auto"``)."""
+    from hasta_ctrl.sim._compiled import kernels
+
+    k = kernels()
+    return k is not None and k.episode is not None
+
+
+_KINDS = {"start": 0, "end": 1, "lift": 2, "timer": 3, "release": 4, "retract": 5, "leg": 6}
+
+
+class _CompiledProgram:
+    """A program's arrays for ``hasta_episode`` (built once per program, kept in its ``warm``;
+    the legs' flight arrays once per leg, kept on the leg)."""
+
+    def __init__(self, prog: EpisodeProgram):
+        from hasta_ctrl.sim._compiled import EpisodeArrays, pointer
+
+        steps = prog.steps
+        legs = prog.legs
+        mf = len(legs[0].fl_lam)
+        if any(len(m.fl_lam) != mf for m in legs):
+            raise ValueError("the legs of one episode must have as many flight modes")
+        contact = prog.warm.get("contact_legs")
+        if contact is None:
+            contact = prog.warm["contact_legs"] = _contact_legs(prog)
+        self.contact = contact
+        self.legs = [legs[i] for i in contact]
+        slot = np.full(len(legs), -1, dtype=np.int64)
+        slot[list(contact)] = np.arange(len(contact))
+        nan4 = np.full(4, np.nan)
+        b = [[_or(legs[i].b_contact[t], nan4) for t in (RETRACTED, RELEASED)] for i in contact]
+        flight = [m._episode_flight() for m in legs]
+        self.keep = dict(
+            kind=np.array([_KINDS[st.kind] for st in steps], dtype=np.int64),
+            edge=np.array([st.edge for st in steps], dtype=np.int64),
+            leg=np.array([st.leg for st in steps], dtype=np.int64),
+            slot=slot,
+            t_known=np.array([st.t for st in steps], dtype=float),
+            mid=np.array([0.5 * (st.lo + st.hi) for st in steps], dtype=float),
+            ts=np.ascontiguousarray(prog.ts, dtype=float),
+            cb=np.ascontiguousarray(b, dtype=float).reshape(-1),
+        )
+        for j, name in enumerate(("fT", "fTinv", "fq_eq", "fa", "fW", "fVinv", "flam")):
+            self.keep[name] = (
+                flight[0][j] if len(legs) == 1 else np.concatenate([f[j] for f in flight])
+            )
+        k = self.keep
+        self.guards = [i for i, st in enumerate(steps) if st.kind in GUARDS[:3]]
+        self.mids = k["mid"]
+        self.arrays = EpisodeArrays(
+            n_steps=len(steps),
+            n_ts=len(k["ts"]),
+            n_edges=len(prog.edges),
+            mf=mf,
+            n_grounds=0,
+            robot=int(prog.physics == "robot"),
+            leg0=prog.leg0,
+            rank_only=0,
+            iterations=NEWTON_ITERATIONS,
+            t_a=prog.t_a,
+            t_close=prog.t_close,
+            l=legs[0].l,
+            delay=prog.delay_s,
+            max_offset=MAX_EVENT_OFFSET_S,
+            newton_tol=NEWTON_TOL_S,
+            **{name: pointer(k[name]) for name in k},
+        )
+
+
+def _evaluate_compiled(kernel, prog: EpisodeProgram, W: np.ndarray, rank_only: bool = False):
+    """:func:`_evaluate` by the compiled kernel: the contact modes' eigendecompositions (one
+    batched NumPy ``eig`` over the distinct grounds), the guard events' starts and their
+    warm-start bookkeeping here; the bases' inverses and equilibria and the chain per row in
+    C."""
+    # kept in the warm starts, which a program on fewer samples shares (estimator's coarse
+    # map): one per sample array, which the entry holds (so its id stays its own)
+    key = ("compiled", id(prog.ts))
+    hit = prog.warm.get(key)
+    if hit is None or hit[0] is not prog.ts:
+        hit = prog.warm[key] = (prog.ts, _CompiledProgram(prog))
+    cp = hit[1]
+    n = W.shape[0]
+    nz = prog.n_z
+    n_steps, n_ts, n_edges = len(prog.steps), len(prog.ts), len(prog.edges)
+    # the inputs in one array (rows z0 (4), r0, k_g, d_g, kappa, then the events' starts)
+    inp = np.empty((8 + n_steps, n))
+    lk, ld = W[:, nz], W[:, nz + 1]
+    inp[:4] = W[:, :4].T
+    np.exp(lk, out=inp[5])
+    np.exp(ld, out=inp[6])
+    np.exp(lk - ld, out=inp[7])
+    if prog.physics == "robot":
+        inp[4] = W[:, 4] * np.exp(-inp[7] * (prog.t_a - prog.t_plate))
+    else:
+        inp[4] = 0.0
+    rows, pick = _ground_rows(lk, ld)
+    g = len(pick)
+    nslot = len(cp.contact)
+    # per slot and ground: lam (4), V (16), then V^-1 (16, filled in C); z_eq (filled in C)
+    basis = np.empty((max(nslot, 1), g, 36), dtype=complex)
+    czeq = np.empty((max(nslot, 1), g, 8))
+    if nslot:
+        kg, dg = inp[5, pick][:, None, None], inp[6, pick][:, None, None]
+        A = np.concatenate([m.A0[None] + kg * m.Ak[None] + dg * m.Ad[None] for m in cp.legs])
+        lam, V = np.linalg.eig(A)
+        basis[:, :, :4] = lam.reshape(nslot, g, 4)
+        basis[:, :, 4:20] = V.reshape(nslot, g, 16)
+    # the guard events' starts: the last solution, or for a Jacobian's batch after another
+    # each row's own linear prediction from it (as in _evaluate)
+    steps = np.diagonal(W[1:] - W[0]) if n == W.shape[1] + 1 else None
+    jac = steps is not None and np.count_nonzero(W[1:] - W[0]) == n - 1 and steps.all()
+    start = inp[8:]
+    start.fill(np.nan)
+    warm = prog.warm
+    for i in cp.guards:
+        lin = warm.get(("lin", i)) if jac else None
+        start[i] = warm.get(i, cp.mids[i]) if lin is None else lin[1] + (W - lin[0]) @ lin[2]
+    start = np.ascontiguousarray(start.T)  # (n, n_steps)
+    z0 = np.ascontiguousarray(inp[:4].T)
+    cols = np.ascontiguousarray(inp[4:8])  # r0, k_g, d_g, kappa: (4, n)
+    ground = rows.astype(np.int64)
+    ok = np.isfinite(W).all(axis=1).astype(np.uint8)
+    flags = np.zeros((2, n, n_steps), dtype=np.uint8)  # good, ok after each step
+    c = np.full((n, n_ts), np.nan)
+    ev = np.full((n, n_edges), np.nan)
+    z_close = np.empty((n, 5))
+    tt = np.empty((2, n))  # t_td, t_end
+    T_steps = np.full((n, n_steps), np.nan)
+    a = cp.arrays
+    a.n_grounds, a.rank_only = g, int(rank_only)
+    a.cbasis, a.czeq = basis.ctypes.data, czeq.ctypes.data
+    cb, fs, t2 = cols.ctypes.data, flags.ctypes.data, tt.ctypes.data
+    kernel(
+        a,
+        n,
+        z0.ctypes.data,
+        cb,
+        cb + 8 * n,
+        cb + 16 * n,
+        cb + 24 * n,
+        ground.ctypes.data,
+        start.ctypes.data,
+        ok.ctypes.data,
+        c.ctypes.data,
+        ev.ctypes.data,
+        z_close.ctypes.data,
+        t2,
+        t2 + 8 * n,
+        T_steps.ctypes.data,
+        fs,
+        fs + n * n_steps,
+        nslot,
+    )
+    good, ok_steps = flags
+    for i in cp.guards:
+        st = prog.steps[i]
+        T0 = float(T_steps[0, i])
+        if ok_steps[0, i] and st.lo < T0 <= st.hi:
+            warm[i] = T0
+            if jac and good[:, i].all():
+                warm[("lin", i)] = (W[0].copy(), T_steps[0, i], (T_steps[1:, i] - T0) / steps)
+        else:
+            warm.pop(i, None)
+            warm.pop(("lin", i), None)
+    z_close = z_close if prog.physics == "robot" else z_close[:, :4]
+    return c, ev, z_close, ok.astype(bool), tt[0], tt[1]
 
 
 def _evaluate(prog: EpisodeProgram, W: np.ndarray, rank_only: bool = False):

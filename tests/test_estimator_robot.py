@@ -11,10 +11,22 @@ import pytest
 
 from hasta_ctrl.closed_loop import ClosedLoop, LoopConfig, Terrain
 from hasta_ctrl.estimator import EstimatorConfig, GroundEstimator, estimate
-from hasta_ctrl.process_model import episode_program, evaluate
+from hasta_ctrl.process_model import (
+    EpisodeProgram,
+    compiled_episode_map,
+    episode_program,
+    evaluate,
+)
 from hasta_ctrl.synthlog import GroundSpell, RobotPhysics, synthetic_log
 
 LEG = {"k_l": 5341.0, "d_l": 35.0, "E_in": 0.97}
+#: the episode map's implementations here: NumPy, and the compiled kernel where it is built
+BACKENDS = ("numpy", "compiled") if compiled_episode_map() else ("numpy",)
+
+
+def spec_is_fast_path(spec) -> bool:
+    """Whether an episode's map is the NumPy fast path of the paper physics (not the chain)."""
+    return not isinstance(spec.fn.__defaults__[0], EpisodeProgram)
 
 
 @pytest.fixture(scope="module")
@@ -119,10 +131,12 @@ def test_episode_map_fast_forms_equal_the_direct_ones(bounce_log, monkeypatch):
     a cold start, and a rank-only evaluation (a grid of starts) against the full one where it
     finds the events (and not ok where it does not)."""
     import dataclasses
+    import functools
 
     from hasta_ctrl import process_model as pm
 
-    est = GroundEstimator(EstimatorConfig(**LEG, physics="robot"))
+    evaluate = functools.partial(pm.evaluate, backend="numpy")  # the shortcuts are NumPy's
+    est = GroundEstimator(EstimatorConfig(**LEG, physics="robot", map_backend="numpy"))
     caught = []  # each fit's prior mean at t_a and its map
     inner = est._stance_update
 
@@ -270,11 +284,13 @@ def test_general_map_equals_the_paper_fast_path(robot_guards):
     hp = HopParams.from_values(**leg, k_g=4400.0, d_g=35.0)
     run = physics.run(hp, physics.release_state(hp), 0.0, 5)
     log = synthetic_log([GroundSpell(4400.0, 35.0, 5)], **leg, physics=physics, noise_m=0.0)
-    est = GroundEstimator(EstimatorConfig(**leg, robot_guards=robot_guards))
+    # the NumPy map: its fast path for the paper physics on one leg
+    est = GroundEstimator(EstimatorConfig(**leg, robot_guards=robot_guards, map_backend="numpy"))
     caught = _capture(est)
     for t, touch, c in zip(log.t_s, log.touch, log.leg_compression_m, strict=True):
         est.update((float(t), bool(touch), float(c)))
     assert len(caught) >= 4
+    assert spec_is_fast_path(caught[0][2])
     rng = np.random.default_rng(0)
     for ep, t_close, spec in caught[1:]:
         times = [ep.t_b, ep.t_last_touch] if not robot_guards else list(spec.ts)
@@ -295,14 +311,17 @@ def test_general_map_equals_the_paper_fast_path(robot_guards):
         seg = next(sg for sg in run.segments if sg.t0_s <= ep.t_a < sg.t1_s)
         truth = np.concatenate([seg.states(np.array([ep.t_a]))[0], np.log([4400.0, 35.0])])
         idx = np.searchsorted(log.t_s, spec.ts - 1e-12)
-        for f in (spec.fn, lambda W, prog=prog: evaluate(prog, W)):
+        general = [lambda W, b=b, prog=prog: evaluate(prog, W, backend=b) for b in BACKENDS]
+        for f in (spec.fn, *general):
             c = f(truth[None, :])[0][0]
             np.testing.assert_allclose(c, log.compression_true_m[idx], rtol=0, atol=1e-13)
         W = truth + rng.normal(0, [1e-6, 1e-5, 1e-6, 1e-5, 1e-5, 1e-5], size=(5, 6))
-        fast, general = spec.fn(W), evaluate(prog, W)
-        assert fast[3].all() and general[3].all()
-        for a, b in zip(fast[:3] + fast[4:], general[:3] + general[4:], strict=True):
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+        fast = spec.fn(W)
+        for g in general:
+            out = g(W)
+            assert fast[3].all() and out[3].all()
+            for a, b in zip(fast[:3] + fast[4:], out[:3] + out[4:], strict=True):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
 def _with_reports(log, cfg, lag_s):

@@ -22,6 +22,7 @@ __all__ = [
     "FlightArrays",
     "StanceArrays",
     "HopArrays",
+    "EpisodeArrays",
 ]
 
 #: Most modes per functional the kernels take (``MAXM`` in _march.c; the hopper has 1 or 2).
@@ -41,6 +42,7 @@ class Kernels:
     hop: ctypes._CFuncPtr | None = None  # the paper's hop in one pass (return_map.HopMap)
     hop_jacobian: ctypes._CFuncPtr | None = None  # its Jacobian alone, of evaluated hops
     phase_crossing: ctypes._CFuncPtr | None = None  # a phase's guard crossing and start check
+    episode: ctypes._CFuncPtr | None = None  # the ground estimator's episode map
 
 
 class FlightArrays(ctypes.Structure):
@@ -66,6 +68,31 @@ class HopArrays(ctypes.Structure):
         + [(name, _PTR) for name in ("b_s", "code0")]
         + [(name, _DBL) for name in ("flight_limit", "stance_limit", "start_tol", "time_tol")]
         + [("max_iter", _LONG)]
+    )
+
+
+class EpisodeArrays(ctypes.Structure):
+    """One episode program's arrays and constants (``EpisodeArrays`` in _march.c)."""
+
+    _fields_ = (
+        [
+            (name, _LONG)
+            for name in (
+                "n_steps",
+                "n_ts",
+                "n_edges",
+                "mf",
+                "n_grounds",
+                "robot",
+                "leg0",
+                "rank_only",
+                "iterations",
+            )
+        ]
+        + [(name, _PTR) for name in ("kind", "edge", "leg", "slot", "t_known", "mid", "ts")]
+        + [(name, _DBL) for name in ("t_a", "t_close", "l", "delay", "max_offset", "newton_tol")]
+        + [(name, _PTR) for name in ("fT", "fTinv", "fq_eq", "fa", "fW", "fVinv", "flam")]
+        + [(name, _PTR) for name in ("cbasis", "czeq", "cb")]
     )
 
 
@@ -126,6 +153,10 @@ def kernels() -> Kernels | None:
         crossing.restype = None
     else:
         hop = hop_jac = crossing = None
+    episode = getattr(lib, "hasta_episode", None)
+    if episode is not None:
+        episode.argtypes = [ctypes.POINTER(EpisodeArrays), _LONG] + [_PTR] * 16 + [_LONG]
+        episode.restype = None
     return Kernels(
         first_crossing=fc,
         square_integral=si,
@@ -136,6 +167,7 @@ def kernels() -> Kernels | None:
         hop=hop,
         hop_jacobian=hop_jac,
         phase_crossing=crossing,
+        episode=episode,
     )
 
 

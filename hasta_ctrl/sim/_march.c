@@ -728,6 +728,332 @@ void hasta_hop_jacobian(const HopArrays *h, long n, const long *idx, const doubl
                      dT_f + 4 * k, dT_s + 4 * k);
 }
 
+/* ---- The ground estimator's episode map (hasta_ctrl/process_model.py evaluate) ----
+ * Per row, from the state z0 (x_b, v_b, x_t, v_t) and the plate height r0 at t_a, the chain of
+ * the program's steps in order: each phase in the P/C form above (free: the leg's flight basis
+ * for its tendon state, flight_coords/flight_poly; contact: z_eq + Re V diag(e^{lam s}) V^-1
+ * (z0 - z_eq) on the row's ground), the compressions c = l - x_b + x_t at the samples ts in
+ * [cur, T) of each phase, each guard event by Newton from the given start (clipped to 5 ms a
+ * step, converged when a step is at most newton_tol), with the closest approach (Newton on the
+ * guard's rate) for a row whose guard does not cross (not when ranking), each known-time event
+ * at its time, and the plate r(s) = r0 e^{-kappa s} while free (robot physics), r = x_t in
+ * contact. The same formulas, checks and order as process_model._evaluate, per row instead
+ * of per batch (the NumPy path stays the reference: equal to rounding). Guards: start
+ * x_t - r (robot) or x_t, end F_g = -k_g x_t - d_g v_t, lift x_b - x_t - l, timer the
+ * touchdown plus delay. */
+enum { EP_START, EP_END, EP_LIFT, EP_TIMER, EP_RELEASE, EP_RETRACT, EP_LEG };
+typedef struct {
+    long n_steps, n_ts, n_edges, mf, n_grounds, robot, leg0, rank_only, iterations;
+    const long *kind, *edge, *leg, *slot; /* per step (kind, edge, new leg); per leg: contact slot */
+    const double *t_known, *mid, *ts;     /* per step; the samples */
+    double t_a, t_close, l, delay, max_offset, newton_tol;
+    /* flight, per leg and tendon state: T, Tinv (16), q_eq (2), a_cm; W (4 x mf), Vinv (mf x 2),
+     * lam (mf); the tendon changes q_eq only */
+    const double *fT, *fTinv, *fq_eq, *fa;
+    const double complex *fW, *fVinv, *flam;
+    /* contact, per slot and ground: lam (4), V (4 x 4) and room for Vinv (4 x 4) in one row
+     * of 36, and room for z_eq (2 tendon states x 4); per slot: the offsets b (2 x 4, NaN
+     * for a tendon state the physics has not) */
+    double complex *cbasis;
+    double *czeq;
+    const double *cb;
+} EpisodeArrays;
+
+/* The inverse of a complex 4 x 4 matrix (Gauss-Jordan, partial pivoting); NaN if singular. */
+static void ep_inverse4(const double complex *M, double complex *out) {
+    double complex a[4][8];
+    for (long r = 0; r < 4; ++r)
+        for (long q = 0; q < 8; ++q) a[r][q] = q < 4 ? M[4 * r + q] : (q - 4 == r ? 1.0 : 0.0);
+    for (long col = 0; col < 4; ++col) {
+        long piv = col;
+        for (long r = col + 1; r < 4; ++r)
+            if (cabs(a[r][col]) > cabs(a[piv][col])) piv = r;
+        if (!(cabs(a[piv][col]) > 0.0)) {
+            for (long q = 0; q < 16; ++q) out[q] = NAN;
+            return;
+        }
+        if (piv != col)
+            for (long q = 0; q < 8; ++q) {
+                double complex t = a[col][q];
+                a[col][q] = a[piv][q];
+                a[piv][q] = t;
+            }
+        double complex inv = 1.0 / a[col][col];
+        for (long q = 0; q < 8; ++q) a[col][q] = a[col][q] * inv;
+        for (long r = 0; r < 4; ++r) {
+            if (r == col) continue;
+            double complex f = a[r][col];
+            if (f == 0.0) continue;
+            for (long q = 0; q < 8; ++q) a[r][q] = a[r][q] - f * a[col][q];
+        }
+    }
+    for (long r = 0; r < 4; ++r)
+        for (long q = 0; q < 4; ++q) out[4 * r + q] = a[r][q + 4];
+}
+
+/* Each contact basis's V^-1 and equilibria z_eq = -A^-1 b = -Re V diag(1/lam) V^-1 b. */
+static void ep_contact_bases(const EpisodeArrays *p, long n_slots) {
+    for (long base = 0; base < n_slots * p->n_grounds; ++base) {
+        double complex *lk = p->cbasis + 36 * base, *V = lk + 4, *Vi = lk + 20;
+        const double *b = p->cb + 8 * (base / p->n_grounds);
+        ep_inverse4(V, Vi);
+        for (long t = 0; t < 2; ++t) {
+            double complex y[4];
+            for (long i = 0; i < 4; ++i) {
+                double complex acc = 0.0;
+                for (long j = 0; j < 4; ++j) acc = acc + Vi[4 * i + j] * b[4 * t + j];
+                y[i] = acc / lk[i];
+            }
+            for (long r = 0; r < 4; ++r) {
+                double complex acc = 0.0;
+                for (long i = 0; i < 4; ++i) acc = acc + V[4 * r + i] * y[i];
+                p->czeq[8 * base + 4 * t + r] = -creal(acc);
+            }
+        }
+    }
+}
+
+#define EPM 4 /* the modes' stride of an episode phase (a contact phase has 4) */
+
+static double ep_clip(double x) { return x < -5e-3 ? -5e-3 : (x > 5e-3 ? 5e-3 : x); }
+static double ep_safe(double x) {
+    return x < 0.0 ? (x < -1e-9 ? x : -1e-9) : (x > 1e-9 ? x : 1e-9);
+}
+
+/* The phase of a row: P (4 x 3), C (4 x EPM), lam (m); whether its basis is sound. */
+static int ep_phase(const EpisodeArrays *p, int contact, int tendon, long leg, long g,
+                    const double *z, double *P, double complex *C, double complex *lam,
+                    long *m) {
+    for (long q = 0; q < 12; ++q) P[q] = 0.0;
+    for (long q = 0; q < 4 * EPM; ++q) C[q] = 0.0;
+    if (contact) {
+        long s = p->slot[leg], base = s * p->n_grounds + g;
+        const double complex *lk = p->cbasis + 36 * base, *V = lk + 4, *Vi = lk + 20;
+        const double *ze = p->czeq + 8 * base + 4 * tendon;
+        int ok = 1;
+        double d[4];
+        for (long j = 0; j < 4; ++j) {
+            d[j] = z[j] - ze[j];
+            ok &= isfinite(ze[j]) != 0;
+        }
+        for (long i = 0; i < 4; ++i) {
+            double complex gamma = Vi[4 * i] * d[0];
+            for (long j = 1; j < 4; ++j) gamma = gamma + Vi[4 * i + j] * d[j];
+            for (long r = 0; r < 4; ++r) {
+                C[r * EPM + i] = V[4 * r + i] * gamma;
+                ok &= isfinite(creal(C[r * EPM + i])) && isfinite(cimag(C[r * EPM + i]));
+            }
+            lam[i] = lk[i];
+            ok &= creal(lk[i]) < 0.0;
+        }
+        for (long r = 0; r < 4; ++r) P[3 * r] = ze[r];
+        *m = 4;
+        return ok;
+    }
+    long mf = p->mf, b = 2 * leg + tendon;
+    const double *T = p->fT + 16 * leg, *Ti = p->fTinv + 16 * leg, *qe = p->fq_eq + 2 * b;
+    const double complex *W = p->fW + 4 * mf * leg, *Vi = p->fVinv + 2 * mf * leg;
+    double y[4];
+    flight_coords(T, z, y);
+    for (long i = 0; i < mf; ++i) {
+        double complex gamma = Vi[i * 2] * (y[2] - qe[0]) + Vi[i * 2 + 1] * (y[3] - qe[1]);
+        for (long r = 0; r < 4; ++r) C[r * EPM + i] = W[r * mf + i] * gamma;
+        lam[i] = p->flam[mf * leg + i];
+    }
+    flight_poly(Ti, y, qe, p->fa[leg], P);
+    for (long r = 0; r < 4; ++r) {
+        double complex modal = 0.0;
+        for (long i = 0; i < mf; ++i) modal = i ? modal + C[r * EPM + i] : C[r * EPM];
+        P[3 * r] = z[r] - creal(modal); /* reproduces z0 exactly at s = 0 */
+    }
+    *m = mf;
+    return 1;
+}
+
+/* z(s) and dz/ds of a phase */
+static void ep_state_rate(const double *P, const double complex *C, const double complex *lam,
+                          long m, double s, double *z, double *dz) {
+    double complex e[EPM];
+    for (long i = 0; i < m; ++i) e[i] = cexp(lam[i] * s);
+    for (long r = 0; r < 4; ++r) {
+        double v = 0.0, dv = 0.0;
+        for (long i = 0; i < m; ++i) {
+            double complex ce = cmul(C[r * EPM + i], e[i]);
+            v += creal(ce);
+            dv += creal(cmul(ce, lam[i]));
+        }
+        z[r] = P[3 * r] + s * (P[3 * r + 1] + s * P[3 * r + 2]) + v;
+        if (dz) dz[r] = P[3 * r + 1] + 2.0 * s * P[3 * r + 2] + dv;
+    }
+}
+
+/* The guard of kind and its rate at offset s (r0: the plate at the phase's start). */
+static void ep_guard(const EpisodeArrays *p, long kind, const double *P, const double complex *C,
+                     const double complex *lam, long m, double s, double r0, double k_g,
+                     double d_g, double kappa, double *g, double *gp) {
+    double z[4], dz[4];
+    ep_state_rate(P, C, lam, m, s, z, dz);
+    if (kind == EP_START) {
+        *g = z[2];
+        *gp = dz[2];
+        if (p->robot) {
+            double rr = r0 * exp(-kappa * s);
+            *g -= rr;
+            *gp += kappa * rr;
+        }
+    } else if (kind == EP_END) {
+        *g = -k_g * z[2] - d_g * z[3];
+        *gp = -k_g * dz[2] - d_g * dz[3];
+    } else {
+        *g = z[0] - z[2] - p->l;
+        *gp = dz[0] - dz[2];
+    }
+}
+
+/* Newton on a guard from s0 (see the section's comment); returns whether it is solved. */
+static int ep_newton(const EpisodeArrays *p, long kind, const double *P, const double complex *C,
+                     const double complex *lam, long m, double s0, double r0, double k_g,
+                     double d_g, double kappa, double *s_out) {
+    double s = s0, g, gp, step = NAN;
+    long iters = p->rank_only ? 5 : p->iterations;
+    for (long it = 0; it < iters; ++it) {
+        ep_guard(p, kind, P, C, lam, m, s, r0, k_g, d_g, kappa, &g, &gp);
+        step = ep_clip(g / ep_safe(gp));
+        s = s - step;
+        if (fabs(step) <= p->newton_tol) {
+            *s_out = s;
+            return 1;
+        }
+    }
+    *s_out = s;
+    if (p->rank_only) return 0;
+    double s2 = s0;
+    int near = 0;
+    for (long it = 0; it < p->iterations; ++it) {
+        double g1, gp1, g2, gp2;
+        ep_guard(p, kind, P, C, lam, m, s2, r0, k_g, d_g, kappa, &g1, &gp1);
+        ep_guard(p, kind, P, C, lam, m, s2 + 1e-6, r0, k_g, d_g, kappa, &g2, &gp2);
+        double st = ep_clip(gp1 / ep_safe((gp2 - gp1) / 1e-6));
+        s2 = s2 - st;
+        near = fabs(st) <= 1e-9;
+        if (near) break;
+    }
+    if (near) *s_out = s2;
+    return near;
+}
+
+/* The compressions at the samples in [cur, T) of a phase, into c (the row's). */
+static void ep_samples(const EpisodeArrays *p, const double *P, const double complex *C,
+                       const double complex *lam, long m, double cur, double T, double *c) {
+    const double *ts = p->ts;
+    long lo = 0, hi = p->n_ts;
+    while (lo < hi) { /* the first sample at or after cur */
+        long mid = (lo + hi) / 2;
+        if (ts[mid] < cur)
+            lo = mid + 1;
+        else
+            hi = mid;
+    }
+    double wc0 = P[6] - P[0], wc1 = P[7] - P[1], wc2 = P[8] - P[2];
+    double complex a[EPM];
+    for (long i = 0; i < m; ++i) a[i] = C[2 * EPM + i] - C[i];
+    /* e^{lam s} at the samples: exact at the first and every 16th, else advanced by the
+     * factor e^{lam h} of the samples' spacing h while it repeats (a uniform log) */
+    double complex e[EPM], f[EPM];
+    double h_f = NAN, s_prev = NAN;
+    for (long j = lo, k = 0; j < p->n_ts && ts[j] < T; ++j, ++k) {
+        double s = ts[j] - cur, h = s - s_prev, v = 0.0;
+        if (k % 16 == 0 || !(h == h_f)) {
+            for (long i = 0; i < m; ++i) e[i] = cexp(lam[i] * s);
+            if (k % 16 != 0) {
+                for (long i = 0; i < m; ++i) f[i] = cexp(lam[i] * h);
+                h_f = h;
+            }
+        } else {
+            for (long i = 0; i < m; ++i) e[i] = cmul(e[i], f[i]);
+        }
+        for (long i = 0; i < m; ++i) v += creal(cmul(a[i], e[i]));
+        c[j] = p->l + wc0 + s * (wc1 + s * wc2) + v;
+        s_prev = s;
+    }
+}
+
+void hasta_episode(const EpisodeArrays *p, long n, const double *z0, const double *r0,
+                   const double *k_g, const double *d_g, const double *kappa,
+                   const long *ground, const double *start, unsigned char *ok, double *c,
+                   double *ev, double *z_close, double *t_td, double *t_end, double *T_steps,
+                   unsigned char *good_steps, unsigned char *ok_steps, long n_slots) {
+    double P[12], z[4];
+    double complex C[4 * EPM], lam[EPM];
+    ep_contact_bases(p, n_slots);
+    for (long k = 0; k < n; ++k) {
+        long g = ground[k], leg = p->leg0, m = 0;
+        int contact = 0, tendon = 0, td_set = 0, row_ok = ok[k];
+        double cur = p->t_a, r = r0[k], kg = k_g[k], dg = d_g[k], kap = kappa[k];
+        double *ck = c + k * p->n_ts;
+        for (long j = 0; j < 4; ++j) z[j] = z0[4 * k + j];
+        t_td[k] = t_end[k] = NAN;
+        for (long i = 0; i <= p->n_steps; ++i) {
+            int last = i == p->n_steps;
+            int sound = ep_phase(p, contact, tendon, leg, g, z, P, C, lam, &m);
+            long kind = last ? -1 : p->kind[i];
+            double T;
+            if (contact && !last) row_ok &= sound;
+            if (last) {
+                T = p->t_close;
+            } else if (kind == EP_TIMER) {
+                T = t_td[k] + p->delay;
+            } else if (kind <= EP_LIFT) {
+                double s0 = start[k * p->n_steps + i] - cur, s;
+                if (s0 < 0.0) s0 = 0.0; /* as np.maximum(., 0): NaN stays NaN */
+                int good = ep_newton(p, kind, P, C, lam, m, s0, r, kg, dg, kap, &s);
+                T = cur + s;
+                row_ok &= good && fabs(T - p->mid[i]) < p->max_offset;
+                good_steps[k * p->n_steps + i] = (unsigned char)good;
+            } else {
+                T = p->t_known[i];
+            }
+            ep_samples(p, P, C, lam, m, cur, T, ck);
+            double s = T - cur;
+            ep_state_rate(P, C, lam, m, s, z, NULL);
+            if (contact)
+                r = z[2];
+            else if (p->robot)
+                r = r * exp(-kap * s);
+            cur = T;
+            if (last) break;
+            T_steps[k * p->n_steps + i] = T;
+            ok_steps[k * p->n_steps + i] = (unsigned char)row_ok;
+            if (p->edge[i] >= 0) ev[k * p->n_edges + p->edge[i]] = T;
+            if (kind == EP_START) {
+                contact = 1;
+                if (!td_set) {
+                    t_td[k] = T;
+                    td_set = 1;
+                }
+                if (!p->robot) tendon = 1;
+            } else if (kind == EP_END || kind == EP_LIFT || kind == EP_TIMER) {
+                contact = 0;
+                t_end[k] = T;
+                if (!p->robot) tendon = 0;
+            } else if (kind == EP_RELEASE) {
+                tendon = 1;
+            } else if (kind == EP_RETRACT) {
+                tendon = 0;
+            } else if (kind == EP_LEG) {
+                leg = p->leg[i];
+            }
+        }
+        for (long j = 0; j < 4; ++j) z_close[5 * k + j] = z[j];
+        z_close[5 * k + 4] = r;
+        int fin = 1;
+        for (long j = 0; j < p->n_ts; ++j) fin &= isfinite(ck[j]) != 0;
+        for (long j = 0; j < 5; ++j) fin &= isfinite(z_close[5 * k + j]) != 0;
+        for (long j = 0; j < p->n_edges; ++j) fin &= isfinite(ev[k * p->n_edges + j]) != 0;
+        ok[k] = (unsigned char)(row_ok && fin);
+    }
+}
+
 static struct PyModuleDef march_module = {PyModuleDef_HEAD_INIT, "_march",
                                           "Compiled event search (loaded with ctypes).", -1, NULL};
 
