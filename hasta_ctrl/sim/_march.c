@@ -958,12 +958,14 @@ static void ep_samples(const EpisodeArrays *p, const double *P, const double com
     double complex a[EPM];
     for (long i = 0; i < m; ++i) a[i] = C[2 * EPM + i] - C[i];
     /* e^{lam s} at the samples: exact at the first and every 16th, else advanced by the
-     * factor e^{lam h} of the samples' spacing h while it repeats (a uniform log) */
+     * factor e^{lam h} of the samples' spacing h while it repeats to 1e-15 s (a uniform log:
+     * decimal sample times differ from a uniform grid by rounding, ~1e-17 s; |lam| 1e-15 and
+     * at most 15 steps keep the error near 1e-12 of the mode's amplitude) */
     double complex e[EPM], f[EPM];
     double h_f = NAN, s_prev = NAN;
     for (long j = lo, k = 0; j < p->n_ts && ts[j] < T; ++j, ++k) {
         double s = ts[j] - cur, h = s - s_prev, v = 0.0;
-        if (k % 16 == 0 || !(h == h_f)) {
+        if (k % 16 == 0 || !(fabs(h - h_f) <= 1e-15)) {
             for (long i = 0; i < m; ++i) e[i] = cexp(lam[i] * s);
             if (k % 16 != 0) {
                 for (long i = 0; i < m; ++i) f[i] = cexp(lam[i] * h);
