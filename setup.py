@@ -1,8 +1,10 @@
-"""Build the optional compiled event search (hasta_ctrl/sim/_march.c).
+"""Build the optional compiled extensions: the event search (hasta_ctrl/sim/_march.c) and the
+``hasta_ipc`` hub's relay loop (firmware_bridge/sim/_hubrelay.c).
 
-Everything else is configured in pyproject.toml. Without a C compiler the build of this one
-extension is skipped with a warning and hasta-ctrl uses the NumPy implementation of the same
-algorithm (hasta_ctrl.sim.events), which gives the same results, only slower.
+Everything else is configured in pyproject.toml. Without a C compiler the build of an
+extension is skipped with a warning and hasta-ctrl uses the Python implementation of the same
+algorithm (hasta_ctrl.sim.events; the hub's Python relay thread), which gives the same results,
+only slower.
 """
 
 from setuptools import Extension, setup
@@ -20,7 +22,7 @@ class OptionalBuildExt(build_ext):
         try:
             super().build_extension(ext)
         except Exception as exc:  # noqa: BLE001
-            print(f"WARNING: {ext.name} not built ({exc}); using the NumPy version")
+            print(f"WARNING: {ext.name} not built ({exc}); using the Python version")
 
 
 setup(
@@ -35,7 +37,12 @@ setup(
                 "-fcx-fortran-rules",
                 "-fno-math-errno",
             ],
-        )
+        ),
+        Extension(
+            "firmware_bridge.sim._hubrelay",
+            ["firmware_bridge/sim/_hubrelay.c"],
+            extra_compile_args=["-O2", "-std=gnu99"],
+        ),
     ],
     cmdclass={"build_ext": OptionalBuildExt},
 )

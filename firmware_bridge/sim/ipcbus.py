@@ -15,17 +15,29 @@ the hub's filtering changes no result, only the work: the simulated robot no lon
 the echo of each of its ~1400 frames a second, the moteus transport's bus only for moteus
 replies). A client that sends no control packet gets everything, echoes marked.
 
+The relay: by default a thread of the hub's own. Where the optional C extension
+``firmware_bridge/sim/_hubrelay.c`` is built (``setup.py``, next to ``hasta_ctrl/sim/_march.c``),
+that thread runs the relay loop in C, called through ctypes, which releases the interpreter lock:
+the relay then never waits for the other Python threads of its process (the simulated robot's
+loop) and they never wait for it. Without the extension, or with ``native=False`` or the
+environment variable ``HASTA_PYTHON_HUB=1``, the thread relays in Python (the same rules,
+``_serve``/``_relay``; the reference the C relay is tested against). With ``thread=False`` the
+owner relays by calling :meth:`IpcHub.pump`.
+
 Registered with python-can as ``hasta_ipc`` (entry point ``can.interface``).
 """
 
 from __future__ import annotations
 
+import ctypes
+import importlib.util
 import os
 import select
 import socket
 import struct
 import threading
 import time
+from functools import cache
 
 from can import BusABC, CanOperationError, Message
 
@@ -69,8 +81,11 @@ def _control_packet(receive_own: bool, filters) -> bytes:
 
 
 def _parse_control(packet: bytes):
-    """``(receive_own, filters)``: filters ``(can_id, can_mask, extended or -1)`` or None."""
+    """``(receive_own, filters)``: filters ``(can_id, can_mask, extended or -1)`` or None;
+    None for a packet shorter than its rows (ignored)."""
     _, n, own, _ = _HEAD.unpack_from(packet)
+    if n > _MAX_FILTERS or len(packet) < _HEAD.size + n * _FILTER.size:
+        return None
     rows = [_FILTER.unpack_from(packet, _HEAD.size + i * _FILTER.size) for i in range(n)]
     return bool(own), (tuple(rows) or None)
 
@@ -88,14 +103,49 @@ def _wants(filters, aid: int, flags: int) -> bool:
     return False
 
 
+class _HubStats(ctypes.Structure):
+    """What the C relay counts (``HubStats`` in _hubrelay.c)."""
+
+    _fields_ = [(name, ctypes.c_long) for name in ("packets", "dropped", "accepted", "clients")]
+
+
+@cache
+def native_relay():
+    """The C relay loop (``hasta_hub_relay_run`` of ``_hubrelay.c``) as a ctypes function, or
+    None when the extension is not built or ``HASTA_PYTHON_HUB`` is set."""
+    if os.environ.get("HASTA_PYTHON_HUB"):
+        return None
+    spec = importlib.util.find_spec("firmware_bridge.sim._hubrelay")
+    if spec is None or not spec.origin:
+        return None
+    try:
+        fn = ctypes.CDLL(spec.origin).hasta_hub_relay_run
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(_HubStats)]
+    fn.restype = ctypes.c_int
+    return fn
+
+
 class IpcHub:
     """The bus itself: relays every packet to every client (see the module docstring).
 
-    By default a thread of its own relays; with ``thread=False`` the owner relays by calling
-    :meth:`pump` (the simulated robot's real-time loop does, so that no second thread of its
-    process has to win the interpreter for every frame)."""
+    By default a thread of its own relays: in C where the extension is built (``native=None``;
+    ``True`` requires it, ``False`` is the Python relay), ``rt_priority`` > 0 putting the C
+    relay's thread at ``SCHED_FIFO`` with that priority where permitted. With ``thread=False``
+    the owner relays by calling :meth:`pump` (in Python). :attr:`native` says whether the C
+    relay runs; :attr:`error` is an ``OSError`` if it stopped on one."""
 
-    def __init__(self, path: str, *, thread: bool = True):
+    def __init__(
+        self, path: str, *, thread: bool = True, native: bool | None = None, rt_priority: int = 0
+    ):
+        relay = native_relay() if thread and native is not False else None
+        if native and relay is None:
+            raise RuntimeError(
+                "the native hub relay is not built (firmware_bridge/sim/_hubrelay.c)"
+                if thread
+                else "a native hub relay needs thread=True"
+            )
         self.path = path
         if os.path.exists(path):
             os.unlink(path)
@@ -105,12 +155,38 @@ class IpcHub:
         self._clients: list[socket.socket] = []
         self._wants: dict[socket.socket, tuple] = {}  # (receive_own, filters) per client
         self._stop = False
-        self.dropped = 0
+        self._closed = False
+        self._dropped = 0
         self._wake_r, self._wake_w = os.pipe()
         self._thread = None
-        if thread:
+        self.native = relay is not None
+        self.error: OSError | None = None
+        self._stats = _HubStats()
+        if relay is not None:
+            args = (relay, int(rt_priority))
+            self._thread = threading.Thread(
+                target=self._run_native, args=args, name="ipc-hub-native", daemon=True
+            )
+            self._thread.start()
+        elif thread:
             self._thread = threading.Thread(target=self._run, name="ipc-hub", daemon=True)
             self._thread.start()
+
+    @property
+    def dropped(self) -> int:
+        """Frames a client did not take (its socket's buffer full: an rx overflow)."""
+        return self._dropped + self._stats.dropped
+
+    @property
+    def clients(self) -> int:
+        """The clients connected now (as far as the relay has seen)."""
+        return self._stats.clients if self.native else len(self._clients)
+
+    def _run_native(self, relay, rt_priority: int) -> None:
+        # the interpreter lock is released for the whole call (ctypes.CDLL)
+        rc = relay(self._server.fileno(), self._wake_r, rt_priority, ctypes.byref(self._stats))
+        if rc < 0:
+            self.error = OSError(-rc, f"hasta_ipc hub relay: {os.strerror(-rc)}")
 
     def _run(self) -> None:
         while not self._stop:
@@ -123,6 +199,8 @@ class IpcHub:
         """Relay what the clients have sent, waiting at most ``timeout_s`` for the first
         packet (``thread=False``), or until one of the file descriptors ``wake`` is readable;
         the number of packets taken."""
+        if self._thread is not None:
+            raise RuntimeError("this hub relays in its own thread; pump is for thread=False")
         if self._stop:
             return 0
         ready, _, _ = select.select([self._server, *self._clients, *wake], [], [], timeout_s)
@@ -153,8 +231,12 @@ class IpcHub:
         return n
 
     def _relay(self, s, packet: bytes) -> None:
+        if len(packet) < 14:  # shorter than a head: ignored
+            return
         if packet[13] == _CONTROL:
-            self._wants[s] = _parse_control(packet)
+            wants = _parse_control(packet)
+            if wants is not None:
+                self._wants[s] = wants
             return
         _, aid, flags, _ = _HEAD.unpack_from(packet)
         for c in self._clients:
@@ -165,13 +247,19 @@ class IpcHub:
             try:  # a client that does not read loses frames (an rx overflow)
                 c.send(data, socket.MSG_DONTWAIT)
             except OSError:
-                self.dropped += 1
+                self._dropped += 1
 
     def close(self) -> None:
+        """Stop relaying (the thread joined), disconnect the clients, remove the socket; once."""
+        if self._closed:
+            return
+        self._closed = True
         self._stop = True
         os.write(self._wake_w, b"x")
         if self._thread is not None:
             self._thread.join(2.0)
+            if self.native and self._thread.is_alive():  # never: its fds stay open for it
+                return
         for c in self._clients:
             c.close()
         self._clients = []

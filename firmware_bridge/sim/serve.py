@@ -5,9 +5,11 @@
         [--ground 4420,35.2] [--switch-to KG,DG --at-hop N] [--seed 0] [--noise 3e-4]
         [--ideal] [--truth truth.json] [--rt-priority 50]
 
-It starts the bus hub at ``--socket``, the simulated robot (by default the exact plant with the
-robot physics, ``firmware_bridge.sim.plant_physics``; ``--physics playback`` plays back a
-recorded run of the paper physics instead, whose motion does not answer the tendon), prints
+It starts the bus hub at ``--socket`` (relayed by the C relay's thread where
+``firmware_bridge/sim/_hubrelay.c`` is built, else by the robot's loop), the simulated robot
+(by default the exact plant with the robot physics, ``firmware_bridge.sim.plant_physics``;
+``--physics playback`` plays back a recorded run of the paper physics instead, whose motion
+does not answer the tendon), prints
 ``READY`` and runs until ``--seconds`` have passed or it gets SIGTERM/SIGINT; then, with
 ``--truth``, writes what the plant knew (touchdowns, hops and their apexes, events, ground
 changes: :class:`~firmware_bridge.sim.plant_physics.PlantTruth`) as JSON. A controller in
@@ -45,7 +47,7 @@ def _pair(text: str) -> tuple[float, float]:
 
 def main(argv=None) -> int:
     from firmware_bridge.clock import collector_paused, realtime_scheduling
-    from firmware_bridge.sim.ipcbus import IpcHub
+    from firmware_bridge.sim.ipcbus import IpcHub, native_relay
     from firmware_bridge.sim.physics import TrajectoryPhysics
     from firmware_bridge.sim.plant_physics import GroundSwitch, PlantPhysics
     from firmware_bridge.sim.robot import ProcessPhysics, RobotConfig, SimRobot
@@ -118,7 +120,11 @@ def main(argv=None) -> int:
             switches=switches,
             rt_priority=physics_rt,
         )
-    hub = IpcHub(args.socket, thread=False)  # relayed by the robot's loop (SimRobot.start)
+    # the bus hub: relayed in C from a thread of its own, which holds no interpreter lock (at
+    # a real-time priority one above the robot's: it stands for the bus); without the
+    # extension, from the robot's loop (SimRobot.start(pump=...))
+    hub_rt = min(args.rt_priority + 1, 99) if args.rt_priority else 0
+    hub = IpcHub(args.socket, thread=native_relay() is not None, rt_priority=hub_rt)
     robot = SimRobot(physics, args.socket, config=cfg, interface="hasta_ipc")
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -131,7 +137,7 @@ def main(argv=None) -> int:
     # the robot's thread inherits the scheduling; this one keeps it while the robot runs, so
     # that it never holds the interpreter lock at a lower priority than the robot's thread
     with collector_paused(), realtime_scheduling(args.rt_priority):
-        robot.start(pump=hub.pump)
+        robot.start(pump=None if hub.native else hub.pump)
         print("READY", flush=True)
         _wait(done, args.seconds, parent=os.getppid() if args.exit_with_parent else None)
         robot.close()
