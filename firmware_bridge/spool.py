@@ -69,5 +69,11 @@ class SpoolModel:
         return self.k_t_n_per_m * max(0.0, self.wound_m(theta_rev) - leg_compression_m)
 
     def load_torque_nm(self, theta_rev: float, leg_compression_m: float) -> float:
-        """Torque the tendon puts on the motor shaft, ``r(u) T`` [N m] (unwinding direction)."""
-        return self.radius_m(theta_rev) * self.tension_n(theta_rev, leg_compression_m)
+        """Torque the tendon puts on the motor shaft, ``r(u) T`` [N m] (unwinding direction).
+
+        :meth:`radius_m` times :meth:`tension_n`, written out in one call (the moteus
+        emulation asks for it every 100 us substep): the same operations, the same numbers."""
+        u = max(0.0, theta_rev - self.theta_taut_rev)
+        r0, growth = self.r0_m, self.growth_m_per_rev
+        wound = 2.0 * math.pi * (r0 * u + 0.5 * growth * u * u)
+        return (r0 + growth * u) * (self.k_t_n_per_m * max(0.0, wound - leg_compression_m))

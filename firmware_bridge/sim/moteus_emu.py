@@ -36,7 +36,10 @@ Behaviour follows the moteus firmware (``fw/bldc_servo_control.h``) and its refe
 The motor and spool: ``J_rev w' = torque - load(theta) - b w`` (``J_rev = 2 pi J`` in N m s^2 per
 revolution), integrated with semi-implicit Euler in ``substep_s`` steps (100 us; skipped
 while nothing moves), where the load is the tendon's pull on the spool
-(``firmware_bridge.spool``) given by the robot.
+(``firmware_bridge.spool``) given by the robot. While the controller is in position mode the
+substeps run in one loop over local variables (:meth:`MoteusEmulator._run_position`), with the
+same floating-point operations in the same order as ``_step`` (the results are identical to the
+last bit, tested); the mode changes (the watchdog running out, enabling) take ``_step``.
 """
 
 from __future__ import annotations
@@ -106,6 +109,13 @@ class MoteusEmulator:
     unwinds); the robot sets it from the physics. Times are the robot's simulated seconds.
     """
 
+    #: the cheaper paths, which give the same results: position mode's substeps in one loop
+    #: (:meth:`_run_position`), the parse of a frame seen before taken from a memo
+    #: (:meth:`_parse`), a query's reply layout worked out once (:meth:`_reply_plan`);
+    #: False: the plain code (the reference; benchmarks/robot_tick.py times both)
+    _fast = True
+    _MEMO_MAX = 64  # frames whose parse is kept (the controller repeats two or three)
+
     def __init__(
         self,
         can_id: int = 1,
@@ -135,6 +145,8 @@ class MoteusEmulator:
         self.command_target = math.nan  # the position of the last position command
         self.commands = 0
         self._ms0 = t
+        self._parsed: dict[bytes, object] = {}
+        self._plans: dict[tuple, tuple] = {}
 
     # ------------------------------------------------------------------------- frames
     def handle(self, arbitration_id: int, data: bytes) -> MoteusReply | None:
@@ -149,7 +161,7 @@ class MoteusEmulator:
         prefix = (arbitration_id >> 16) & 0x1FFF
         reply_required = bool(arbitration_id & 0x8000)
         try:
-            parsed = parse_registers(bytes(data))
+            parsed = self._parse(bytes(data), parse_registers)
         except Exception:  # a frame moteus itself cannot parse: no action, no reply
             return None
         write_errors = []
@@ -169,6 +181,19 @@ class MoteusEmulator:
             raise ValueError("a reply longer than 64 bytes was asked for")
         payload += b"\x50" * (_round_up_dlc(len(payload)) - len(payload))
         return MoteusReply((prefix << 16) | (self.can_id << 8) | source, payload)
+
+    def _parse(self, data: bytes, parse_registers):
+        """``parse_registers(data)``, from the memo for a frame seen before (the parse is a
+        function of the bytes alone, and nothing here changes what it returns)."""
+        if not self._fast:
+            return parse_registers(data)
+        parsed = self._parsed.get(data)
+        if parsed is None:
+            parsed = parse_registers(data)  # raises for a frame it cannot parse: not kept
+            if len(self._parsed) >= self._MEMO_MAX:
+                self._parsed.clear()
+            self._parsed[data] = parsed
+        return parsed
 
     def _command(self, command: dict, Register) -> list[int]:
         mode = command.get(Register.MODE)
@@ -256,8 +281,49 @@ class MoteusEmulator:
             Register.MILLISECOND_COUNTER: int((self.t - self._ms0) * 1000.0) & 0x7FFFFFFF,
         }
 
+    def _reply_plan(self, query, mp, Register) -> tuple:
+        """What a reply to ``query`` writes, worked out once per query: the registers this
+        emulator lacks, the first register of the run and the resolutions for the
+        ``WriteCombiner``, and per register of the run its resolution and writer method."""
+        key = tuple(query)
+        plan = self._plans.get(key)
+        if plan is None:
+            have = self._values(Register)
+            missing = tuple(int(reg) for reg, _ in query if reg not in have)
+            wanted = {int(reg): res for reg, res in query if reg in have}
+            lo = min(wanted) if wanted else 0
+            rows, resolutions = (), ()
+            if wanted:
+                hi = max(wanted)
+                resolutions = tuple(wanted.get(r, mp.IGNORE) for r in range(lo, hi + 1))
+                rows = tuple(
+                    (Register(r), wanted[r], f"write_{_KIND.get(Register(r).name) or 'int'}")
+                    if r in wanted
+                    else (None, mp.IGNORE, None)  # never written (the combiner skips it)
+                    for r in range(lo, hi + 1)
+                )
+            if len(self._plans) >= self._MEMO_MAX:
+                self._plans.clear()
+            self._plans[key] = plan = (missing, lo, resolutions, rows)
+        return plan
+
     def _write_response(self, writer, query, mp, Register) -> None:
         if not query:
+            return
+        if self._fast:
+            missing, lo, resolutions, rows = self._reply_plan(query, mp, Register)
+            for reg in missing:
+                writer.write_int8(mp.READ_ERROR)
+                writer.write_varuint(reg)
+                writer.write_varuint(1)
+            if not rows:
+                return
+            values = self._values(Register)
+            combiner = mp.WriteCombiner(writer, 0x20, lo, list(resolutions))
+            for reg, res, method in rows:
+                if combiner.maybe_write():
+                    value = values[reg]
+                    getattr(writer, method)(int(value) if method == "write_int" else value, res)
             return
         values = self._values(Register)
         wanted = {}
@@ -294,8 +360,83 @@ class MoteusEmulator:
             if self._idle():
                 self._skip_to(t_end)
                 continue
+            if self._fast and self.mode == POSITION and self._run_position(t_end):
+                continue
             self._step(min(h_max, t_end - self.t))
         self.t = t_end
+
+    def _run_position(self, t_end: float) -> bool:
+        """``_step`` in position mode, repeated up to ``t_end`` in one loop over locals: the
+        same operations in the same order (so the same numbers). It stops before a substep
+        whose watchdog would run out (``_step`` then latches the timeout); whether it took
+        at least one substep."""
+        cfg = self.config
+        c = self._cmd
+        h_max = cfg.substep_s
+        t_stop = t_end - 1e-12
+        kp_s = c["kp_scale"]
+        kd_s = min(c["kd_scale"], kp_s)
+        kp = cfg.kp_nm_per_rev * kp_s
+        kd = cfg.kd_nm_s_per_rev * kd_s
+        ff = c["feedforward"]
+        tmax = c["max_torque"]
+        tmax = cfg.max_torque_nm if math.isnan(tmax) else min(abs(tmax), cfg.max_torque_nm)
+        j_rev = 2.0 * math.pi * cfg.inertia_kg_m2
+        visc = cfg.viscous_nm_s_per_rev
+        load = self.load_torque
+        limited = c["limited"]
+        vlim = alim = target = 0.0
+        if limited:
+            vlim, alim = c["velocity_limit"], c["accel_limit"]
+            vlim = vlim if math.isfinite(vlim) and vlim >= 0 else math.inf
+            alim = alim if math.isfinite(alim) and alim > 0 else math.inf
+            target = self._target
+        isnan, copysign, sqrt = math.isnan, math.copysign, math.sqrt
+        t, timer = self.t, self._timer
+        pos, vel = self.position, self.velocity
+        cp, cv = self.control_position, self.control_velocity
+        torque, fault = self.torque, self.fault
+        steps = 0
+        while t < t_stop:
+            h = min(h_max, t_end - t)
+            left = timer
+            if not isnan(left) and left > 0.0:
+                left = max(0.0, left - h)
+            if not isnan(left) and left <= 0.0:
+                break  # this substep latches the timeout: _step's
+            timer = left
+            fault = 0
+            if not limited:
+                cp += cv * h
+            else:  # _trajectory
+                dist = target - cp
+                v = cv
+                if not (dist == 0.0 and v == 0.0):
+                    v_des = copysign(min(vlim, sqrt(2.0 * alim * abs(dist))), dist)
+                    dv_max = alim * h
+                    v += max(-dv_max, min(dv_max, v_des - v))
+                    step = v * h
+                    if abs(step) >= abs(dist) and step * dist >= 0.0:
+                        cp = target
+                        cv = 0.0
+                    else:
+                        cp += step
+                        cv = v
+            raw = kp * (cp - pos) + kd * (cv - vel) + ff
+            torque = max(-tmax, min(tmax, raw))
+            if torque != raw:
+                fault = LIMIT_MAX_TORQUE
+            accel = (torque - load(pos) - visc * vel) / j_rev
+            vel += accel * h
+            pos += vel * h
+            t += h
+            steps += 1
+        if steps:
+            self.t, self._timer = t, timer
+            self.position, self.velocity = pos, vel
+            self.control_position, self.control_velocity = cp, cv
+            self.torque, self.fault = torque, fault
+        return steps > 0
 
     def _idle(self) -> bool:
         """No torque, at rest, no load: nothing moves until the next mode change."""
