@@ -367,9 +367,10 @@ class MoteusEmulator:
 
     def _run_position(self, t_end: float) -> bool:
         """``_step`` in position mode, repeated up to ``t_end`` in one loop over locals: the
-        same operations in the same order (so the same numbers). It stops before a substep
-        whose watchdog would run out (``_step`` then latches the timeout); whether it took
-        at least one substep."""
+        same operations in the same order (so the same numbers; ``min(a, b)`` written as
+        ``b if b < a else a`` and ``max(a, b)`` as ``b if b > a else a``, which is what the
+        builtins return, NaN included). It stops before a substep whose watchdog would run
+        out (``_step`` then latches the timeout); whether it took at least one substep."""
         cfg = self.config
         c = self._cmd
         h_max = cfg.substep_s
@@ -385,24 +386,30 @@ class MoteusEmulator:
         visc = cfg.viscous_nm_s_per_rev
         load = self.load_torque
         limited = c["limited"]
-        vlim = alim = target = 0.0
+        ntmax = -tmax
+        vlim = alim = two_a = target = 0.0
         if limited:
             vlim, alim = c["velocity_limit"], c["accel_limit"]
             vlim = vlim if math.isfinite(vlim) and vlim >= 0 else math.inf
             alim = alim if math.isfinite(alim) and alim > 0 else math.inf
+            two_a = 2.0 * alim
             target = self._target
-        isnan, copysign, sqrt = math.isnan, math.copysign, math.sqrt
+        copysign, sqrt = math.copysign, math.sqrt
         t, timer = self.t, self._timer
         pos, vel = self.position, self.velocity
         cp, cv = self.control_position, self.control_velocity
         torque, fault = self.torque, self.fault
         steps = 0
         while t < t_stop:
-            h = min(h_max, t_end - t)
+            h = t_end - t
+            if not h < h_max:
+                h = h_max
             left = timer
-            if not isnan(left) and left > 0.0:
-                left = max(0.0, left - h)
-            if not isnan(left) and left <= 0.0:
+            if left == left and left > 0.0:  # not NaN (no watchdog), not run out
+                left -= h
+                if not left > 0.0:
+                    left = 0.0
+            if left == left and left <= 0.0:
                 break  # this substep latches the timeout: _step's
             timer = left
             fault = 0
@@ -412,9 +419,15 @@ class MoteusEmulator:
                 dist = target - cp
                 v = cv
                 if not (dist == 0.0 and v == 0.0):
-                    v_des = copysign(min(vlim, sqrt(2.0 * alim * abs(dist))), dist)
+                    speed = sqrt(two_a * abs(dist))
+                    v_des = copysign(speed if speed < vlim else vlim, dist)
                     dv_max = alim * h
-                    v += max(-dv_max, min(dv_max, v_des - v))
+                    dv = v_des - v
+                    if not dv < dv_max:
+                        dv = dv_max
+                    if not dv > -dv_max:
+                        dv = -dv_max
+                    v += dv
                     step = v * h
                     if abs(step) >= abs(dist) and step * dist >= 0.0:
                         cp = target
@@ -423,7 +436,9 @@ class MoteusEmulator:
                         cp += step
                         cv = v
             raw = kp * (cp - pos) + kd * (cv - vel) + ff
-            torque = max(-tmax, min(tmax, raw))
+            torque = raw if raw < tmax else tmax
+            if not torque > ntmax:
+                torque = ntmax
             if torque != raw:
                 fault = LIMIT_MAX_TORQUE
             accel = (torque - load(pos) - visc * vel) / j_rev

@@ -388,6 +388,7 @@ class SimRobot:
         )
         self.arduino = SimArduino(self.protocol, k_l0=cfg.k_l0, t0=self.t, config=cfg.arduino)
         self.esp32 = SimEsp32(self.protocol, t0=self.t)
+        self._spool_load = cfg.spool.load_torque_nm  # asked for every moteus substep
         self.moteus = MoteusEmulator(
             cfg.moteus_id, cfg.moteus, t=self.t, load_torque=self._load_torque
         )
@@ -417,7 +418,7 @@ class SimRobot:
 
     # ---------------------------------------------------------------------- the tendon
     def _load_torque(self, theta_rev: float) -> float:
-        return self.config.spool.load_torque_nm(theta_rev, self._state.leg_compression_m)
+        return self._spool_load(theta_rev, self._state.leg_compression_m)
 
     def _couple_tendon(self) -> None:
         """Tell the physics what the tendon motor does now (see the module docstring)."""
