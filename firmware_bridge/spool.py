@@ -72,8 +72,13 @@ class SpoolModel:
         """Torque the tendon puts on the motor shaft, ``r(u) T`` [N m] (unwinding direction).
 
         :meth:`radius_m` times :meth:`tension_n`, written out in one call (the moteus
-        emulation asks for it every 100 us substep): the same operations, the same numbers."""
-        u = max(0.0, theta_rev - self.theta_taut_rev)
+        emulation asks for it every 100 us substep): the same operations, the same numbers
+        (``max(0.0, x)`` as ``x if x > 0.0 else 0.0``, what the builtin returns)."""
+        u = theta_rev - self.theta_taut_rev
+        if not u > 0.0:
+            u = 0.0
         r0, growth = self.r0_m, self.growth_m_per_rev
-        wound = 2.0 * math.pi * (r0 * u + 0.5 * growth * u * u)
-        return (r0 + growth * u) * (self.k_t_n_per_m * max(0.0, wound - leg_compression_m))
+        stretch = 2.0 * math.pi * (r0 * u + 0.5 * growth * u * u) - leg_compression_m
+        if not stretch > 0.0:
+            stretch = 0.0
+        return (r0 + growth * u) * (self.k_t_n_per_m * stretch)
