@@ -204,9 +204,11 @@ def test_close_ends_the_relay_and_disconnects_its_clients(hub_of, native):
 
 
 @needs_native
-def test_pump_is_for_a_hub_without_a_thread(hub_of):
+def test_pump_is_for_a_hub_without_a_thread(hub_of, tmp_path):
     with pytest.raises(RuntimeError, match="own thread"):
         hub_of(True).pump(0.0)
+    with pytest.raises(ValueError, match="needs thread=True"):
+        IpcHub(str(tmp_path / "x.sock"), thread=False, native=True)
 
 
 @needs_native

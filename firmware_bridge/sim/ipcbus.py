@@ -139,12 +139,12 @@ class IpcHub:
     def __init__(
         self, path: str, *, thread: bool = True, native: bool | None = None, rt_priority: int = 0
     ):
+        if native and not thread:
+            raise ValueError("native=True needs thread=True (the C relay runs in a thread)")
         relay = native_relay() if thread and native is not False else None
         if native and relay is None:
             raise RuntimeError(
                 "the native hub relay is not built (firmware_bridge/sim/_hubrelay.c)"
-                if thread
-                else "a native hub relay needs thread=True"
             )
         self.path = path
         if os.path.exists(path):
