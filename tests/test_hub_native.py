@@ -15,7 +15,9 @@ import pytest
 
 from firmware_bridge.sim.ipcbus import _HEAD, IpcHub, _pack, native_relay
 
-needs_native = pytest.mark.skipif(native_relay() is None, reason="_hubrelay.c not built")
+needs_native = pytest.mark.skipif(
+    native_relay() is None, reason="_hubrelay.c not built, or HASTA_PYTHON_HUB set"
+)
 MOTEUS_REPLY = 0x0100  # (moteus 1 << 8) | source 0, extended
 
 
