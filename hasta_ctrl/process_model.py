@@ -806,6 +806,10 @@ def compiled_episode_map() -> bool:
     return k is not None and k.episode is not None
 
 
+#: Batches of more rows than this (grids of starting points) find their distinct grounds by
+#: sorting; smaller ones (Jacobians) take each row off the first row's ground as its own.
+_FEW_ROWS = 16
+
 _KINDS = {"start": 0, "end": 1, "lift": 2, "timer": 3, "release": 4, "retract": 5, "leg": 6}
 
 
@@ -894,7 +898,10 @@ def _evaluate_compiled(kernel, prog: EpisodeProgram, W: np.ndarray, rank_only: b
         inp[4] = W[:, 4] * np.exp(-inp[7] * (prog.t_a - prog.t_plate))
     else:
         inp[4] = 0.0
-    rows, pick = _ground_rows(lk, ld)
+    if n > _FEW_ROWS:  # a grid of starting points: every distinct ground once
+        _, pick, rows = np.unique(lk + 1j * ld, return_index=True, return_inverse=True)
+    else:  # a Jacobian's batch: the first row's ground and one per moved row
+        rows, pick = _ground_rows(lk, ld)
     g = len(pick)
     nslot = len(cp.contact)
     # per slot and ground: lam (4), V (16), then V^-1 (16, filled in C); z_eq (filled in C)
