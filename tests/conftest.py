@@ -1,4 +1,4 @@
-"""Shared reference problems for the simulator tests."""
+"""Shared reference problems for the simulator tests, and small helpers shared by tests."""
 
 import numpy as np
 import pytest
@@ -37,3 +37,13 @@ def strict_numpy():
     old = np.seterr(all="raise")
     yield
     np.seterr(**old)
+
+
+def moteus_arbitration_id(cmd) -> int:
+    """The arbitration id moteus' transport puts on a command (its documented layout)."""
+    return (
+        cmd.destination
+        | (0x8000 if cmd.reply_required else 0)
+        | (cmd.source << 8)
+        | (cmd.can_prefix << 16)
+    )

@@ -8,6 +8,7 @@ import math
 import can
 import moteus
 import pytest
+from conftest import moteus_arbitration_id
 from moteus import multiplex as mp
 from moteus.protocol import Register, parse_message, parse_registers
 
@@ -21,18 +22,8 @@ from firmware_bridge.sim.moteus_emu import (
 CTRL = moteus.Controller(id=1, transport=object())  # only builds frames here
 
 
-def _aid(cmd) -> int:
-    """The arbitration id moteus' transport puts on a command (its documented layout)."""
-    return (
-        cmd.destination
-        | (0x8000 if cmd.reply_required else 0)
-        | (cmd.source << 8)
-        | (cmd.can_prefix << 16)
-    )
-
-
 def _send(emu: MoteusEmulator, cmd):
-    reply = emu.handle(_aid(cmd), cmd.data)
+    reply = emu.handle(moteus_arbitration_id(cmd), cmd.data)
     if reply is None:
         return None
     msg = can.Message(
@@ -78,7 +69,7 @@ def test_custom_resolutions_and_unknown_registers():
             Register.ENCODER_1_POSITION: mp.F32,
         }
     )
-    reply = emu.handle(_aid(cmd), cmd.data)
+    reply = emu.handle(moteus_arbitration_id(cmd), cmd.data)
     regs = parse_registers(reply.data)
     assert regs.response[Register.POSITION] == pytest.approx(1.23456, abs=1e-4)  # 1e-4 rev LSB
     assert regs.response[Register.VELOCITY] == pytest.approx(0.5, abs=1e-5)
@@ -89,7 +80,7 @@ def test_custom_resolutions_and_unknown_registers():
 def test_reply_frame_layout():
     emu = MoteusEmulator(3)
     cmd = moteus.Controller(id=3, transport=object(), source_can_id=5, can_prefix=0x11).make_query()
-    reply = emu.handle(_aid(cmd), cmd.data)
+    reply = emu.handle(moteus_arbitration_id(cmd), cmd.data)
     assert reply.arbitration_id == (0x11 << 16) | (3 << 8) | 5
     assert len(reply.data) in (*range(9), 12, 16, 20, 24, 32, 48, 64)  # a valid FD length
     body = parse_registers(reply.data)
@@ -105,9 +96,9 @@ def test_reply_frame_layout():
     assert parse_registers(reply.data + b"\x50" * 8).response == body.response  # 0x50 = NOP
     # Frames for other controllers are ignored; a command without the reply bit gets none.
     other = moteus.Controller(id=4, transport=object()).make_query()
-    assert emu.handle(_aid(other), other.data) is None
+    assert emu.handle(moteus_arbitration_id(other), other.data) is None
     quiet = moteus.Controller(id=3, transport=object()).make_stop()
-    assert emu.handle(_aid(quiet), quiet.data) is None
+    assert emu.handle(moteus_arbitration_id(quiet), quiet.data) is None
 
 
 def test_stop_to_position_passes_enabling_and_calibrating():

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 import moteus
+from conftest import moteus_arbitration_id
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from moteus import multiplex as mp
@@ -30,15 +31,6 @@ FIELDS = (
     "control_velocity",
     "command_target",
 )
-
-
-def _aid(cmd) -> int:
-    return (
-        cmd.destination
-        | (0x8000 if cmd.reply_required else 0)
-        | (cmd.source << 8)
-        | (cmd.can_prefix << 16)
-    )
 
 
 def _same(a: float, b: float) -> bool:
@@ -121,14 +113,14 @@ def test_position_loop_equals_the_substep_reference_to_the_bit(script):
         emu = MoteusEmulator(1, load_torque=lambda th, leg=leg: SPOOL.load_torque_nm(th, leg["c"]))
         emu._fast = fast  # the instance's switch (the class default is True)
         for cmd in (CTRL.make_stop(), CTRL.make_position(position=0.5, watchdog_timeout=0.2)):
-            emu.handle(_aid(cmd), cmd.data)
+            emu.handle(moteus_arbitration_id(cmd), cmd.data)
         emu.advance_to(0.01)  # engaged: position mode
         emus.append((emu, leg))
     for cmd, dt, comp in script:
         outs = []
         for emu, leg in emus:
             leg["c"] = comp
-            reply = None if cmd is None else emu.handle(_aid(cmd), cmd.data)
+            reply = None if cmd is None else emu.handle(moteus_arbitration_id(cmd), cmd.data)
             outs.append(None if reply is None else (reply.arbitration_id, reply.data))
             emu.advance_to(emu.t + dt)
         assert outs[0] == outs[1]
