@@ -171,10 +171,10 @@ class LegModel:
         """This leg's flight arrays for the compiled episode map (``hasta_episode``): ``T``,
         ``Tinv`` (1, 4, 4), ``q_eq`` (1, 2 tendon states, 2; NaN for a state the physics has
         not), ``a_cm`` (1,), ``W`` (1, 4, modes), ``Vinv`` (1, modes, 2), ``lam`` (1, modes);
-        built once."""
+        built once), and their data pointers."""
         if self._episode_arrays is None:
             q_rel = _or(self.fl_q_eq_released, np.full(2, np.nan))
-            self._episode_arrays = (
+            arrays = (
                 np.ascontiguousarray(self.fl_T[None], dtype=float),
                 np.ascontiguousarray(self.fl_Tinv[None], dtype=float),
                 np.ascontiguousarray([[self.fl_q_eq, q_rel]], dtype=float),
@@ -183,6 +183,7 @@ class LegModel:
                 np.ascontiguousarray(self.fl_Vinv[None], dtype=complex),
                 np.ascontiguousarray(self.fl_lam[None], dtype=complex),
             )
+            self._episode_arrays = (arrays, [a.ctypes.data for a in arrays])
         return self._episode_arrays
 
     # -- contact (stance) ---------------------------------------------------------------
@@ -818,7 +819,7 @@ class _CompiledProgram:
     the legs' flight arrays once per leg, kept on the leg)."""
 
     def __init__(self, prog: EpisodeProgram):
-        from hasta_ctrl.sim._compiled import EpisodeArrays, pointer
+        from hasta_ctrl.sim._compiled import EpisodeArrays
 
         steps = prog.steps
         legs = prog.legs
@@ -830,31 +831,48 @@ class _CompiledProgram:
             contact = prog.warm["contact_legs"] = _contact_legs(prog)
         self.contact = contact
         self.legs = [legs[i] for i in contact]
-        slot = np.full(len(legs), -1, dtype=np.int64)
-        slot[list(contact)] = np.arange(len(contact))
-        nan4 = np.full(4, np.nan)
+        slot = [-1] * len(legs)
+        for j, i in enumerate(contact):
+            slot[i] = j
+        nan4 = (math.nan,) * 4
         b = [[_or(legs[i].b_contact[t], nan4) for t in (RETRACTED, RELEASED)] for i in contact]
-        flight = [m._episode_flight() for m in legs]
-        self.keep = dict(
-            kind=np.array([_KINDS[st.kind] for st in steps], dtype=np.int64),
-            edge=np.array([st.edge for st in steps], dtype=np.int64),
-            leg=np.array([st.leg for st in steps], dtype=np.int64),
-            slot=slot,
-            t_known=np.array([st.t for st in steps], dtype=float),
-            mid=np.array([0.5 * (st.lo + st.hi) for st in steps], dtype=float),
-            ts=np.ascontiguousarray(prog.ts, dtype=float),
-            cb=np.ascontiguousarray(b, dtype=float).reshape(-1),
+        # the steps' integers (kind, edge, new leg; the legs' contact slots) and times (known
+        # time, the sensor interval's middle), one array each
+        n = len(steps)
+        ints = np.empty(3 * n + len(legs), dtype=np.int64)
+        ints[:n] = [_KINDS[st.kind] for st in steps]
+        ints[n : 2 * n] = [st.edge for st in steps]
+        ints[2 * n : 3 * n] = [st.leg for st in steps]
+        ints[3 * n :] = slot
+        times = np.empty(2 * n)
+        times[:n] = [st.t for st in steps]
+        times[n:] = [0.5 * (st.lo + st.hi) for st in steps]
+        ts = np.ascontiguousarray(prog.ts, dtype=float)
+        cb = np.array(b, dtype=float).reshape(-1) if b else np.zeros(8)
+        if len(legs) == 1:
+            flight, fptrs = legs[0]._episode_flight()
+        else:
+            fl = [m._episode_flight()[0] for m in legs]
+            flight = tuple(np.concatenate([f[j] for f in fl]) for j in range(7))
+            fptrs = [a.ctypes.data for a in flight]
+        self.keep = (ints, times, ts, cb, flight)  # the arrays the pointers point into
+        pi, pt = ints.ctypes.data, times.ctypes.data
+        ptrs = dict(
+            kind=pi,
+            edge=pi + 8 * n,
+            leg=pi + 16 * n,
+            slot=pi + 24 * n,
+            t_known=pt,
+            mid=pt + 8 * n,
+            ts=ts.ctypes.data,
+            cb=cb.ctypes.data,
         )
-        for j, name in enumerate(("fT", "fTinv", "fq_eq", "fa", "fW", "fVinv", "flam")):
-            self.keep[name] = (
-                flight[0][j] if len(legs) == 1 else np.concatenate([f[j] for f in flight])
-            )
-        k = self.keep
+        ptrs.update(zip(("fT", "fTinv", "fq_eq", "fa", "fW", "fVinv", "flam"), fptrs, strict=True))
         self.guards = [i for i, st in enumerate(steps) if st.kind in GUARDS[:3]]
-        self.mids = k["mid"]
+        self.mids = times[n:]
         self.arrays = EpisodeArrays(
-            n_steps=len(steps),
-            n_ts=len(k["ts"]),
+            n_steps=n,
+            n_ts=len(ts),
             n_edges=len(prog.edges),
             mf=mf,
             n_grounds=0,
@@ -868,7 +886,7 @@ class _CompiledProgram:
             delay=prog.delay_s,
             max_offset=MAX_EVENT_OFFSET_S,
             newton_tol=NEWTON_TOL_S,
-            **{name: pointer(k[name]) for name in k},
+            **ptrs,
         )
 
 
@@ -923,43 +941,26 @@ def _evaluate_compiled(kernel, prog: EpisodeProgram, W: np.ndarray, rank_only: b
     for i in cp.guards:
         lin = warm.get(("lin", i)) if jac else None
         start[i] = warm.get(i, cp.mids[i]) if lin is None else lin[1] + (W - lin[0]) @ lin[2]
-    start = np.ascontiguousarray(start.T)  # (n, n_steps)
-    z0 = np.ascontiguousarray(inp[:4].T)
-    cols = np.ascontiguousarray(inp[4:8])  # r0, k_g, d_g, kappa: (4, n)
     ground = rows.astype(np.int64)
-    ok = np.isfinite(W).all(axis=1).astype(np.uint8)
-    flags = np.zeros((2, n, n_steps), dtype=np.uint8)  # good, ok after each step
-    c = np.full((n, n_ts), np.nan)
-    ev = np.full((n, n_edges), np.nan)
-    z_close = np.empty((n, 5))
-    tt = np.empty((2, n))  # t_td, t_end
-    T_steps = np.full((n, n_steps), np.nan)
+    # the outputs in one array (c, ev, z_close, t_td, t_end, T per step; the C kernel's
+    # layout) and the flags in another (ok, then Newton solved and ok per row and step)
+    sizes = [0]
+    for size in (n * n_ts, n * n_edges, 5 * n, n, n, n * n_steps):
+        sizes.append(sizes[-1] + size)
+    out = np.full(sizes[-1], np.nan)
+    c, ev, z_close, t_td, t_end, T_steps = (
+        out[a:b] for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+    )
+    c, ev, z_close = c.reshape(n, n_ts), ev.reshape(n, n_edges), z_close.reshape(n, 5)
+    T_steps = T_steps.reshape(n, n_steps)
+    flags = np.zeros(n * (1 + 2 * n_steps), dtype=np.uint8)
+    flags[:n] = np.isfinite(W).all(axis=1)
     a = cp.arrays
     a.n_grounds, a.rank_only = g, int(rank_only)
     a.cbasis, a.czeq = basis.ctypes.data, czeq.ctypes.data
-    cb, fs, t2 = cols.ctypes.data, flags.ctypes.data, tt.ctypes.data
-    kernel(
-        a,
-        n,
-        z0.ctypes.data,
-        cb,
-        cb + 8 * n,
-        cb + 16 * n,
-        cb + 24 * n,
-        ground.ctypes.data,
-        start.ctypes.data,
-        ok.ctypes.data,
-        c.ctypes.data,
-        ev.ctypes.data,
-        z_close.ctypes.data,
-        t2,
-        t2 + 8 * n,
-        T_steps.ctypes.data,
-        fs,
-        fs + n * n_steps,
-        nslot,
-    )
-    good, ok_steps = flags
+    kernel(a, n, inp.ctypes.data, ground.ctypes.data, flags.ctypes.data, out.ctypes.data, nslot)
+    ok = flags[:n].astype(bool)
+    good, ok_steps = flags[n:].reshape(2, n, n_steps)
     for i in cp.guards:
         st = prog.steps[i]
         T0 = float(T_steps[0, i])
@@ -971,7 +972,7 @@ def _evaluate_compiled(kernel, prog: EpisodeProgram, W: np.ndarray, rank_only: b
             warm.pop(i, None)
             warm.pop(("lin", i), None)
     z_close = z_close if prog.physics == "robot" else z_close[:, :4]
-    return c, ev, z_close, ok.astype(bool), tt[0], tt[1]
+    return c, ev, z_close, ok, t_td, t_end
 
 
 def _evaluate(prog: EpisodeProgram, W: np.ndarray, rank_only: bool = False):

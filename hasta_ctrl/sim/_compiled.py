@@ -155,7 +155,7 @@ def kernels() -> Kernels | None:
         hop = hop_jac = crossing = None
     episode = getattr(lib, "hasta_episode", None)
     if episode is not None:
-        episode.argtypes = [ctypes.POINTER(EpisodeArrays), _LONG] + [_PTR] * 16 + [_LONG]
+        episode.argtypes = [ctypes.POINTER(EpisodeArrays), _LONG] + [_PTR] * 4 + [_LONG]
         episode.restype = None
     return Kernels(
         first_crossing=fc,

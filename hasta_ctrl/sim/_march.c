@@ -980,20 +980,27 @@ static void ep_samples(const EpisodeArrays *p, const double *P, const double com
     }
 }
 
-void hasta_episode(const EpisodeArrays *p, long n, const double *z0, const double *r0,
-                   const double *k_g, const double *d_g, const double *kappa,
-                   const long *ground, const double *start, unsigned char *ok, double *c,
-                   double *ev, double *z_close, double *t_td, double *t_end, double *T_steps,
-                   unsigned char *good_steps, unsigned char *ok_steps, long n_slots) {
+/* inp (8 + n_steps rows of n): x_b, v_b, x_t, v_t, r0, k_g, d_g, kappa, then each step's
+ * Newton start (NaN for a known time); out (NaN-filled): c (n x n_ts), ev (n x n_edges),
+ * z_close (n x 5), t_td (n), t_end (n), T per step (n x n_steps); flags: ok (n, in: the row's
+ * inputs finite), then per row and step whether Newton solved it and the row was ok after it
+ * (n x n_steps each). */
+void hasta_episode(const EpisodeArrays *p, long n, const double *inp, const long *ground,
+                   unsigned char *flags, double *out, long n_slots) {
     double P[12], z[4];
     double complex C[4 * EPM], lam[EPM];
+    const double *r0 = inp + 4 * n, *k_g = inp + 5 * n, *d_g = inp + 6 * n, *kappa = inp + 7 * n;
+    const double *start = inp + 8 * n;
+    double *c = out, *ev = c + n * p->n_ts, *z_close = ev + n * p->n_edges;
+    double *t_td = z_close + 5 * n, *t_end = t_td + n, *T_steps = t_end + n;
+    unsigned char *ok = flags, *good_steps = flags + n, *ok_steps = good_steps + n * p->n_steps;
     ep_contact_bases(p, n_slots);
     for (long k = 0; k < n; ++k) {
         long g = ground[k], leg = p->leg0, m = 0;
         int contact = 0, tendon = 0, td_set = 0, row_ok = ok[k];
         double cur = p->t_a, r = r0[k], kg = k_g[k], dg = d_g[k], kap = kappa[k];
         double *ck = c + k * p->n_ts;
-        for (long j = 0; j < 4; ++j) z[j] = z0[4 * k + j];
+        for (long j = 0; j < 4; ++j) z[j] = inp[j * n + k];
         t_td[k] = t_end[k] = NAN;
         for (long i = 0; i <= p->n_steps; ++i) {
             int last = i == p->n_steps;
@@ -1006,7 +1013,7 @@ void hasta_episode(const EpisodeArrays *p, long n, const double *z0, const doubl
             } else if (kind == EP_TIMER) {
                 T = t_td[k] + p->delay;
             } else if (kind <= EP_LIFT) {
-                double s0 = start[k * p->n_steps + i] - cur, s;
+                double s0 = start[i * n + k] - cur, s;
                 if (s0 < 0.0) s0 = 0.0; /* as np.maximum(., 0): NaN stays NaN */
                 int good = ep_newton(p, kind, P, C, lam, m, s0, r, kg, dg, kap, &s);
                 T = cur + s;
