@@ -698,12 +698,14 @@ class GroundEstimator:
     def _initial_belief(self, ep: _Episode, flight_c):
         """A broad prior at the last flight sample ``t_a`` before the first touchdown: toe near
         the ground (touchdown inside the touch interval for the prior touchdown speed), falling
-        at 0.6 +- 0.4 m/s, leg length from the last flight sample, leg nearly at rest; for the
-        robot physics the plate near rest (``plate_sd_m``), the toe just above it."""
+        at 1.0 +- 0.5 m/s (the robot released from rest at Table I's heights, h0 = 0.01-0.11 m:
+        sqrt(2 g h0) = 0.44-1.47 m/s, within one standard deviation), leg length from the last
+        flight sample, leg nearly at rest; for the robot physics the plate near rest
+        (``plate_sd_m``), the toe just above it."""
         cfg = self.config
         dt = ep.t_b - ep.t_a if math.isfinite(ep.t_a) else 1e-3
         c_a = flight_c[-1] if flight_c else self._m.p
-        v0, v_sd = -0.6, 0.4
+        v0, v_sd = -1.0, 0.5
         nz = self._nz
         # independent components u = [h, v_t, q, q', (r)] (h the toe's height above the plate)
         # -> z = [h + r + q, v_t + q', h + r, v_t, (r)]
