@@ -17,13 +17,15 @@ it (``--rt-priority``; this machine runs as root). It prints, per arrangement:
 - the CPU used by the controller's process and, beside it, by the robot's process (its bus
   thread: nodes, moteus emulation, hub; not its start-up) and by the estimator's process, in %
   of one core over the run;
-- any safe-state trip (a late period or a late reply trips the 5 ms moteus timeout: the run then
-  ends 0.5 s later, as ``hasta run`` does);
+- any safe-state trip (a late period or a late reply trips the 10 ms moteus reply timeout: the
+  run then ends 0.5 s later, as ``hasta run`` does);
 - the share of the CPUs' time the hypervisor took meanwhile (``steal`` in ``/proc/stat``: on a
   virtual machine no priority inside it helps against that).
 
-Side by side, in this process one after the other: both timers alone (an empty 1 kHz loop: the
-machine's scheduling noise floor); the controller alone against a robot that plays back a
+Side by side, in this process one after the other: the timers alone (an empty 1 kHz loop: the
+machine's scheduling noise floor, and the CPU the timer itself costs; the thread timer with
+ordinary and ``SCHED_FIFO`` scheduling, the timerfd, which the controller uses on Linux, and
+asyncio's); the controller alone against a robot that plays back a
 recorded run (no estimator, a physics that costs nothing); the headline arrangement with
 ordinary scheduling (``--rt-priority 0``: the baseline); the paper physics with a ground switch
 (the estimator fits every stance, the selector changes the stiffness, the bellows move the
@@ -74,8 +76,9 @@ def stats_ms(a) -> str:
     return f"p50 {np.quantile(a, 0.5):.3f}, p99 {np.quantile(a, 0.99):.3f}, max {a.max():.3f} ms"
 
 
-def empty_loop(timer: str, seconds: float) -> np.ndarray:
-    """Periods of a 1 kHz loop that does nothing but sleep to its schedule."""
+def empty_loop(timer: str, seconds: float) -> tuple[np.ndarray, float]:
+    """Periods of a 1 kHz loop that does nothing but sleep to its schedule, and the CPU it used
+    (a fraction of one core)."""
 
     async def run():
         clock = RealtimeClock(timer=timer)
@@ -89,7 +92,9 @@ def empty_loop(timer: str, seconds: float) -> np.ndarray:
         clock.close()
         return np.diff(wakes)
 
-    return asyncio.run(run())
+    c0, w0 = cpu_seconds(), time.perf_counter()
+    per = asyncio.run(run())
+    return per, (cpu_seconds() - c0) / (time.perf_counter() - w0)
 
 
 def controller_vs_robot_process(
@@ -144,7 +149,7 @@ def controller_vs_robot_process(
     finally:
         child.terminate()
         child.wait(10)
-    r = summarize(ctl, timer + ", robot in its own process", wall, cpu)
+    r = summarize(ctl, clock.timer + ", robot in its own process", wall, cpu)
     r["scheduling"] = how
     return r
 
@@ -210,7 +215,10 @@ def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch
     s = run_session(
         spec, log_dir / f"plant-{physics}.blf", lut=lut, table=table, handle_signals=False
     )
-    label = f"thread, robot ({physics} physics plant) in its own process, estimator + selector"
+    label = (
+        f"{s.controller.clock.timer}, robot ({physics} physics plant) in its own process, "
+        "estimator + selector"
+    )
     r = summarize(s.controller, label, s.wall_s, s.cpu_s)
     r["scheduling"] = s.scheduling
     # the robot's process over the run only (its start-up, ~0.5 s of imports, and its end are
@@ -255,14 +263,21 @@ def main() -> None:
         for ph in ("robot", "paper")
     }
     print(f"apex tables (2 x 1875 runs) built in {time.perf_counter() - t0:.1f} s")
-    for rt in (0, args.rt_priority):
+    # the timers side by side (RealtimeClock: "auto" is the timerfd where there is one)
+    loops = [("thread", 0), ("thread", args.rt_priority), ("timerfd", args.rt_priority)]
+    loops += [("asyncio", 0)]
+    probe = RealtimeClock()
+    have_timerfd = probe.timer == "timerfd"
+    probe.close()
+    for timer, rt in loops:
+        if timer == "timerfd" and not have_timerfd:
+            continue  # not on this system
         with realtime_scheduling(rt) as how:
-            per = empty_loop("thread", min(2.0, args.seconds))
+            per, used = empty_loop(timer, min(2.0, args.seconds))
         print(
-            f"empty 1 kHz loop, timer=thread, {how}: period jitter {stats_ms(np.abs(per - 0.001))}"
+            f"empty 1 kHz loop, timer={timer}, {how}: period jitter "
+            f"{stats_ms(np.abs(per - 0.001))}, CPU {100 * used:.0f} % of one core"
         )
-    per = empty_loop("asyncio", min(2.0, args.seconds))
-    print(f"empty 1 kHz loop, timer=asyncio: period jitter {stats_ms(np.abs(per - 0.001))}")
     runs = []
 
     def measured(fn, *a, **kw) -> dict:
@@ -275,9 +290,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         base = measured(
-            controller_vs_robot_process, lut, "thread", args.seconds, tmp, args.rt_priority
+            controller_vs_robot_process, lut, "auto", args.seconds, tmp, args.rt_priority
         )
-        base["timer"] = "thread, playback robot in its own process, no estimator"
+        base["timer"] = base["timer"].split(",")[0] + ", playback robot in its own process, "
+        base["timer"] += "no estimator"
         plain = measured(
             plant_run, lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None, rt=0
         )

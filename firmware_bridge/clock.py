@@ -6,8 +6,14 @@ and ``transact(awaitable, timeout_s)`` (a request/reply exchange bounded by a ti
 
 :class:`RealtimeClock`: ``time.monotonic()``. asyncio's own timers wake up to a millisecond
 late on Linux (epoll rounds its timeout up to whole milliseconds), too coarse for a 1 kHz loop,
-so by default a helper thread sleeps to each deadline with ``time.sleep`` (nanosleep) and wakes
-the event loop through ``call_soon_threadsafe``; ``timer="asyncio"`` uses ``asyncio.sleep``.
+so it waits otherwise. ``timer="timerfd"`` (Linux; the default there, ``"auto"``): a kernel
+timer file descriptor (``timerfd_create(CLOCK_MONOTONIC)`` through libc, armed with each
+absolute deadline) that the event loop watches like a socket: the kernel's high-resolution
+timer wakes the loop itself, with no second thread. ``timer="thread"`` (the default elsewhere):
+a helper thread sleeps to each deadline with ``time.sleep`` (nanosleep) and wakes the event loop
+through ``call_soon_threadsafe`` (two thread switches and the interpreter lock handed over every
+period: an empty 1 kHz loop used about twice the CPU of the timerfd's). ``timer="asyncio"``
+uses ``asyncio.sleep``.
 
 :class:`LockstepClock`: simulated time in integer nanoseconds, advanced in ticks (1 ms, the
 Pico's sample period) only when the controller waits, by a *world* (the simulated robot and its
@@ -31,6 +37,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import threading
 import time
 from typing import Protocol
@@ -139,14 +146,85 @@ class Clock(Protocol):
     async def transact(self, aw, timeout_s: float): ...
 
 
+class _TimerFd:
+    """A ``CLOCK_MONOTONIC`` timer file descriptor (``timerfd_create``, libc via ctypes), armed
+    with absolute deadlines on ``time.monotonic()``'s axis; None from :meth:`create` where the
+    system has none."""
+
+    CLOCK_MONOTONIC, TFD_NONBLOCK, TFD_CLOEXEC, TFD_TIMER_ABSTIME = 1, 0o4000, 0o2000000, 1
+
+    @classmethod
+    def create(cls):
+        import ctypes
+        import sys
+
+        if not sys.platform.startswith("linux"):
+            return None
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            create, settime = libc.timerfd_create, libc.timerfd_settime
+        except (OSError, AttributeError):
+            return None
+
+        class Timespec(ctypes.Structure):
+            _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+        class Itimerspec(ctypes.Structure):
+            _fields_ = [("it_interval", Timespec), ("it_value", Timespec)]
+
+        create.argtypes = [ctypes.c_int, ctypes.c_int]
+        settime.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(Itimerspec), ctypes.c_void_p]
+        fd = create(cls.CLOCK_MONOTONIC, cls.TFD_NONBLOCK | cls.TFD_CLOEXEC)
+        if fd < 0:
+            return None
+        return cls(fd, settime, Itimerspec(), ctypes)
+
+    def __init__(self, fd, settime, spec, ctypes):
+        self.fd, self._settime, self._spec, self._ctypes = fd, settime, spec, ctypes
+
+    def arm(self, deadline: float) -> None:
+        """Fire at ``deadline`` (``time.monotonic()`` seconds; at once if it has passed)."""
+        sec = math.floor(deadline)
+        ns = min(int((deadline - sec) * 1e9), 999_999_999)
+        self._spec.it_value.tv_sec, self._spec.it_value.tv_nsec = max(int(sec), 0), ns
+        if sec < 0 or (sec == 0 and ns == 0):  # all zero disarms: fire at the first instant
+            self._spec.it_value.tv_sec, self._spec.it_value.tv_nsec = 0, 1
+        ref = self._ctypes.byref(self._spec)
+        if self._settime(self.fd, self.TFD_TIMER_ABSTIME, ref, None) != 0:
+            err = self._ctypes.get_errno()
+            raise OSError(err, f"timerfd_settime: {os.strerror(err)}")
+
+    def take(self) -> bool:
+        """Read the expirations; whether it had fired."""
+        try:
+            os.read(self.fd, 8)
+        except BlockingIOError:
+            return False
+        return True
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
 class RealtimeClock:
-    """Wall-clock time (see the module docstring); ``timer`` is ``"thread"`` or ``"asyncio"``."""
+    """Wall-clock time (see the module docstring); ``timer`` is ``"auto"`` (``"timerfd"`` where
+    the system has it, else ``"thread"``), ``"timerfd"``, ``"thread"`` or ``"asyncio"``."""
 
     lockstep = False
 
-    def __init__(self, *, timer: str = "thread"):
-        if timer not in ("thread", "asyncio"):
-            raise ValueError(f"timer must be 'thread' or 'asyncio', got {timer!r}")
+    def __init__(self, *, timer: str = "auto"):
+        if timer not in ("auto", "timerfd", "thread", "asyncio"):
+            raise ValueError(
+                f"timer must be 'auto', 'timerfd', 'thread' or 'asyncio', got {timer!r}"
+            )
+        self._tfd = None
+        if timer in ("auto", "timerfd"):
+            self._tfd = _TimerFd.create()
+            if self._tfd is None and timer == "timerfd":
+                raise ValueError("timer 'timerfd' needs Linux's timerfd_create (not available)")
+            timer = "timerfd" if self._tfd is not None else "thread"
+        self._tfd_loop = None  # the event loop watching the timer's descriptor
+        self._tfd_fut = None
         self.timer = timer
         self._t0 = time.monotonic()
         self._epoch0 = time.time()
@@ -173,6 +251,9 @@ class RealtimeClock:
         if self.timer == "asyncio":
             await asyncio.sleep(delay)
             return
+        if self.timer == "timerfd":
+            await self._sleep_timerfd(self._t0 + t)
+            return
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
         self._ensure_thread()
@@ -187,6 +268,36 @@ class RealtimeClock:
             with self._cv:
                 if self._request is not None and self._request[2] is fut:
                     self._request = None
+
+    async def _sleep_timerfd(self, deadline: float) -> None:
+        if self._closed:
+            raise RuntimeError("RealtimeClock is closed")
+        if self._tfd_fut is not None and not self._tfd_fut.done():
+            raise RuntimeError("RealtimeClock.sleep_until has one waiter at a time")
+        loop = asyncio.get_running_loop()
+        if self._tfd_loop is not loop:
+            self._unwatch()
+            loop.add_reader(self._tfd.fd, self._timer_fired)
+            self._tfd_loop = loop
+        self._tfd.take()  # a stale expiry (a sleep that was cancelled) is not this one's
+        fut = self._tfd_fut = loop.create_future()
+        self._tfd.arm(deadline)
+        try:
+            await fut
+        finally:
+            self._tfd_fut = None
+
+    def _timer_fired(self) -> None:
+        if self._tfd.take() and self._tfd_fut is not None and not self._tfd_fut.done():
+            self._tfd_fut.set_result(None)
+
+    def _unwatch(self) -> None:
+        if self._tfd_loop is not None:
+            try:
+                self._tfd_loop.remove_reader(self._tfd.fd)
+            except (RuntimeError, ValueError):  # that loop is closed already
+                pass
+            self._tfd_loop = None
 
     def _ensure_thread(self) -> None:
         if self._thread is None or not self._thread.is_alive():
@@ -217,8 +328,13 @@ class RealtimeClock:
 
     def close(self) -> None:
         with self._cv:
+            if self._closed:
+                return
             self._closed = True
             self._cv.notify()
+        if self._tfd is not None:
+            self._unwatch()
+            self._tfd.close()
 
 
 def _resolve(fut: asyncio.Future) -> None:
