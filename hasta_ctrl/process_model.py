@@ -729,11 +729,10 @@ def _contact_legs(prog: EpisodeProgram) -> tuple:
     return tuple(sorted(legs))
 
 
-def _contact_segments(prog: EpisodeProgram, log_k, log_d, *, fold: bool = True) -> dict:
+def _contact_segments(prog: EpisodeProgram, log_k, log_d) -> dict:
     """The contact bases of every leg the episode is in contact with, for the grounds given,
     from one batched eigendecomposition: ``{leg index: (lam, V, Vinv, (z_eq retracted,
-    z_eq released), folded modes)}`` (``z_eq`` NaN for a tendon state the physics has not;
-    the folded modes (:func:`_fold`) None without ``fold``)."""
+    z_eq released), folded modes)}`` (``z_eq`` NaN for a tendon state the physics has not)."""
     legs = prog.warm.get("contact_legs")
     if legs is None:
         legs = prog.warm["contact_legs"] = _contact_legs(prog)
@@ -756,19 +755,54 @@ def _contact_segments(prog: EpisodeProgram, log_k, log_d, *, fold: bool = True) 
     z_eq = [np.full((len(A), 4), np.nan)] * 2
     for j, t in enumerate(have):
         z_eq[t] = sol[..., j]
-    folded = _fold(lam) if fold else None
+    folded = _fold(lam)
     if len(ms) == 1:
         return {legs[0]: (lam, V, Vinv, tuple(z_eq), folded)}
     out = {}
     for j, i in enumerate(legs):
         sl = slice(j * g, (j + 1) * g)
-        fold_j = tuple(x[sl] for x in folded) if fold else None
-        out[i] = (lam[sl], V[sl], Vinv[sl], (z_eq[0][sl], z_eq[1][sl]), fold_j)
+        fold = tuple(x[sl] for x in folded)
+        out[i] = (lam[sl], V[sl], Vinv[sl], (z_eq[0][sl], z_eq[1][sl]), fold)
     return out
 
 
 def _or(x, default):
     return default if x is None else x
+
+
+def _jacobian_steps(W: np.ndarray):
+    """For a Jacobian's batch (forward differences: row 0 and one coordinate moved in each
+    other row) the steps, else None."""
+    n = W.shape[0]
+    if n != W.shape[1] + 1:
+        return None
+    d = W[1:] - W[0]
+    steps = np.diagonal(d)
+    return steps if np.count_nonzero(d) == n - 1 and steps.all() else None
+
+
+def _guard_start(warm: dict, i_step: int, mid: float, W: np.ndarray, jacobian: bool):
+    """Where Newton starts the guard event of step ``i_step``: the last solution, if inside the
+    sensor's interval (nearby points: it is close), else the interval's middle; for a
+    Jacobian's batch after another, each row's own linear prediction from it."""
+    lin = warm.get(("lin", i_step)) if jacobian else None
+    if lin is not None:
+        return lin[1] + (W - lin[0]) @ lin[2]
+    return warm.get(i_step, mid)
+
+
+def _keep_guard(warm: dict, i_step: int, st: Step, T, ok0, solved, W, steps) -> None:
+    """Keep step ``i_step``'s event times ``T`` (one per row) as the next evaluation's start
+    when row 0's is valid (``ok0``) and inside its interval; for a Jacobian's batch
+    (``steps``) whose every row was ``solved``, also row 0's time and gradient."""
+    T0 = float(T[0])
+    if ok0 and st.lo < T0 <= st.hi:
+        warm[i_step] = T0
+        if steps is not None and solved:
+            warm[("lin", i_step)] = (W[0].copy(), T[0], (T[1:] - T0) / steps)
+    else:
+        warm.pop(i_step, None)
+        warm.pop(("lin", i_step), None)
 
 
 def evaluate(
@@ -926,21 +960,17 @@ def _evaluate_compiled(kernel, prog: EpisodeProgram, W: np.ndarray, rank_only: b
     basis = np.empty((max(nslot, 1), g, 36), dtype=complex)
     czeq = np.empty((max(nslot, 1), g, 8))
     if nslot:
-        kg, dg = inp[5, pick][:, None, None], inp[6, pick][:, None, None]
-        A = np.concatenate([m.A0[None] + kg * m.Ak[None] + dg * m.Ad[None] for m in cp.legs])
+        A = np.concatenate([m.contact_matrices(lk[pick], ld[pick]) for m in cp.legs])
         lam, V = np.linalg.eig(A)
         basis[:, :, :4] = lam.reshape(nslot, g, 4)
         basis[:, :, 4:20] = V.reshape(nslot, g, 16)
-    # the guard events' starts: the last solution, or for a Jacobian's batch after another
-    # each row's own linear prediction from it (as in _evaluate)
-    steps = np.diagonal(W[1:] - W[0]) if n == W.shape[1] + 1 else None
-    jac = steps is not None and np.count_nonzero(W[1:] - W[0]) == n - 1 and steps.all()
+    # the guard events' starts (as in _evaluate)
+    steps = _jacobian_steps(W)
     start = inp[8:]
     start.fill(np.nan)
     warm = prog.warm
     for i in cp.guards:
-        lin = warm.get(("lin", i)) if jac else None
-        start[i] = warm.get(i, cp.mids[i]) if lin is None else lin[1] + (W - lin[0]) @ lin[2]
+        start[i] = _guard_start(warm, i, cp.mids[i], W, steps is not None)
     ground = rows.astype(np.int64)
     # the outputs in one array (c, ev, z_close, t_td, t_end, T per step; the C kernel's
     # layout) and the flags in another (ok, then Newton solved and ok per row and step)
@@ -962,15 +992,9 @@ def _evaluate_compiled(kernel, prog: EpisodeProgram, W: np.ndarray, rank_only: b
     ok = flags[:n].astype(bool)
     good, ok_steps = flags[n:].reshape(2, n, n_steps)
     for i in cp.guards:
-        st = prog.steps[i]
-        T0 = float(T_steps[0, i])
-        if ok_steps[0, i] and st.lo < T0 <= st.hi:
-            warm[i] = T0
-            if jac and good[:, i].all():
-                warm[("lin", i)] = (W[0].copy(), T_steps[0, i], (T_steps[1:, i] - T0) / steps)
-        else:
-            warm.pop(i, None)
-            warm.pop(("lin", i), None)
+        _keep_guard(
+            warm, i, prog.steps[i], T_steps[:, i], ok_steps[0, i], good[:, i].all(), W, steps
+        )
     z_close = z_close if prog.physics == "robot" else z_close[:, :4]
     return c, ev, z_close, ok, t_td, t_end
 
@@ -995,9 +1019,7 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray, rank_only: bool = False):
     td_set = False
     rows, pick = _ground_rows(lk, ld)
     bases = _contact_segments(prog, lk[pick], ld[pick])
-    # a Jacobian's batch (forward differences): row 0 and one coordinate moved in each other
-    steps = np.diagonal(W[1:] - W[0]) if n == W.shape[1] + 1 else None
-    jac = steps is not None and np.count_nonzero(W[1:] - W[0]) == n - 1 and steps.all()
+    steps = _jacobian_steps(W)  # a Jacobian's batch: its forward-difference steps
 
     per_row: dict = {}  # the contact bases gathered to the rows, per (leg, tendon)
 
@@ -1112,23 +1134,11 @@ def _evaluate(prog: EpisodeProgram, W: np.ndarray, rank_only: bool = False):
             T = t_td + prog.delay_s
         elif st.kind in GUARDS:
             mid = 0.5 * (st.lo + st.hi)
-            # the last solution, if inside the sensor's interval (nearby points: it is close);
-            # for a Jacobian's batch after another, each row's own linear prediction from it
-            start = prog.warm.get(i_step, mid)
-            lin = prog.warm.get(("lin", i_step)) if jac else None
-            if lin is not None:
-                start = lin[1] + (W - lin[0]) @ lin[2]
+            start = _guard_start(prog.warm, i_step, mid, W, steps is not None)
             s, good = newton(ph, st.kind, np.maximum(start - cur, 0.0), r)
             T = cur + s
             ok &= good & (np.abs(T - mid) < MAX_EVENT_OFFSET_S)
-            T0 = float(T[0])
-            if ok[0] and st.lo < T0 <= st.hi:
-                prog.warm[i_step] = T0
-                if jac and good.all():
-                    prog.warm[("lin", i_step)] = (W[0].copy(), T[0], (T[1:] - T[0]) / steps)
-            else:
-                prog.warm.pop(i_step, None)
-                prog.warm.pop(("lin", i_step), None)
+            _keep_guard(prog.warm, i_step, st, T, ok[0], good.all(), W, steps)
         else:
             T = np.full(n, st.t)
         # A point whose event falls on the other side of a known-time event (e.g. a touchdown
