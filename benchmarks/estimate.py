@@ -86,7 +86,7 @@ def draw_run(rng, mode: str):
             return log, (k_l, d_l, e_in), n1
 
 
-def run_set(runs: int, seed: int, mode: str, baseline: bool = True) -> None:
+def run_set(runs: int, seed: int, mode: str) -> None:
     rng = np.random.default_rng(seed)
     label, options = MODES[mode]
     err_new, err_first = [], []
@@ -95,7 +95,7 @@ def run_set(runs: int, seed: int, mode: str, baseline: bool = True) -> None:
     cover = {"k_g": [], "d_g": []}
     t_sample, t_summary, cpu, duration, hop_periods = [], [], 0.0, 0.0, []
     cpu_summary, cpu_new, cpu_known = [], [], []
-    compare = baseline and compiled_episode_map()
+    compare = compiled_episode_map()
     cpu_base, base_diff = [], []
     changes_detected, missed = 0, 0
     for _ in range(runs):
