@@ -30,7 +30,6 @@ Registered with python-can as ``hasta_ipc`` (entry point ``can.interface``).
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 import os
 import select
 import socket
@@ -113,14 +112,14 @@ class _HubStats(ctypes.Structure):
 def native_relay():
     """The C relay loop (``hasta_hub_relay_run`` of ``_hubrelay.c``) as a ctypes function, or
     None when the extension is not built or ``HASTA_PYTHON_HUB`` is set."""
-    if os.environ.get("HASTA_PYTHON_HUB"):
-        return None
-    spec = importlib.util.find_spec("firmware_bridge.sim._hubrelay")
-    if spec is None or not spec.origin:
-        return None
+    from hasta_ctrl.sim._compiled import load_extension
+
+    lib = load_extension("firmware_bridge.sim._hubrelay", "HASTA_PYTHON_HUB")
     try:
-        fn = ctypes.CDLL(spec.origin).hasta_hub_relay_run
-    except (OSError, AttributeError):
+        fn = lib.hasta_hub_relay_run if lib is not None else None
+    except AttributeError:
+        fn = None
+    if fn is None:
         return None
     fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(_HubStats)]
     fn.restype = ctypes.c_int

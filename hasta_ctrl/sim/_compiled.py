@@ -96,17 +96,28 @@ class EpisodeArrays(ctypes.Structure):
     )
 
 
-@cache
-def kernels() -> Kernels | None:
-    if os.environ.get("HASTA_NUMPY_KERNELS"):
+def load_extension(module: str, disable_env: str):
+    """The optional C extension ``module`` (built at install) as a ctypes library, or None when
+    it was not built, cannot be loaded, or the environment variable ``disable_env`` is set."""
+    if os.environ.get(disable_env):
         return None
-    spec = importlib.util.find_spec("hasta_ctrl.sim._march")
+    spec = importlib.util.find_spec(module)
     if spec is None or not spec.origin:
         return None
     try:
-        lib = ctypes.CDLL(spec.origin)
+        return ctypes.CDLL(spec.origin)
+    except OSError:
+        return None
+
+
+@cache
+def kernels() -> Kernels | None:
+    lib = load_extension("hasta_ctrl.sim._march", "HASTA_NUMPY_KERNELS")
+    if lib is None:
+        return None
+    try:
         fc, si, mx = lib.hasta_first_crossing, lib.hasta_square_integral, lib.hasta_maximum
-    except (OSError, AttributeError):
+    except AttributeError:
         return None
     fc.argtypes = [
         _LONG,
