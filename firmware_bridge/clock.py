@@ -49,8 +49,75 @@ __all__ = [
     "RealtimeClock",
     "World",
     "collector_paused",
+    "cpu_affinity",
     "realtime_scheduling",
 ]
+
+
+class cpu_affinity:  # noqa: N801 - used as a context manager, like open()
+    """Within ``with cpu_affinity(cpus) as how:``, the calling thread, and every thread and
+    process it starts meanwhile, runs only on the CPUs ``cpus`` (``os.sched_setaffinity``, as
+    ``taskset -c`` does; None: leave it as it is). On a virtual machine whose hypervisor takes
+    a large share of the time once both of its CPUs are busy, one CPU for the whole real-time
+    arrangement can leave the control loop far less late (docs/firmware-bridge.md, "Real
+    time"). ``how``: ``"CPUs 0"`` or why nothing changed. A CPU the process may not use is a
+    ``ValueError``. The thread's own set comes back at the end."""
+
+    def __init__(self, cpus):
+        self.cpus = None if cpus is None else parse_cpus(cpus)
+        self._old = None
+
+    def __enter__(self) -> str:
+        import os
+
+        if self.cpus is None:
+            return "the CPUs the system gives (not pinned)"
+        if not hasattr(os, "sched_setaffinity"):
+            return "the CPUs the system gives (no CPU affinity on this system)"
+        old = os.sched_getaffinity(0)
+        missing = sorted(set(self.cpus) - old)
+        if missing:
+            have = ",".join(str(c) for c in sorted(old))
+            raise ValueError(
+                f"CPU {','.join(str(c) for c in missing)} is not available to this process "
+                f"(it may use {have})"
+            )
+        os.sched_setaffinity(0, self.cpus)
+        self._old = old
+        return "CPU" + ("s " if len(self.cpus) > 1 else " ") + ",".join(map(str, self.cpus))
+
+    def __exit__(self, *exc) -> None:
+        import os
+
+        if self._old is not None:
+            os.sched_setaffinity(0, self._old)
+            self._old = None
+
+
+def parse_cpus(cpus) -> tuple[int, ...]:
+    """A CPU set from ``"0"``, ``"0,1"``, ``"0-3"`` or integers: sorted, each once; a
+    ``ValueError`` for anything else (an empty set, a negative number, a word)."""
+    if isinstance(cpus, str):
+        out: set[int] = set()
+        for part in cpus.split(","):
+            part = part.strip()
+            lo, sep, hi = part.partition("-")
+            try:
+                a = int(lo)
+                b = int(hi) if sep else a
+            except ValueError:
+                raise ValueError(f"a CPU list is like 0 or 0,1 or 0-3, got {cpus!r}") from None
+            if a < 0 or b < a:
+                raise ValueError(f"a CPU list is like 0 or 0,1 or 0-3, got {cpus!r}")
+            out.update(range(a, b + 1))
+        return tuple(sorted(out))
+    try:
+        items = list(cpus)
+    except TypeError:
+        raise ValueError(f"a CPU set is a list of CPU numbers, got {cpus!r}") from None
+    if not items or any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in items):
+        raise ValueError(f"a CPU set is a non-empty list of CPU numbers, got {cpus!r}")
+    return tuple(sorted(set(items)))
 
 
 class realtime_scheduling:  # noqa: N801 - used as a context manager, like open()

@@ -113,7 +113,8 @@ class ControllerConfig:
     the moteus limits and the period of the motor's keep-alive exchange, the node periods, the
     time the nodes get to appear, the safety limits; ``tendon_lag_samples``: real time, how
     many Pico samples after the last one before moteus's reply a tendon switch takes effect
-    (1 for a robot that acts from the next sample; the simulated robot's ``pipeline_ticks``).
+    (1 for a robot that acts from the next sample; the simulated robot's ``pipeline_ticks``,
+    0 with its plant in its bus thread).
     """
 
     E_in: float = 0.97
@@ -157,7 +158,7 @@ class ControllerConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-        require_integer("ControllerConfig", "tendon_lag_samples", self.tendon_lag_samples, 1, 100)
+        require_integer("ControllerConfig", "tendon_lag_samples", self.tendon_lag_samples, 0, 100)
         if not (math.isfinite(self.release_margin_rev) and self.release_margin_rev >= 0):
             raise ValueError("release_margin_rev must be >= 0")
         if not (isinstance(self.moteus_id, int) and 1 <= self.moteus_id < 0x20):

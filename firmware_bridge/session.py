@@ -79,7 +79,12 @@ class RunSpec:
     ``lut_path`` (CSV table or fitted JSON; default the shipped synthetic table);
     ``rt_priority``: real time, the ``SCHED_FIFO`` priority of the control loop (and of the
     simulated robot's bus) where the system permits it, 0 for ordinary scheduling
-    (:class:`~firmware_bridge.clock.realtime_scheduling`)."""
+    (:class:`~firmware_bridge.clock.realtime_scheduling`); real time on the simulated robot:
+    ``robot_rt_priority`` the robot's bus thread's (its bus hub one above, its plant's process
+    one below; None: ``rt_priority``), ``plant`` where its physics runs (``"process"``, a
+    process of its own, or ``"inline"``, the robot's bus thread), ``cpus`` the CPUs of the
+    whole run, every process it starts included (:class:`~firmware_bridge.clock.cpu_affinity`;
+    None: not pinned). docs/firmware-bridge.md, "Real time", says when which helps."""
 
     backend: str = "sim"
     bus: BusConfig = field(default_factory=BusConfig)
@@ -102,6 +107,9 @@ class RunSpec:
     lut_path: str | None = None
     h0: float = 0.05
     rt_priority: int = 50
+    robot_rt_priority: int | None = None
+    plant: str = "process"
+    cpus: tuple | None = None
 
     def __post_init__(self):
         if self.backend not in ("sim", "can"):
@@ -145,6 +153,17 @@ class RunSpec:
         rt = self.rt_priority
         if isinstance(rt, bool) or not isinstance(rt, int) or not 0 <= rt <= 99:
             raise ValueError(f"rt_priority must be an integer 0..99, got {rt!r}")
+        rt = self.robot_rt_priority
+        if rt is not None and (
+            isinstance(rt, bool) or not isinstance(rt, int) or rt > 98 or rt < 0
+        ):
+            raise ValueError(f"robot_rt_priority must be an integer 0..98, got {rt!r}")
+        if self.plant not in ("process", "inline"):
+            raise ValueError(f"plant must be 'process' or 'inline', got {self.plant!r}")
+        if self.cpus is not None:
+            from firmware_bridge.clock import parse_cpus
+
+            object.__setattr__(self, "cpus", parse_cpus(self.cpus))
         if self.leg_update not in ("tick", "touchdown", "summary"):
             raise ValueError(
                 f"leg_update must be 'tick', 'touchdown' or 'summary', got {self.leg_update!r}"
@@ -215,8 +234,15 @@ SIM_PIPELINE_TICKS = 3
 def tendon_lag_samples(spec: RunSpec) -> int:
     """Real time: how many Pico samples after the last one before moteus's reply a tendon
     switch takes effect (``ControllerConfig.tendon_lag_samples``): the simulated robot's
-    pipeline, 1 on the robot (which acts on receipt, before the next sample)."""
-    return SIM_PIPELINE_TICKS if spec.backend == "sim" else 1
+    pipeline when its plant runs in a process of its own (the plant is that many ticks
+    ahead); 0 when it runs in the robot's bus thread (a command taken between two ticks acts
+    at the plant's time, the last sample's); 1 on the robot (which acts on receipt, before the
+    next sample)."""
+    if spec.backend != "sim":
+        return 1
+    if spec.clock == "realtime" and spec.plant == "inline":
+        return 0
+    return SIM_PIPELINE_TICKS
 
 
 def apex_spec(spec: RunSpec) -> dict:
@@ -346,6 +372,9 @@ class Session:
     # (its plant was late: SimRobot.stale_ticks)
     robot_ticks: int = 0
     robot_stale_ticks: int = 0
+    robot_late_ticks: int = 0
+    robot_max_tick_lateness_s: float = math.nan
+    placement: str = "the CPUs the system gives (not pinned)"
 
     @property
     def interrupted(self) -> str | None:
@@ -415,7 +444,9 @@ class _RobotProcess:
         cmd += ["--pipeline-ticks", str(SIM_PIPELINE_TICKS)]
         cmd += ["--k-l", repr(spec.k_l0), "--d-l", repr(spec.d_l), "--E-in", repr(spec.E_in)]
         cmd += ["--ground", f"{spec.ground[0]!r},{spec.ground[1]!r}", "--seed", str(spec.seed)]
-        cmd += ["--noise", repr(spec.noise_m), "--rt-priority", str(spec.rt_priority)]
+        robot_rt = spec.rt_priority if spec.robot_rt_priority is None else spec.robot_rt_priority
+        cmd += ["--noise", repr(spec.noise_m), "--rt-priority", str(robot_rt)]
+        cmd += ["--plant", spec.plant]
         if spec.switch is not None:
             sw = spec.switch
             cmd += ["--switch-to", f"{sw.k_g!r},{sw.d_g!r}", "--at-hop", str(sw.hop)]
@@ -486,8 +517,39 @@ def run_session(
 ) -> Session:
     """Run ``spec`` (module docstring); ``log_path`` the frame log (None: no log); ``lut`` and
     ``table`` (the apex table) if already loaded; ``say`` a callable for progress lines;
-    ``faults`` (:class:`~firmware_bridge.sim.faults.FaultSpec`, simulated robot only)."""
+    ``faults`` (:class:`~firmware_bridge.sim.faults.FaultSpec`, simulated robot only). With
+    ``spec.cpus`` the run, and every process it starts, runs on those CPUs only."""
+    import dataclasses
+
+    from firmware_bridge.clock import cpu_affinity
+
+    with cpu_affinity(spec.cpus) as placement:
+        session = _run_session(
+            spec,
+            log_path,
+            lut=lut,
+            table=table,
+            say=say,
+            handle_signals=handle_signals,
+            faults=faults,
+            channel=channel,
+        )
+    return dataclasses.replace(session, placement=placement)
+
+
+def _run_session(
+    spec: RunSpec,
+    log_path: str | os.PathLike | None,
+    *,
+    lut,
+    table,
+    say,
+    handle_signals: bool,
+    faults,
+    channel: str | None,
+) -> Session:
     import asyncio
+    import gc
     import resource
 
     from firmware_bridge.adapters import (
@@ -581,6 +643,11 @@ def run_session(
                 selector=selector,
             )
             started = True
+            if not clock.lockstep:
+                # the collector's pass over what exists now (collector_paused, as the loop
+                # starts) at ordinary priority: under SCHED_FIFO its tens of milliseconds
+                # would hold a simulated robot that shares the CPU
+                gc.collect()
             # real time: the loop (and the clock's thread it starts) at SCHED_FIFO where
             # permitted; the processes that compute (estimator, robot) were started before
             with realtime_scheduling(0 if clock.lockstep else spec.rt_priority) as how:
@@ -626,6 +693,8 @@ def run_session(
         scheduling,
         counts.get("ticks", 0),
         counts.get("stale_ticks", 0),
+        counts.get("late_ticks", 0),
+        counts.get("max_tick_lateness_s", math.nan),
     )
 
 
@@ -775,6 +844,9 @@ def run_summary(session: Session, hops) -> dict:
         "scheduling": session.scheduling,
         "robot_ticks": session.robot_ticks,
         "robot_stale_ticks": session.robot_stale_ticks,
+        "robot_late_ticks": session.robot_late_ticks,
+        "robot_max_tick_lateness_s": session.robot_max_tick_lateness_s,
+        "placement": session.placement,
         "t_end_s": ctl.clock.now() if ctl.clock.lockstep else math.nan,
         "stiffness_changes": [{"t_s": e["t_s"], "detail": e["detail"]} for e in changes],
         "stances": len(ctl.estimates),

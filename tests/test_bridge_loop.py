@@ -302,13 +302,18 @@ def test_lockstep_reports_no_tendon_switches(normal):
 
 @pytest.mark.parametrize("bad", [0, 101, 2.0, True, "3", None])
 def test_tendon_lag_and_pipeline_ticks_are_validated(bad):
-    """The controller's tendon lag and the simulated robot's pipeline: integers in 1..100."""
+    """The controller's tendon lag: an integer in 0..100 (0: a plant in the robot's bus
+    thread); the simulated robot's pipeline: 1..100."""
     from hasta_ctrl.params import ParameterError
 
-    with pytest.raises(
-        ParameterError, match=r"ControllerConfig.tendon_lag_samples must be an integer in 1..100"
-    ):
-        ControllerConfig(tendon_lag_samples=bad)
+    if bad != 0:
+        with pytest.raises(
+            ParameterError,
+            match=r"ControllerConfig.tendon_lag_samples must be an integer in 0..100",
+        ):
+            ControllerConfig(tendon_lag_samples=bad)
+    else:
+        assert ControllerConfig(tendon_lag_samples=0).tendon_lag_samples == 0
     with pytest.raises(
         ParameterError, match=r"RobotConfig.pipeline_ticks must be an integer in 1..100"
     ):

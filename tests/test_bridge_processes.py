@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from firmware_bridge.adapters import EstimatorAdapter, ProcessEstimator
-from firmware_bridge.clock import realtime_scheduling
+from firmware_bridge.clock import cpu_affinity, parse_cpus, realtime_scheduling
 from firmware_bridge.session import RunSpec, estimator_config, run_session
 from firmware_bridge.sim.plant_physics import PlantPhysics
 from firmware_bridge.sim.robot import ProcessPhysics
@@ -208,19 +208,90 @@ def test_realtime_scheduling_is_asked_for_and_given_back():
     assert os.sched_getscheduler(0) == before
 
 
-def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_samples(tmp_path):
+def test_cpu_sets_are_parsed_or_refused():
+    assert parse_cpus("0") == (0,)
+    assert parse_cpus("3,1,1") == (1, 3)
+    assert parse_cpus("0-2,5") == (0, 1, 2, 5)
+    assert parse_cpus([2, 0]) == (0, 2)
+    for bad in ("", "a", "2-1", "-1", "0,,1", [], [-1], [True], 1.5):
+        with pytest.raises(ValueError, match="CPU"):
+            parse_cpus(bad)
+    with pytest.raises(ValueError, match="CPU"):
+        RunSpec(cpus="x")
+    with pytest.raises(ValueError, match="plant must be"):
+        RunSpec(plant="thread")
+    with pytest.raises(ValueError, match="robot_rt_priority must be"):
+        RunSpec(robot_rt_priority=99)
+    assert RunSpec(cpus="1,0").cpus == (0, 1)
+
+
+def test_cpu_affinity_is_asked_for_inherited_and_given_back():
+    import subprocess
+    import sys
+
+    before = os.sched_getaffinity(0)
+    one = min(before)
+    with cpu_affinity(None) as how:
+        assert how.startswith("the CPUs the system gives") and os.sched_getaffinity(0) == before
+    seen = {}
+    with cpu_affinity([one]) as how:
+        assert how == f"CPU {one}" and os.sched_getaffinity(0) == {one}
+        th = threading.Thread(target=lambda: seen.update(t=os.sched_getaffinity(0)))
+        th.start()
+        th.join()
+        child = subprocess.run(
+            [sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    assert seen["t"] == {one}  # a thread started inside inherits it
+    assert child.stdout.strip() == f"[{one}]"  # and a process
+    assert os.sched_getaffinity(0) == before
+    with pytest.raises(ValueError, match="CPU 4096 is not available"):
+        cpu_affinity([4096]).__enter__()
+    assert os.sched_getaffinity(0) == before
+
+
+ARRANGEMENTS = {
+    "default": {},
+    # everything on one CPU, the plant in the robot's bus thread, the robot below the loop
+    "one-cpu-inline": {"cpus": (min(os.sched_getaffinity(0)),), "plant": "inline"},
+}
+
+
+@pytest.mark.parametrize("arrangement", ARRANGEMENTS, ids=list(ARRANGEMENTS))
+def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_samples(
+    tmp_path, arrangement
+):
     """The run's summaries are the in-process estimator's on the run's own samples and
     reported tendon switches (as its log holds them: ``hasta replay``), and with the switches'
     times the estimates are near the truth (4420, 35.2): the robot's commands act a sample or
-    more after the sample they are decided on, which the robot's schedule would miss."""
+    more after the sample they are decided on, which the robot's schedule would miss. The
+    same with the plant in the robot's bus thread, the whole run on one CPU: a command acts at
+    the plant's time, the last sample's (no sample is stale)."""
     from firmware_bridge.replay import replay_log
+    from firmware_bridge.session import SIM_PIPELINE_TICKS, tendon_lag_samples
 
-    spec = RunSpec(backend="sim", clock="realtime", hops=8, apex_grid=5)
+    kw = ARRANGEMENTS[arrangement]
+    if kw:
+        kw = {**kw, "robot_rt_priority": 40}
+    spec = RunSpec(backend="sim", clock="realtime", hops=8, apex_grid=5, **kw)
     assert estimator_config(spec).tendon_reports
+    inline = spec.plant == "inline"
+    assert tendon_lag_samples(spec) == (0 if inline else SIM_PIPELINE_TICKS)
+    mask = os.sched_getaffinity(0)
     s = run_session(spec, tmp_path / "run.blf", handle_signals=False)
+    assert os.sched_getaffinity(0) == mask  # given back
     assert s.scheduling.startswith(("SCHED_FIFO", "normal ("))
+    assert s.placement == (
+        f"CPU {spec.cpus[0]}" if inline else "the CPUs the system gives (not pinned)"
+    )
     assert math.isfinite(s.estimator_cpu_s) and math.isfinite(s.robot_cpu_s)
     assert s.robot_ticks > 1000 and 0 <= s.robot_stale_ticks <= s.robot_ticks
+    assert 0 <= s.robot_late_ticks <= s.robot_ticks and s.robot_max_tick_lateness_s >= 0
+    if inline:
+        assert s.robot_stale_ticks == 0  # the bus thread waits for its own plant
     rows = s.controller.estimates
     assert len(rows) >= 5, s.controller.events
     want = replay_log(tmp_path / "run.blf").estimates

@@ -399,6 +399,8 @@ class SimRobot:
         self.replies_sent = 0
         self.ticks = 0
         self.stale_ticks = 0  # real time: ticks whose samples reported an older state
+        self.late_ticks = 0  # real time: ticks that began over a tick after they were due
+        self.max_tick_lateness_s = 0.0  # real time: the latest start of a tick [s]
         self._tick_due_wall = math.inf  # real time: the wall time the current tick is due
         self._requested_t = -math.inf  # real time: the time the plant was last sent to
         self.frames_sent = 0
@@ -650,11 +652,15 @@ class SimRobot:
                     getattr(self, spec.node).reboot(t)
 
     # ------------------------------------------------------------------ real time
-    def start(self, *, pump=None) -> None:
+    def start(self, *, pump=None, inline_physics: bool = False) -> None:
         """Run on the wall clock from a thread (tick ``k`` at ``start + k * tick_s``), the
-        physics from another (:class:`ThreadedPhysics`). The interpreter's thread switch
-        interval is lowered to 0.2 ms meanwhile, so that no thread holds the others (the bus,
-        the controller) for the default 5 ms.
+        physics from another (:class:`ThreadedPhysics`) unless it is a
+        :class:`ProcessPhysics` or ``inline_physics``: then the bus thread itself calls the
+        physics in each tick, as lockstep does (every command acts from the next tick, no
+        sample is stale; a tick that computes a new phase of the plant, a millisecond or so,
+        is that much late: :attr:`late_ticks`, :attr:`max_tick_lateness_s`). The interpreter's
+        thread switch interval is lowered to 0.2 ms meanwhile, so that no thread holds the
+        others (the bus, the controller) for the default 5 ms.
 
         ``pump``: the bus's relay when this thread is to run it
         (:meth:`firmware_bridge.sim.ipcbus.IpcHub.pump` of a hub made with ``thread=False``):
@@ -667,7 +673,7 @@ class SimRobot:
         self._stop.clear()
         self._pump = pump
         self.realtime = True
-        if not isinstance(self.physics, ThreadedPhysics | ProcessPhysics):
+        if not inline_physics and not isinstance(self.physics, ThreadedPhysics | ProcessPhysics):
             self.physics = ThreadedPhysics(self.physics)
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, 2e-4))
@@ -693,6 +699,10 @@ class SimRobot:
                     if self._wait_frame(min(left, tick)):
                         continue
                 self._tick_due_wall = due
+                late = time.monotonic() - due
+                if late > tick:
+                    self.late_ticks += 1
+                self.max_tick_lateness_s = max(self.max_tick_lateness_s, late)
                 self.tick(t_sim0 + k * tick)
                 if pump is not None:
                     pump(0.0)

@@ -3,13 +3,15 @@
     python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 60] [--exit-with-parent]
         [--physics robot|paper|playback] [--k-l 4279] [--d-l 35] [--E-in 0.97]
         [--ground 4420,35.2] [--switch-to KG,DG --at-hop N] [--seed 0] [--noise 3e-4]
-        [--ideal] [--truth truth.json] [--rt-priority 50]
+        [--ideal] [--truth truth.json] [--rt-priority 50] [--plant process|inline]
 
 It starts the bus hub at ``--socket`` (relayed by the C relay's thread where
 ``firmware_bridge/sim/_hubrelay.c`` is built, else by the robot's loop), the simulated robot
 (by default the exact plant with the robot physics, ``firmware_bridge.sim.plant_physics``;
 ``--physics playback`` plays back a recorded run of the paper physics instead, whose motion
-does not answer the tendon), prints
+does not answer the tendon; ``--plant process``, the default, runs it in a process of its own,
+``--plant inline`` in the robot's bus thread, for a machine where the whole arrangement shares
+one CPU: ``SimRobot.start(inline_physics=True)``), prints
 ``READY`` and runs until ``--seconds`` have passed or it gets SIGTERM/SIGINT; then, with
 ``--truth``, writes what the plant knew (touchdowns, hops and their apexes, events, ground
 changes: :class:`~firmware_bridge.sim.plant_physics.PlantTruth`) as JSON. A controller in
@@ -88,6 +90,12 @@ def main(argv=None) -> int:
         "scheduling",
     )
     ap.add_argument(
+        "--plant",
+        choices=("process", "inline"),
+        default="process",
+        help="where the physics runs: a process of its own (default) or the robot's bus thread",
+    )
+    ap.add_argument(
         "--exit-with-parent",
         action="store_true",
         help="end (as on SIGTERM) when the process that started this one is gone",
@@ -109,17 +117,14 @@ def main(argv=None) -> int:
     # real time, one priority below the bus thread (which answers the moteus commands)
     physics_rt = max(args.rt_priority - 1, 1) if args.rt_priority else 0
     if args.physics == "playback":
-        physics = ProcessPhysics(
-            TrajectoryPhysics.from_params, hp, n_hops=args.n_hops, rt_priority=physics_rt
-        )
+        factory, kwargs = TrajectoryPhysics.from_params, {"n_hops": args.n_hops}
     else:
-        physics = ProcessPhysics(
-            PlantPhysics,
-            hp,
-            physics=args.physics,
-            switches=switches,
-            rt_priority=physics_rt,
-        )
+        factory, kwargs = PlantPhysics, {"physics": args.physics, "switches": switches}
+    inline = args.plant == "inline"
+    if inline:  # in the bus thread (SimRobot.start(inline_physics=True))
+        physics = factory(hp, **kwargs)
+    else:
+        physics = ProcessPhysics(factory, hp, rt_priority=physics_rt, **kwargs)
     # the bus hub: relayed in C from a thread of its own, which holds no interpreter lock (at
     # a real-time priority one above the robot's: it stands for the bus); without the
     # extension, from the robot's loop (SimRobot.start(pump=...))
@@ -137,15 +142,23 @@ def main(argv=None) -> int:
     # the robot's thread inherits the scheduling; this one keeps it while the robot runs, so
     # that it never holds the interpreter lock at a lower priority than the robot's thread
     with collector_paused(), realtime_scheduling(args.rt_priority):
-        robot.start(pump=None if hub.native else hub.pump)
+        robot.start(pump=None if hub.native else hub.pump, inline_physics=inline)
         print("READY", flush=True)
         _wait(done, args.seconds, parent=os.getppid() if args.exit_with_parent else None)
         robot.close()
     hub.close()
-    truth = physics.close()  # the plant's truth (None for the playback)
+    if inline:  # the plant's truth (None for the playback)
+        truth = physics.finish() if hasattr(physics, "finish") else None
+    else:
+        truth = physics.close()
     if args.counts:
         with atomic_path(args.counts) as tmp:
-            counts = {"ticks": robot.ticks, "stale_ticks": robot.stale_ticks}
+            counts = {
+                "ticks": robot.ticks,
+                "stale_ticks": robot.stale_ticks,
+                "late_ticks": robot.late_ticks,
+                "max_tick_lateness_s": robot.max_tick_lateness_s,
+            }
             tmp.write_text(json.dumps(counts) + "\n")
     if args.truth and truth is not None:
         with atomic_path(args.truth) as tmp:

@@ -21,6 +21,8 @@ _SIM_ONLY = (
     ("at_hop", "--at-hop"),
     ("physics", "--physics"),
     ("seed", "--seed"),
+    ("robot_rt_priority", "--robot-rt-priority"),
+    ("plant", "--plant"),
 )
 _BUS_ONLY = (
     ("interface", "--interface"),
@@ -138,6 +140,26 @@ def register(subparsers) -> None:
         "at priority N where the system permits it (root or CAP_SYS_NICE; otherwise it runs "
         "at ordinary priority and says so); 0: ordinary scheduling (default 50)",
     )
+    p.add_argument(
+        "--robot-rt-priority",
+        type=integer(low=0, high=98),
+        metavar="N",
+        help="sim, real time: the simulated robot's bus thread at SCHED_FIFO N instead of the "
+        "control loop's (below it, the loop goes first when both share a CPU)",
+    )
+    p.add_argument(
+        "--plant",
+        choices=("process", "inline"),
+        help="sim, real time: the simulated robot's physics in a process of its own (default) "
+        "or in its bus thread (less CPU; for one shared CPU)",
+    )
+    p.add_argument(
+        "--cpus",
+        metavar="LIST",
+        help="real time: run everything (controller, estimator, simulated robot) on these CPUs "
+        "only, e.g. 0 (as taskset -c); on a virtual machine whose hypervisor takes time once "
+        "both CPUs are busy, one CPU keeps the loop on time (docs/firmware-bridge.md)",
+    )
     p.add_argument("--lut", metavar="FILE", help="compression table (CSV, or a fitted lut.json)")
     p.add_argument("--log", required=True, metavar="LOG.blf", help="frame log (.blf/.asc/.log)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
@@ -188,6 +210,10 @@ def spec_from_args(args):
         raise ValueError(
             "--clock lockstep needs the simulated robot (the robot's bus is real time)"
         )
+    clock = args.clock or ("realtime" if can else "lockstep")
+    for attr, flag in (("robot_rt_priority", "--robot-rt-priority"), ("plant", "--plant")):
+        if clock == "lockstep" and getattr(args, attr) is not None:
+            raise ValueError(f"{flag} is for --clock realtime only")
     if (args.switch_to is None) != (args.at_hop is None):
         raise ValueError("--switch-to and --at-hop go together")
     settings = (3351.0, 4279.0, 5341.0) if args.settings is None else args.settings
@@ -220,7 +246,7 @@ def spec_from_args(args):
         d_l=args.d_l,
         k_l0=args.k_l,
         switch=switch,
-        clock=args.clock or ("realtime" if can else "lockstep"),
+        clock=clock,
         ideal=bool(args.ideal_robot),
         settings=settings,
         select=not args.no_select,
@@ -228,6 +254,9 @@ def spec_from_args(args):
         apex_table_path=args.apex_table,
         lut_path=args.lut,
         rt_priority=args.rt_priority,
+        robot_rt_priority=args.robot_rt_priority,
+        plant=args.plant or "process",
+        cpus=args.cpus,
         **kw,
     )
 
