@@ -1,14 +1,19 @@
 """Benchmark: the hopping controller's loop in real time on the simulated robot bus, with the
 real physics (the exact plant) and the ground estimator and stiffness selector in the loop.
 
-The headline arrangement is what ``hasta run --backend sim --clock realtime`` does: the
-controller (1 kHz) and the selector (the robot physics' apex table) in this process, the
-estimator in a process of its own (``ProcessEstimator``, nice 10), the simulated robot (Pico at
-1 kHz, Arduino 50 Hz, ESP32 100 Hz, the moteus emulation answering every command) in its own
-process (``python -m firmware_bridge.sim.serve``) on a ``hasta_ipc`` bus (a Unix socket), and
-the plant (robot physics) behind it in one more process (``ProcessPhysics``); the control loop
-and the robot's bus thread under ``SCHED_FIFO`` 50, the plant at 49, where the system permits
-it (``--rt-priority``; this machine runs as root). It prints, per arrangement:
+The headline arrangement is ``hasta run --backend sim --clock realtime --cpus 0 --plant inline
+--robot-rt-priority 40``: the controller (1 kHz) and the selector (the robot physics' apex
+table) in this process, the estimator in a process of its own (``ProcessEstimator``, nice 10),
+the simulated robot (Pico at 1 kHz, Arduino 50 Hz, ESP32 100 Hz, the moteus emulation
+answering every command, and its plant, the robot physics, in its bus thread) in its own
+process (``python -m firmware_bridge.sim.serve``) on a ``hasta_ipc`` bus (a Unix socket); all
+of it on one CPU (``--cpus``), the control loop under ``SCHED_FIFO`` 50 and the robot's bus
+thread at 40 (it waits while the loop runs; its bus hub's relay at 41), where the system
+permits it (``--rt-priority``; this machine runs as root). On this virtual machine the
+hypervisor takes a fifth of the time once both CPUs are busy, little while one is
+(docs/firmware-bridge.md, "Real time"). The baseline beside it is ``hasta run``'s default
+arrangement: both CPUs, the plant in a process of its own (``ProcessPhysics``, at 49), the
+robot's bus thread at the loop's 50. It prints, per arrangement:
 
 - the control period's jitter ``|period - 1 ms|`` (p50, p99, max) and the wake-up lateness;
 - the computation per period and the moteus round trip (wall clock; the motor is exchanged with
@@ -19,6 +24,9 @@ it (``--rt-priority``; this machine runs as root). It prints, per arrangement:
   of one core over the run;
 - any safe-state trip (a late period or a late reply trips the 10 ms moteus reply timeout: the
   run then ends 0.5 s later, as ``hasta run`` does);
+- the simulated robot's ticks: how many reported an older state (a plant of its own process
+  late) and how many began over 1 ms after they were due (the robot behind real time; it
+  catches up, tick after tick), and the latest;
 - the share of the CPUs' time the hypervisor took meanwhile (``steal`` in ``/proc/stat``: on a
   virtual machine no priority inside it helps against that).
 
@@ -26,13 +34,14 @@ Side by side, in this process one after the other: the timers alone (an empty 1 
 machine's scheduling noise floor, and the CPU the timer itself costs; the thread timer with
 ordinary and ``SCHED_FIFO`` scheduling, the timerfd, which the controller uses on Linux, and
 asyncio's); the controller alone against a robot that plays back a
-recorded run (no estimator, a physics that costs nothing); the headline arrangement with
-ordinary scheduling (``--rt-priority 0``: the baseline); the paper physics with a ground switch
-(the estimator fits every stance, the selector changes the stiffness, the bellows move the
-plant's leg); and the headline. The last lines are ``period_jitter_p99_ms`` (target <= 1 ms),
-``frame_rate_hz`` and ``cpu_percent`` (the controller's process) of the headline.
+recorded run (no estimator, a physics that costs nothing; both CPUs); the default arrangement
+with ordinary scheduling (``--rt-priority 0``) and with ``SCHED_FIFO`` (the baselines); on one
+CPU, the paper physics with a ground switch (the estimator fits every stance, the selector
+changes the stiffness, the bellows move the plant's leg); and the headline. The last lines are
+``period_jitter_p99_ms`` (target <= 1 ms), ``frame_rate_hz`` and ``cpu_percent`` (the
+controller's process) of the headline.
 
-    python benchmarks/can_loop.py [--seconds 10] [--rt-priority 50]
+    python benchmarks/can_loop.py [--seconds 10] [--rt-priority 50] [--cpus 0]
 """
 
 from __future__ import annotations
@@ -196,9 +205,22 @@ def report(r: dict) -> None:
         print(f"  stolen by the hypervisor meanwhile: {share:.1f} % of the CPUs' time")
 
 
-def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch, rt) -> dict:
-    """``hasta run --backend sim --clock realtime`` for about ``seconds``: the robot (the
-    plant) and the estimator in processes of their own, the selector here."""
+def plant_run(
+    lut,
+    table,
+    seconds: float,
+    log_dir: Path,
+    *,
+    physics: str,
+    switch,
+    rt,
+    cpus=None,
+    plant="process",
+    robot_rt=None,
+) -> dict:
+    """``hasta run --backend sim --clock realtime`` for about ``seconds``: the robot and the
+    estimator in processes of their own, the selector here; ``cpus``, ``plant`` and
+    ``robot_rt`` as ``--cpus``, ``--plant`` and ``--robot-rt-priority``."""
     from firmware_bridge.session import RunSpec, run_session
 
     spec = RunSpec(
@@ -211,16 +233,22 @@ def plant_run(lut, table, seconds: float, log_dir: Path, *, physics: str, switch
         switch=switch,
         apex_grid=table.apex_m.shape[1],
         rt_priority=rt,
+        robot_rt_priority=robot_rt,
+        plant=plant,
+        cpus=cpus,
     )
     s = run_session(
         spec, log_dir / f"plant-{physics}.blf", lut=lut, table=table, handle_signals=False
     )
+    where = "in its own process" if plant == "process" else "in the robot's bus thread"
     label = (
-        f"{s.controller.clock.timer}, robot ({physics} physics plant) in its own process, "
-        "estimator + selector"
+        f"{s.controller.clock.timer}, robot in its own process (its {physics} physics plant "
+        f"{where}), estimator + selector"
     )
     r = summarize(s.controller, label, s.wall_s, s.cpu_s)
-    r["scheduling"] = s.scheduling
+    robot_rt = rt if robot_rt is None else robot_rt
+    r["scheduling"] = f"{s.scheduling}, the robot's {robot_rt or 'ordinary'}; {s.placement}"
+    r["late"], r["max_late"] = s.robot_late_ticks, s.robot_max_tick_lateness_s
     # the robot's process over the run only (its start-up, ~0.5 s of imports, and its end are
     # not the cost of running the robot); the estimator's from its start to its end
     r["robot_cpu"] = s.robot_cpu_s
@@ -243,6 +271,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each run [s]")
     ap.add_argument(
         "--rt-priority", type=int, default=50, help="SCHED_FIFO priority of the loops (0: none)"
+    )
+    ap.add_argument(
+        "--cpus", default="0", help="the one-CPU arrangement's CPU (as hasta run --cpus)"
     )
     args = ap.parse_args()
     from firmware_bridge.adapters import apex_table
@@ -298,6 +329,14 @@ def main() -> None:
             plant_run, lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None, rt=0
         )
         plain["timer"] += " (baseline: ordinary scheduling)"
+        rt = args.rt_priority
+        both = measured(
+            plant_run, lut, tables["robot"], args.seconds, tmp, physics="robot", switch=None, rt=rt
+        )
+        both["timer"] += " (baseline: both CPUs, the robot at the loop's priority)"
+        # the headline: everything on one CPU, the plant in the robot's bus thread, the robot
+        # below the loop (hasta run --cpus 0 --plant inline --robot-rt-priority 40)
+        one_cpu = {"cpus": args.cpus, "plant": "inline", "robot_rt": max(rt - 10, 1) if rt else 0}
         measured(
             plant_run,
             lut,
@@ -306,7 +345,8 @@ def main() -> None:
             tmp,
             physics="paper",
             switch=GroundSwitch(3, 4420.0, 71.4),
-            rt=args.rt_priority,
+            rt=rt,
+            **one_cpu,
         )
         best = measured(
             plant_run,
@@ -316,7 +356,8 @@ def main() -> None:
             tmp,
             physics="robot",
             switch=None,
-            rt=args.rt_priority,
+            rt=rt,
+            **one_cpu,
         )
     for r in runs:
         report(r)
@@ -325,7 +366,9 @@ def main() -> None:
             if r.get("ticks"):
                 print(
                     f"  the robot's ticks: {r['ticks']}, of which {r['stale']} "
-                    f"({r['stale'] / r['ticks']:.0%}) reported an older state (its plant late)"
+                    f"({r['stale'] / r['ticks']:.0%}) reported an older state (its plant late), "
+                    f"{r['late']} ({r['late'] / r['ticks']:.0%}) began over 1 ms late (the "
+                    f"latest {1e3 * r['max_late']:.1f} ms late)"
                 )
             if "k_g_err" in r:
                 print(
