@@ -299,6 +299,7 @@ class HoppingController:
         self.theta_cmd: float | None = None
         self.hop = 0
         self.hops: list[HopRecord] = []
+        self.hops_complete = 0  # how many of them are complete (counted in _close_hop)
         self.events: list[dict] = []
         self.timing: list[tuple] = []
         self._watch = {n: _NodeWatch() for n in ("pico", "arduino", "esp32")}
@@ -614,6 +615,8 @@ class HoppingController:
         rec.max_motor_torque_nm = self._hop_torque_max
         rec.period_max_s = self._hop_period_max
         rec.lateness_max_s = self._hop_lateness_max
+        if not rec.complete:
+            self.hops_complete += 1
         rec.complete = True
         self._energy_hop = 0.0
         self._hop_torque_max = 0.0
@@ -921,7 +924,7 @@ class HoppingController:
                 if behind > 0:  # a late period: skip the ones already missed, never catch up
                     self.missed_periods += behind
                     k += behind
-                done_hops = hops is not None and sum(h.complete for h in self.hops) >= hops
+                done_hops = hops is not None and self.hops_complete >= hops
                 done_time = duration_s is not None and now - t0 >= duration_s - 1e-9
                 if self._shutdown:
                     break

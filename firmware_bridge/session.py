@@ -644,10 +644,12 @@ def _run_session(
             )
             started = True
             if not clock.lockstep:
-                # the collector's pass over what exists now (collector_paused, as the loop
-                # starts) at ordinary priority: under SCHED_FIFO its tens of milliseconds
-                # would hold a simulated robot that shares the CPU
+                # what exists now collected and moved out of the collector's reach at
+                # ordinary priority: the loop's own pass as it starts (collector_paused) then
+                # sees only what is new; under SCHED_FIFO a full pass (~75 ms here) held a
+                # simulated robot that shares the CPU (collector_paused gives it back)
                 gc.collect()
+                gc.freeze()
             # real time: the loop (and the clock's thread it starts) at SCHED_FIFO where
             # permitted; the processes that compute (estimator, robot) were started before
             with realtime_scheduling(0 if clock.lockstep else spec.rt_priority) as how:
@@ -658,6 +660,7 @@ def _run_session(
                 )
         finally:
             wall = time.perf_counter() - w0
+            gc.unfreeze()  # (the loop's end gave it back already, unless it never ran)
             if child is not None:
                 robot_cpu = child.cpu_s() - robot_cpu0
             ru1 = resource.getrusage(resource.RUSAGE_SELF)

@@ -335,23 +335,30 @@ class IpcBus(BusABC):
             raise CanOperationError(f"hasta_ipc send failed: {exc}") from None
 
     def _recv_internal(self, timeout):
+        poll = timeout == 0  # what is there now: non-blocking reads, no select per frame
         end = None if timeout is None else time.monotonic() + timeout
         while True:
-            left = None if end is None else max(0.0, end - time.monotonic())
             if self._hub_gone:
                 return None, False
-            ready, _, _ = select.select([self._sock], [], [], left)
-            if not ready:
-                return None, False
-            if self._hub_gone:
-                return None, False
-            packet = self._sock.recv(_PACKET_MAX)
+            if poll:
+                try:
+                    packet = self._sock.recv(_PACKET_MAX, socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    return None, False
+            else:
+                left = None if end is None else max(0.0, end - time.monotonic())
+                ready, _, _ = select.select([self._sock], [], [], left)
+                if not ready:
+                    return None, False
+                if self._hub_gone:
+                    return None, False
+                packet = self._sock.recv(_PACKET_MAX)
             if not packet:
                 self._hub_gone = True
                 raise CanOperationError("the hasta_ipc hub closed")
             ts, aid, flags, echo = _HEAD.unpack_from(packet)
             if echo and not self.receive_own_messages:
-                if end is not None and time.monotonic() >= end:
+                if not poll and end is not None and time.monotonic() >= end:
                     return None, False
                 continue
             data = packet[_HEAD.size :]

@@ -560,8 +560,8 @@ class _PaperCore:
     def __init__(self, plant: Plant, params: HopParams, options: SimOptions):
         self.plant = plant
         self.options = options
-        self.batch = self._batch(params)
         self.params = ParamBatch.from_params(params)
+        self.batch = self._batch(self.params)
         self.idx = np.zeros(1, dtype=int)
         self.t = 0.0
         self.k = 0  # hop index
@@ -574,8 +574,9 @@ class _PaperCore:
         self.t_td = math.nan  # the touchdown of the stance in progress
         self.rec = self._new_record(0.0)
 
-    def _batch(self, params):
-        batch = _Batch(ParamBatch.from_params(params))
+    @staticmethod
+    def _batch(params: ParamBatch):
+        batch = _Batch(params)
         if not batch.ok[0]:
             raise PlantError(f"cannot simulate these parameters: {batch.reason[0]}")
         return batch
@@ -727,7 +728,8 @@ class _PaperCore:
         raise ValueError("an external controller needs the robot physics")
 
     def set_params(self, new: HopParams):
-        batch = self._batch(new)
+        params = ParamBatch.from_params(new)
+        batch = self._batch(params)
         self._plan()
         if self.t0 + self.T_end <= self.t:  # an event due exactly now happens first
             self.advance(self.t, _NO_TIMES, np.empty((0, 6)), np.empty(0), np.empty(0), [])
@@ -736,6 +738,6 @@ class _PaperCore:
         self._end_phase(self.t, [], T=self.t - self.t0, cut=True)
         e_old = _quad(self.batch.terms, spring, self.idx, self.z0)
         self.batch = batch
-        self.params = ParamBatch.from_params(new)
+        self.params = params
         e_new = _quad(batch.terms, spring, self.idx, self.z0)
         self.plant._e_param += float(e_new[0] - e_old[0])
