@@ -395,7 +395,15 @@ def _report(session, hops, log) -> None:
             f"control period jitter p99 {s['period_jitter_p99_s'] * 1e3:.3f} ms, "
             f"{s['missed_periods']} missed periods, scheduling {session.scheduling}"
         )
+        if session.spec.cpus is not None:
+            timing += f", {session.placement}"
     print(f"  {timing}; stop: {ctl.stop_reason or 'safe state'}")
+    if not ctl.clock.lockstep and session.robot_ticks:
+        print(
+            f"  simulated robot: {session.robot_ticks} ticks, {session.robot_stale_ticks} stale "
+            f"(its plant late), {session.robot_late_ticks} begun over 1 ms late (the latest "
+            f"{session.robot_max_tick_lateness_s * 1e3:.1f} ms)"
+        )
 
 
 def cmd_replay(args) -> int:
