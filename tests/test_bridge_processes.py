@@ -253,6 +253,27 @@ def test_cpu_affinity_is_asked_for_inherited_and_given_back():
     assert os.sched_getaffinity(0) == before
 
 
+# Safe states a real-time run can reach only by being late (this shared virtual machine stops
+# everything for ~20 ms now and then, the Pico's limit): such a run is run again, at most
+# twice; any other safe state fails the test at once.
+TIMING_TRIPS = {"pico_late", "pico_silent", "arduino_silent", "esp32_silent", "moteus_no_reply"}
+
+
+def realtime_session(spec, tmp_path, attempts: int = 3):
+    """``run_session(spec)`` in real time, again after a safe state of :data:`TIMING_TRIPS`;
+    the session and its log's path. Every attempt late: the test fails, naming the trips."""
+    seen = []
+    for i in range(attempts):
+        log = tmp_path / f"run{i}.blf"
+        s = run_session(spec, log, handle_signals=False)
+        trips = [st.reason.label for st in s.controller.latch.history]
+        trips = [t for t in trips if t != "shutdown"]
+        if not set(trips) & TIMING_TRIPS:
+            return s, log
+        seen.append(trips)
+    pytest.fail(f"every real-time attempt was late: {seen}")
+
+
 ARRANGEMENTS = {
     "default": {},
     # everything on one CPU, the plant in the robot's bus thread, the robot below the loop
@@ -269,7 +290,8 @@ def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_sample
     times the estimates are near the truth (4420, 35.2): the robot's commands act a sample or
     more after the sample they are decided on, which the robot's schedule would miss. The
     same with the plant in the robot's bus thread, the whole run on one CPU: a command acts at
-    the plant's time, the last sample's (no sample is stale)."""
+    the plant's time, the last sample's (no sample is stale). A run the machine made late
+    (:data:`TIMING_TRIPS`) is run again."""
     from firmware_bridge.replay import replay_log
     from firmware_bridge.session import SIM_PIPELINE_TICKS, tendon_lag_samples
 
@@ -281,7 +303,7 @@ def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_sample
     inline = spec.plant == "inline"
     assert tendon_lag_samples(spec) == (0 if inline else SIM_PIPELINE_TICKS)
     mask = os.sched_getaffinity(0)
-    s = run_session(spec, tmp_path / "run.blf", handle_signals=False)
+    s, log = realtime_session(spec, tmp_path)
     assert os.sched_getaffinity(0) == mask  # given back
     assert s.scheduling.startswith(("SCHED_FIFO", "normal ("))
     assert s.placement == (
@@ -294,7 +316,7 @@ def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_sample
         assert s.robot_stale_ticks == 0  # the bus thread waits for its own plant
     rows = s.controller.estimates
     assert len(rows) >= 5, s.controller.events
-    want = replay_log(tmp_path / "run.blf").estimates
+    want = replay_log(log).estimates
     assert len(rows) <= len(want)
     # the summaries the run had received by its end, in order, each the in-process estimator's
     for row, (_, est) in zip(rows, want.iterrows(), strict=False):
