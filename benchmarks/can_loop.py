@@ -246,8 +246,9 @@ def plant_run(
         f"{where}), estimator + selector"
     )
     r = summarize(s.controller, label, s.wall_s, s.cpu_s)
-    robot_rt = rt if robot_rt is None else robot_rt
-    r["scheduling"] = f"{s.scheduling}, the robot's {robot_rt or 'ordinary'}; {s.placement}"
+    r["scheduling"] = (
+        f"{s.scheduling}, the robot's {spec.robot_priority or 'ordinary'}; {s.placement}"
+    )
     r["late"], r["max_late"] = s.robot_late_ticks, s.robot_max_tick_lateness_s
     # the robot's process over the run only (its start-up, ~0.5 s of imports, and its end are
     # not the cost of running the robot); the estimator's from its start to its end

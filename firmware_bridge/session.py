@@ -26,7 +26,7 @@ from pathlib import Path
 
 from firmware_bridge.backend import BusConfig
 from firmware_bridge.sim.plant_physics import GroundSwitch
-from hasta_ctrl.params import require_number
+from hasta_ctrl.params import require_integer, require_number
 
 __all__ = [
     "MANIFEST_SCHEMA",
@@ -153,11 +153,8 @@ class RunSpec:
         rt = self.rt_priority
         if isinstance(rt, bool) or not isinstance(rt, int) or not 0 <= rt <= 99:
             raise ValueError(f"rt_priority must be an integer 0..99, got {rt!r}")
-        rt = self.robot_rt_priority
-        if rt is not None and (
-            isinstance(rt, bool) or not isinstance(rt, int) or rt > 98 or rt < 0
-        ):
-            raise ValueError(f"robot_rt_priority must be an integer 0..98, got {rt!r}")
+        if self.robot_rt_priority is not None:
+            require_integer("RunSpec", "robot_rt_priority", self.robot_rt_priority, 0, 98)
         if self.plant not in ("process", "inline"):
             raise ValueError(f"plant must be 'process' or 'inline', got {self.plant!r}")
         if self.cpus is not None:
@@ -168,6 +165,12 @@ class RunSpec:
             raise ValueError(
                 f"leg_update must be 'tick', 'touchdown' or 'summary', got {self.leg_update!r}"
             )
+
+    @property
+    def robot_priority(self) -> int:
+        """The simulated robot's bus thread's ``SCHED_FIFO`` priority (real time):
+        ``robot_rt_priority``, else the loop's ``rt_priority``."""
+        return self.rt_priority if self.robot_rt_priority is None else self.robot_rt_priority
 
     @property
     def params(self):
@@ -444,8 +447,7 @@ class _RobotProcess:
         cmd += ["--pipeline-ticks", str(SIM_PIPELINE_TICKS)]
         cmd += ["--k-l", repr(spec.k_l0), "--d-l", repr(spec.d_l), "--E-in", repr(spec.E_in)]
         cmd += ["--ground", f"{spec.ground[0]!r},{spec.ground[1]!r}", "--seed", str(spec.seed)]
-        robot_rt = spec.rt_priority if spec.robot_rt_priority is None else spec.robot_rt_priority
-        cmd += ["--noise", repr(spec.noise_m), "--rt-priority", str(robot_rt)]
+        cmd += ["--noise", repr(spec.noise_m), "--rt-priority", str(spec.robot_priority)]
         cmd += ["--plant", spec.plant]
         if spec.switch is not None:
             sw = spec.switch
@@ -660,7 +662,8 @@ def _run_session(
                 )
         finally:
             wall = time.perf_counter() - w0
-            gc.unfreeze()  # (the loop's end gave it back already, unless it never ran)
+            if not clock.lockstep:  # frozen above; the loop's end gave it back, if it ran
+                gc.unfreeze()
             if child is not None:
                 robot_cpu = child.cpu_s() - robot_cpu0
             ru1 = resource.getrusage(resource.RUSAGE_SELF)
