@@ -25,6 +25,7 @@ estimator) takes its matrices from here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cache, lru_cache
 
@@ -484,7 +485,7 @@ def robot_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     n = theta.shape[0]
     model = robot_model()
-    sizes = [int(np.prod(shape)) for _, shape in model.term_shapes]
+    sizes = [math.prod(shape) for _, shape in model.term_shapes]
     table = np.empty((n, sum(sizes)))
     theta_c = np.ascontiguousarray(theta)
     # Evaluated in chunks of a cached mapped Function: building ``map(n)`` costs O(n) (0.2 s

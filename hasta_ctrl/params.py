@@ -319,6 +319,10 @@ class ParamBatch:
             )
         return cls(values=vals)
 
+    def row(self, i: int) -> ParamBatch:
+        """Run ``i`` as a batch of one (views of the same numbers, no validation again)."""
+        return ParamBatch(values={k: v[i : i + 1] for k, v in self.values.items()})
+
     def run(self, i: int) -> HopParams:
         """Run ``i`` as a :class:`HopParams`."""
         return HopParams.from_values(**{k: float(self.values[k][i]) for k in RUN_FIELDS})

@@ -20,13 +20,22 @@ what the event search (:mod:`hasta_ctrl.sim.events`) and the dissipation integra
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
 
 from hasta_ctrl.sim._compiled import pointer, select
 
-__all__ = ["Functional", "Phase", "StanceBasis", "FlightBasis"]
+__all__ = [
+    "Functional",
+    "Phase",
+    "StanceBasis",
+    "FlightBasis",
+    "rebased_flight",
+    "rebased_stance",
+    "run_rows",
+]
 
 
 def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -47,6 +56,21 @@ def _modal_sum(terms: np.ndarray) -> np.ndarray:
     out = terms[..., 0]
     for i in range(1, terms.shape[-1]):
         out = out + terms[..., i]
+    return out
+
+
+def run_rows(arrays: dict, i: int) -> dict:
+    """The per-run arrays of ``arrays`` (an object's ``vars`` or a terms dict) cut to run ``i``
+    (``(1, ...)`` views, contiguous; nothing writes to a basis after its build); entries that
+    are not arrays (cached patterns) are dropped. Every number is per run and no run's
+    numbers depend on the batch (see :func:`_mv`), so the cut equals a batch built for run
+    ``i`` alone."""
+    return {k: v[i : i + 1] for k, v in arrays.items() if isinstance(v, np.ndarray)}
+
+
+def _basis_row(basis, i: int):
+    out = object.__new__(type(basis))
+    out.__dict__.update(run_rows(vars(basis), i))
     return out
 
 
@@ -240,6 +264,10 @@ class StanceBasis:
         self.reason[growing] = "stance mode unstable (a growing eigenmode)"
         self.ok = regular & ~growing
 
+    def row(self, i: int) -> StanceBasis:
+        """Run ``i`` alone (:func:`run_rows`)."""
+        return _basis_row(self, i)
+
     def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
         z_eq = self.z_eq[idx]
         gamma = _mv(self.Vinv[idx], z0 - z_eq)
@@ -303,6 +331,10 @@ class FlightBasis:
             self.W = self.W + Tinv[:, :, 3, None] * V_rel[:, None, 1, :]
         self.Vinv_rel = Vinv_rel
 
+    def row(self, i: int) -> FlightBasis:
+        """Run ``i`` alone (:func:`run_rows`)."""
+        return _basis_row(self, i)
+
     def start(self, idx: np.ndarray, z0: np.ndarray) -> Phase:
         y0 = _mv(self.T[idx], z0)
         q_eq = self.q_eq[idx]
@@ -321,3 +353,42 @@ class FlightBasis:
         # below ~1e-17 m, e.g. a release from just above the ground).
         P[:, :, 0] = z0 - _modal_sum(C).real
         return Phase(P=P, C=C, lam=self.lam[idx])
+
+
+def rebased_flight(fb: FlightBasis, fb_A, A, b, m_b, m_t, what: str = "flight") -> FlightBasis:
+    """The flight mode ``z' = A z + b`` from ``fb``, the decomposition of a mode with the matrix
+    ``fb_A``: where ``A`` is ``fb_A`` (only ``b``, a rest length, differs), ``fb``'s
+    eigendecomposition with the mode's own ``a_cm`` and ``q_eq``, the numbers
+    ``FlightBasis(A, b, m_b, m_t)`` gives (the same operations), without decomposing again;
+    otherwise that. ``what`` names the mode in a failed run's reason."""
+    if not np.array_equal(A, fb_A):
+        return FlightBasis(A, b, m_b, m_t)
+    out = copy.copy(fb)
+    with np.errstate(over="ignore", invalid="ignore"):
+        by = np.einsum("nij,nj->ni", fb.T, b)
+    good = fb.ok & np.isfinite(by).all(axis=1) & (by[:, 0] == 0)
+    out.a_cm = by[:, 1]
+    A_rel = (fb.T @ A @ fb.Tinv)[:, 2:, 2:]
+    safe = np.where(good[:, None, None], A_rel, -np.eye(2))
+    rhs = -np.where(good[:, None], by[:, 2:], 0.0)[:, :, None]
+    q_eq, solved = _per_run(np.linalg.solve, safe, rhs)
+    out.q_eq = q_eq[:, :, 0]
+    out.ok = good & solved & np.isfinite(out.q_eq).all(axis=1)
+    out.reason = np.where(out.ok, "", np.where(fb.ok, f"{what} singular", fb.reason))
+    return out
+
+
+def rebased_stance(sb: StanceBasis, sb_A, A, b, what: str = "stance") -> StanceBasis:
+    """The contact mode ``z' = A z + b`` from ``sb``, the decomposition of a mode with the
+    matrix ``sb_A`` (as :func:`rebased_flight`: ``sb``'s eigendecomposition and the mode's own
+    equilibrium ``z_eq = -A^{-1} b`` where ``A`` is ``sb_A``, else ``StanceBasis(A, b)``)."""
+    if not np.array_equal(A, sb_A):
+        return StanceBasis(A, b)
+    out = copy.copy(sb)
+    good = sb.ok & np.isfinite(b).all(axis=1)
+    safe = np.where(good[:, None, None], A, np.eye(4))
+    z_eq, solved = _per_run(np.linalg.solve, safe, -np.where(good[:, None], b, 0.0)[:, :, None])
+    out.z_eq = z_eq[:, :, 0]
+    out.ok = good & solved & np.isfinite(out.z_eq).all(axis=1)
+    out.reason = np.where(out.ok, "", np.where(sb.ok, f"{what} singular", sb.reason))
+    return out

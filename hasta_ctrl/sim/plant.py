@@ -167,6 +167,9 @@ class Plant:
     options' default; must agree with ``options.physics`` when both are given).
     """
 
+    #: The most parameter sets one :meth:`prepare` call builds.
+    PREPARE_LIMIT = 1024
+
     def __init__(
         self,
         params: HopParams,
@@ -194,6 +197,7 @@ class Plant:
         self._controller = controller
         self._hops: list[HopRecord] = []
         self._e_param = 0.0
+        self._prepared: dict = {}  # HopParams -> its core's constants (prepare)
         if options.physics == "robot":
             self._core = _RobotCore(self, params, options, controller == "builtin")
         else:
@@ -278,13 +282,46 @@ class Plant:
         ``p = sqrt(2 E_in / k_l)`` follows) and/or damping ``d_l`` from the current time on.
         Raises :class:`~hasta_ctrl.params.ParameterError` for impossible values (nothing
         changes then)."""
+        self._set_params(self.leg_params(k_l=k_l, E_in=E_in, d_l=d_l))
+
+    def leg_params(self, *, k_l=None, E_in=None, d_l=None) -> HopParams:
+        """The parameters ``set_leg(k_l=, E_in=, d_l=)`` would bring (None: as now), e.g. for
+        :meth:`prepare`. Raises :class:`~hasta_ctrl.params.ParameterError` as ``set_leg``."""
         leg = self._params.leg
         new_leg = LegParams(
             k_l=leg.k_l if k_l is None else k_l, d_l=leg.d_l if d_l is None else d_l
         )
-        self._set_params(
-            replace(self._params, leg=new_leg, E_in=self._params.E_in if E_in is None else E_in)
-        )
+        return replace(self._params, leg=new_leg, E_in=self._params.E_in if E_in is None else E_in)
+
+    def prepare(self, params) -> int:
+        """Build now, as one batch, the constants that :meth:`set_leg` / :meth:`set_ground`
+        will need for the parameter sets ``params`` (an iterable of
+        :class:`~hasta_ctrl.params.HopParams`, e.g. the next values of a moving bellows from
+        :meth:`leg_params`), so that each of those calls skips that work: a set's batch engine
+        (mode bases, model terms) costs about a millisecond alone, and a few hundredths of one
+        in a batch of a few dozen. A call that brings a prepared set's robot, leg and ground
+        with another ``E_in`` (a rest length: the same modes) reuses the set's
+        eigendecompositions, as any call that changes ``E_in`` alone reuses the current ones.
+        What a call does is unchanged, bit for bit (no run's numbers depend on its batch, and
+        a reused decomposition is the same one). Replaces what an earlier call prepared; a
+        prepared set is used once; sets that cannot be simulated are left out (their call
+        raises as before). At most :attr:`PREPARE_LIMIT` sets. Returns how many were
+        prepared."""
+        params = list(params)
+        for i, p in enumerate(params):
+            if not isinstance(p, HopParams):
+                raise ParameterError(f"prepare: set {i} must be a HopParams, got {p!r}")
+        if len(params) > self.PREPARE_LIMIT:
+            raise ValueError(
+                f"prepare: at most {self.PREPARE_LIMIT} parameter sets, got {len(params)}"
+            )
+        self._prepared = {}
+        if params:
+            built, ok = self._core.build(params)
+            for i, p in enumerate(params):
+                if ok[i]:  # cut from the batch when used
+                    self._prepared[_modes_key(p)] = (p, built, i)
+        return len(self._prepared)
 
     def set_ground(self, *, k_g=None, d_g=None) -> None:
         """A new ground profile (the emulator's ``k_g`` [N/m], ``d_g`` [N s/m]) from now on."""
@@ -301,8 +338,22 @@ class Plant:
     def _set_params(self, new: HopParams) -> None:
         if new == self._params:
             return
-        self._core.set_params(new)
+        self._core.set_params(new, self._constants(new))
         self._params = new
+
+    def _constants(self, new: HopParams):
+        """The core's constants for ``new`` from what is built: prepared (exactly, or rebased
+        from a set of the same modes), or rebased from the current ones when only ``E_in``
+        changes; None: the core builds them."""
+        key = _modes_key(new)
+        entry = self._prepared.pop(key, None)
+        if entry is not None:
+            params, built, i = entry
+            constants = self._core.row(built, i)
+            return constants if params == new else self._core.rebase(constants, new)
+        if _modes_key(self._params) == key:
+            return self._core.rebase(self._core.constants, new)
+        return None
 
     # -- stepping ---------------------------------------------------------------------------
     def advance_to(self, t_end, sample_times=None, *, until=None) -> PlantStep:
@@ -377,6 +428,12 @@ class Plant:
         )
 
 
+def _modes_key(params: HopParams) -> tuple:
+    """What a run's mode matrices depend on: everything but ``E_in`` (a rest length, in ``b``
+    only) and ``h0`` (the start)."""
+    return params.robot, params.leg, params.ground
+
+
 class _RobotCore:
     """The robot physics for one run: an :class:`~hasta_ctrl.sim.robot.Engine` of size 1."""
 
@@ -400,8 +457,8 @@ class _RobotCore:
         self.plan = None
         self.searched = 0.0  # the plan's guard is searched (no crossing) up to here
 
-    def _bases(self, params: HopParams) -> RobotBases:
-        bases = RobotBases(robot_theta(params, self.options.plate_mass_kg))
+    def _bases(self, params: HopParams, like: RobotBases | None = None) -> RobotBases:
+        bases = RobotBases(robot_theta(params, self.options.plate_mass_kg), like=like)
         if not bases.ok[0]:
             raise PlantError(f"cannot simulate these parameters: {bases.reason[0]}")
         return bases
@@ -543,8 +600,26 @@ class _RobotCore:
         self._cut()
         self.eng.switch_tendon(self.idx, released)
 
-    def set_params(self, new: HopParams):
-        bases = self._bases(new)
+    def build(self, params: list[HopParams]) -> tuple[RobotBases, np.ndarray]:
+        """The bases of many parameter sets, built as one batch, and which can be simulated."""
+        plate = self.options.plate_mass_kg
+        bases = RobotBases(np.concatenate([robot_theta(p, plate) for p in params]))
+        return bases, bases.ok
+
+    @staticmethod
+    def row(bases: RobotBases, i: int) -> RobotBases:
+        return bases.row(i)
+
+    @property
+    def constants(self) -> RobotBases:
+        return self.eng.bases
+
+    def rebase(self, bases: RobotBases, new: HopParams) -> RobotBases:
+        """``new``'s bases from ``bases`` of the same modes (another ``E_in``)."""
+        return self._bases(new, like=bases)
+
+    def set_params(self, new: HopParams, prepared=None):
+        bases = self._bases(new) if prepared is None else prepared
         self._cut()
         eng = self.eng
         e_old = eng.bases.energy(self.idx, eng.tendon[:1], eng.z0[:1])
@@ -575,8 +650,8 @@ class _PaperCore:
         self.rec = self._new_record(0.0)
 
     @staticmethod
-    def _batch(params: ParamBatch):
-        batch = _Batch(params)
+    def _batch(params: ParamBatch, like: _Batch | None = None):
+        batch = _Batch(params, like=like)
         if not batch.ok[0]:
             raise PlantError(f"cannot simulate these parameters: {batch.reason[0]}")
         return batch
@@ -727,9 +802,32 @@ class _PaperCore:
     def command(self, released):  # pragma: no cover - refused by Plant
         raise ValueError("an external controller needs the robot physics")
 
-    def set_params(self, new: HopParams):
+    def build(self, params: list[HopParams]) -> tuple[tuple, np.ndarray]:
+        """``(ParamBatch, _Batch)`` of many parameter sets, built as one batch, and which can
+        be simulated."""
+        batch_params = ParamBatch.from_params(params)
+        batch = _Batch(batch_params)
+        return (batch_params, batch), batch.ok
+
+    @staticmethod
+    def row(built: tuple, i: int) -> tuple:
+        return built[0].row(i), built[1].row(i)
+
+    @property
+    def constants(self) -> tuple:
+        return self.params, self.batch
+
+    def rebase(self, constants: tuple, new: HopParams) -> tuple:
+        """``new``'s constants from those of the same modes (another ``E_in``)."""
         params = ParamBatch.from_params(new)
-        batch = self._batch(params)
+        return params, self._batch(params, like=constants[1])
+
+    def set_params(self, new: HopParams, prepared=None):
+        if prepared is None:
+            params = ParamBatch.from_params(new)
+            batch = self._batch(params)
+        else:
+            params, batch = prepared
         self._plan()
         if self.t0 + self.T_end <= self.t:  # an event due exactly now happens first
             self.advance(self.t, _NO_TIMES, np.empty((0, 6)), np.empty(0), np.empty(0), [])

@@ -41,7 +41,6 @@ Hops, apexes, statuses and the energy account: see :func:`simulate_robot`.
 
 from __future__ import annotations
 
-import copy
 import ctypes
 from dataclasses import dataclass
 
@@ -50,7 +49,17 @@ import numpy as np
 from hasta_ctrl.model import CONTACT, FREE, RELEASED, RETRACTED, robot_terms, robot_theta
 from hasta_ctrl.sim._compiled import FlightArrays, StanceArrays, pointer, select
 from hasta_ctrl.sim.events import first_crossing, maximum_on_interval
-from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis, _eig, _mv, _per_run
+from hasta_ctrl.sim.modal import (
+    FlightBasis,
+    Functional,
+    Phase,
+    StanceBasis,
+    _eig,
+    _mv,
+    rebased_flight,
+    rebased_stance,
+    run_rows,
+)
 
 __all__ = [
     "ROBOT_HOP_FIELDS",
@@ -148,7 +157,10 @@ class RobotBases:
     """Per-batch constants of the robot physics: the model's terms, the four hopper bases and
     the plate's. ``ok`` flags the runs that can be solved; ``reason`` says why not."""
 
-    def __init__(self, theta: np.ndarray):
+    def __init__(self, theta: np.ndarray, like: RobotBases | None = None):
+        """``like``: bases of the same batch size whose runs differ at most in the rest length
+        (``E_in``): where a mode's matrix is the same, its eigendecomposition is reused, the
+        numbers being those of a build without ``like`` (``modal.rebased_flight``)."""
         theta = np.atleast_2d(np.asarray(theta, dtype=float))
         self.theta = theta
         self.terms = t = robot_terms(theta)
@@ -172,17 +184,51 @@ class RobotBases:
         split &= (plate_A == t["free_released_A"][:, 4:, 4:]).all(axis=(1, 2))
         # The tendon changes only the rest length, i.e. b: the released modes reuse the
         # retracted modes' eigendecompositions (when the model's A are identical) and solve
-        # only for their own equilibria.
-        fr = FlightBasis(t["free_retracted_A"][:, :4, :4], t["free_retracted_b"][:, :4], m_b, m_t)
-        sr = StanceBasis(t["contact_retracted_A"][:, :4, :4], t["contact_retracted_b"][:, :4])
-        self.flight = (fr, _rebased_flight(fr, t, m_b, m_t))
-        self.stance = (sr, _rebased_stance(sr, t))
+        # only for their own equilibria; so do the retracted modes those of ``like``.
+        fl_A, fl_b = t["free_retracted_A"][:, :4, :4], t["free_retracted_b"][:, :4]
+        st_A, st_b = t["contact_retracted_A"][:, :4, :4], t["contact_retracted_b"][:, :4]
+        if like is not None and like.n == n:
+            like_fl_A = like.terms["free_retracted_A"][:, :4, :4]
+            like_st_A = like.terms["contact_retracted_A"][:, :4, :4]
+            fr = rebased_flight(like.flight[0], like_fl_A, fl_A, fl_b, m_b, m_t)
+            sr = rebased_stance(like.stance[0], like_st_A, st_A, st_b)
+        else:
+            fr, sr = FlightBasis(fl_A, fl_b, m_b, m_t), StanceBasis(st_A, st_b)
+        rel = "free_released", "contact_released"
+        self.flight = (
+            fr,
+            rebased_flight(
+                fr,
+                fl_A,
+                t[rel[0] + "_A"][:, :4, :4],
+                t[rel[0] + "_b"][:, :4],
+                m_b,
+                m_t,
+                "released flight",
+            ),
+        )
+        self.stance = (
+            sr,
+            rebased_stance(
+                sr, st_A, t[rel[1] + "_A"][:, :4, :4], t[rel[1] + "_b"][:, :4], "released contact"
+            ),
+        )
         # The plate while free: massless -> one real mode -kappa (or frozen with d_g = 0);
         # with a mass -> a 2x2 oscillator about 0 (decomposed like the other modes).
         self.massive = m_p > 0
         self.kappa = np.where(self.massive, 0.0, -plate_A[:, 0, 0])
-        safe = np.where(self.massive[:, None, None], plate_A, -np.eye(2))
-        lam, V, Vinv, plate_ok = _eig(safe)
+        if (
+            like is not None
+            and like.n == n
+            and np.array_equal(like.terms["free_retracted_A"][:, 4:, 4:], plate_A)
+            and np.array_equal(like.massive, self.massive)
+        ):
+            lam, V, Vinv = like.plate_lam, like.plate_V, like.plate_Vinv
+            plate_ok = like.plate_eig_ok
+        else:
+            safe = np.where(self.massive[:, None, None], plate_A, -np.eye(2))
+            lam, V, Vinv, plate_ok = _eig(safe)
+        self.plate_eig_ok = plate_ok
         growing = plate_ok & (lam.real > 1e-9).any(axis=1)
         self.plate_lam, self.plate_V, self.plate_Vinv = lam, V, Vinv
         plate_ok = (plate_ok & ~growing) | ~self.massive
@@ -204,6 +250,17 @@ class RobotBases:
             & self.stance[0].ok
             & self.stance[1].ok
         )
+
+    def row(self, i: int) -> RobotBases:
+        """Run ``i`` alone, equal to ``RobotBases(theta[i])`` (``modal.run_rows``): building
+        many runs at once and cutting them costs a fraction of building each alone."""
+        out = object.__new__(RobotBases)
+        out.__dict__.update(run_rows(vars(self), i))
+        out.terms = run_rows(self.terms, i)
+        out.flight = tuple(b.row(i) for b in self.flight)
+        out.stance = tuple(b.row(i) for b in self.stance)
+        out.n = 1
+        return out
 
     # -- closed-form phases -------------------------------------------------------------------
     def phase(self, idx: np.ndarray, contact: np.ndarray, tendon: np.ndarray, z0) -> Phase:
@@ -363,41 +420,6 @@ class RobotBases:
             if sel.any():
                 out[sel] = _quad(self.terms, f"energy_{name}", idx[sel], z[sel])
         return out
-
-
-def _rebased_flight(fb: FlightBasis, t, m_b, m_t) -> FlightBasis:
-    """The released flight basis: ``fb``'s decomposition with the released mode's ``b``."""
-    A, b = t["free_released_A"][:, :4, :4], t["free_released_b"][:, :4]
-    if not np.array_equal(A, t["free_retracted_A"][:, :4, :4]):  # pragma: no cover
-        return FlightBasis(A, b, m_b, m_t)
-    out = copy.copy(fb)
-    with np.errstate(over="ignore", invalid="ignore"):
-        by = np.einsum("nij,nj->ni", fb.T, b)
-    good = fb.ok & np.isfinite(by).all(axis=1) & (by[:, 0] == 0)
-    out.a_cm = by[:, 1]
-    A_rel = (fb.T @ A @ fb.Tinv)[:, 2:, 2:]
-    safe = np.where(good[:, None, None], A_rel, -np.eye(2))
-    rhs = -np.where(good[:, None], by[:, 2:], 0.0)[:, :, None]
-    q_eq, solved = _per_run(np.linalg.solve, safe, rhs)
-    out.q_eq = q_eq[:, :, 0]
-    out.ok = good & solved & np.isfinite(out.q_eq).all(axis=1)
-    out.reason = np.where(out.ok, "", np.where(fb.ok, "released flight singular", fb.reason))
-    return out
-
-
-def _rebased_stance(sb: StanceBasis, t) -> StanceBasis:
-    """The released contact basis: ``sb``'s decomposition with the released mode's ``b``."""
-    A, b = t["contact_released_A"][:, :4, :4], t["contact_released_b"][:, :4]
-    if not np.array_equal(A, t["contact_retracted_A"][:, :4, :4]):  # pragma: no cover
-        return StanceBasis(A, b)
-    out = copy.copy(sb)
-    good = sb.ok & np.isfinite(b).all(axis=1)
-    safe = np.where(good[:, None, None], A, np.eye(4))
-    z_eq, solved = _per_run(np.linalg.solve, safe, -np.where(good[:, None], b, 0.0)[:, :, None])
-    out.z_eq = z_eq[:, :, 0]
-    out.ok = good & solved & np.isfinite(out.z_eq).all(axis=1)
-    out.reason = np.where(out.ok, "", np.where(sb.ok, "released contact singular", sb.reason))
-    return out
 
 
 def separation_start(fn: Functional, order: np.ndarray, s_max: np.ndarray):

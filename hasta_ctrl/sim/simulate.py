@@ -41,7 +41,15 @@ import numpy as np
 from hasta_ctrl.model import batch_terms
 from hasta_ctrl.params import ParamBatch, require_number
 from hasta_ctrl.sim.events import first_crossing, maximum_on_interval
-from hasta_ctrl.sim.modal import FlightBasis, Functional, Phase, StanceBasis
+from hasta_ctrl.sim.modal import (
+    FlightBasis,
+    Functional,
+    Phase,
+    StanceBasis,
+    rebased_flight,
+    rebased_stance,
+    run_rows,
+)
 
 __all__ = ["SimOptions", "BatchResult", "simulate", "HOP_FIELDS", "STATUSES"]
 
@@ -231,24 +239,49 @@ def _quad(terms, key, idx, z):
 class _Batch:
     """Per-batch constants: the model's numeric terms and the two mode bases."""
 
-    def __init__(self, params: ParamBatch):
+    def __init__(self, params: ParamBatch, like: _Batch | None = None):
+        """``like``: a batch of the same size whose runs differ at most in ``E_in`` (the flight
+        rest length): where a mode's matrix is the same, its eigendecomposition is reused, the
+        numbers being those of a build without it (``modal.rebased_flight``)."""
         self.terms = batch_terms(params.theta)
         t = self.terms
         # Spring energy gained when the rest length switches from l - p to l (touchdown);
         # lift-off gains its negative.
         for part in ("_H", "_h", "_e0"):
             t["rest_length_switch" + part] = t["spring_stance" + part] - t["spring_flight" + part]
-        self.flight = FlightBasis(t["A_flight"], t["b_flight"], params["m_b"], params["m_t"])
-        self.stance = StanceBasis(t["A_stance"], t["b_stance"])
+        m_b, m_t = params["m_b"], params["m_t"]
+        if like is not None and len(like.ok) == len(params):
+            lt = like.terms
+            self.flight = rebased_flight(
+                like.flight, lt["A_flight"], t["A_flight"], t["b_flight"], m_b, m_t
+            )
+            self.stance = rebased_stance(like.stance, lt["A_stance"], t["A_stance"], t["b_stance"])
+        else:
+            self.flight = FlightBasis(t["A_flight"], t["b_flight"], m_b, m_t)
+            self.stance = StanceBasis(t["A_stance"], t["b_stance"])
         self.ok = self.flight.ok & self.stance.ok
         self.reason = np.where(self.flight.ok, self.stance.reason, self.flight.reason)
 
-        # A guard or rate that is the same linear form for every run is kept as one vector.
-        self.uniform = {}
+        self.uniform = self._uniform(t)
+
+    @staticmethod
+    def _uniform(terms) -> dict:
+        """A guard or rate that is the same linear form for every run, kept as one vector."""
+        out = {}
         for key in ("touchdown", "liftoff", "leg_rate", "ground_rate"):
-            w = t[key + "_w"]
+            w = terms[key + "_w"]
             if len(w) and np.all(w == w[0]):
-                self.uniform[key] = w[0].copy()
+                out[key] = w[0].copy()
+        return out
+
+    def row(self, i: int) -> _Batch:
+        """Run ``i`` alone, equal to ``_Batch`` of that run (``modal.run_rows``)."""
+        out = object.__new__(_Batch)
+        out.terms = run_rows(self.terms, i)
+        out.flight, out.stance = self.flight.row(i), self.stance.row(i)
+        out.ok, out.reason = self.ok[i : i + 1].copy(), self.reason[i : i + 1].copy()
+        out.uniform = self._uniform(out.terms)
+        return out
 
     def functional(self, phase: Phase, key: str, idx: np.ndarray):
         w = self.uniform.get(key)
