@@ -257,6 +257,7 @@ def plant_run(
     r["changes"] = sum(e["kind"] == "stiffness" for e in s.controller.events)
     r["stances"] = len(s.controller.estimates)
     r["ticks"], r["stale"] = s.robot_ticks, s.robot_stale_ticks
+    r["legs"], r["leg_hits"] = s.robot_leg_updates, s.robot_leg_forecast_hits
     # the estimates against the simulated ground (no switch: from the 6th stance on)
     if switch is None:
         ok = [e for e in s.controller.estimates[5:] if e["status"] == "ok"]
@@ -370,6 +371,11 @@ def main() -> None:
                     f"({r['stale'] / r['ticks']:.0%}) reported an older state (its plant late), "
                     f"{r['late']} ({r['late'] / r['ticks']:.0%}) began over 1 ms late (the "
                     f"latest {1e3 * r['max_late']:.1f} ms late)"
+                )
+            if r.get("legs"):
+                print(
+                    f"  the plant's leg updates (the bellows moving): {r['legs']}, of which "
+                    f"{r['leg_hits']} prepared ahead in a batch (the robot's leg forecast)"
                 )
             if "k_g_err" in r:
                 print(

@@ -378,6 +378,9 @@ class Session:
     robot_late_ticks: int = 0
     robot_max_tick_lateness_s: float = math.nan
     placement: str = "the CPUs the system gives (not pinned)"
+    # the simulated robot's set_leg calls, and those it had prepared ahead (real time)
+    robot_leg_updates: int = 0
+    robot_leg_forecast_hits: int = 0
 
     @property
     def interrupted(self) -> str | None:
@@ -701,6 +704,8 @@ def _run_session(
         counts.get("stale_ticks", 0),
         counts.get("late_ticks", 0),
         counts.get("max_tick_lateness_s", math.nan),
+        robot_leg_updates=counts.get("leg_updates", 0),
+        robot_leg_forecast_hits=counts.get("leg_forecast_hits", 0),
     )
 
 
@@ -853,6 +858,8 @@ def run_summary(session: Session, hops) -> dict:
         "robot_late_ticks": session.robot_late_ticks,
         "robot_max_tick_lateness_s": session.robot_max_tick_lateness_s,
         "placement": session.placement,
+        "robot_leg_updates": session.robot_leg_updates,
+        "robot_leg_forecast_hits": session.robot_leg_forecast_hits,
         "t_end_s": ctl.clock.now() if ctl.clock.lockstep else math.nan,
         "stiffness_changes": [{"t_s": e["t_s"], "detail": e["detail"]} for e in changes],
         "stances": len(ctl.estimates),

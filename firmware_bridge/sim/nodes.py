@@ -25,6 +25,7 @@ here and in ``docs/firmware-bridge.md``:
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -221,6 +222,19 @@ class SimArduino(_Node):
             self.fault = 4
         if not self.holding:
             self.bellows.step(dt)
+
+    def forecast(self, times) -> list[float]:
+        """The bellows' stiffness [N/m] that :meth:`advance_to` would give at each of the
+        increasing ``times`` [s] if no frame arrived meanwhile (the same steps, so the same
+        numbers); the node does not change."""
+        bellows = copy.copy(self.bellows)
+        out, t_prev = [], self._t
+        for t in times:
+            if not self.holding:
+                bellows.step(t - t_prev)
+            t_prev = t
+            out.append(bellows.k_l)
+        return out
 
     def status(self, t: float):
         msg = self.protocol.encode(

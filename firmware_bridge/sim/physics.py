@@ -16,6 +16,9 @@ Timing contract (what the simulated robot relies on):
 - ``release()``, ``retract()`` and ``set_leg(k_l=, E_in=)`` act at the current time (between
   ``advance_to`` calls): the robot calls them when its tendon motor acts on a command, at the
   simulated time the command was applied.
+- ``prepare_legs(legs)`` (optional): a hint, the legs ``(k_l, E_in)`` that ``set_leg`` is about
+  to bring (the bellows' next values), so that a physics can build their constants ahead as one
+  batch; it changes nothing a later call does (``PlantPhysics.prepare_legs``).
 """
 
 from __future__ import annotations

@@ -418,6 +418,24 @@ class PlantPhysics:
                 f"the leg k_l = {k_l!r}, E_in = {E_in!r} is impossible: {exc}"
             ) from None
 
+    def prepare_legs(self, legs) -> int:
+        """A hint: the legs ``(k_l, E_in)`` (``E_in`` None: as now) that :meth:`set_leg` is
+        about to bring, built ahead as one batch (``Plant.prepare``; a later ``set_leg`` does
+        exactly what it would have done, only faster). Before the drop, or for a leg that is
+        impossible, nothing (``set_leg`` raises then as before). Returns how many were
+        prepared."""
+        if self._plant is None:
+            return 0
+        from hasta_ctrl.params import ParameterError
+
+        params = []
+        for k_l, E_in in legs:
+            try:
+                params.append(self._plant.leg_params(k_l=k_l, E_in=E_in))
+            except ParameterError:
+                continue
+        return self._plant.prepare(params)
+
     # ------------------------------------------------------------------- after a run
     def finish(self) -> PlantTruth:
         """After a run: :meth:`finish_hops`, then what the plant knew (:class:`PlantTruth`)."""

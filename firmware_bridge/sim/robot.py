@@ -40,12 +40,18 @@ after ``set_leg(k_l=<bellows now>, E_in=...)``. The energy the tendon holds depe
   so only the timing of the commands reaches the physics.
 
 Only a new commanded position (or mode) is news to the physics; while the bellows move,
-``set_leg`` follows them every ``RobotConfig.leg_update_s`` (10 ms by default; every tick for
-the ideal robot), tendon released or retracted (the stiffness matters in both), after the
-physics has advanced to that tick (so with per-tick updates the leg over ``(t_{k-1}, t_k]`` is
-the bellows' stiffness at ``t_{k-1}``). Each update starts a new phase of the plant (a few
-milliseconds of work with the robot physics), hence the default period. The motor's own
-motion (PD, trajectory limits, the tendon's load) is what the moteus replies report.
+``set_leg`` follows them every ``RobotConfig.leg_update_s`` (20 ms by default, the Arduino's
+status period: the physics' leg changes as often as the Pi learns of it; every tick for the
+ideal robot), tendon released or retracted (the stiffness matters in both), after the physics
+has advanced to that tick (so with per-tick updates the leg over ``(t_{k-1}, t_k]`` is the
+bellows' stiffness at ``t_{k-1}``). Each update starts a new phase of the plant (about a
+millisecond of work), hence the default period. In real time, while the bellows move, two
+things make the updates cheaper: a new hold angle of the tendon already retracted (the
+controller keeping ``E_in`` as the stiffness changes) waits for the next update instead of
+being one of its own, and the robot foresees the bellows' next values and has the plant
+prepare them as one batch (``RobotConfig.leg_forecast``; ``Plant.prepare``), which changes
+no number. The motor's own motion (PD, trajectory limits, the tendon's load) is what the
+moteus replies report.
 
 Noise: the leg compression's noise is the only draw of its own stream,
 ``numpy.random.default_rng(seed)``, one ``normal(0, compression_noise_m)`` per Pico sample while
@@ -58,6 +64,7 @@ compression while the robot hangs before the drop) comes from a second stream,
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -166,6 +173,11 @@ class ThreadedPhysics(_Published):
         self._check()
         self._q.put(("set_leg", (), kwargs))
 
+    def prepare_legs(self, legs) -> None:
+        self._check()
+        if hasattr(self.inner, "prepare_legs"):
+            self._q.put(("prepare_legs", (list(legs),), {}))
+
     def close(self, timeout_s: float = 5.0) -> None:
         self._q.put(None)
         self._thread.join(timeout_s)
@@ -202,6 +214,11 @@ class _PhysicsHost:
 
     def set_leg(self, **kwargs) -> None:
         self.inner.set_leg(**kwargs)
+
+    def prepare_legs(self, legs) -> None:
+        prepare = getattr(self.inner, "prepare_legs", None)  # a hint: optional (.physics)
+        if prepare is not None:
+            prepare(legs)
 
     def finish(self):
         """The inner physics' ``finish()`` (the plant's truth), None without one."""
@@ -287,6 +304,9 @@ class ProcessPhysics(_Published):
     def set_leg(self, **kwargs) -> None:
         self._worker.call("set_leg", **kwargs)
 
+    def prepare_legs(self, legs) -> None:
+        self._worker.call("prepare_legs", list(legs))
+
     def close(self, timeout_s: float = 30.0):
         return self._worker.close("finish", timeout_s)
 
@@ -301,7 +321,9 @@ class RobotConfig:
     ``pipeline_ticks``: real time, how many ticks ahead of the robot such a physics computes
     (a command the robot takes between ticks ``k`` and ``k + 1`` acts from tick
     ``k + pipeline_ticks``; more ticks give the plant more time for a new phase, fewer stale
-    samples, and a longer command latency)."""
+    samples, and a longer command latency), ``leg_forecast``: real time, how many of
+    ``set_leg``'s next legs the robot prepares as one batch while the bellows move
+    (:meth:`SimRobot._anticipate_legs`; 0: none)."""
 
     tick_s: float = 0.001
     moteus_id: int = 1
@@ -312,10 +334,11 @@ class RobotConfig:
     compression_noise_m: float = 3e-4
     seed: int = 0
     tendon: str = "spool"
-    leg_update_s: float = 0.010
+    leg_update_s: float = 0.020
     status_first: bool = False
     physics_wait_s: float = 0.0002
     pipeline_ticks: int = 1
+    leg_forecast: int = 12
 
     def __post_init__(self):
         if self.tendon not in ("spool", "exact"):
@@ -327,6 +350,7 @@ class RobotConfig:
                 f"physics_wait_s must be a non-negative number, got {self.physics_wait_s!r}"
             )
         require_integer("RobotConfig", "pipeline_ticks", self.pipeline_ticks, 1, 100)
+        require_integer("RobotConfig", "leg_forecast", self.leg_forecast, 0, 1000)
         require_number(
             "RobotConfig", "compression_noise_m", self.compression_noise_m, allow_zero=True
         )
@@ -410,6 +434,12 @@ class SimRobot:
         self._released = None
         self._last_k_set = None
         self._next_leg_t = -math.inf
+        self._leg_pending = False  # real time: a new hold angle waits for the next leg update
+        self._grid: tuple[float, int] | None = None  # real time: (t of tick 0, this tick)
+        self._leg_forecast: collections.deque = collections.deque()  # the k_l foreseen
+        self._forecast_slack = False  # whether they were foreseen for a slack tendon
+        self.leg_updates = 0  # set_leg calls with a new stiffness
+        self.leg_forecast_hits = 0  # real time: those whose stiffness was foreseen (prepared)
         self._drop_draw = False
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -439,25 +469,84 @@ class SimRobot:
             self._last_target = target
             return
         k = self.arduino.k_l
-        if self._released is not False or target != self._last_target:
+        if self._released is False and target != self._last_target and self._defer_hold():
+            self._leg_pending = True  # the next leg update brings it (with the bellows' k)
+        elif self._released is not False or target != self._last_target:
             self._set_leg(k, target)
             self.physics.retract()
             self._released = False
         self._last_target = target
 
+    def _defer_hold(self) -> bool:
+        """Real time, while the bellows move: a new hold angle of the tendon already
+        retracted (the controller keeping ``E_in`` as the stiffness changes) reaches the
+        physics with the next leg update, as the stiffness does (``RobotConfig.leg_update_s``),
+        not as a leg change of its own (a plant phase each)."""
+        return self.realtime and self.arduino.moving
+
+    def _leg_energy(self, k: float, target: float | None) -> float | None:
+        """The energy [J] the tendon held at ``target`` gives the leg of stiffness ``k``:
+        ``k p^2 / 2`` with ``p`` the spool's compression; None (the physics keeps its own)
+        when the tendon is slack (``target`` None) or exact."""
+        if target is None or self.config.tendon == "exact":
+            return None
+        p = self.config.spool.compression_m(target, k)
+        return 0.5 * k * p * p
+
     def _set_leg(self, k: float, target: float | None) -> None:
         """The leg to the physics: the stiffness ``k`` and, with the spool model and the tendon
         held at ``target``, the energy it holds (None: the tendon is slack, or exact)."""
-        if target is None or self.config.tendon == "exact":
+        E_in = self._leg_energy(k, target)
+        self._anticipate_legs(k, target)
+        if E_in is None:
             self.physics.set_leg(k_l=k)
         else:
-            p = self.config.spool.compression_m(target, k)
-            self.physics.set_leg(k_l=k, E_in=0.5 * k * p * p)
+            self.physics.set_leg(k_l=k, E_in=E_in)
         self._last_k_set = k
+        self._leg_pending = False
+
+    def _anticipate_legs(self, k: float, target: float | None) -> None:
+        """Real time, while the bellows move: unless the stiffness ``k`` is the one foreseen
+        (or the one the physics has), foresee the stiffness at the next
+        ``RobotConfig.leg_forecast`` leg updates (the bellows' values on this tick grid,
+        :meth:`SimArduino.forecast`) and hand those legs, with ``k``, to the physics'
+        ``prepare_legs`` as one batch, with the energy of the tendon's ``target`` now. They
+        come true while the setpoint and the Arduino stay as they are; a new hold angle
+        changes only the energy, which the plant rebases cheaply; the tendon going slack or
+        taut, or anything else, costs a new forecast (the physics builds a leg it was not
+        told of, as before)."""
+        if k == self._last_k_set:  # the energy alone (a new hold angle): nothing to foresee
+            return
+        forecast = self._leg_forecast
+        self.leg_updates += 1
+        slack = target is None  # the energy then is the physics' own: foreseen apart
+        if forecast and forecast[0] == k and slack == self._forecast_slack:
+            forecast.popleft()
+            self.leg_forecast_hits += 1
+            return
+        forecast.clear()
+        self._forecast_slack = slack
+        prepare = getattr(self.physics, "prepare_legs", None)
+        cfg = self.config
+        if prepare is None or cfg.leg_forecast == 0 or self._grid is None:
+            return
+        if not self.arduino.moving:
+            return
+        t_sim0, k_now = self._grid
+        times, updates, next_t = [], [], self._next_leg_t
+        while len(updates) < cfg.leg_forecast:  # tick() follows the bellows on this rule
+            t = t_sim0 + (k_now + len(times) + 1) * cfg.tick_s
+            if t >= next_t - 1e-9 * cfg.tick_s:
+                updates.append(len(times))
+                next_t = t + cfg.leg_update_s
+            times.append(t)
+        values = self.arduino.forecast(times)
+        forecast.extend(values[i] for i in updates)
+        prepare([(kk, self._leg_energy(kk, target)) for kk in (k, *forecast)])
 
     def _follow_bellows(self) -> None:
         k = self.arduino.k_l
-        if self._last_k_set is not None and k != self._last_k_set:
+        if self._last_k_set is not None and (k != self._last_k_set or self._leg_pending):
             self._set_leg(k, self._last_target if self._released is False else None)
 
     # --------------------------------------------------------------------- the bus
@@ -547,8 +636,8 @@ class SimRobot:
                 self._state = self.physics.state()
             self.t = t
             if t >= self._next_leg_t - 1e-9 * cfg.tick_s:
-                self._follow_bellows()
                 self._next_leg_t = t + cfg.leg_update_s
+                self._follow_bellows()
             if self._last_target is not None or self._released is not None:
                 # a stopped or faulted motor no longer holds the tendon
                 self._couple_tendon()
@@ -703,6 +792,7 @@ class SimRobot:
                 if late > tick:
                     self.late_ticks += 1
                 self.max_tick_lateness_s = max(self.max_tick_lateness_s, late)
+                self._grid = (t_sim0, k)
                 self.tick(t_sim0 + k * tick)
                 if pump is not None:
                     pump(0.0)

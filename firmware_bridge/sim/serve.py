@@ -158,6 +158,8 @@ def main(argv=None) -> int:
                 "stale_ticks": robot.stale_ticks,
                 "late_ticks": robot.late_ticks,
                 "max_tick_lateness_s": robot.max_tick_lateness_s,
+                "leg_updates": robot.leg_updates,
+                "leg_forecast_hits": robot.leg_forecast_hits,
             }
             tmp.write_text(json.dumps(counts) + "\n")
     if args.truth and truth is not None:
