@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from hasta_ctrl.params import HopParams
-from hasta_ctrl.sim.plant import Plant
+from hasta_ctrl.sim.plant import Plant, TouchTendon
 
 UPDATE_S = 0.020
 FORECAST = 12
@@ -54,8 +54,8 @@ def run(physics: str, path: str, seconds: float):
     plant = Plant(hp, physics=physics, controller="external" if external else "builtin")
     if path in ("fresh", "before"):
         plant._constants = lambda new: None
-    costs, states = [], []
-    k, ahead, released, t_rel, last = 5341.0, [], False, 0.0, False
+    costs, states, tendon = [], [], TouchTendon()
+    k, ahead = 5341.0, []
     every = round(UPDATE_S / 1e-3)
     if path == "before":  # a stiffness every 10 ms, a hold angle's energy every 20 ms
         every //= 2
@@ -64,14 +64,7 @@ def run(physics: str, path: str, seconds: float):
         plant.advance_to(t)
         states.append(plant.z)
         if external:  # the controller's tendon: release at the touch, retract 150 ms later
-            c = plant.contact
-            if not released and c and not last:
-                plant.release()
-                released, t_rel = True, t
-            elif released and t >= t_rel + 0.150 - 1e-9:
-                plant.retract()
-                released = False
-            last = c
+            tendon.step(plant, t)
         if n % every:
             continue
         for _ in range(every):

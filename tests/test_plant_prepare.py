@@ -16,7 +16,7 @@ from hasta_ctrl.model import robot_theta
 from hasta_ctrl.params import HopParams, ParamBatch, ParameterError
 from hasta_ctrl.sim import plant as plant_module
 from hasta_ctrl.sim import robot as robot_module
-from hasta_ctrl.sim.plant import Plant, PlantError
+from hasta_ctrl.sim.plant import Plant, PlantError, TouchTendon
 from hasta_ctrl.sim.robot import RobotBases
 from hasta_ctrl.sim.simulate import _Batch
 
@@ -105,20 +105,13 @@ def _ramp(physics: str, mode: str):
     def energy(n):
         return 0.97 + 0.01 * math.sin(0.37 * n)
 
-    states, released, t_rel, last = [], False, 0.0, False
+    states, tendon = [], TouchTendon()
     for n in range(1, 1801):
         t = n * 1e-3
         plant.advance_to(t)
         states.append(plant.z)
         if physics == "robot":
-            c = plant.contact
-            if not released and c and not last:
-                plant.release()
-                released, t_rel = True, t
-            elif released and t >= t_rel + 0.150 - 1e-9:
-                plant.retract()
-                released = False
-            last = c
+            tendon.step(plant, t)
         if n % 10:
             continue
         if n % 100 == 10 and mode in ("prepared", "exact"):

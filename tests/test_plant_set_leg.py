@@ -5,30 +5,23 @@ fixed in ``hasta_ctrl/sim/robot.py``: ``Engine.end``)."""
 import math
 
 import numpy as np
+import pytest
 
 from hasta_ctrl.params import HopParams
-from hasta_ctrl.sim.plant import Plant
+from hasta_ctrl.sim.plant import Plant, TouchTendon
 
 
 def _run(ticks: int, stiffness):
     hp = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97, h0=0.05)
     plant = Plant(hp, controller="external")
-    released, last, t_rel, touch = False, False, 0.0, []
+    tendon, touch = TouchTendon(), []
     for k in range(1, ticks + 1):
         t = k * 1e-3
         plant.advance_to(t)
         k_l = stiffness(k)
         if k_l is not None:
             plant.set_leg(k_l=k_l, E_in=0.97)
-        c = plant.contact
-        touch.append(c)
-        if not released and c and not last:
-            plant.release()
-            released, t_rel = True, t
-        elif released and t >= t_rel + 0.150 - 1e-9:
-            plant.retract()
-            released = False
-        last = c
+        touch.append(tendon.step(plant, t))
     return plant, np.array(touch)
 
 
@@ -66,3 +59,25 @@ def test_a_negligible_change_every_tick_leaves_the_motion_as_it_was():
         [h.apex_m for h in wiggled.hops], [h.apex_m for h in plain.hops], rtol=0, atol=1e-9
     )
     np.testing.assert_allclose(wiggled.z, plain.z, rtol=0, atol=1e-9)
+
+
+def test_the_touch_tendon_releases_at_the_touch_tick_and_retracts_150_ms_later():
+    hp = HopParams.from_values(k_l=4279, d_l=35, k_g=4420, d_g=35.2, E_in=0.97, h0=0.05)
+    plant, tendon = Plant(hp, controller="external"), TouchTendon()
+    touch, released = [False], [False]
+    for k in range(1, 1201):
+        plant.advance_to(k * 1e-3)
+        touch.append(tendon.step(plant, k * 1e-3))
+        released.append(plant.released)
+    ticks = range(1, len(touch))
+    rising = [k for k in ticks if touch[k] and not touch[k - 1]]
+    releases = [k for k in ticks if released[k] and not released[k - 1]]
+    retracts = [k for k in ticks if released[k - 1] and not released[k]]
+    assert len(releases) >= 3
+    assert set(releases) <= set(rising)  # at a rising touch (one in stance is a bounce)
+    assert retracts == [k + 150 for k in releases][: len(retracts)]
+    assert len(retracts) >= len(releases) - 1
+    with pytest.raises(ValueError, match="delay_s"):
+        TouchTendon(-0.1)
+    with pytest.raises(ValueError, match="delay_s"):
+        TouchTendon(float("nan"))

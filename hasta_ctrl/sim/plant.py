@@ -51,7 +51,15 @@ from hasta_ctrl.sim.events import first_crossing, maximum_on_interval
 from hasta_ctrl.sim.robot import Engine, RobotBases, robot_release_state
 from hasta_ctrl.sim.simulate import HOP_FIELDS, SimOptions, _Batch, _quad, _stack, release_state
 
-__all__ = ["Plant", "PlantEvent", "PlantSamples", "PlantStep", "HopRecord", "PlantError"]
+__all__ = [
+    "Plant",
+    "PlantEvent",
+    "PlantSamples",
+    "PlantStep",
+    "HopRecord",
+    "PlantError",
+    "TouchTendon",
+]
 
 #: Event kinds, in the order they are reported when they share a time.
 EVENT_KINDS = ("contact_end", "retract", "touchdown", "contact_start", "release")
@@ -426,6 +434,33 @@ class Plant:
                 values=MappingProxyType(values),
             )
         )
+
+
+class TouchTendon:
+    """The hopping controller's tendon for a plant with ``controller="external"``, at the
+    caller's ticks: at a tick whose touch sensor (``plant.contact``) has risen, ``release()``;
+    at the first tick ``delay_s`` [s] (150 ms) after that release, ``retract()`` (the
+    robot's schedule, ``docs/firmware-bridge.md``). Call :meth:`step` after each
+    ``advance_to(t)``; it returns the touch sensor."""
+
+    def __init__(self, delay_s: float = 0.150):
+        self.delay_s = _check_time("delay_s", delay_s)
+        if self.delay_s < 0:
+            raise ValueError(f"delay_s must be >= 0, got {delay_s!r}")
+        self.released = False
+        self.t_release = math.nan
+        self._touch = False
+
+    def step(self, plant: Plant, t: float) -> bool:
+        touch = plant.contact
+        if not self.released and touch and not self._touch:
+            plant.release()
+            self.released, self.t_release = True, t
+        elif self.released and t >= self.t_release + self.delay_s - 1e-9:
+            plant.retract()
+            self.released = False
+        self._touch = touch
+        return touch
 
 
 def _modes_key(params: HopParams) -> tuple:
