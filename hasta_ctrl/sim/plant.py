@@ -306,8 +306,8 @@ class Plant:
         will need for the parameter sets ``params`` (an iterable of
         :class:`~hasta_ctrl.params.HopParams`, e.g. the next values of a moving bellows from
         :meth:`leg_params`), so that each of those calls skips that work: a set's batch engine
-        (mode bases, model terms) costs about a millisecond alone, and a few hundredths of one
-        in a batch of a few dozen. A call that brings a prepared set's robot, leg and ground
+        (mode bases, model terms) costs about a millisecond alone, a batch of a dozen little
+        more (docs/plant.md). A call that brings a prepared set's robot, leg and ground
         with another ``E_in`` (a rest length: the same modes) reuses the set's
         eigendecompositions, as any call that changes ``E_in`` alone reuses the current ones.
         What a call does is unchanged, bit for bit (no run's numbers depend on its batch, and
