@@ -374,7 +374,7 @@ def main() -> None:
                 )
             if r.get("legs"):
                 print(
-                    f"  the plant's leg updates (the bellows moving): {r['legs']}, of which "
+                    f"  the stiffness changes to the robot's plant: {r['legs']}, of which "
                     f"{r['leg_hits']} prepared ahead in a batch (the robot's leg forecast)"
                 )
             if "k_g_err" in r:

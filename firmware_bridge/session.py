@@ -378,7 +378,8 @@ class Session:
     robot_late_ticks: int = 0
     robot_max_tick_lateness_s: float = math.nan
     placement: str = "the CPUs the system gives (not pinned)"
-    # the simulated robot's set_leg calls, and those it had prepared ahead (real time)
+    # the simulated robot's stiffness changes to its plant, and those it had foreseen and
+    # prepared ahead (real time; SimRobot.leg_updates, leg_forecast_hits)
     robot_leg_updates: int = 0
     robot_leg_forecast_hits: int = 0
 

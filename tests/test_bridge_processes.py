@@ -314,6 +314,9 @@ def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_sample
     assert 0 <= s.robot_late_ticks <= s.robot_ticks and s.robot_max_tick_lateness_s >= 0
     if inline:
         assert s.robot_stale_ticks == 0  # the bus thread waits for its own plant
+    assert 0 <= s.robot_leg_forecast_hits <= s.robot_leg_updates
+    if not any(e["kind"] == "stiffness" for e in s.controller.events):
+        assert s.robot_leg_forecast_hits == 0  # the bellows never moved: nothing foreseen
     rows = s.controller.estimates
     assert len(rows) >= 5, s.controller.events
     want = replay_log(log).estimates

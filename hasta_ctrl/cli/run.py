@@ -403,6 +403,12 @@ def _report(session, hops, log) -> None:
             f"  simulated robot: {session.robot_ticks} ticks, {session.robot_stale_ticks} stale "
             f"(its plant late), {session.robot_late_ticks} begun over 1 ms late (the latest "
             f"{session.robot_max_tick_lateness_s * 1e3:.1f} ms)"
+            + (
+                f"; {session.robot_leg_updates} stiffness changes to its plant, "
+                f"{session.robot_leg_forecast_hits} of them foreseen"
+                if session.robot_leg_updates
+                else ""
+            )
         )
 
 
