@@ -77,12 +77,53 @@ class FrameLog:
             self.closed = True
 
 
-class _FrameLogHost(FrameLog):
-    """:class:`FrameLog` in a worker: frames come in batches."""
+#: What a frame carries to the log writer's process, in this order (``can.Message``'s fields).
+_FRAME_FIELDS = (
+    "timestamp",
+    "arbitration_id",
+    "is_extended_id",
+    "is_remote_frame",
+    "is_error_frame",
+    "channel",
+    "dlc",
+    "data",
+    "is_fd",
+    "is_rx",
+    "bitrate_switch",
+    "error_state_indicator",
+)
 
-    def write_many(self, msgs) -> None:
-        for m in msgs:
-            self.write(m)
+
+def _frame_record(msg) -> tuple:
+    """A frame as a tuple of plain values (pickled several times faster than the message)."""
+    return (
+        msg.timestamp,
+        msg.arbitration_id,
+        msg.is_extended_id,
+        msg.is_remote_frame,
+        msg.is_error_frame,
+        msg.channel,
+        msg.dlc,
+        bytes(msg.data),
+        msg.is_fd,
+        msg.is_rx,
+        msg.bitrate_switch,
+        msg.error_state_indicator,
+    )
+
+
+def _frame_from_record(record: tuple):
+    import can
+
+    return can.Message(**dict(zip(_FRAME_FIELDS, record, strict=True)), check=False)
+
+
+class _FrameLogHost(FrameLog):
+    """:class:`FrameLog` in a worker: frames come in batches of :func:`_frame_record`."""
+
+    def write_many(self, records) -> None:
+        for r in records:
+            self.write(_frame_from_record(r))
 
 
 class ProcessFrameLog:
@@ -126,7 +167,7 @@ class ProcessFrameLog:
         batch, self._buf = self._buf, []
         try:
             if batch:
-                self._worker.call("write_many", batch)
+                self._worker.call("write_many", [_frame_record(m) for m in batch])
             self._worker.results()  # a failed write is raised here
         except WorkerError as exc:
             raise LogError(f"{self.path}: cannot write ({exc})") from None

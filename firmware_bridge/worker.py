@@ -113,6 +113,17 @@ def serve(conn, *, nice: int = 0, rt_priority: int = 0) -> None:
             conn.send(("result", name, value))
 
 
+def _poller(fd: int):
+    """A ``select.poll`` object watching ``fd`` for input (None where there is none)."""
+    import select
+
+    if not hasattr(select, "poll"):
+        return None
+    poller = select.poll()
+    poller.register(fd, select.POLLIN)
+    return poller
+
+
 class WorkerProcess:
     """``factory(*args, **kwargs)`` built and run in its own process (module docstring), at
     ``nice`` lower priority. :meth:`call` sends a call and returns at once; :meth:`results`
@@ -158,6 +169,7 @@ class WorkerProcess:
         )
         theirs.close()
         self._conn = Connection(ours.detach())
+        self._poller = _poller(self._conn.fileno())
         name = getattr(factory, "__qualname__", repr(factory))
         try:
             self._conn.send((factory, args, kwargs))
@@ -214,6 +226,7 @@ class WorkerProcess:
         if self._proc.poll() is None:
             self._proc.kill()
         self._proc.wait()
+        self._poller = None  # its fd is closed now (and may be reused)
         self._conn.close()
         self._stderr.close()
 
@@ -232,12 +245,20 @@ class WorkerProcess:
             self._error = self._error or f"its process ended ({exc})"
             self._raise()
 
+    def _readable(self, wait_s: float) -> bool:
+        """Whether a message (or the end of the pipe) is there, waiting up to ``wait_s``; without
+        waiting, one ``poll(2)`` on a poller kept for the pipe (``Connection.poll(0)`` builds a
+        selector each time: the controller asks every period)."""
+        if wait_s <= 0 and self._poller is not None:
+            return bool(self._poller.poll(0))
+        return self._conn.poll(max(wait_s, 0.0))
+
     def _receive(self, wait_s: float = 0.0, *, until: str | None = None):
         """Take the messages waiting (waiting up to ``wait_s`` for the first, or for one of kind
         ``until``); return that message's value when it came, else None."""
         t_end = time.monotonic() + wait_s
         try:
-            while self._conn.poll(max(t_end - time.monotonic(), 0.0)):
+            while self._readable(t_end - time.monotonic()):
                 msg = self._conn.recv()
                 if msg[0] == "result":
                     self._pending.append((msg[1], msg[2]))

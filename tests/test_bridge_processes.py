@@ -366,12 +366,29 @@ def test_the_frame_log_written_by_its_own_process_holds_every_frame_in_order(tmp
     msgs = [
         can.Message(
             timestamp=1.0 + 1e-3 * k,
-            arbitration_id=0x100 + k % 7,
+            arbitration_id=0x100 + k % 7 + (0x18000000 if k % 5 == 0 else 0),
             data=bytes([k % 256, (3 * k) % 256]),
-            is_extended_id=False,
+            is_extended_id=k % 5 == 0,
             is_fd=k % 2 == 0,
+            bitrate_switch=k % 4 == 0,
+            error_state_indicator=k % 8 == 0,
+            is_rx=k % 3 != 0,
+            channel=k % 2,
         )
         for k in range(1000)
+    ]
+    msgs += [  # an error frame and a remote frame, as a bus can give them
+        can.Message(
+            timestamp=2.5,
+            arbitration_id=0x20000080,
+            is_error_frame=True,
+            dlc=8,
+            data=bytes(8),
+            is_extended_id=True,
+        ),
+        can.Message(
+            timestamp=2.6, arbitration_id=0x321, is_remote_frame=True, dlc=4, is_extended_id=False
+        ),
     ]
     local, remote = FrameLog(tmp_path / "a.blf"), ProcessFrameLog(tmp_path / "b.blf")
     for m in msgs:
@@ -384,12 +401,21 @@ def test_the_frame_log_written_by_its_own_process_holds_every_frame_in_order(tmp
     a = list(can.LogReader(str(tmp_path / "a.blf")))
     b = list(can.LogReader(str(tmp_path / "b.blf")))
     assert len(b) == len(a) == len(msgs)
-    for x, y in zip(a, b, strict=True):
-        assert (x.timestamp, x.arbitration_id, bytes(x.data), x.is_fd) == (
-            y.timestamp,
-            y.arbitration_id,
-            bytes(y.data),
-            y.is_fd,
-        )
+    fields = (
+        "timestamp",
+        "arbitration_id",
+        "is_extended_id",
+        "is_remote_frame",
+        "is_error_frame",
+        "channel",
+        "dlc",
+        "is_fd",
+        "is_rx",
+        "bitrate_switch",
+        "error_state_indicator",
+    )
+    for x, y in zip(a, b, strict=True):  # the same as the frames written in this process
+        assert [getattr(x, f) for f in fields] == [getattr(y, f) for f in fields]
+        assert bytes(x.data) == bytes(y.data)
     with pytest.raises(LogError):
         ProcessFrameLog(tmp_path / "no-such-folder" / "c.blf")
