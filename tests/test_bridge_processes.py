@@ -401,21 +401,8 @@ def test_the_frame_log_written_by_its_own_process_holds_every_frame_in_order(tmp
     a = list(can.LogReader(str(tmp_path / "a.blf")))
     b = list(can.LogReader(str(tmp_path / "b.blf")))
     assert len(b) == len(a) == len(msgs)
-    fields = (
-        "timestamp",
-        "arbitration_id",
-        "is_extended_id",
-        "is_remote_frame",
-        "is_error_frame",
-        "channel",
-        "dlc",
-        "is_fd",
-        "is_rx",
-        "bitrate_switch",
-        "error_state_indicator",
-    )
     for x, y in zip(a, b, strict=True):  # the same as the frames written in this process
-        assert [getattr(x, f) for f in fields] == [getattr(y, f) for f in fields]
-        assert bytes(x.data) == bytes(y.data)
+        # every field python-can compares (direction and channel included), the time exactly
+        assert x.equals(y, timestamp_delta=0.0), (x, y)
     with pytest.raises(LogError):
         ProcessFrameLog(tmp_path / "no-such-folder" / "c.blf")
