@@ -115,11 +115,11 @@ def native_relay():
     from hasta_ctrl.sim._compiled import load_extension
 
     lib = load_extension("firmware_bridge.sim._hubrelay", "HASTA_PYTHON_HUB")
+    if lib is None:
+        return None
     try:
-        fn = lib.hasta_hub_relay_run if lib is not None else None
+        fn = lib.hasta_hub_relay_run
     except AttributeError:
-        fn = None
-    if fn is None:
         return None
     fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(_HubStats)]
     fn.restype = ctypes.c_int

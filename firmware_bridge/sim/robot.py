@@ -534,15 +534,20 @@ class SimRobot:
             return
         t_sim0, k_now = self._grid
         times, updates, next_t = [], [], self._next_leg_t
-        while len(updates) < cfg.leg_forecast:  # tick() follows the bellows on this rule
+        while len(updates) < cfg.leg_forecast:  # the ticks that will follow the bellows
             t = t_sim0 + (k_now + len(times) + 1) * cfg.tick_s
-            if t >= next_t - 1e-9 * cfg.tick_s:
+            if self._leg_update_due(t, next_t):
                 updates.append(len(times))
                 next_t = t + cfg.leg_update_s
             times.append(t)
         values = self.arduino.forecast(times)
         forecast.extend(values[i] for i in updates)
         prepare([(kk, self._leg_energy(kk, target)) for kk in (k, *forecast)])
+
+    def _leg_update_due(self, t: float, next_t: float) -> bool:
+        """Whether the tick at ``t`` follows the bellows, the next leg update being due at
+        ``next_t`` (:meth:`tick`, and the forecast of :meth:`_anticipate_legs`)."""
+        return t >= next_t - 1e-9 * self.config.tick_s
 
     def _follow_bellows(self) -> None:
         k = self.arduino.k_l
@@ -635,7 +640,7 @@ class SimRobot:
             else:
                 self._state = self.physics.state()
             self.t = t
-            if t >= self._next_leg_t - 1e-9 * cfg.tick_s:
+            if self._leg_update_due(t, self._next_leg_t):
                 self._next_leg_t = t + cfg.leg_update_s
                 self._follow_bellows()
             if self._last_target is not None or self._released is not None:

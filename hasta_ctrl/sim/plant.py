@@ -205,7 +205,7 @@ class Plant:
         self._controller = controller
         self._hops: list[HopRecord] = []
         self._e_param = 0.0
-        self._prepared: dict = {}  # HopParams -> its core's constants (prepare)
+        self._prepared: dict = {}  # _modes_key -> (HopParams, batch built, row) (prepare)
         if options.physics == "robot":
             self._core = _RobotCore(self, params, options, controller == "builtin")
         else:
@@ -854,15 +854,14 @@ class _PaperCore:
 
     def rebase(self, constants: tuple, new: HopParams) -> tuple:
         """``new``'s constants from those of the same modes (another ``E_in``)."""
+        return self._constants_of(new, like=constants[1])
+
+    def _constants_of(self, new: HopParams, like: _Batch | None = None) -> tuple:
         params = ParamBatch.from_params(new)
-        return params, self._batch(params, like=constants[1])
+        return params, self._batch(params, like=like)
 
     def set_params(self, new: HopParams, prepared=None):
-        if prepared is None:
-            params = ParamBatch.from_params(new)
-            batch = self._batch(params)
-        else:
-            params, batch = prepared
+        params, batch = self._constants_of(new) if prepared is None else prepared
         self._plan()
         if self.t0 + self.T_end <= self.t:  # an event due exactly now happens first
             self.advance(self.t, _NO_TIMES, np.empty((0, 6)), np.empty(0), np.empty(0), [])

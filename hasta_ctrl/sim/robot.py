@@ -187,7 +187,8 @@ class RobotBases:
         # only for their own equilibria; so do the retracted modes those of ``like``.
         fl_A, fl_b = t["free_retracted_A"][:, :4, :4], t["free_retracted_b"][:, :4]
         st_A, st_b = t["contact_retracted_A"][:, :4, :4], t["contact_retracted_b"][:, :4]
-        if like is not None and like.n == n:
+        like = like if like is not None and like.n == n else None
+        if like is not None:
             like_fl_A = like.terms["free_retracted_A"][:, :4, :4]
             like_st_A = like.terms["contact_retracted_A"][:, :4, :4]
             fr = rebased_flight(like.flight[0], like_fl_A, fl_A, fl_b, m_b, m_t)
@@ -219,7 +220,6 @@ class RobotBases:
         self.kappa = np.where(self.massive, 0.0, -plate_A[:, 0, 0])
         if (
             like is not None
-            and like.n == n
             and np.array_equal(like.terms["free_retracted_A"][:, 4:, 4:], plate_A)
             and np.array_equal(like.massive, self.massive)
         ):

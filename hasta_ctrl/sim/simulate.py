@@ -277,9 +277,9 @@ class _Batch:
     def row(self, i: int) -> _Batch:
         """Run ``i`` alone, equal to ``_Batch`` of that run (``modal.run_rows``)."""
         out = object.__new__(_Batch)
+        out.__dict__.update(run_rows(vars(self), i))  # ok, reason
         out.terms = run_rows(self.terms, i)
         out.flight, out.stance = self.flight.row(i), self.stance.row(i)
-        out.ok, out.reason = self.ok[i : i + 1].copy(), self.reason[i : i + 1].copy()
         out.uniform = self._uniform(out.terms)
         return out
 
