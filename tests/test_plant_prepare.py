@@ -296,6 +296,62 @@ def test_a_new_hold_angle_waits_for_the_leg_update_only_in_real_time_while_the_b
             robot.bus.shutdown()
 
 
+def test_the_tendon_going_slack_or_taut_keeps_the_forecast():
+    """A release or a retract while the bellows move changes only the leg's energy (a slack
+    tendon's is the physics' own), which the plant rebases: the forecast goes on (one batch per
+    13 stiffness changes, the rest foreseen), and the physics gets exactly what a robot
+    without a forecast sends it."""
+    import moteus
+
+    ctrl = moteus.Controller(id=1, transport=object())  # builds the frames only
+
+    def run(config, channel):
+        robot, physics = _robot(config, channel)
+        batches = []
+        prepare = physics.prepare_legs
+        physics.prepare_legs = lambda legs: batches.append(robot._grid[1]) or prepare(legs)
+
+        def command(position):
+            cmd = ctrl.make_position(position=position, velocity=0.0, watchdog_timeout=math.nan)
+            robot.moteus.handle(moteus_arbitration_id(cmd), cmd.data)
+            robot._couple_tendon()  # what service() does after a moteus frame
+
+        try:
+            stop = ctrl.make_stop()
+            robot.moteus.handle(moteus_arbitration_id(stop), stop.data)
+            command(0.40)  # the drop
+            t0 = robot.t
+            states = []
+            for k in range(1, 1000):
+                if k == 100:
+                    robot.arduino.target = 3351.0
+                if k in (300, 500, 700):
+                    command(0.0)  # released: the tendon slack
+                if k in (400, 600, 800):
+                    command(0.40)  # retracted again
+                robot._grid = (t0, k)
+                robot.tick(t0 + k * robot.config.tick_s)
+                states.append(robot._state)
+        finally:
+            robot.bus.shutdown()
+        return robot, physics, states, batches
+
+    robot, physics, states, batches = run(RobotConfig(k_l0=5341.0), "prepare-slack-a")
+    plain, plain_physics, plain_states, _ = run(
+        RobotConfig(k_l0=5341.0, leg_forecast=0), "prepare-slack-b"
+    )
+    kinds = [c.kind for c in physics.commands]
+    assert kinds.count("release") == 3 and kinds.count("retract") == 4  # and the drop
+    assert states == plain_states
+    assert physics.commands == plain_physics.commands
+    assert robot.leg_updates == plain.leg_updates >= 40
+    # one batch per 13 changes (the first change, before the bellows move, foresees none) ...
+    assert robot.leg_forecast_hits == robot.leg_updates - len(batches) - 1
+    # ... and none at the leg update after a release (within 20 ms; ticks k): a slack tendon
+    # costs no new forecast (a retract brings the stiffness of its moment, off the forecast)
+    assert not [k for k in batches if any(a <= k < a + 20 for a in (300, 500, 700))]
+
+
 def test_the_forecast_length_is_checked():
     with pytest.raises(ValueError, match="leg_forecast"):
         RobotConfig(leg_forecast=-1)

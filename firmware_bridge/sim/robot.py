@@ -437,7 +437,6 @@ class SimRobot:
         self._leg_pending = False  # real time: a new hold angle waits for the next leg update
         self._grid: tuple[float, int] | None = None  # real time: (t of tick 0, this tick)
         self._leg_forecast: collections.deque = collections.deque()  # the k_l foreseen
-        self._forecast_slack = False  # whether they were foreseen for a slack tendon
         self.leg_updates = 0  # set_leg calls with a new stiffness
         self.leg_forecast_hits = 0  # real time: those whose stiffness was foreseen (prepared)
         self._drop_draw = False
@@ -512,20 +511,19 @@ class SimRobot:
         :meth:`SimArduino.forecast`) and hand those legs, with ``k``, to the physics'
         ``prepare_legs`` as one batch, with the energy of the tendon's ``target`` now. They
         come true while the setpoint and the Arduino stay as they are; a new hold angle
-        changes only the energy, which the plant rebases cheaply; the tendon going slack or
-        taut, or anything else, costs a new forecast (the physics builds a leg it was not
-        told of, as before)."""
+        changes only the energy, and so does the tendon going slack or taut (a slack tendon's
+        energy is the physics' own): the plant rebases a prepared leg of another energy
+        cheaply. Anything else costs a new forecast (the physics builds a leg it was not told
+        of, as before)."""
         if k == self._last_k_set:  # the energy alone (a new hold angle): nothing to foresee
             return
         forecast = self._leg_forecast
         self.leg_updates += 1
-        slack = target is None  # the energy then is the physics' own: foreseen apart
-        if forecast and forecast[0] == k and slack == self._forecast_slack:
+        if forecast and forecast[0] == k:
             forecast.popleft()
             self.leg_forecast_hits += 1
             return
         forecast.clear()
-        self._forecast_slack = slack
         prepare = getattr(self.physics, "prepare_legs", None)
         cfg = self.config
         if prepare is None or cfg.leg_forecast == 0 or self._grid is None:
