@@ -296,17 +296,20 @@ def test_a_new_hold_angle_waits_for_the_leg_update_only_in_real_time_while_the_b
             robot.bus.shutdown()
 
 
-def test_the_tendon_going_slack_or_taut_keeps_the_forecast():
-    """A release or a retract while the bellows move changes only the leg's energy (a slack
-    tendon's is the physics' own), which the plant rebases: the forecast goes on (one batch per
-    13 stiffness changes, the rest foreseen), and the physics gets exactly what a robot
-    without a forecast sends it."""
+@pytest.mark.parametrize("realtime", [False, True])
+def test_the_tendon_going_slack_or_taut_keeps_the_forecast(realtime):
+    """A release while the bellows move changes only the leg's energy (a slack tendon's is the
+    physics' own), which the plant rebases, and a retract between two leg updates brings the
+    bellows' stiffness of its moment (in real time the last leg update's: an energy change
+    alone): neither costs a new forecast, and the physics gets exactly what a robot without
+    a forecast sends it."""
     import moteus
 
     ctrl = moteus.Controller(id=1, transport=object())  # builds the frames only
 
     def run(config, channel):
         robot, physics = _robot(config, channel)
+        robot.realtime = realtime
         batches = []
         prepare = physics.prepare_legs
         physics.prepare_legs = lambda legs: batches.append(robot._grid[1]) or prepare(legs)
@@ -345,11 +348,19 @@ def test_the_tendon_going_slack_or_taut_keeps_the_forecast():
     assert states == plain_states
     assert physics.commands == plain_physics.commands
     assert robot.leg_updates == plain.leg_updates >= 40
-    # one batch per 13 changes (the first change, before the bellows move, foresees none) ...
-    assert robot.leg_forecast_hits == robot.leg_updates - len(batches) - 1
-    # ... and none at the leg update after a release (within 20 ms; ticks k): a slack tendon
-    # costs no new forecast (a retract brings the stiffness of its moment, off the forecast)
-    assert not [k for k in batches if any(a <= k < a + 20 for a in (300, 500, 700))]
+    # the first change (the drop, before the bellows move) foresees nothing; then a batch per
+    # 12 leg updates, whatever the tendon does between them: a release changes only the
+    # energy; a retract brings the stiffness of its moment (built, not foreseen; the forecast
+    # stays for the leg updates to come), in real time the last leg update's (no change)
+    cmds = physics.commands
+    retracts = [i for i, c in enumerate(cmds) if c.kind == "retract"][1:]  # after the drop
+    for r in retracts:
+        assert cmds[r - 1].kind == "set_leg"  # the retract's leg, sent with it
+        before = [c.k_l for c in cmds[: r - 1] if c.kind == "set_leg"]
+        assert (cmds[r - 1].k_l == before[-1]) is realtime  # the last leg update's, or not
+    on_grid = robot.leg_updates - 1 - (0 if realtime else len(retracts))
+    assert len(batches) == math.ceil(on_grid / 13)
+    assert robot.leg_forecast_hits == on_grid - len(batches)
 
 
 def test_the_forecast_length_is_checked():

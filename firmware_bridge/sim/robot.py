@@ -471,7 +471,9 @@ class SimRobot:
         if self._released is False and target != self._last_target and self._defer_hold():
             self._leg_pending = True  # the next leg update brings it (with the bellows' k)
         elif self._released is not False or target != self._last_target:
-            self._set_leg(k, target)
+            if self._defer_hold() and self._last_k_set is not None:
+                k = self._last_k_set  # the leg of the last leg update; the next brings the new
+            self._set_leg(k, target, on_grid=False)
             self.physics.retract()
             self._released = False
         self._last_target = target
@@ -480,7 +482,9 @@ class SimRobot:
         """Real time, while the bellows move: a new hold angle of the tendon already
         retracted (the controller keeping ``E_in`` as the stiffness changes) reaches the
         physics with the next leg update, as the stiffness does (``RobotConfig.leg_update_s``),
-        not as a leg change of its own (a plant phase each)."""
+        not as a leg change of its own (a plant phase each); and a retract brings the
+        stiffness of the last leg update (a change of the energy alone, which the plant
+        rebases cheaply), not the bellows' of its moment, which the next leg update brings."""
         return self.realtime and self.arduino.moving
 
     def _leg_energy(self, k: float, target: float | None) -> float | None:
@@ -492,11 +496,12 @@ class SimRobot:
         p = self.config.spool.compression_m(target, k)
         return 0.5 * k * p * p
 
-    def _set_leg(self, k: float, target: float | None) -> None:
+    def _set_leg(self, k: float, target: float | None, *, on_grid: bool = True) -> None:
         """The leg to the physics: the stiffness ``k`` and, with the spool model and the tendon
-        held at ``target``, the energy it holds (None: the tendon is slack, or exact)."""
+        held at ``target``, the energy it holds (None: the tendon is slack, or exact);
+        ``on_grid``: at a leg update (else a retract's, with the stiffness of its moment)."""
         E_in = self._leg_energy(k, target)
-        self._anticipate_legs(k, target)
+        self._anticipate_legs(k, target, on_grid=on_grid)
         if E_in is None:
             self.physics.set_leg(k_l=k)
         else:
@@ -504,7 +509,7 @@ class SimRobot:
         self._last_k_set = k
         self._leg_pending = False
 
-    def _anticipate_legs(self, k: float, target: float | None) -> None:
+    def _anticipate_legs(self, k: float, target: float | None, *, on_grid: bool = True) -> None:
         """Real time, while the bellows move: unless the stiffness ``k`` is the one foreseen
         (or the one the physics has), foresee the stiffness at the next
         ``RobotConfig.leg_forecast`` leg updates (the bellows' values on this tick grid,
@@ -513,15 +518,20 @@ class SimRobot:
         come true while the setpoint and the Arduino stay as they are; a new hold angle
         changes only the energy, and so does the tendon going slack or taut (a slack tendon's
         energy is the physics' own): the plant rebases a prepared leg of another energy
-        cheaply. Anything else costs a new forecast (the physics builds a leg it was not told
-        of, as before)."""
+        cheaply. A retract between two leg updates (``on_grid`` False) brings the stiffness of
+        its moment, which no forecast holds: the physics builds that leg, and the forecast
+        stays for the leg updates to come. Anything else costs a new forecast (the physics
+        builds a leg it was not told of, as before)."""
         if k == self._last_k_set:  # the energy alone (a new hold angle): nothing to foresee
             return
         forecast = self._leg_forecast
         self.leg_updates += 1
         if forecast and forecast[0] == k:
-            forecast.popleft()
+            if on_grid:
+                forecast.popleft()
             self.leg_forecast_hits += 1
+            return
+        if forecast and not on_grid:
             return
         forecast.clear()
         prepare = getattr(self.physics, "prepare_legs", None)
