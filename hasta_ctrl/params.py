@@ -265,7 +265,10 @@ class ParamBatch:
             if not isinstance(hp, HopParams):
                 raise ParameterError(f"run {i}: expected HopParams, got {type(hp).__name__}")
         flat = [hp.flat() for hp in params]
-        return cls.from_arrays(**{k: [f[k] for f in flat] for k in RUN_FIELDS})
+        if not flat:
+            return cls.from_arrays(**{k: [] for k in RUN_FIELDS})
+        # a HopParams is valid by construction (the rules of from_arrays): not checked again
+        return cls(values={k: np.array([f[k] for f in flat], dtype=float) for k in RUN_FIELDS})
 
     @classmethod
     def from_arrays(cls, **arrays) -> ParamBatch:

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from hasta_ctrl.params import (
+    RUN_FIELDS,
     GroundParams,
     HopParams,
     LegParams,
@@ -84,3 +85,24 @@ def test_batch_matches_objects():
     assert len(batch) == 4
     assert [batch.run(i) for i in range(4)] == runs
     np.testing.assert_array_equal(batch["k_l"], [3000, 3000, 5000, 5000])
+
+
+def test_a_batch_from_parameter_sets_is_the_batch_from_their_values():
+    """``from_params`` takes the values of valid HopParams as they are (not checked again):
+    the same arrays, bit for bit, as ``from_arrays`` builds from those values."""
+    sets = [
+        HopParams.from_values(k_l=4279.0 + 0.1 * i, d_l=35, E_in=0.97 - 1e-3 * i, k_g=4420 + i)
+        for i in range(4)
+    ]
+    for chosen in (sets, sets[:1], sets[0]):
+        runs = chosen if isinstance(chosen, list) else [chosen]
+        got = ParamBatch.from_params(chosen)
+        want = ParamBatch.from_arrays(**{k: [p.flat()[k] for p in runs] for k in RUN_FIELDS})
+        assert set(got.values) == set(want.values) == set(RUN_FIELDS)
+        for k in RUN_FIELDS:
+            a, b = got[k], want[k]
+            assert a.dtype == b.dtype == np.float64 and a.shape == b.shape == (len(runs),)
+            assert a.tobytes() == b.tobytes() and a.flags.writeable
+    assert len(ParamBatch.from_params([])) == 0
+    with pytest.raises(ParameterError, match="run 1: expected HopParams"):
+        ParamBatch.from_params([sets[0], {"k_l": 1.0}])
