@@ -243,6 +243,14 @@ def affine_matrices(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return A_f, b_f.T.copy(), A_s, b_s.T.copy()
 
 
+@cache
+def _terms_layout() -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """The names and row counts of the ``terms`` Function's outputs (asked of CasADi once: 29
+    calls of ``size1_out`` took half of a one-run :func:`batch_terms`)."""
+    f = hopper_model().terms
+    return tuple(f.name_out()), tuple(f.size1_out(i) for i in range(f.n_out()))
+
+
 def batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     """Every numeric piece the simulator needs, for a batch ``theta`` ``(N, 9)``, from one call
     of the model's ``terms`` Function (mapped over the batch).
@@ -257,8 +265,7 @@ def batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     n = theta.shape[0]
     model = hopper_model()
-    f = model.terms
-    sizes = [f.size1_out(i) for i in range(f.n_out())]
+    names, sizes = _terms_layout()
     mapped = model.terms_stacked.map(n)
     # Evaluate straight into a NumPy array (CasADi's buffer API; column-major (rows, N) data is a
     # C-contiguous (N, rows) array), avoiding the slow DM -> NumPy conversion.
@@ -270,7 +277,7 @@ def batch_terms(theta: np.ndarray) -> dict[str, np.ndarray]:
     evaluate_now()
     result = {}
     start = 0
-    for name, size in zip(f.name_out(), sizes, strict=True):
+    for name, size in zip(names, sizes, strict=True):
         arr = table[:, start : start + size]
         start += size
         if arr.shape[1] == 16:
