@@ -23,7 +23,8 @@ robot's bus thread at the loop's 50. It prints, per arrangement:
   thread: nodes, moteus emulation, hub; not its start-up) and by the estimator's process, in %
   of one core over the run;
 - any safe-state trip (a late period or a late reply trips the 10 ms moteus reply timeout: the
-  run then ends 0.5 s later, as ``hasta run`` does);
+  run then ends 0.5 s later, as ``hasta run`` does), and for a timing fault whether the whole
+  machine was held or the robot fell behind (``firmware_bridge.trip_timing``);
 - the simulated robot's ticks: how many reported an older state (a plant of its own process
   late) and how many began over 1 ms after they were due (the robot behind real time; it
   catches up, tick after tick), and the latest;
@@ -200,6 +201,8 @@ def report(r: dict) -> None:
     print(f"  computation per period {stats_ms(r['compute'])}")
     print(f"  moteus round trip {stats_ms(r['rtt'])}")
     print(f"  safe-state trips: {trips or 'none'}")
+    if r.get("trip_timing") is not None:
+        print(f"  timing at the trip, {r['trip_timing'].sentence()}")
     if np.isfinite(r.get("steal", np.nan)):
         share = 100 * r["steal"] / (r["span"] * os.cpu_count())
         print(f"  stolen by the hypervisor meanwhile: {share:.1f} % of the CPUs' time")
@@ -221,7 +224,7 @@ def plant_run(
     """``hasta run --backend sim --clock realtime`` for about ``seconds``: the robot and the
     estimator in processes of their own, the selector here; ``cpus``, ``plant`` and
     ``robot_rt`` as ``--cpus``, ``--plant`` and ``--robot-rt-priority``."""
-    from firmware_bridge.session import RunSpec, run_session
+    from firmware_bridge.session import RunSpec, run_session, session_trip_timing
 
     spec = RunSpec(
         backend="sim",
@@ -250,6 +253,7 @@ def plant_run(
         f"{s.scheduling}, the robot's {spec.robot_priority or 'ordinary'}; {s.placement}"
     )
     r["late"], r["max_late"] = s.robot_late_ticks, s.robot_max_tick_lateness_s
+    r["trip_timing"] = session_trip_timing(s)
     # the robot's process over the run only (its start-up, ~0.5 s of imports, and its end are
     # not the cost of running the robot); the estimator's from its start to its end
     r["robot_cpu"] = s.robot_cpu_s

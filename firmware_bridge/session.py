@@ -866,8 +866,19 @@ def run_summary(session: Session, hops) -> dict:
         "stances": len(ctl.estimates),
         "stances_ok": sum(1 for r in ctl.estimates if r["status"] == "ok"),
         "stop": ctl.stop_reason,
+        "trip_timing": None if (tt := session_trip_timing(session)) is None else tt.to_json(),
         "log": None if session.log_path is None else str(session.log_path),
     }
+
+
+def session_trip_timing(session: Session):
+    """:func:`firmware_bridge.trip_timing.trip_timing` of the run (the simulated robot's worst
+    lateness beside it); None where it says nothing."""
+    from firmware_bridge.trip_timing import trip_timing
+
+    sim = session.spec.backend == "sim"
+    behind = session.robot_max_tick_lateness_s if sim else math.nan
+    return trip_timing(session.controller, simulated=sim, robot_behind_s=behind)
 
 
 def figure(hops, est, spec: RunSpec, path: Path) -> None:

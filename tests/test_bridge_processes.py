@@ -17,7 +17,7 @@ import pytest
 
 from firmware_bridge.adapters import EstimatorAdapter, ProcessEstimator
 from firmware_bridge.clock import cpu_affinity, parse_cpus, realtime_scheduling
-from firmware_bridge.session import RunSpec, estimator_config, run_session
+from firmware_bridge.session import RunSpec, estimator_config, run_session, session_trip_timing
 from firmware_bridge.sim.plant_physics import PlantPhysics
 from firmware_bridge.sim.robot import ProcessPhysics
 from firmware_bridge.worker import WorkerError, WorkerProcess
@@ -315,6 +315,13 @@ def test_a_realtime_run_estimates_exactly_what_the_estimator_gives_on_its_sample
     if inline:
         assert s.robot_stale_ticks == 0  # the bus thread waits for its own plant
     assert 0 <= s.robot_leg_forecast_hits <= s.robot_leg_updates
+    # the timing at a trip is told for the timing faults only (firmware_bridge.trip_timing)
+    state, tt = s.controller.latch.state, session_trip_timing(s)
+    timing_faults = {"pico_silent", "pico_late", "arduino_silent", "esp32_silent"}
+    timing_faults.add("moteus_no_reply")
+    assert (tt is not None) == (state is not None and state.reason.label in timing_faults)
+    if tt is not None:
+        assert tt.simulated and tt.cause in ("machine", "node") and tt.bound_s > 0
     if not any(e["kind"] == "stiffness" for e in s.controller.events):
         assert s.robot_leg_forecast_hits == 0  # the bellows never moved: nothing foreseen
     rows = s.controller.estimates

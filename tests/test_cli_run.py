@@ -43,6 +43,7 @@ def test_run_sim_writes_the_tables_the_figure_and_the_log(tmp_path, capsys):
     assert (out / "run.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["hops_complete"] == 3 and summary["stop"] == "done"
+    assert summary["trip_timing"] is None  # lockstep: nothing to say about timing
     assert len(list(can.LogReader(str(log)))) == summary["frames"]
     man = json.loads(Path(f"{log}.json").read_text())
     assert man["schema"] == "hasta-run/1" and man["scenario"]["seed"] == 3

@@ -45,13 +45,14 @@ status period: the physics' leg changes as often as the Pi learns of it; every t
 ideal robot), tendon released or retracted (the stiffness matters in both), after the physics
 has advanced to that tick (so with per-tick updates the leg over ``(t_{k-1}, t_k]`` is the
 bellows' stiffness at ``t_{k-1}``). Each update starts a new phase of the plant (about a
-millisecond of work), hence the default period. In real time, while the bellows move, two
+millisecond of work), hence the default period. In real time, while the bellows move, three
 things make the updates cheaper: a new hold angle of the tendon already retracted (the
 controller keeping ``E_in`` as the stiffness changes) waits for the next update instead of
-being one of its own, and the robot foresees the bellows' next values and has the plant
-prepare them as one batch (``RobotConfig.leg_forecast``; ``Plant.prepare``), which changes
-no number. The motor's own motion (PD, trajectory limits, the tendon's load) is what the
-moteus replies report.
+being one of its own; a retract brings the stiffness of the last update (its energy the new
+one), the next update the bellows' own; and the robot foresees the bellows' next values and
+has the plant prepare them as one batch (``RobotConfig.leg_forecast``; ``Plant.prepare``),
+which changes no number. The motor's own motion (PD, trajectory limits, the tendon's load) is
+what the moteus replies report.
 
 Noise: the leg compression's noise is the only draw of its own stream,
 ``numpy.random.default_rng(seed)``, one ``normal(0, compression_noise_m)`` per Pico sample while

@@ -333,6 +333,8 @@ def _check_started(session, log, out) -> None:
 def _report(session, hops, log) -> None:
     import numpy as np
 
+    from firmware_bridge.session import session_trip_timing
+
     spec = session.spec
     ctl = session.controller
     done = hops[hops["complete"]]
@@ -410,6 +412,9 @@ def _report(session, hops, log) -> None:
                 else ""
             )
         )
+    tt = session_trip_timing(session)
+    if tt is not None:
+        print(f"  timing at the trip, {tt.sentence()}")
 
 
 def cmd_replay(args) -> int:

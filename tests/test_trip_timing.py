@@ -1,0 +1,173 @@
+"""The timing at a real-time run's timing fault: the whole machine held, or a node (the
+simulated robot) late with the control loop on time (firmware_bridge.trip_timing)."""
+
+import math
+from types import SimpleNamespace
+
+import pytest
+
+from firmware_bridge.controller import ControllerConfig
+from firmware_bridge.safety import SafeReason, SafetyLatch
+from firmware_bridge.trip_timing import WINDOW_S, trip_timing
+
+
+def _controller(reason, t_trip, lateness, *, lockstep=False):
+    """A controller after its run: a 1 kHz loop whose wake-ups were ``lateness(now)`` late,
+    tripped with ``reason`` at ``t_trip`` (None: no trip)."""
+    latch = SafetyLatch()
+    if reason is not None:
+        latch.trip(reason, t_trip, "detail")
+    timing = []
+    for k in range(1, 3000):
+        t_sched = k * 1e-3
+        late = lateness(t_sched)
+        now = t_sched + late
+        timing.append((t_sched, now, late, math.nan, 1e-4, math.nan, "flight"))
+    return SimpleNamespace(
+        latch=latch,
+        timing=timing,
+        config=ControllerConfig(),
+        clock=SimpleNamespace(lockstep=lockstep),
+    )
+
+
+def test_a_loop_held_as_long_as_the_fault_is_the_machine():
+    # the loop's wake-up at 2.000 s came 21 ms late; the Pico sample it found was 21.5 ms old
+    ctl = _controller(
+        SafeReason.PICO_LATE, 2.0215, lambda t: 0.021 if abs(t - 2.0) < 1e-9 else 5e-5
+    )
+    tt = trip_timing(ctl, simulated=True, robot_behind_s=0.0228)
+    assert tt.cause == "machine" and tt.reason == "pico_late"
+    assert tt.bound_s == ControllerConfig().safety.pico_max_age_s
+    assert tt.loop_held_s == pytest.approx(0.021)
+    assert "whole machine was held" in tt.sentence() and "22.8 ms behind" in tt.sentence()
+    assert tt.to_json()["cause"] == "machine"
+
+
+def test_a_loop_on_time_is_the_node():
+    ctl = _controller(SafeReason.PICO_LATE, 2.0215, lambda t: 3e-4 if t > 1.95 else 5e-5)
+    tt = trip_timing(ctl, simulated=True, robot_behind_s=0.0275)
+    assert tt.cause == "node" and tt.loop_held_s == pytest.approx(3e-4)
+    assert "fell behind real time" in tt.sentence() and "27.5 ms" in tt.sentence()
+    hw = trip_timing(ctl, simulated=False)
+    assert hw.cause == "node" and "the node, or the bus" in hw.sentence()
+    assert math.isnan(hw.robot_behind_s)
+
+
+def test_the_bound_is_the_fault_s_and_only_the_window_before_it_counts():
+    # a 6 ms hold: half the 10 ms moteus reply timeout or more (the machine), under half
+    # the 20 ms Pico bound (a node)
+    held = lambda t: 0.006 if abs(t - 2.0) < 1e-9 else 5e-5  # noqa: E731
+    moteus = trip_timing(_controller(SafeReason.MOTEUS_NO_REPLY, 2.008, held), simulated=True)
+    assert moteus.cause == "machine" and moteus.bound_s == ControllerConfig().reply_timeout_s
+    pico = trip_timing(_controller(SafeReason.PICO_SILENT, 2.008, held), simulated=True)
+    assert pico.cause == "node"
+    # a hold longer before the fault than WINDOW_S, or after it, does not count
+    long_ago = lambda t: 0.030 if abs(t - 1.5) < 1e-9 else 5e-5  # noqa: E731
+    assert 2.5 - 1.5 > WINDOW_S
+    old = trip_timing(_controller(SafeReason.PICO_LATE, 2.5, long_ago), simulated=True)
+    assert old.cause == "node" and old.loop_held_s == pytest.approx(5e-5)
+    after = trip_timing(_controller(SafeReason.PICO_LATE, 1.49, long_ago), simulated=True)
+    assert after.cause == "node"
+
+
+@pytest.mark.parametrize(
+    "reason, lockstep",
+    [(None, False), (SafeReason.MOTEUS_FAULT, False), (SafeReason.SHUTDOWN, False),
+     (SafeReason.PICO_LATE, True)],
+)  # fmt: skip
+def test_nothing_to_say_without_a_real_time_timing_fault(reason, lockstep):
+    ctl = _controller(reason, 2.0, lambda t: 0.05, lockstep=lockstep)
+    assert trip_timing(ctl, simulated=True) is None
+
+
+RUN = "import sys; from hasta_ctrl.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def _robot_child(proc, timeout_s: float = 60.0) -> int | None:
+    """The simulated robot's process among the children of ``proc`` (a ``Popen``), once it
+    runs; None if ``proc`` ends first."""
+    import time
+    from pathlib import Path
+
+    pid = proc.pid
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        except OSError:
+            return None  # the run ended
+        for kid in kids:
+            try:
+                if b"firmware_bridge.sim.serve" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                    return int(kid)
+            except OSError:
+                continue
+        time.sleep(0.05)
+    return None
+
+
+def _held_run(tmp_path, *, hold_controller: bool, hold_s: float = 0.06):
+    """``hasta run --clock realtime`` in a process of its own, its robot's process (and, with
+    ``hold_controller``, the controller's too: the machine held) stopped for ``hold_s`` 2.5 s
+    after the robot started (SIGSTOP, SIGCONT); (exit code, stdout, summary) or None when the
+    run ended before the hold."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    out, log = tmp_path / "out", tmp_path / "run.blf"
+    cmd = [sys.executable, "-c", RUN, "run", "--backend", "sim", "--clock", "realtime"]
+    cmd += ["--hops", "40", "--apex-grid", "5", "--log", str(log), "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        robot = _robot_child(p)
+        time.sleep(2.5)
+        held = [robot] + ([p.pid] if hold_controller else [])
+        try:
+            for pid in held:
+                os.kill(pid, signal.SIGSTOP)
+            time.sleep(hold_s)
+        except (ProcessLookupError, TypeError):  # gone (or never seen): the run ended
+            return None
+        finally:
+            for pid in held:
+                try:
+                    os.kill(pid, signal.SIGCONT)
+                except (ProcessLookupError, TypeError):
+                    pass
+        stdout, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode, stdout, json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("hold_controller", [True, False])
+def test_hasta_run_tells_a_held_machine_from_a_robot_behind(tmp_path, hold_controller):
+    """The real arrangement, held from outside: the controller's process and the robot's
+    stopped for 60 ms (the machine held) trip with the loop 60 ms late: "machine"; the
+    robot's alone: the loop on time, the robot 60 ms behind: "node". ``hasta run`` says so."""
+    for attempt in range(3):  # a run that tripped by itself before the hold: again
+        got = _held_run(tmp_path / str(attempt), hold_controller=hold_controller)
+        if got is not None:
+            break
+    else:
+        pytest.fail("every run ended before it was held")
+    code, stdout, summary = got
+    tt = summary["trip_timing"]
+    assert code == 1 and tt is not None, summary["safe_state"]
+    assert tt["reason"] in ("pico_silent", "pico_late", "moteus_no_reply", "esp32_silent")
+    assert tt["simulated"] and tt["robot_behind_s"] >= 0.05  # the robot was stopped 60 ms
+    if hold_controller:
+        assert tt["cause"] == "machine" and tt["loop_held_s"] >= 0.05
+        assert "the whole machine was held" in stdout
+    else:
+        assert tt["cause"] == "node" and tt["loop_held_s"] < 0.5 * tt["bound_s"]
+        assert "the simulated robot fell behind real time" in stdout
+    assert "timing at the trip" in stdout
