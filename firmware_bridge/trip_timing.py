@@ -21,7 +21,7 @@ run beside it).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from firmware_bridge.safety import SafeReason
 
@@ -71,14 +71,7 @@ class TripTiming:
         )
 
     def to_json(self) -> dict:
-        return {
-            "reason": self.reason,
-            "bound_s": self.bound_s,
-            "loop_held_s": self.loop_held_s,
-            "robot_behind_s": self.robot_behind_s,
-            "cause": self.cause,
-            "simulated": self.simulated,
-        }
+        return asdict(self)
 
 
 def _bound_s(reason: SafeReason, config) -> float | None:
