@@ -500,7 +500,7 @@ class SimRobot:
     def _set_leg(self, k: float, target: float | None, *, on_grid: bool = True) -> None:
         """The leg to the physics: the stiffness ``k`` and, with the spool model and the tendon
         held at ``target``, the energy it holds (None: the tendon is slack, or exact);
-        ``on_grid``: at a leg update (else a retract's, with the stiffness of its moment)."""
+        ``on_grid``: at a leg update (False: a retract's)."""
         E_in = self._leg_energy(k, target)
         self._anticipate_legs(k, target, on_grid=on_grid)
         if E_in is None:
@@ -519,10 +519,11 @@ class SimRobot:
         come true while the setpoint and the Arduino stay as they are; a new hold angle
         changes only the energy, and so does the tendon going slack or taut (a slack tendon's
         energy is the physics' own): the plant rebases a prepared leg of another energy
-        cheaply. A retract between two leg updates (``on_grid`` False) brings the stiffness of
-        its moment, which no forecast holds: the physics builds that leg, and the forecast
-        stays for the leg updates to come. Anything else costs a new forecast (the physics
-        builds a leg it was not told of, as before)."""
+        cheaply. A retract (``on_grid`` False) that brings the bellows' stiffness of its
+        moment, between two leg updates (where it does not bring the last update's:
+        :meth:`_defer_hold`), brings one no forecast holds: the physics builds that leg, and
+        the forecast stays for the leg updates to come. Anything else costs a new forecast
+        (the physics builds a leg it was not told of, as before)."""
         if k == self._last_k_set:  # the energy alone (a new hold angle): nothing to foresee
             return
         forecast = self._leg_forecast
