@@ -826,7 +826,7 @@ class HoppingController:
 
     async def step(self, t_sched: float) -> None:
         """One control period scheduled at ``t_sched`` (the clock is already there)."""
-        w0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.thread_time()
         now = self.clock.now()
         period = now - self._prev_wake if math.isfinite(self._prev_wake) else math.nan
         self._prev_wake = now
@@ -869,10 +869,11 @@ class HoppingController:
             self._last_motor_command = command
             self._next_motor = now + self.config.motor_period_s
         compute = time.perf_counter() - w0
+        compute_cpu = time.thread_time() - c0  # the loop's own work (compute: wall time)
         if math.isfinite(period):
             self._hop_period_max = max(self._hop_period_max, period)
         self._hop_lateness_max = max(self._hop_lateness_max, lateness)
-        self.timing.append((t_sched, now, lateness, period, compute, rtt, self.phase))
+        self.timing.append((t_sched, now, lateness, period, compute, rtt, self.phase, compute_cpu))
 
     async def run(
         self,
@@ -1036,6 +1037,7 @@ class HoppingController:
                 "compute_s",
                 "moteus_rtt_s",
                 "phase",
+                "compute_cpu_s",
             ],
         )
 

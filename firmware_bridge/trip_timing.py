@@ -1,18 +1,23 @@
-"""What the timing says about a timing fault of a real-time run: was the machine held, or did
-the simulated robot fall behind?
+"""What the timing says about a timing fault of a real-time run: was the machine held, did the
+control loop itself take too long, or did a node (the simulated robot) fall behind?
 
 A silence or lateness fault (``pico_silent``, ``pico_late``, ``arduino_silent``,
-``esp32_silent``, ``moteus_no_reply``; ``firmware_bridge.safety``) of a real-time run has two
-possible causes on the simulated robot, which shares the machine with the controller: the
+``esp32_silent``, ``moteus_no_reply``; ``firmware_bridge.safety``) of a real-time run on the
+simulated robot, which shares the machine with the controller, has three possible causes: the
 whole machine held (every process stopped: on a virtual machine, the hypervisor; the frames
-are late because nothing ran), or the robot alone behind real time (its ticks began late: the
-controller, or what else runs, had its CPU). The control loop's own wake-ups tell them apart:
-under ``SCHED_FIFO`` the loop runs ahead of everything else here, so it is late only when the
-machine is held (under ordinary scheduling, also when other processes have the CPU).
+are late because nothing ran), the control loop's own work (a step that long), or the robot
+alone behind real time (its ticks began late: the controller, or what else runs, had its
+CPU). The control loop's own timing tells them apart: under ``SCHED_FIFO`` the loop runs ahead
+of everything else here, so it waits (a late wake-up, or a step's wall time beyond its CPU
+time) only when the machine is held (under ordinary scheduling, also when other processes
+have the CPU).
 
-:func:`trip_timing` takes the loop's longest wake-up lateness ``held`` in the
-:data:`WINDOW_S` before the fault and calls the cause ``"machine"`` when ``held`` is at least
-half the fault's bound ``B`` (the safety limit or the moteus reply timeout), else
+:func:`trip_timing` takes, in the :data:`WINDOW_S` before the fault, the loop's longest
+step ``busy`` (a period's computation in the loop thread's CPU time) and its longest hold
+``held`` (a wake-up's lateness, or a step's wall time beyond its CPU time: the loop wanted to
+run and did not), and names the cause, against half the fault's bound ``B`` (the safety limit
+or the moteus reply timeout): ``"loop"`` when ``busy >= B / 2`` (the loop's own work; its next
+wake-up is late for that reason too), else ``"machine"`` when ``held >= B / 2``, else
 ``"node"``: the frames were late or missing with the loop on time (on the simulated robot,
 which injects no faults in real time, the robot behind real time; its worst lateness over the
 run beside it).
@@ -34,14 +39,16 @@ WINDOW_S = 0.100
 
 @dataclass(frozen=True)
 class TripTiming:
-    """``reason`` (its label), its bound ``bound_s``, the control loop's longest wake-up
-    lateness ``loop_held_s`` in the :data:`WINDOW_S` before it, the simulated robot's worst
-    lateness over the run ``robot_behind_s`` (NaN: not known), ``cause``: ``"machine"``
-    (``loop_held_s >= bound_s / 2``) or ``"node"``, and whether the robot is ``simulated``."""
+    """``reason`` (its label), its bound ``bound_s``, the control loop's longest hold
+    ``loop_held_s`` and longest step ``loop_busy_s`` (CPU time) in the :data:`WINDOW_S` before
+    it, the simulated robot's worst lateness over the run ``robot_behind_s`` (NaN: not
+    known), ``cause`` (``"loop"``, ``"machine"`` or ``"node"``: the module docstring) and
+    whether the robot is ``simulated``."""
 
     reason: str
     bound_s: float
     loop_held_s: float
+    loop_busy_s: float
     robot_behind_s: float
     cause: str
     simulated: bool
@@ -55,6 +62,11 @@ class TripTiming:
             if math.isfinite(self.robot_behind_s)
             else ""
         )
+        if self.cause == "loop":
+            return (
+                f"{self.reason}: a step of the control loop itself took "
+                f"{self.loop_busy_s * 1e3:.1f} ms of CPU just before it{behind}"
+            )
         if self.cause == "machine":
             return (
                 f"{self.reason}: the control loop itself woke {held} late just before it: the "
@@ -91,25 +103,31 @@ def trip_timing(
     """The :class:`TripTiming` of a real-time run's latched timing fault; None when the run is
     in lockstep, did not trip, or tripped for another reason. ``controller``: a
     :class:`~firmware_bridge.controller.HoppingController` after its run (its ``latch``,
-    ``timing`` rows ``(t_sched, now, lateness, ...)`` and ``config``); ``simulated``: on the
-    simulated robot."""
+    ``timing`` rows ``(t_sched, now, lateness, period, compute, rtt, phase, compute_cpu)``
+    and ``config``); ``simulated``: on the simulated robot."""
     state = controller.latch.state
     if controller.clock.lockstep or state is None:
         return None
     bound = _bound_s(state.reason, controller.config)
     if bound is None:
         return None
-    held = [
-        row[2]
-        for row in controller.timing
-        if state.t - WINDOW_S <= row[1] <= state.t and math.isfinite(row[2])
-    ]
-    loop_held = max(held, default=0.0)
+    rows = [row for row in controller.timing if state.t - WINDOW_S <= row[1] <= state.t]
+    held = max(
+        (max(r[2], r[4] - r[7]) for r in rows if math.isfinite(r[2] + r[4] + r[7])), default=0.0
+    )
+    busy = max((r[7] for r in rows if math.isfinite(r[7])), default=0.0)
+    if busy >= 0.5 * bound:
+        cause = "loop"
+    elif held >= 0.5 * bound:
+        cause = "machine"
+    else:
+        cause = "node"
     return TripTiming(
         reason=state.reason.label,
         bound_s=float(bound),
-        loop_held_s=float(max(loop_held, 0.0)),
+        loop_held_s=float(max(held, 0.0)),
+        loop_busy_s=float(max(busy, 0.0)),
         robot_behind_s=float(robot_behind_s),
-        cause="machine" if loop_held >= 0.5 * bound else "node",
+        cause=cause,
         simulated=bool(simulated),
     )

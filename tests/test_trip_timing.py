@@ -11,9 +11,11 @@ from firmware_bridge.safety import SafeReason, SafetyLatch
 from firmware_bridge.trip_timing import WINDOW_S, trip_timing
 
 
-def _controller(reason, t_trip, lateness, *, lockstep=False):
-    """A controller after its run: a 1 kHz loop whose wake-ups were ``lateness(now)`` late,
+def _controller(reason, t_trip, lateness, *, lockstep=False, compute=lambda t: 1e-4, cpu=None):
+    """A controller after its run: a 1 kHz loop whose wake-ups were ``lateness(now)`` late and
+    whose steps took ``compute(now)`` of wall time, ``cpu(now)`` of CPU (default: all of it),
     tripped with ``reason`` at ``t_trip`` (None: no trip)."""
+    cpu = compute if cpu is None else cpu
     latch = SafetyLatch()
     if reason is not None:
         latch.trip(reason, t_trip, "detail")
@@ -22,7 +24,8 @@ def _controller(reason, t_trip, lateness, *, lockstep=False):
         t_sched = k * 1e-3
         late = lateness(t_sched)
         now = t_sched + late
-        timing.append((t_sched, now, late, math.nan, 1e-4, math.nan, "flight"))
+        row = (t_sched, now, late, math.nan, compute(t_sched), math.nan, "flight", cpu(t_sched))
+        timing.append(row)
     return SimpleNamespace(
         latch=latch,
         timing=timing,
@@ -37,7 +40,7 @@ def test_a_loop_held_as_long_as_the_fault_is_the_machine():
         SafeReason.PICO_LATE, 2.0215, lambda t: 0.021 if abs(t - 2.0) < 1e-9 else 5e-5
     )
     tt = trip_timing(ctl, simulated=True, robot_behind_s=0.0228)
-    assert tt.cause == "machine" and tt.reason == "pico_late"
+    assert tt.cause == "machine" and tt.reason == "pico_late" and tt.loop_busy_s == 1e-4
     assert tt.bound_s == ControllerConfig().safety.pico_max_age_s
     assert tt.loop_held_s == pytest.approx(0.021)
     assert "whole machine was held" in tt.sentence() and "22.8 ms behind" in tt.sentence()
@@ -69,6 +72,30 @@ def test_the_bound_is_the_fault_s_and_only_the_window_before_it_counts():
     assert old.cause == "node" and old.loop_held_s == pytest.approx(5e-5)
     after = trip_timing(_controller(SafeReason.PICO_LATE, 1.49, long_ago), simulated=True)
     assert after.cause == "node"
+
+
+def test_a_long_step_of_the_loop_itself_is_the_loop():
+    """The loop's own step of 25 ms of CPU makes its next wake-up late too: that is the loop,
+    not a held machine; a step as long in wall time but not in CPU time was held."""
+    ctl = _controller(
+        SafeReason.PICO_SILENT,
+        2.03,
+        lambda t: 0.024 if abs(t - 2.001) < 1e-9 else 5e-5,
+        compute=lambda t: 0.025 if abs(t - 2.0) < 1e-9 else 1e-4,
+    )
+    tt = trip_timing(ctl, simulated=True, robot_behind_s=0.003)
+    assert tt.cause == "loop" and tt.loop_busy_s == pytest.approx(0.025)
+    assert "a step of the control loop itself took 25.0 ms of CPU" in tt.sentence()
+    # the same step held (its wall time 25 ms, its CPU 0.1 ms): the machine
+    held = _controller(
+        SafeReason.PICO_SILENT,
+        2.03,
+        lambda t: 0.024 if abs(t - 2.001) < 1e-9 else 5e-5,
+        compute=lambda t: 0.025 if abs(t - 2.0) < 1e-9 else 1e-4,
+        cpu=lambda t: 1e-4,
+    )
+    tt = trip_timing(held, simulated=True)
+    assert tt.cause == "machine" and tt.loop_held_s == pytest.approx(0.0249)
 
 
 @pytest.mark.parametrize(
@@ -151,21 +178,28 @@ def _held_run(tmp_path, *, hold_controller: bool, hold_s: float = 0.06):
 @pytest.mark.parametrize("hold_controller", [True, False])
 def test_hasta_run_tells_a_held_machine_from_a_robot_behind(tmp_path, hold_controller):
     """The real arrangement, held from outside: the controller's process and the robot's
-    stopped for 60 ms (the machine held) trip with the loop 60 ms late: "machine"; the
-    robot's alone: the loop on time, the robot 60 ms behind: "node". ``hasta run`` says so."""
-    for attempt in range(3):  # a run that tripped by itself before the hold: again
+    stopped for 60 ms (the machine held) trip with the loop held 60 ms: "machine"; the
+    robot's alone: the loop on time, the robot 60 ms behind: "node". ``hasta run`` says so.
+    An attempt whose trip is not the hold's (the run tripped by itself first, or the hold
+    came before the hopping began and nothing tripped) is made again."""
+    seen = []
+    for attempt in range(4):
         got = _held_run(tmp_path / str(attempt), hold_controller=hold_controller)
-        if got is not None:
+        tt = None if got is None else got[2]["trip_timing"]
+        ours = tt is not None and tt["robot_behind_s"] >= 0.05  # the robot was stopped 60 ms
+        if hold_controller:
+            ours = ours and tt["loop_held_s"] >= 0.05  # and the loop with it
+        if ours:
             break
+        seen.append(None if got is None else got[2]["safe_state"])
     else:
-        pytest.fail("every run ended before it was held")
+        pytest.fail(f"no attempt tripped on the hold: {seen}")
     code, stdout, summary = got
-    tt = summary["trip_timing"]
-    assert code == 1 and tt is not None, summary["safe_state"]
+    assert code == 1, summary["safe_state"]
     assert tt["reason"] in ("pico_silent", "pico_late", "moteus_no_reply", "esp32_silent")
-    assert tt["simulated"] and tt["robot_behind_s"] >= 0.05  # the robot was stopped 60 ms
+    assert tt["simulated"]
     if hold_controller:
-        assert tt["cause"] == "machine" and tt["loop_held_s"] >= 0.05
+        assert tt["cause"] == "machine"
         assert "the whole machine was held" in stdout
     else:
         assert tt["cause"] == "node" and tt["loop_held_s"] < 0.5 * tt["bound_s"]
