@@ -280,9 +280,10 @@ class FigurePool:
         if ex is None:
             return
         procs = list((getattr(ex, "_processes", None) or {}).values())
-        for item in self._items:
-            if item[1] is not None:
-                item[1].cancel()
+        # The executor's own thread cancels the pending jobs (cancel_futures): a future
+        # cancelled from here could race with its handling of the workers terminated below,
+        # whose set_exception then raised InvalidStateError in that thread on Python 3.11
+        # (CPython gh-107219, fixed in 3.12), printed on stderr after the interrupt's line.
         ex.shutdown(wait=False, cancel_futures=True)
         for p in procs:
             if p.is_alive():
