@@ -71,6 +71,7 @@ from firmware_bridge.tendon import (
 from hasta_ctrl.params import require_integer
 
 __all__ = [
+    "TIMING_COLUMNS",
     "ControllerConfig",
     "HopRecord",
     "HoppingController",
@@ -78,6 +79,20 @@ __all__ = [
     "SensorLog",
     "is_start_marker",
 ]
+
+#: The fields of a row of :attr:`HoppingController.timing` (one per control period), in order:
+#: the columns of ``timing.csv``. ``compute_s`` is wall time, ``compute_cpu_s`` the loop
+#: thread's CPU time over the same span.
+TIMING_COLUMNS = (
+    "t_sched_s",
+    "t_wake_s",
+    "lateness_s",
+    "period_s",
+    "compute_s",
+    "moteus_rtt_s",
+    "phase",
+    "compute_cpu_s",
+)
 
 PREPARING_MODES = (2, 3, 4)  # moteus enabling, calibrating, calibration complete
 PI_MODES = {"init": 0, "run": 1, "safe": 2, "shutdown": 3}
@@ -1027,19 +1042,7 @@ class HoppingController:
     def timing_frame(self):
         import pandas as pd
 
-        return pd.DataFrame(
-            self.timing,
-            columns=[
-                "t_sched_s",
-                "t_wake_s",
-                "lateness_s",
-                "period_s",
-                "compute_s",
-                "moteus_rtt_s",
-                "phase",
-                "compute_cpu_s",
-            ],
-        )
+        return pd.DataFrame(self.timing, columns=list(TIMING_COLUMNS))
 
     def summary(self) -> dict:
         import numpy as np

@@ -103,19 +103,25 @@ def trip_timing(
     """The :class:`TripTiming` of a real-time run's latched timing fault; None when the run is
     in lockstep, did not trip, or tripped for another reason. ``controller``: a
     :class:`~firmware_bridge.controller.HoppingController` after its run (its ``latch``,
-    ``timing`` rows ``(t_sched, now, lateness, period, compute, rtt, phase, compute_cpu)``
-    and ``config``); ``simulated``: on the simulated robot."""
+    ``timing`` rows, :data:`~firmware_bridge.controller.TIMING_COLUMNS`, and ``config``);
+    ``simulated``: on the simulated robot."""
+    from firmware_bridge.controller import TIMING_COLUMNS
+
+    wake, late, wall, cpu = (
+        TIMING_COLUMNS.index(c) for c in ("t_wake_s", "lateness_s", "compute_s", "compute_cpu_s")
+    )
     state = controller.latch.state
     if controller.clock.lockstep or state is None:
         return None
     bound = _bound_s(state.reason, controller.config)
     if bound is None:
         return None
-    rows = [row for row in controller.timing if state.t - WINDOW_S <= row[1] <= state.t]
+    rows = [r for r in controller.timing if state.t - WINDOW_S <= r[wake] <= state.t]
     held = max(
-        (max(r[2], r[4] - r[7]) for r in rows if math.isfinite(r[2] + r[4] + r[7])), default=0.0
+        (max(r[late], r[wall] - r[cpu]) for r in rows if math.isfinite(r[late] + r[wall] + r[cpu])),
+        default=0.0,
     )
-    busy = max((r[7] for r in rows if math.isfinite(r[7])), default=0.0)
+    busy = max((r[cpu] for r in rows if math.isfinite(r[cpu])), default=0.0)
     if busy >= 0.5 * bound:
         cause = "loop"
     elif held >= 0.5 * bound:

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from firmware_bridge.controller import ControllerConfig
+from firmware_bridge.controller import TIMING_COLUMNS, ControllerConfig
 from firmware_bridge.safety import SafeReason, SafetyLatch
 from firmware_bridge.trip_timing import WINDOW_S, trip_timing
 
@@ -24,8 +24,17 @@ def _controller(reason, t_trip, lateness, *, lockstep=False, compute=lambda t: 1
         t_sched = k * 1e-3
         late = lateness(t_sched)
         now = t_sched + late
-        row = (t_sched, now, late, math.nan, compute(t_sched), math.nan, "flight", cpu(t_sched))
-        timing.append(row)
+        row = {
+            "t_sched_s": t_sched,
+            "t_wake_s": now,
+            "lateness_s": late,
+            "period_s": math.nan,
+            "compute_s": compute(t_sched),
+            "moteus_rtt_s": math.nan,
+            "phase": "flight",
+            "compute_cpu_s": cpu(t_sched),
+        }
+        timing.append(tuple(row[c] for c in TIMING_COLUMNS))
     return SimpleNamespace(
         latch=latch,
         timing=timing,
