@@ -203,6 +203,12 @@ def report(r: dict) -> None:
     print(f"  safe-state trips: {trips or 'none'}")
     if r.get("trip_timing") is not None:
         print(f"  timing at the trip, {r['trip_timing'].sentence()}")
+    if "backlog" in r:
+        est, log = r["backlog"]
+        print(
+            f"  waited for the estimator's / the frame log's process at most: {est / 1e3:.0f} / "
+            f"{log / 1e3:.0f} kB (sent later, without holding the loop)"
+        )
     if np.isfinite(r.get("steal", np.nan)):
         share = 100 * r["steal"] / (r["span"] * os.cpu_count())
         print(f"  stolen by the hypervisor meanwhile: {share:.1f} % of the CPUs' time")
@@ -258,6 +264,7 @@ def plant_run(
     # not the cost of running the robot); the estimator's from its start to its end
     r["robot_cpu"] = s.robot_cpu_s
     r["estimator_cpu"] = s.estimator_cpu_s
+    r["backlog"] = (s.estimator_backlog_peak_bytes, s.log_backlog_peak_bytes)
     r["changes"] = sum(e["kind"] == "stiffness" for e in s.controller.events)
     r["stances"] = len(s.controller.estimates)
     r["ticks"], r["stale"] = s.robot_ticks, s.robot_stale_ticks

@@ -206,6 +206,12 @@ class ProcessEstimator:
         """The CPU seconds the estimator's process used while running (NaN until closed)."""
         return self._worker.cpu_s
 
+    @property
+    def backlog_peak_bytes(self) -> int:
+        """The most of the samples that ever waited for the estimator's process to take them
+        [bytes] (:class:`~firmware_bridge.worker.WorkerProcess`: 0 when it always kept up)."""
+        return self._worker.backlog_peak_bytes
+
     def tendon(self, switch: TendonSwitch) -> None:
         """Sent at once, in its place among the samples (:meth:`EstimatorAdapter.tendon`)."""
         self._buf.append(switch)

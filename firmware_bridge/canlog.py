@@ -153,6 +153,12 @@ class ProcessFrameLog:
         except WorkerError as exc:
             raise LogError(f"{self.path}: cannot write ({exc})") from None
 
+    @property
+    def backlog_peak_bytes(self) -> int:
+        """The most of the frames that ever waited for the writer's process to take them
+        [bytes] (:class:`~firmware_bridge.worker.WorkerProcess`: 0 when it always kept up)."""
+        return self._worker.backlog_peak_bytes
+
     def write(self, msg) -> None:
         if not self._buf:
             self._t_first = self._clock()

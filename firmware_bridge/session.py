@@ -382,6 +382,10 @@ class Session:
     # prepared ahead (real time; SimRobot.leg_updates, leg_forecast_hits)
     robot_leg_updates: int = 0
     robot_leg_forecast_hits: int = 0
+    # real time: the most that ever waited for the estimator's and the frame log's processes
+    # to take it [bytes] (WorkerProcess.backlog_peak_bytes; 0: they always kept up)
+    estimator_backlog_peak_bytes: int = 0
+    log_backlog_peak_bytes: int = 0
 
     @property
     def interrupted(self) -> str | None:
@@ -707,6 +711,8 @@ def _run_session(
         counts.get("max_tick_lateness_s", math.nan),
         robot_leg_updates=counts.get("leg_updates", 0),
         robot_leg_forecast_hits=counts.get("leg_forecast_hits", 0),
+        estimator_backlog_peak_bytes=getattr(estimator, "backlog_peak_bytes", 0),
+        log_backlog_peak_bytes=0 if log is None else getattr(log.log, "backlog_peak_bytes", 0),
     )
 
 
@@ -861,6 +867,8 @@ def run_summary(session: Session, hops) -> dict:
         "placement": session.placement,
         "robot_leg_updates": session.robot_leg_updates,
         "robot_leg_forecast_hits": session.robot_leg_forecast_hits,
+        "estimator_backlog_peak_bytes": session.estimator_backlog_peak_bytes,
+        "log_backlog_peak_bytes": session.log_backlog_peak_bytes,
         "t_end_s": ctl.clock.now() if ctl.clock.lockstep else math.nan,
         "stiffness_changes": [{"t_s": e["t_s"], "detail": e["detail"]} for e in changes],
         "stances": len(ctl.estimates),

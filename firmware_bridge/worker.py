@@ -6,8 +6,8 @@ interpreter lock with the 1 kHz loop, which then waits for it (``docs/firmware-b
 one end of a socket pair (no ``fork`` of a process with threads, and no re-import of the
 caller's ``__main__`` as ``multiprocessing``'s ``spawn`` does), builds the object there
 (``factory(*args, **kwargs)``, pickled by reference: a class or function importable by name)
-and sends it calls. :func:`serve` is the other side. The messages (``multiprocessing.connection``
-framing, pickled):
+and sends it calls. :func:`serve` is the other side. Each message is a frame: its length
+(8 bytes, big-endian) and its pickle, written with one ``send``:
 
 - to the worker: ``(factory, args, kwargs)`` once; then ``("call", name, args, kwargs)`` per
   call, in order; ``("mark",)`` to start the CPU account anew; ``("close", name)`` at the end
@@ -19,6 +19,14 @@ framing, pickled):
 
 Results come back in the order of the calls. The worker ends when its connection closes, so it
 never outlives the process that started it.
+
+:meth:`WorkerProcess.call` never waits for the worker: what the socket does not take at once
+(the worker busy, or starved of the CPU by the real-time threads, for longer than its buffer
+lasts) waits in the caller's outbox, in order, and leaves at the next call or
+:meth:`~WorkerProcess.results` (a blocking send had held the 1 kHz loop 20-70 ms while the
+estimator's and the log writer's processes, at ordinary priority on the loop's CPU, got no
+time to read). Only the calls that wait for an answer (:meth:`~WorkerProcess.call_wait`,
+:meth:`~WorkerProcess.mark_cpu`, :meth:`~WorkerProcess.close`) wait for the outbox to leave.
 """
 
 from __future__ import annotations
@@ -26,6 +34,9 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import pickle
+import socket
+import struct
 import sys
 import time
 from pathlib import Path
@@ -62,7 +73,52 @@ class WorkerError(RuntimeError):
     """The worker's object raised, or its process ended or did not start."""
 
 
-def serve(conn, *, nice: int = 0, rt_priority: int = 0) -> None:
+#: A frame's header: the pickle's length in bytes.
+_HEADER = struct.Struct("!Q")
+
+
+def _frame(obj) -> bytes:
+    """One message as it goes on the socket (module docstring)."""
+    payload = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    return _HEADER.pack(len(payload)) + payload
+
+
+def _frames(buf: bytearray) -> list:
+    """The messages complete in ``buf``, taken out of it (a frame not yet complete stays)."""
+    out, at = [], 0
+    while len(buf) - at >= _HEADER.size:
+        (n,) = _HEADER.unpack_from(buf, at)
+        if len(buf) - at - _HEADER.size < n:
+            break
+        out.append(pickle.loads(memoryview(buf)[at + _HEADER.size : at + _HEADER.size + n]))
+        at += _HEADER.size + n
+    del buf[:at]
+    return out
+
+
+class Channel:
+    """The worker's side of the socket: :meth:`recv` and :meth:`send` wait (``EOFError`` at
+    the end of the connection)."""
+
+    def __init__(self, sock: socket.socket):
+        self._sock = sock
+        self._buf = bytearray()
+        self._ready: list = []
+
+    def send(self, obj) -> None:
+        self._sock.sendall(_frame(obj))
+
+    def recv(self):
+        while not self._ready:
+            chunk = self._sock.recv(1 << 16)
+            if not chunk:
+                raise EOFError("the connection is closed")
+            self._buf += chunk
+            self._ready = _frames(self._buf)
+        return self._ready.pop(0)
+
+
+def serve(conn: Channel, *, nice: int = 0, rt_priority: int = 0) -> None:
     """The worker's side of the module docstring's protocol on the connection ``conn``, at
     ``nice`` lower priority or, with ``rt_priority``, under ``SCHED_FIFO`` where permitted."""
     if nice:
@@ -113,25 +169,21 @@ def serve(conn, *, nice: int = 0, rt_priority: int = 0) -> None:
             conn.send(("result", name, value))
 
 
-def _poller(fd: int):
-    """A ``select.poll`` object watching ``fd`` for input (None where there is none)."""
-    import select
-
-    if not hasattr(select, "poll"):
-        return None
-    poller = select.poll()
-    poller.register(fd, select.POLLIN)
-    return poller
-
-
 class WorkerProcess:
     """``factory(*args, **kwargs)`` built and run in its own process (module docstring), at
-    ``nice`` lower priority. :meth:`call` sends a call and returns at once; :meth:`results`
-    returns the ``(name, value)`` results received so far, in order (the first error raises
-    :class:`WorkerError` there, once); :meth:`call_wait` waits for one call's result;
-    :meth:`close` ends the worker and returns the value of its ``final`` method. With
-    ``rt_priority`` the worker runs under ``SCHED_FIFO`` at that priority where permitted
-    (:class:`~firmware_bridge.clock.realtime_scheduling`)."""
+    ``nice`` lower priority. :meth:`call` sends a call and returns at once, without waiting
+    for the worker (module docstring); :meth:`results` returns the ``(name, value)`` results
+    received so far, in order (the first error raises :class:`WorkerError` there, once);
+    :meth:`call_wait` waits for one call's result; :meth:`close` ends the worker and returns
+    the value of its ``final`` method. With ``rt_priority`` the worker runs under
+    ``SCHED_FIFO`` at that priority where permitted
+    (:class:`~firmware_bridge.clock.realtime_scheduling`). :attr:`backlog_peak_bytes` is the
+    most that ever waited in the outbox; past ``max_backlog_bytes`` a call raises
+    :class:`WorkerError` (the worker does not keep up)."""
+
+    #: The outbox's default limit [bytes] (the estimator's samples of a 1 kHz run come to
+    #: about 0.3 MB/s, the frame log's records to about 0.2 MB/s).
+    MAX_BACKLOG_BYTES = 256 << 20
 
     def __init__(
         self,
@@ -140,18 +192,25 @@ class WorkerProcess:
         nice: int = 0,
         rt_priority: int = 0,
         start_timeout_s: float = 60.0,
+        max_backlog_bytes: int = MAX_BACKLOG_BYTES,
         **kwargs,
     ):
-        import socket
         import subprocess
         import tempfile
-        from multiprocessing.connection import Connection
 
+        self._name = getattr(factory, "__qualname__", repr(factory))
         self._pending: list[tuple[str, object]] = []
+        self._control: dict[str, tuple] = {}  # the last "ready", "marked" or "closed"
         self._error: str | None = None
         self._error_raised = False
+        self._eof = False
+        self._finished = False  # "closed" came: the end of the connection is expected
         self._closed = False
         self._cpu_ready = self._cpu_closed = math.nan
+        self._out = bytearray()  # frames the socket has not taken yet, in order
+        self._in = bytearray()  # what has come of a frame not yet complete
+        self.max_backlog_bytes = int(max_backlog_bytes)
+        self.backlog_peak_bytes = 0
         ours, theirs = socket.socketpair()
         self._stderr = tempfile.TemporaryFile()
         cmd = [sys.executable, "-m", "firmware_bridge.worker"]
@@ -168,23 +227,24 @@ class WorkerProcess:
             env=child_env(),
         )
         theirs.close()
-        self._conn = Connection(ours.detach())
-        self._poller = _poller(self._conn.fileno())
-        name = getattr(factory, "__qualname__", repr(factory))
+        self._sock = ours
         try:
-            self._conn.send((factory, args, kwargs))
-            if not self._conn.poll(start_timeout_s):
-                raise WorkerError(f"{name}'s process did not start within {start_timeout_s:g} s")
-            kind, detail = self._conn.recv()
-        except (EOFError, OSError):
-            kind, detail = "error", self._stderr_tail() or "its process ended while starting"
+            self._post((factory, args, kwargs))
+            msg = self._receive(start_timeout_s, until="ready")
         except BaseException:
             self._kill()
             raise
-        if kind != "ready":
+        if msg is None:
             self._kill()
-            raise WorkerError(f"{name} did not start: {detail}")
-        self._cpu_ready = float(detail)
+            raise WorkerError(f"{self._name}'s process did not start within {start_timeout_s:g} s")
+        if msg[0] != "ready":
+            detail = self._error if msg[0] == "error" else None
+            self._kill()
+            raise WorkerError(
+                f"{self._name} did not start: "
+                f"{detail or self._stderr_tail() or 'its process ended while starting'}"
+            )
+        self._cpu_ready = float(msg[1])
 
     @property
     def pid(self) -> int:
@@ -194,9 +254,15 @@ class WorkerProcess:
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def backlog_bytes(self) -> int:
+        """What waits in the outbox now [bytes]."""
+        return len(self._out)
+
     def fileno(self) -> int:
-        """The connection's file descriptor: readable when a message has come."""
-        return self._conn.fileno()
+        """The socket's file descriptor: readable when a message has come (every message
+        complete before is taken at each :meth:`results`)."""
+        return self._sock.fileno()
 
     @property
     def cpu_s(self) -> float:
@@ -206,7 +272,7 @@ class WorkerProcess:
 
     def mark_cpu(self, timeout_s: float = 60.0) -> None:
         """Start :attr:`cpu_s`'s account now (once the calls sent so far are done)."""
-        self._conn.send(("mark",))
+        self._post(("mark",))
         msg = self._receive(timeout_s, until="marked")
         self._raise()
         if msg is None or msg[0] != "marked":
@@ -226,8 +292,7 @@ class WorkerProcess:
         if self._proc.poll() is None:
             self._proc.kill()
         self._proc.wait()
-        self._poller = None  # its fd is closed now (and may be reused)
-        self._conn.close()
+        self._sock.close()
         self._stderr.close()
 
     def _raise(self) -> None:
@@ -235,48 +300,123 @@ class WorkerProcess:
             self._error_raised = True
             raise WorkerError(self._error)
 
-    def call(self, name: str, *args, **kwargs) -> None:
-        """Send the call ``name(*args, **kwargs)``; its result (if not None) comes later."""
-        if self._closed:
-            raise WorkerError("the worker is closed")
-        try:
-            self._conn.send(("call", name, args, kwargs))
-        except OSError as exc:
-            self._error = self._error or f"its process ended ({exc})"
-            self._raise()
+    def _lost(self, exc: BaseException | None = None) -> None:
+        """The worker's process is gone (the connection ended or broke)."""
+        self._eof = True
+        self._out.clear()
+        if self._finished:  # the end that "closed" announced
+            return
+        what = f" ({exc})" if exc is not None else ""
+        self._error = self._error or f"its process ended unexpectedly{what}"
 
-    def _readable(self, wait_s: float) -> bool:
-        """Whether a message (or the end of the pipe) is there, waiting up to ``wait_s``; without
-        waiting, one ``poll(2)`` on a poller kept for the pipe (``Connection.poll(0)`` builds a
-        selector each time: the controller asks every period)."""
-        if wait_s <= 0 and self._poller is not None:
-            return bool(self._poller.poll(0))
-        return self._conn.poll(max(wait_s, 0.0))
+    def _post(self, msg) -> None:
+        """``msg`` into the outbox, and as much of the outbox onto the socket as it takes now."""
+        if self._eof:
+            self._error = self._error or "its process ended unexpectedly"
+            return
+        self._out += _frame(msg)
+        self._pump()
+        if len(self._out) > self.backlog_peak_bytes:
+            self.backlog_peak_bytes = len(self._out)
+            if self.backlog_peak_bytes > self.max_backlog_bytes:
+                self._error = self._error or (
+                    f"{self._name}'s process does not keep up: "
+                    f"{self.backlog_peak_bytes / 1e6:.0f} MB of calls wait for it"
+                )
+
+    def _pump(self) -> None:
+        """Send what the socket takes of the outbox without waiting (``MSG_DONTWAIT``)."""
+        while self._out and not self._eof:
+            try:
+                n = self._sock.send(self._out, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # the worker is gone: the pipe broke
+                self._lost(exc)
+                return
+            del self._out[:n]
+
+    def _take(self) -> bool:
+        """Read what has come, without waiting, and file every complete message; False at
+        the end of the connection (after the messages that came before it)."""
+        ended: BaseException | bool = False
+        while not self._eof and ended is False:
+            try:
+                chunk = self._sock.recv(1 << 16, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                ended = exc
+                break
+            if not chunk:
+                ended = True
+                break
+            self._in += chunk
+        for msg in _frames(self._in):
+            kind = msg[0]
+            if kind == "result":
+                self._pending.append((msg[1], msg[2]))
+                self._control["result:" + msg[1]] = msg
+            elif kind == "error":
+                self._error = self._error or msg[1]
+                self._control["error"] = msg
+            else:  # "ready", "marked", "closed"
+                self._control[kind] = msg
+                self._finished = self._finished or kind == "closed"
+        if ended is not False:
+            self._lost(None if ended is True else ended)
+        return not self._eof
+
+    def _wait(self, wait_s: float) -> None:
+        """Wait up to ``wait_s`` for a message to come, or for the socket to take more of the
+        outbox."""
+        import select
+
+        want_out = bool(self._out)
+        if hasattr(select, "poll"):
+            poller = select.poll()
+            poller.register(self._sock, select.POLLIN | (select.POLLOUT if want_out else 0))
+            poller.poll(max(0, math.ceil(wait_s * 1e3)))
+        else:
+            select.select([self._sock], [self._sock] if want_out else [], [], wait_s)
 
     def _receive(self, wait_s: float = 0.0, *, until: str | None = None):
-        """Take the messages waiting (waiting up to ``wait_s`` for the first, or for one of kind
-        ``until``); return that message's value when it came, else None."""
+        """File the messages that have come (waiting up to ``wait_s`` for one, or for one of
+        kind ``until``: ``"ready"``, ``"marked"``, ``"closed"`` or a call's name), sending
+        the outbox meanwhile; return that message when it came (an error, or ``("eof",)``
+        at the end of the connection), else None."""
         t_end = time.monotonic() + wait_s
-        try:
-            while self._readable(t_end - time.monotonic()):
-                msg = self._conn.recv()
-                if msg[0] == "result":
-                    self._pending.append((msg[1], msg[2]))
-                elif msg[0] == "error":
-                    self._error = self._error or msg[1]
-                elif msg[0] in ("closed", "marked"):
-                    return msg
-                if until is None:
-                    t_end = 0.0  # only what is already there
-                elif msg[0] == "result" and msg[1] == until or msg[0] == "error":
-                    return msg
-        except (EOFError, OSError):
-            self._error = self._error or "its process ended unexpectedly"
-            return ("eof",)
-        return None
+        n0 = len(self._pending)
+        self._control.clear()
+        while True:
+            self._pump()
+            alive = self._take()
+            if until is None:
+                if len(self._pending) > n0 or self._control:
+                    return None
+            else:
+                key = until if until in ("ready", "marked", "closed") else "result:" + until
+                for k in (key, "error"):
+                    if k in self._control:
+                        return self._control.pop(k)
+            if not alive:
+                return ("eof",)
+            left = t_end - time.monotonic()
+            if left <= 0:
+                return None
+            self._wait(left)
+
+    def call(self, name: str, *args, **kwargs) -> None:
+        """Send the call ``name(*args, **kwargs)``; its result (if not None) comes later. It
+        never waits for the worker (module docstring)."""
+        if self._closed:
+            raise WorkerError("the worker is closed")
+        self._post(("call", name, args, kwargs))
+        self._raise()
 
     def results(self, wait_s: float = 0.0) -> list[tuple[str, object]]:
-        """The results received so far, in call order (waiting up to ``wait_s`` for one)."""
+        """The results received so far, in call order (waiting up to ``wait_s`` for one);
+        also sends what waits in the outbox, as far as the socket takes it."""
         if not self._closed:
             self._receive(wait_s)
         self._raise()
@@ -295,22 +435,25 @@ class WorkerProcess:
         return value
 
     def close(self, final: str | None = None, timeout_s: float = 30.0):
-        """End the worker once it has done every call sent; return ``final()``'s value (None
-        without ``final``). The results not taken stay for :meth:`results`."""
+        """End the worker once it has done every call sent (the outbox too); return
+        ``final()``'s value (None without ``final``). The results not taken stay for
+        :meth:`results`."""
         if self._closed:
             return None
         self._closed = True
         value = None
         try:
-            self._conn.send(("close", final))
-            t_end = time.monotonic() + timeout_s
-            while (left := t_end - time.monotonic()) > 0:
-                msg = self._receive(left, until="closed")
-                if msg is not None and msg[0] in ("closed", "eof"):
-                    if msg[0] == "closed":
-                        value, self._cpu_closed = msg[1], float(msg[2])
-                    break
-            self._proc.wait(max(t_end - time.monotonic(), 0.1))
+            self._post(("close", final))
+            msg = self._receive(timeout_s, until="closed")
+            if msg is not None and msg[0] == "error":  # "final" raised: "closed" follows
+                msg = self._receive(max(timeout_s, 1.0), until="closed")
+            if msg is not None and msg[0] == "closed":
+                value, self._cpu_closed = msg[1], float(msg[2])
+            elif msg is None:
+                self._error = self._error or (
+                    f"{self._name}'s process did not finish within {timeout_s:g} s"
+                )
+            self._proc.wait(5.0)
         except Exception:  # noqa: BLE001 - the process is killed below
             pass
         finally:
@@ -320,14 +463,12 @@ class WorkerProcess:
 
 
 def main(argv=None) -> int:
-    from multiprocessing.connection import Connection
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fd", type=int, required=True, help="this end of the socket pair")
     ap.add_argument("--nice", type=int, default=0, help="lower this process's priority by")
     ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority (0: none)")
     args = ap.parse_args(argv)
-    serve(Connection(args.fd), nice=args.nice, rt_priority=args.rt_priority)
+    serve(Channel(socket.socket(fileno=args.fd)), nice=args.nice, rt_priority=args.rt_priority)
     return 0
 
 

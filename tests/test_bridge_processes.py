@@ -100,6 +100,51 @@ def test_a_failing_call_is_raised_once_and_the_calls_after_it_are_dropped():
         assert w.close("history") is None  # the object failed: no final value
 
 
+def test_calls_to_a_stopped_worker_wait_in_the_outbox_and_arrive_in_order():
+    """A worker that gets no CPU (here stopped with SIGSTOP) never holds the caller: what its
+    socket does not take waits in the outbox, and arrives whole and in order once it runs."""
+    import signal
+
+    w = WorkerProcess(Counter, 0)
+    chunk = "x" * 4096
+    calls = 4000  # some 16 MB: far more than a socket's buffer
+    done = threading.Event()
+
+    def send_all():
+        for k in range(calls):
+            w.call("quiet", (k, chunk))
+        done.set()
+
+    os.kill(w.pid, signal.SIGSTOP)
+    try:
+        sender = threading.Thread(target=send_all, daemon=True)
+        sender.start()
+        sender.join(60.0)  # a guard against the old blocking send, not a timing
+        assert done.is_set(), "a call waited for the stopped worker"
+        assert w.backlog_bytes > 1 << 20  # most of it still in the outbox
+        assert w.backlog_peak_bytes >= w.backlog_bytes
+        assert w.results() == []  # and asking for results does not wait either
+    finally:
+        os.kill(w.pid, signal.SIGCONT)
+    final = w.close("history")  # sends the rest, then the worker's answer
+    assert final == [(k, chunk) for k in range(calls)]
+    assert w.backlog_bytes == 0
+
+
+def test_a_worker_that_does_not_keep_up_is_an_error_past_the_outbox_limit():
+    import signal
+
+    w = WorkerProcess(Counter, 0, max_backlog_bytes=1 << 20)
+    os.kill(w.pid, signal.SIGSTOP)
+    try:
+        with pytest.raises(WorkerError, match="does not keep up: .* MB of calls wait"):
+            for _ in range(10_000):
+                w.call("quiet", "y" * 4096)
+    finally:
+        os.kill(w.pid, signal.SIGCONT)
+        w.close()
+
+
 def test_a_worker_that_cannot_start_says_why():
     with pytest.raises(WorkerError, match="ValueError: cannot build this"):
         WorkerProcess(Broken)

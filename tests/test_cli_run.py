@@ -44,6 +44,8 @@ def test_run_sim_writes_the_tables_the_figure_and_the_log(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["hops_complete"] == 3 and summary["stop"] == "done"
     assert summary["trip_timing"] is None  # lockstep: nothing to say about timing
+    # lockstep: the estimator and the log in this process, nothing ever waits for them
+    assert summary["estimator_backlog_peak_bytes"] == summary["log_backlog_peak_bytes"] == 0
     assert len(list(can.LogReader(str(log)))) == summary["frames"]
     man = json.loads(Path(f"{log}.json").read_text())
     assert man["schema"] == "hasta-run/1" and man["scenario"]["seed"] == 3

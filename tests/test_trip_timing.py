@@ -120,9 +120,10 @@ def test_nothing_to_say_without_a_real_time_timing_fault(reason, lockstep):
 RUN = "import sys; from hasta_ctrl.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
-def _robot_child(proc, timeout_s: float = 60.0) -> int | None:
-    """The simulated robot's process among the children of ``proc`` (a ``Popen``), once it
-    runs; None if ``proc`` ends first."""
+def _robot_child(proc, timeout_s: float = 60.0, *, marks=(b"firmware_bridge.sim.serve",)):
+    """The simulated robot's process (the child whose command line holds every one of
+    ``marks``) among the children of ``proc`` (a ``Popen``), once it runs; None if ``proc``
+    ends first."""
     import time
     from pathlib import Path
 
@@ -135,7 +136,8 @@ def _robot_child(proc, timeout_s: float = 60.0) -> int | None:
             return None  # the run ended
         for kid in kids:
             try:
-                if b"firmware_bridge.sim.serve" in Path(f"/proc/{kid}/cmdline").read_bytes():
+                cmdline = Path(f"/proc/{kid}/cmdline").read_bytes()
+                if all(m in cmdline for m in marks):
                     return int(kid)
             except OSError:
                 continue
@@ -214,3 +216,59 @@ def test_hasta_run_tells_a_held_machine_from_a_robot_behind(tmp_path, hold_contr
         assert tt["cause"] == "node" and tt["loop_held_s"] < 0.5 * tt["bound_s"]
         assert "the simulated robot fell behind real time" in stdout
     assert "timing at the trip" in stdout
+
+
+def test_an_estimator_starved_of_the_cpu_does_not_hold_the_loop(tmp_path):
+    """The estimator's process stopped for 4 s (as starved by the real-time threads on its
+    CPU; its socket's buffer lasts about 2 s of samples) while ``hasta run --clock realtime``
+    hops: the loop goes on (the samples wait in the outbox, ``estimator_backlog_peak_bytes``
+    > 0) and the estimator, once it runs again, gets every sample: the run's estimates are
+    the replay's. A run that tripped by itself (``pico_late`` etc. on a busy machine) is run
+    again."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import pandas as pd
+
+    from firmware_bridge.replay import replay_log
+
+    seen = []
+    for attempt in range(3):
+        out, log = tmp_path / f"out{attempt}", tmp_path / f"run{attempt}.blf"
+        cmd = [sys.executable, "-c", RUN, "run", "--backend", "sim", "--clock", "realtime"]
+        cmd += ["--hops", "30", "--apex-grid", "5", "--log", str(log), "--out", str(out)]
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            marks = (b"firmware_bridge.worker\0", b"--nice\x0010\0")
+            est = _robot_child(p, marks=marks)
+            assert est is not None, p.communicate(timeout=60)
+            assert _robot_child(p) is not None  # the robot runs: the loop is about to start
+            time.sleep(1.0)
+            os.kill(est, signal.SIGSTOP)
+            try:
+                time.sleep(4.0)
+            finally:
+                os.kill(est, signal.SIGCONT)
+            stdout, stderr = p.communicate(timeout=180)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        summary = json.loads((out / "summary.json").read_text())
+        if summary["stop"] == "done":
+            break
+        seen.append(summary["safe_state"])
+    else:
+        pytest.fail(f"no attempt went through: {seen}")
+    assert p.returncode == 0, stderr
+    assert summary["estimator_backlog_peak_bytes"] > 0, summary  # the socket's buffer filled
+    assert "processes behind the loop" in stdout and "the estimator's" in stdout
+    got = pd.read_csv(out / "estimates.csv")
+    want = replay_log(log).estimates
+    assert len(got) == len(want) >= 20
+    for col in ("k_g", "d_g", "status"):
+        assert list(got[col]) == list(want[col])

@@ -412,6 +412,19 @@ def _report(session, hops, log) -> None:
                 else ""
             )
         )
+    behind = [
+        f"{who} {peak / 1e3:.0f} kB"
+        for who, peak in (
+            ("the estimator's", session.estimator_backlog_peak_bytes),
+            ("the frame log's", session.log_backlog_peak_bytes),
+        )
+        if peak
+    ]
+    if behind:
+        print(
+            "  processes behind the loop (what waited for them at most, sent later without "
+            f"holding the loop): {', '.join(behind)}"
+        )
     tt = session_trip_timing(session)
     if tt is not None:
         print(f"  timing at the trip, {tt.sentence()}")
