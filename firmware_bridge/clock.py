@@ -47,6 +47,7 @@ __all__ = [
     "LockstepClock",
     "LockstepError",
     "RealtimeClock",
+    "RunQueueWait",
     "World",
     "collector_paused",
     "cpu_affinity",
@@ -160,6 +161,40 @@ class realtime_scheduling:  # noqa: N801 - used as a context manager, like open(
             except OSError:
                 pass
             self._old = None
+
+
+class RunQueueWait:
+    """How long the thread that made it has waited to run so far [s]: runnable but not on a
+    CPU, the kernel running something else first (a thread of higher priority, or every
+    real-time thread of the CPU held because together they filled it: the kernel's
+    ``sched_rt_runtime_us``). Linux's ``run_delay`` (the second field of
+    ``/proc/thread-self/schedstat``, ``CONFIG_SCHED_INFO``), read with one ``pread`` (about
+    1.5 us). Time the hypervisor takes from a virtual machine's CPU, or a blocking call,
+    is not in it: the thread is then neither running nor waiting to run. :meth:`total_s` is
+    NaN where the system does not tell; :meth:`close` at the end."""
+
+    PATH = "/proc/thread-self/schedstat"
+
+    def __init__(self):
+        try:
+            self._fd: int | None = os.open(self.PATH, os.O_RDONLY)
+        except OSError:
+            self._fd = None
+        if self._fd is not None and not math.isfinite(self.total_s()):
+            self.close()
+
+    def total_s(self) -> float:
+        if self._fd is None:
+            return math.nan
+        try:
+            return int(os.pread(self._fd, 96, 0).split()[1]) * 1e-9
+        except (OSError, ValueError, IndexError):
+            return math.nan
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 class collector_paused:  # noqa: N801 - used as a context manager, like open()

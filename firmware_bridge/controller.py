@@ -48,7 +48,7 @@ import can
 
 from firmware_bridge.backend import BusError
 from firmware_bridge.canlog import FrameLog, TendonTracker, classify, sample_from
-from firmware_bridge.clock import collector_paused
+from firmware_bridge.clock import RunQueueWait, collector_paused
 from firmware_bridge.hooks import GroundEstimate, SensorSample
 from firmware_bridge.protocol import (
     MalformedFrame,
@@ -82,7 +82,9 @@ __all__ = [
 
 #: The fields of a row of :attr:`HoppingController.timing` (one per control period), in order:
 #: the columns of ``timing.csv``. ``compute_s`` is wall time, ``compute_cpu_s`` the loop
-#: thread's CPU time over the same span.
+#: thread's CPU time over the same span; ``queued_s`` (real time, Linux; else NaN) how long
+#: the loop thread waited to run since the previous period began (runnable, the kernel running
+#: something else first: :class:`~firmware_bridge.clock.RunQueueWait`).
 TIMING_COLUMNS = (
     "t_sched_s",
     "t_wake_s",
@@ -92,6 +94,7 @@ TIMING_COLUMNS = (
     "moteus_rtt_s",
     "phase",
     "compute_cpu_s",
+    "queued_s",
 )
 
 PREPARING_MODES = (2, 3, 4)  # moteus enabling, calibrating, calibration complete
@@ -334,6 +337,8 @@ class HoppingController:
         self._stop_requested: str | None = None
         self._shutdown = False
         self._prev_wake = math.nan
+        self._run_queue = None  # real time: the loop thread's RunQueueWait, while it runs
+        self._queued_total = math.nan
         self._hop_period_max = 0.0
         self._hop_lateness_max = 0.0
         self._hop_torque_max = 0.0
@@ -842,6 +847,8 @@ class HoppingController:
     async def step(self, t_sched: float) -> None:
         """One control period scheduled at ``t_sched`` (the clock is already there)."""
         w0, c0 = time.perf_counter(), time.thread_time()
+        queued_total = self._run_queue.total_s() if self._run_queue is not None else math.nan
+        queued, self._queued_total = queued_total - self._queued_total, queued_total
         now = self.clock.now()
         period = now - self._prev_wake if math.isfinite(self._prev_wake) else math.nan
         self._prev_wake = now
@@ -888,7 +895,9 @@ class HoppingController:
         if math.isfinite(period):
             self._hop_period_max = max(self._hop_period_max, period)
         self._hop_lateness_max = max(self._hop_lateness_max, lateness)
-        self.timing.append((t_sched, now, lateness, period, compute, rtt, self.phase, compute_cpu))
+        self.timing.append(
+            (t_sched, now, lateness, period, compute, rtt, self.phase, compute_cpu, queued)
+        )
 
     async def run(
         self,
@@ -916,6 +925,7 @@ class HoppingController:
             # default 5 ms (a whole moteus timeout).
             paused = collector_paused().__enter__()
             sys.setswitchinterval(min(switch_interval, self.SWITCH_INTERVAL_S))
+            self._run_queue = RunQueueWait()  # this thread's: the loop's
         if handle_signals:
             import signal
 
@@ -964,6 +974,8 @@ class HoppingController:
             if frozen:
                 paused.__exit__(None, None, None)
                 sys.setswitchinterval(switch_interval)
+                self._run_queue.close()
+                self._run_queue = None
 
     async def _start_marker(self) -> None:
         """Mark where the run starts: a ``PI_HEARTBEAT`` with ``boot = 1`` (mode init). Every

@@ -1,26 +1,30 @@
-"""What the timing says about a timing fault of a real-time run: was the machine held, did the
-control loop itself take too long, or did a node (the simulated robot) fall behind?
+"""What the timing says about a timing fault of a real-time run: was the control loop held
+(by the kernel, or from outside), did the loop itself take too long, or did a node (the
+simulated robot) fall behind?
 
 A silence or lateness fault (``pico_silent``, ``pico_late``, ``arduino_silent``,
-``esp32_silent``, ``moteus_no_reply``; ``firmware_bridge.safety``) of a real-time run on the
-simulated robot, which shares the machine with the controller, has three possible causes: the
-whole machine held (every process stopped: on a virtual machine, the hypervisor; the frames
-are late because nothing ran), the control loop's own work (a step that long), or the robot
-alone behind real time (its ticks began late: the controller, or what else runs, had its
-CPU). The control loop's own timing tells them apart: under ``SCHED_FIFO`` the loop runs ahead
-of everything else here, so it waits (a late wake-up, or a step's wall time beyond its CPU
-time) only when the machine is held (under ordinary scheduling, also when other processes
-have the CPU).
+``esp32_silent``, ``moteus_no_reply``; ``firmware_bridge.safety``) of a real-time run has
+these possible causes: the control loop's own work (a step that long); the loop held while it
+wanted to run, either waiting on the CPU's run queue (the kernel ran something else first:
+under ``SCHED_FIFO`` that is a thread of higher priority, or every real-time thread of the CPU
+held at once because together they had filled it for most of a second: Linux's real-time
+throttling, ``kernel.sched_rt_runtime_us``, 950 ms of every 1 s by default, holds them up to
+50 ms) or neither running nor waiting to run (the machine held from outside: on a virtual
+machine, the hypervisor; or a call in the loop that blocked); or, with the loop on time, the
+node (on the simulated robot, which shares the machine with the controller: the robot behind
+real time).
 
 :func:`trip_timing` takes, in the :data:`WINDOW_S` before the fault, the loop's longest
-step ``busy`` (a period's computation in the loop thread's CPU time) and its longest hold
+step ``busy`` (a period's computation in the loop thread's CPU time), its longest hold
 ``held`` (a wake-up's lateness, or a step's wall time beyond its CPU time: the loop wanted to
-run and did not), and names the cause, against half the fault's bound ``B`` (the safety limit
-or the moteus reply timeout): ``"loop"`` when ``busy >= B / 2`` (the loop's own work; its next
-wake-up is late for that reason too), else ``"machine"`` when ``held >= B / 2``, else
-``"node"``: the frames were late or missing with the loop on time (on the simulated robot,
-which injects no faults in real time, the robot behind real time; its worst lateness over the
-run beside it).
+run and did not) and its longest wait on the run queue ``queued`` (the timing rows'
+``queued_s``, :class:`~firmware_bridge.clock.RunQueueWait`; NaN where the system does not
+tell), and names the cause, against half the fault's bound ``B`` (the safety limit or the
+moteus reply timeout): ``"loop"`` when ``busy >= B / 2`` (the loop's own work; its next
+wake-up is late for that reason too), else ``"kernel"`` when ``queued >= B / 2``, else
+``"machine"`` when ``held >= B / 2``, else ``"node"``: the frames were late or missing with
+the loop on time (on the simulated robot, which injects no faults in real time, the robot
+behind real time; its worst lateness over the run beside it).
 """
 
 from __future__ import annotations
@@ -40,10 +44,11 @@ WINDOW_S = 0.100
 @dataclass(frozen=True)
 class TripTiming:
     """``reason`` (its label), its bound ``bound_s``, the control loop's longest hold
-    ``loop_held_s`` and longest step ``loop_busy_s`` (CPU time) in the :data:`WINDOW_S` before
-    it, the simulated robot's worst lateness over the run ``robot_behind_s`` (NaN: not
-    known), ``cause`` (``"loop"``, ``"machine"`` or ``"node"``: the module docstring) and
-    whether the robot is ``simulated``."""
+    ``loop_held_s``, longest step ``loop_busy_s`` (CPU time) and longest wait on the run queue
+    ``loop_queued_s`` (NaN: not known) in the :data:`WINDOW_S` before it, the simulated robot's
+    worst lateness over the run ``robot_behind_s`` (NaN: not known), ``cause`` (``"loop"``,
+    ``"kernel"``, ``"machine"`` or ``"node"``: the module docstring) and whether the robot is
+    ``simulated``."""
 
     reason: str
     bound_s: float
@@ -52,6 +57,7 @@ class TripTiming:
     robot_behind_s: float
     cause: str
     simulated: bool
+    loop_queued_s: float = math.nan
 
     def sentence(self) -> str:
         """One line for ``hasta run``'s report."""
@@ -67,10 +73,18 @@ class TripTiming:
                 f"{self.reason}: a step of the control loop itself took "
                 f"{self.loop_busy_s * 1e3:.1f} ms of CPU just before it{behind}"
             )
+        if self.cause == "kernel":
+            return (
+                f"{self.reason}: the control loop waited {self.loop_queued_s * 1e3:.1f} ms to run "
+                "just before it, the kernel running something else first (every real-time "
+                "thread of the CPU held once together they had filled it: "
+                f"kernel.sched_rt_runtime_us; or a thread of higher priority){behind}"
+            )
         if self.cause == "machine":
             return (
-                f"{self.reason}: the control loop itself woke {held} late just before it: the "
-                f"whole machine was held (on a virtual machine, most likely the hypervisor){behind}"
+                f"{self.reason}: the control loop itself was held {held} just before it, neither "
+                "running nor waiting to run: the whole machine was held from outside (on a "
+                f"virtual machine, the hypervisor) or a call in the loop blocked{behind}"
             )
         on_time = (
             f"{self.reason}: the control loop was on time (at most {held} late just before it)"
@@ -107,8 +121,9 @@ def trip_timing(
     ``simulated``: on the simulated robot."""
     from firmware_bridge.controller import TIMING_COLUMNS
 
-    wake, late, wall, cpu = (
-        TIMING_COLUMNS.index(c) for c in ("t_wake_s", "lateness_s", "compute_s", "compute_cpu_s")
+    wake, late, wall, cpu, queue = (
+        TIMING_COLUMNS.index(c)
+        for c in ("t_wake_s", "lateness_s", "compute_s", "compute_cpu_s", "queued_s")
     )
     state = controller.latch.state
     if controller.clock.lockstep or state is None:
@@ -122,8 +137,12 @@ def trip_timing(
         default=0.0,
     )
     busy = max((r[cpu] for r in rows if math.isfinite(r[cpu])), default=0.0)
+    waits = [r[queue] for r in rows if math.isfinite(r[queue])]
+    queued = max(waits) if waits else math.nan
     if busy >= 0.5 * bound:
         cause = "loop"
+    elif queued >= 0.5 * bound:
+        cause = "kernel"
     elif held >= 0.5 * bound:
         cause = "machine"
     else:
@@ -136,4 +155,5 @@ def trip_timing(
         robot_behind_s=float(robot_behind_s),
         cause=cause,
         simulated=bool(simulated),
+        loop_queued_s=float(queued),
     )

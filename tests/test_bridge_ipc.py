@@ -146,3 +146,45 @@ def test_one_pass_crc_gives_the_bytes_of_a_second_cantools_pass(name, data):
     two_pass = PROTO.encode_unchecked(name, values)
     assert bytes(fast.data) == bytes(two_pass.data)
     assert PROTO.decode(fast).signals == PROTO.decode(two_pass).signals
+
+
+def test_a_send_the_hub_does_not_take_honours_python_can_s_timeout(tmp_path):
+    """A hub that does not read (its owner not pumping: a robot's process stopped) takes what
+    the client's socket buffer holds, then the socket is full: ``send(msg, timeout)`` raises
+    ``CanOperationError`` after ``timeout`` instead of holding the caller (the controller
+    sends with 2 ms), ``timeout=0`` at once; nothing is lost of what it took."""
+    import threading
+
+    h = IpcHub(str(tmp_path / "bus.sock"), thread=False)
+    a = can.Bus(interface="hasta_ipc", channel=h.path)
+    b = can.Bus(interface="hasta_ipc", channel=h.path)
+    try:
+        h.pump(0.2)  # the two connect
+        taken = 0
+        with pytest.raises(can.CanOperationError, match="did not take the frame within 0.01 s"):
+            for k in range(100_000):
+                a.send(_frame(0x100 + k % 0x600), timeout=0.01)
+                taken += 1
+        assert 10 <= taken < 100_000
+        with pytest.raises(can.CanOperationError, match="within 0 s"):
+            a.send(_frame(0x7F0), timeout=0)
+        done = threading.Event()
+
+        def relay():
+            while not done.is_set():
+                h.pump(0.01)
+
+        relay_thread = threading.Thread(target=relay, daemon=True)
+        relay_thread.start()
+        try:
+            a.send(_frame(0x7F1), timeout=1.0)  # the hub reads again: it goes
+            got = [b.recv(2.0) for _ in range(taken + 1)]
+        finally:
+            done.set()
+            relay_thread.join(2.0)
+        want = [0x100 + k % 0x600 for k in range(taken)] + [0x7F1]
+        assert [m.arbitration_id for m in got] == want
+    finally:
+        a.shutdown()
+        b.shutdown()
+        h.close()

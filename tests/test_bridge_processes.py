@@ -304,7 +304,7 @@ def test_cpu_affinity_is_asked_for_inherited_and_given_back():
 TIMING_TRIPS = {"pico_late", "pico_silent", "arduino_silent", "esp32_silent", "moteus_no_reply"}
 
 
-def realtime_session(spec, tmp_path, attempts: int = 3):
+def realtime_session(spec, tmp_path, attempts: int = 5):
     """``run_session(spec)`` in real time, again after a safe state of :data:`TIMING_TRIPS`;
     the session and its log's path. Every attempt late: the test fails, naming the trips."""
     seen = []

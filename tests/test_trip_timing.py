@@ -1,4 +1,5 @@
-"""The timing at a real-time run's timing fault: the whole machine held, or a node (the
+"""The timing at a real-time run's timing fault: the loop's own work, the loop held by the
+kernel (waiting on the run queue) or from outside (the whole machine held), or a node (the
 simulated robot) late with the control loop on time (firmware_bridge.trip_timing)."""
 
 import math
@@ -11,10 +12,20 @@ from firmware_bridge.safety import SafeReason, SafetyLatch
 from firmware_bridge.trip_timing import WINDOW_S, trip_timing
 
 
-def _controller(reason, t_trip, lateness, *, lockstep=False, compute=lambda t: 1e-4, cpu=None):
-    """A controller after its run: a 1 kHz loop whose wake-ups were ``lateness(now)`` late and
-    whose steps took ``compute(now)`` of wall time, ``cpu(now)`` of CPU (default: all of it),
-    tripped with ``reason`` at ``t_trip`` (None: no trip)."""
+def _controller(
+    reason,
+    t_trip,
+    lateness,
+    *,
+    lockstep=False,
+    compute=lambda t: 1e-4,
+    cpu=None,
+    queued=lambda t: 0.0,
+):
+    """A controller after its run: a 1 kHz loop whose wake-ups were ``lateness(now)`` late
+    (``queued(now)`` of it waiting on the run queue) and whose steps took ``compute(now)`` of
+    wall time, ``cpu(now)`` of CPU (default: all of it), tripped with ``reason`` at
+    ``t_trip`` (None: no trip)."""
     cpu = compute if cpu is None else cpu
     latch = SafetyLatch()
     if reason is not None:
@@ -33,6 +44,7 @@ def _controller(reason, t_trip, lateness, *, lockstep=False, compute=lambda t: 1
             "moteus_rtt_s": math.nan,
             "phase": "flight",
             "compute_cpu_s": cpu(t_sched),
+            "queued_s": queued(t_sched),
         }
         timing.append(tuple(row[c] for c in TIMING_COLUMNS))
     return SimpleNamespace(
@@ -53,7 +65,24 @@ def test_a_loop_held_as_long_as_the_fault_is_the_machine():
     assert tt.bound_s == ControllerConfig().safety.pico_max_age_s
     assert tt.loop_held_s == pytest.approx(0.021)
     assert "whole machine was held" in tt.sentence() and "22.8 ms behind" in tt.sentence()
-    assert tt.to_json()["cause"] == "machine"
+    assert "neither running nor waiting to run" in tt.sentence()
+    assert tt.to_json()["cause"] == "machine" and tt.loop_queued_s == 0.0
+
+
+def test_a_loop_held_on_the_run_queue_is_the_kernel():
+    # the same hold, but the loop waited those 21 ms runnable: the kernel ran something else
+    hold = lambda t: 0.021 if abs(t - 2.0) < 1e-9 else 5e-5  # noqa: E731
+    ctl = _controller(SafeReason.PICO_LATE, 2.0215, hold, queued=hold)
+    tt = trip_timing(ctl, simulated=True, robot_behind_s=0.0228)
+    assert tt.cause == "kernel" and tt.loop_queued_s == pytest.approx(0.021)
+    assert "waited 21.0 ms to run" in tt.sentence() and "sched_rt_runtime_us" in tt.sentence()
+    # a short wait on the queue within a longer hold from outside: the machine
+    ctl = _controller(SafeReason.PICO_LATE, 2.0215, hold, queued=lambda t: 0.002)
+    assert trip_timing(ctl, simulated=True).cause == "machine"
+    # where the system does not tell (NaN), a hold is the machine's as before
+    ctl = _controller(SafeReason.PICO_LATE, 2.0215, hold, queued=lambda t: math.nan)
+    tt = trip_timing(ctl, simulated=True)
+    assert tt.cause == "machine" and math.isnan(tt.loop_queued_s)
 
 
 def test_a_loop_on_time_is_the_node():
@@ -272,3 +301,63 @@ def test_an_estimator_starved_of_the_cpu_does_not_hold_the_loop(tmp_path):
     assert len(got) == len(want) >= 20
     for col in ("k_g", "d_g", "status"):
         assert list(got[col]) == list(want[col])
+
+
+HOG = """import os, sys, time
+os.sched_setaffinity(0, {int(sys.argv[1])})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+t = time.monotonic()
+while time.monotonic() - t < float(sys.argv[2]):
+    pass
+"""
+
+
+def test_hasta_run_tells_a_loop_the_kernel_held_on_its_run_queue(tmp_path):
+    """The one-CPU arrangement (``--cpus C --plant inline --robot-rt-priority 40``, the loop
+    at ``SCHED_FIFO`` 50) with a thread of higher priority (``SCHED_FIFO`` 60) busy for 60 ms
+    on that CPU: the loop waits on the run queue that long (``queued_s``) and the trip is the
+    kernel's, not the machine's. An attempt whose trip is not the hold's is made again."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import time
+
+    if not hasattr(os, "sched_setscheduler"):
+        pytest.skip("no real-time scheduling on this system")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except PermissionError:
+        pytest.skip("SCHED_FIFO is not permitted here (CAP_SYS_NICE)")
+    cpu = min(os.sched_getaffinity(0))
+    seen = []
+    for attempt in range(4):
+        out, log = tmp_path / f"out{attempt}", tmp_path / f"run{attempt}.blf"
+        cmd = [sys.executable, "-c", RUN, "run", "--backend", "sim", "--clock", "realtime"]
+        cmd += ["--hops", "40", "--apex-grid", "5", "--log", str(log), "--out", str(out)]
+        cmd += ["--cpus", str(cpu), "--plant", "inline", "--robot-rt-priority", "40"]
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert _robot_child(p) is not None, p.communicate(timeout=60)
+            time.sleep(2.5)
+            subprocess.run([sys.executable, "-c", HOG, str(cpu), "0.06"], check=True)
+            stdout, _ = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        summary = json.loads((out / "summary.json").read_text())
+        tt = summary["trip_timing"]
+        if tt is not None and tt["loop_queued_s"] >= 0.05:  # the hog's 60 ms
+            break
+        seen.append(summary["safe_state"])
+    else:
+        pytest.fail(f"no attempt tripped on the hold: {seen}")
+    assert p.returncode == 1, summary["safe_state"]
+    assert tt["cause"] == "kernel" and tt["loop_held_s"] >= 0.05
+    assert "waited" in stdout and "to run just before it" in stdout
+    import pandas as pd
+
+    timing = pd.read_csv(out / "timing.csv")
+    assert "queued_s" in timing.columns and timing["queued_s"].max() >= 0.05

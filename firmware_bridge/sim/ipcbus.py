@@ -329,10 +329,29 @@ class IpcBus(BusABC):
                 data=msg.data,
                 check=False,
             )
+        packet = _pack(msg)
         try:
-            self._sock.send(_pack(msg))
+            if timeout is None:  # python-can's None: wait as long as it takes
+                self._sock.send(packet)
+                return
+            try:  # the hub's queue for this bus (10 frames) may be full: wait up to timeout
+                self._sock.send(packet, socket.MSG_DONTWAIT)
+                return
+            except BlockingIOError:
+                pass
+            end = time.monotonic() + max(float(timeout), 0.0)
+            while (left := end - time.monotonic()) > 0:
+                select.select([], [self._sock], [], left)
+                try:
+                    self._sock.send(packet, socket.MSG_DONTWAIT)
+                    return
+                except BlockingIOError:
+                    continue
         except OSError as exc:
             raise CanOperationError(f"hasta_ipc send failed: {exc}") from None
+        raise CanOperationError(
+            f"hasta_ipc send failed: the bus did not take the frame within {timeout:g} s"
+        )
 
     def _recv_internal(self, timeout):
         poll = timeout == 0  # what is there now: non-blocking reads, no select per frame
