@@ -165,9 +165,9 @@ class realtime_scheduling:  # noqa: N801 - used as a context manager, like open(
 
 class RunQueueWait:
     """How long the thread that made it has waited to run so far [s]: runnable but not on a
-    CPU, the kernel running something else first (a thread of higher priority, or every
-    real-time thread of the CPU held because together they filled it: the kernel's
-    ``sched_rt_runtime_us``). Linux's ``run_delay`` (the second field of
+    CPU, the kernel running something else first (a real-time thread of the same or a higher
+    priority, or every real-time thread of the CPU held because together they filled it: the
+    kernel's ``sched_rt_runtime_us``). Linux's ``run_delay`` (the second field of
     ``/proc/thread-self/schedstat``, ``CONFIG_SCHED_INFO``), read with one ``pread`` (about
     1.5 us). Time the hypervisor takes from a virtual machine's CPU, or a blocking call,
     is not in it: the thread is then neither running nor waiting to run. :meth:`total_s` is

@@ -6,13 +6,13 @@ A silence or lateness fault (``pico_silent``, ``pico_late``, ``arduino_silent``,
 ``esp32_silent``, ``moteus_no_reply``; ``firmware_bridge.safety``) of a real-time run has
 these possible causes: the control loop's own work (a step that long); the loop held while it
 wanted to run, either waiting on the CPU's run queue (the kernel ran something else first:
-under ``SCHED_FIFO`` that is a thread of higher priority, or every real-time thread of the CPU
-held at once because together they had filled it for most of a second: Linux's real-time
-throttling, ``kernel.sched_rt_runtime_us``, 950 ms of every 1 s by default, holds them up to
-50 ms) or neither running nor waiting to run (the machine held from outside: on a virtual
-machine, the hypervisor; or a call in the loop that blocked); or, with the loop on time, the
-node (on the simulated robot, which shares the machine with the controller: the robot behind
-real time).
+under ``SCHED_FIFO`` a real-time thread of the same or a higher priority, as ``SCHED_FIFO``
+does not preempt its equal, or every real-time thread of the CPU held at once because
+together they had filled it for most of a second: Linux's real-time throttling,
+``kernel.sched_rt_runtime_us``, 950 ms of every 1 s by default, holds them up to 50 ms) or
+neither running nor waiting to run (the machine held from outside: on a virtual machine, the
+hypervisor; or a call in the loop that blocked); or, with the loop on time, the node (on the
+simulated robot, which shares the machine with the controller: the robot behind real time).
 
 :func:`trip_timing` takes, in the :data:`WINDOW_S` before the fault, the loop's longest
 step ``busy`` (a period's computation in the loop thread's CPU time), its longest hold
@@ -78,7 +78,8 @@ class TripTiming:
                 f"{self.reason}: the control loop waited {self.loop_queued_s * 1e3:.1f} ms to run "
                 "just before it, the kernel running something else first (every real-time "
                 "thread of the CPU held once together they had filled it: "
-                f"kernel.sched_rt_runtime_us; or a thread of higher priority){behind}"
+                "kernel.sched_rt_runtime_us; or a real-time thread of the same or a higher "
+                f"priority){behind}"
             )
         if self.cause == "machine":
             return (
