@@ -174,45 +174,62 @@ def _robot_child(proc, timeout_s: float = 60.0, *, marks=(b"firmware_bridge.sim.
     return None
 
 
-def _held_run(tmp_path, *, hold_controller: bool, hold_s: float = 0.06):
-    """``hasta run --clock realtime`` in a process of its own, its robot's process (and, with
-    ``hold_controller``, the controller's too: the machine held) stopped for ``hold_s`` 2.5 s
-    after the robot started (SIGSTOP, SIGCONT); (exit code, stdout, summary) or None when the
-    run ended before the hold."""
+def _disturbed_run(tmp_path, disturb, *, hops: int = 40, args=()):
+    """``hasta run --clock realtime`` (``--hops hops``, and ``args``) in a process of its own,
+    ``disturb(proc)`` called once its robot's process runs (``proc``: the ``Popen``); (exit
+    code, stdout, stderr, summary). ``disturb`` returning False: the run ended before it could
+    act (then None)."""
     import json
-    import os
-    import signal
     import subprocess
     import sys
-    import time
 
     tmp_path.mkdir(parents=True, exist_ok=True)
     out, log = tmp_path / "out", tmp_path / "run.blf"
     cmd = [sys.executable, "-c", RUN, "run", "--backend", "sim", "--clock", "realtime"]
-    cmd += ["--hops", "40", "--apex-grid", "5", "--log", str(log), "--out", str(out)]
+    cmd += ["--hops", str(hops), "--apex-grid", "5", "--log", str(log), "--out", str(out)]
+    cmd += list(args)
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        robot = _robot_child(p)
+        assert _robot_child(p) is not None, p.communicate(timeout=60)
+        acted = disturb(p)
+        stdout, stderr = p.communicate(timeout=180)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    if acted is False:
+        return None
+    return p.returncode, stdout, stderr, json.loads((out / "summary.json").read_text())
+
+
+def _held_run(tmp_path, *, hold_controller: bool, hold_s: float = 0.06):
+    """:func:`_disturbed_run` with its robot's process (and, with ``hold_controller``, the
+    controller's too: the machine held) stopped for ``hold_s`` 2.5 s after the robot started
+    (SIGSTOP, SIGCONT); (exit code, stdout, summary) or None when the run ended before the
+    hold."""
+    import os
+    import signal
+    import time
+
+    def hold(p):
         time.sleep(2.5)
-        held = [robot] + ([p.pid] if hold_controller else [])
+        held = [_robot_child(p)] + ([p.pid] if hold_controller else [])
         try:
             for pid in held:
                 os.kill(pid, signal.SIGSTOP)
             time.sleep(hold_s)
         except (ProcessLookupError, TypeError):  # gone (or never seen): the run ended
-            return None
+            return False
         finally:
             for pid in held:
                 try:
                     os.kill(pid, signal.SIGCONT)
                 except (ProcessLookupError, TypeError):
                     pass
-        stdout, _ = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    return p.returncode, stdout, json.loads((out / "summary.json").read_text())
+        return True
+
+    got = _disturbed_run(tmp_path, hold)
+    return None if got is None else (got[0], got[1], got[3])
 
 
 @pytest.mark.parametrize("hold_controller", [True, False])
@@ -254,46 +271,35 @@ def test_an_estimator_starved_of_the_cpu_does_not_hold_the_loop(tmp_path):
     > 0) and the estimator, once it runs again, gets every sample: the run's estimates are
     the replay's. A run that tripped by itself (``pico_late`` etc. on a busy machine) is run
     again."""
-    import json
     import os
     import signal
-    import subprocess
-    import sys
     import time
 
     import pandas as pd
 
     from firmware_bridge.replay import replay_log
 
+    def starve(p):
+        marks = (b"firmware_bridge.worker\0", b"--nice\x0010\0")
+        est = _robot_child(p, marks=marks)
+        assert est is not None
+        time.sleep(1.0)  # the robot runs: the hopping has begun
+        os.kill(est, signal.SIGSTOP)
+        try:
+            time.sleep(4.0)
+        finally:
+            os.kill(est, signal.SIGCONT)
+
     seen = []
     for attempt in range(3):
-        out, log = tmp_path / f"out{attempt}", tmp_path / f"run{attempt}.blf"
-        cmd = [sys.executable, "-c", RUN, "run", "--backend", "sim", "--clock", "realtime"]
-        cmd += ["--hops", "30", "--apex-grid", "5", "--log", str(log), "--out", str(out)]
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            marks = (b"firmware_bridge.worker\0", b"--nice\x0010\0")
-            est = _robot_child(p, marks=marks)
-            assert est is not None, p.communicate(timeout=60)
-            assert _robot_child(p) is not None  # the robot runs: the loop is about to start
-            time.sleep(1.0)
-            os.kill(est, signal.SIGSTOP)
-            try:
-                time.sleep(4.0)
-            finally:
-                os.kill(est, signal.SIGCONT)
-            stdout, stderr = p.communicate(timeout=180)
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        summary = json.loads((out / "summary.json").read_text())
+        out, log = tmp_path / str(attempt) / "out", tmp_path / str(attempt) / "run.blf"
+        code, stdout, stderr, summary = _disturbed_run(tmp_path / str(attempt), starve, hops=30)
         if summary["stop"] == "done":
             break
         seen.append(summary["safe_state"])
     else:
         pytest.fail(f"no attempt went through: {seen}")
-    assert p.returncode == 0, stderr
+    assert code == 0, stderr
     assert summary["estimator_backlog_peak_bytes"] > 0, summary  # the socket's buffer filled
     assert "processes behind the loop" in stdout and "the estimator's" in stdout
     got = pd.read_csv(out / "estimates.csv")
@@ -317,11 +323,12 @@ def test_hasta_run_tells_a_loop_the_kernel_held_on_its_run_queue(tmp_path):
     at ``SCHED_FIFO`` 50) with a thread of higher priority (``SCHED_FIFO`` 60) busy for 60 ms
     on that CPU: the loop waits on the run queue that long (``queued_s``) and the trip is the
     kernel's, not the machine's. An attempt whose trip is not the hold's is made again."""
-    import json
     import os
     import subprocess
     import sys
     import time
+
+    import pandas as pd
 
     if not hasattr(os, "sched_setscheduler"):
         pytest.skip("no real-time scheduling on this system")
@@ -331,33 +338,24 @@ def test_hasta_run_tells_a_loop_the_kernel_held_on_its_run_queue(tmp_path):
     except PermissionError:
         pytest.skip("SCHED_FIFO is not permitted here (CAP_SYS_NICE)")
     cpu = min(os.sched_getaffinity(0))
+
+    def hog(p):
+        time.sleep(2.5)
+        subprocess.run([sys.executable, "-c", HOG, str(cpu), "0.06"], check=True)
+
+    args = ("--cpus", str(cpu), "--plant", "inline", "--robot-rt-priority", "40")
     seen = []
     for attempt in range(4):
-        out, log = tmp_path / f"out{attempt}", tmp_path / f"run{attempt}.blf"
-        cmd = [sys.executable, "-c", RUN, "run", "--backend", "sim", "--clock", "realtime"]
-        cmd += ["--hops", "40", "--apex-grid", "5", "--log", str(log), "--out", str(out)]
-        cmd += ["--cpus", str(cpu), "--plant", "inline", "--robot-rt-priority", "40"]
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            assert _robot_child(p) is not None, p.communicate(timeout=60)
-            time.sleep(2.5)
-            subprocess.run([sys.executable, "-c", HOG, str(cpu), "0.06"], check=True)
-            stdout, _ = p.communicate(timeout=120)
-        finally:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-        summary = json.loads((out / "summary.json").read_text())
+        out = tmp_path / str(attempt) / "out"
+        code, stdout, _, summary = _disturbed_run(tmp_path / str(attempt), hog, args=args)
         tt = summary["trip_timing"]
         if tt is not None and tt["loop_queued_s"] >= 0.05:  # the hog's 60 ms
             break
         seen.append(summary["safe_state"])
     else:
         pytest.fail(f"no attempt tripped on the hold: {seen}")
-    assert p.returncode == 1, summary["safe_state"]
+    assert code == 1, summary["safe_state"]
     assert tt["cause"] == "kernel" and tt["loop_held_s"] >= 0.05
     assert "waited" in stdout and "to run just before it" in stdout
-    import pandas as pd
-
     timing = pd.read_csv(out / "timing.csv")
     assert "queued_s" in timing.columns and timing["queued_s"].max() >= 0.05
