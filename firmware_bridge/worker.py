@@ -209,6 +209,7 @@ class WorkerProcess:
         self._cpu_ready = self._cpu_closed = math.nan
         self._out = bytearray()  # frames the socket has not taken yet, in order
         self._in = bytearray()  # what has come of a frame not yet complete
+        self._poller = None  # _quiet's
         self.max_backlog_bytes = int(max_backlog_bytes)
         self.backlog_peak_bytes = 0
         ours, theirs = socket.socketpair()
@@ -367,6 +368,18 @@ class WorkerProcess:
             self._lost(None if ended is True else ended)
         return not self._eof
 
+    def _quiet(self) -> bool:
+        """Whether nothing has come (a ``poll(2)`` on a poller kept for the socket; the
+        controller asks every period)."""
+        if self._poller is None:
+            import select
+
+            if not hasattr(select, "poll"):
+                return False
+            self._poller = select.poll()
+            self._poller.register(self._sock, select.POLLIN)
+        return not self._poller.poll(0)
+
     def _wait(self, wait_s: float) -> None:
         """Wait up to ``wait_s`` for a message to come, or for the socket to take more of the
         outbox."""
@@ -385,6 +398,8 @@ class WorkerProcess:
         kind ``until``: ``"ready"``, ``"marked"``, ``"closed"`` or a call's name), sending
         the outbox meanwhile; return that message when it came (an error, or ``("eof",)``
         at the end of the connection), else None."""
+        if wait_s <= 0 and until is None and not self._out and self._quiet():
+            return None  # the fast path: nothing to send, nothing come (one poll(2))
         t_end = time.monotonic() + wait_s
         n0 = len(self._pending)
         self._control.clear()
