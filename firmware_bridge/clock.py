@@ -283,16 +283,21 @@ class _TimerFd:
 
     def __init__(self, fd, settime, spec, ctypes):
         self.fd, self._settime, self._spec, self._ctypes = fd, settime, spec, ctypes
+        # made once, not per period: the deadline's fields (a view of the struct's memory)
+        # and the pointer to the struct
+        self._value = spec.it_value
+        self._ref = ctypes.byref(spec)
 
     def arm(self, deadline: float) -> None:
         """Fire at ``deadline`` (``time.monotonic()`` seconds; at once if it has passed)."""
         sec = math.floor(deadline)
         ns = min(int((deadline - sec) * 1e9), 999_999_999)
-        self._spec.it_value.tv_sec, self._spec.it_value.tv_nsec = max(int(sec), 0), ns
+        value = self._value
         if sec < 0 or (sec == 0 and ns == 0):  # all zero disarms: fire at the first instant
-            self._spec.it_value.tv_sec, self._spec.it_value.tv_nsec = 0, 1
-        ref = self._ctypes.byref(self._spec)
-        if self._settime(self.fd, self.TFD_TIMER_ABSTIME, ref, None) != 0:
+            value.tv_sec, value.tv_nsec = 0, 1
+        else:
+            value.tv_sec, value.tv_nsec = sec, ns
+        if self._settime(self.fd, self.TFD_TIMER_ABSTIME, self._ref, None) != 0:
             err = self._ctypes.get_errno()
             raise OSError(err, f"timerfd_settime: {os.strerror(err)}")
 
