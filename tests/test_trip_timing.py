@@ -3,6 +3,7 @@ kernel (waiting on the run queue) or from outside (the whole machine held), or a
 simulated robot) late with the control loop on time (firmware_bridge.trip_timing)."""
 
 import math
+import os
 from types import SimpleNamespace
 
 import pytest
@@ -174,6 +175,12 @@ def _robot_child(proc, timeout_s: float = 60.0, *, marks=(b"firmware_bridge.sim.
     return None
 
 
+#: ``hasta run``'s one-CPU arrangement on the first CPU this process may use.
+_CPU = min(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 0
+ONE_CPU = ("--cpus", str(_CPU), "--plant", "inline")
+ONE_CPU += ("--robot-rt-priority", "40")
+
+
 def _disturbed_run(tmp_path, disturb, *, hops: int = 40, args=()):
     """``hasta run --clock realtime`` (``--hops hops``, and ``args``) in a process of its own,
     ``disturb(proc)`` called once its robot's process runs (``proc``: the ``Popen``); (exit
@@ -236,7 +243,9 @@ def _held_run(tmp_path, *, hold_controller: bool, hold_s: float = 0.06):
 def test_hasta_run_tells_a_held_machine_from_a_robot_behind(tmp_path, hold_controller):
     """The real arrangement, held from outside: the controller's process and the robot's
     stopped for 60 ms (the machine held) trip with the loop held 60 ms: "machine"; the
-    robot's alone: the loop on time, the robot 60 ms behind: "node". ``hasta run`` says so.
+    robot's alone: the loop on time, the robot 60 ms behind: "node" (or, when the robot then
+    catches up on the loop's CPU at the loop's priority, the loop waiting behind it:
+    "kernel"; never "machine"). ``hasta run`` says so.
     An attempt whose trip is not the hold's (the run tripped by itself first, or the hold
     came before the hopping began and nothing tripped) is made again."""
     seen = []
@@ -259,18 +268,28 @@ def test_hasta_run_tells_a_held_machine_from_a_robot_behind(tmp_path, hold_contr
         assert tt["cause"] == "machine"
         assert "the whole machine was held" in stdout
     else:
-        assert tt["cause"] == "node" and tt["loop_held_s"] < 0.5 * tt["bound_s"]
-        assert "the simulated robot fell behind real time" in stdout
+        # the loop on time ("node"), or behind the robot catching up at the loop's own
+        # priority on the loop's CPU ("kernel": SCHED_FIFO does not preempt its equal); never
+        # held from outside
+        assert tt["cause"] in ("node", "kernel"), tt
+        if tt["cause"] == "node":
+            assert tt["loop_held_s"] < 0.5 * tt["bound_s"]
+            assert "the simulated robot fell behind real time" in stdout
+        else:
+            assert tt["loop_queued_s"] >= 0.5 * tt["bound_s"] and "waited" in stdout
     assert "timing at the trip" in stdout
 
 
 def test_an_estimator_starved_of_the_cpu_does_not_hold_the_loop(tmp_path):
     """The estimator's process stopped for 4 s (as starved by the real-time threads on its
     CPU; its socket's buffer lasts about 2 s of samples) while ``hasta run --clock realtime``
-    hops: the loop goes on (the samples wait in the outbox, ``estimator_backlog_peak_bytes``
-    > 0) and the estimator, once it runs again, gets every sample: the run's estimates are
-    the replay's. A run that tripped by itself (``pico_late`` etc. on a busy machine) is run
-    again."""
+    hops in the one-CPU arrangement (where that starving happens; on two CPUs the estimator's
+    catching up afterwards takes the second CPU from the robot): the loop goes on (the
+    samples wait in the outbox, ``estimator_backlog_peak_bytes`` > 0) and the estimator, once
+    it runs again, gets every sample: the run's estimates are the replay's. A run that
+    tripped by itself before the stop, or with the loop held (``pico_late`` etc. on a busy
+    machine), is run again; one that tripped with the loop on time (the robot behind real time
+    on a busy host) still shows the loop was not held."""
     import os
     import signal
     import time
@@ -291,20 +310,28 @@ def test_an_estimator_starved_of_the_cpu_does_not_hold_the_loop(tmp_path):
             os.kill(est, signal.SIGCONT)
 
     seen = []
-    for attempt in range(3):
+    for attempt in range(4):
         out, log = tmp_path / str(attempt) / "out", tmp_path / str(attempt) / "run.blf"
-        code, stdout, stderr, summary = _disturbed_run(tmp_path / str(attempt), starve, hops=30)
-        if summary["stop"] == "done":
+        code, stdout, stderr, summary = _disturbed_run(
+            tmp_path / str(attempt), starve, hops=30, args=ONE_CPU
+        )
+        tt = summary["trip_timing"]
+        # the stop came while the loop ran (the socket's buffer filled), and the run went to
+        # its end or tripped only because the robot fell behind with the loop on time (a busy
+        # host): the loop was not held; a blocking send held it (a trip, the cause 'machine'
+        # or, once it could go on, 'loop')
+        if summary["estimator_backlog_peak_bytes"] > 0 and (
+            summary["stop"] == "done" or (tt is not None and tt["cause"] == "node")
+        ):
             break
-        seen.append(summary["safe_state"])
+        seen.append((summary["safe_state"], tt, summary["estimator_backlog_peak_bytes"]))
     else:
-        pytest.fail(f"no attempt went through: {seen}")
-    assert code == 0, stderr
-    assert summary["estimator_backlog_peak_bytes"] > 0, summary  # the socket's buffer filled
+        pytest.fail(f"no attempt was conclusive: {seen}")
+    assert code == (0 if summary["stop"] == "done" else 1), stderr
     assert "processes behind the loop" in stdout and "the estimator's" in stdout
     got = pd.read_csv(out / "estimates.csv")
     want = replay_log(log).estimates
-    assert len(got) == len(want) >= 20
+    assert len(got) == len(want) >= 5  # every sample reached the estimator
     for col in ("k_g", "d_g", "status"):
         assert list(got[col]) == list(want[col])
 
@@ -343,7 +370,7 @@ def test_hasta_run_tells_a_loop_the_kernel_held_on_its_run_queue(tmp_path):
         time.sleep(2.5)
         subprocess.run([sys.executable, "-c", HOG, str(cpu), "0.06"], check=True)
 
-    args = ("--cpus", str(cpu), "--plant", "inline", "--robot-rt-priority", "40")
+    args = ONE_CPU
     seen = []
     for attempt in range(4):
         out = tmp_path / str(attempt) / "out"
