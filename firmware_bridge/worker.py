@@ -35,6 +35,7 @@ import argparse
 import math
 import os
 import pickle
+import select
 import socket
 import struct
 import sys
@@ -72,6 +73,9 @@ def _describe(exc: BaseException) -> str:
 class WorkerError(RuntimeError):
     """The worker's object raised, or its process ended or did not start."""
 
+
+#: What _poll waits for when the outbox has something to send.
+_IN_OUT = select.POLLIN | select.POLLOUT if hasattr(select, "poll") else 0
 
 #: A frame's header: the pickle's length in bytes.
 _HEADER = struct.Struct("!Q")
@@ -209,7 +213,6 @@ class WorkerProcess:
         self._cpu_ready = self._cpu_closed = math.nan
         self._out = bytearray()  # frames the socket has not taken yet, in order
         self._in = bytearray()  # what has come of a frame not yet complete
-        self._poller = None  # _quiet's
         self.max_backlog_bytes = int(max_backlog_bytes)
         self.backlog_peak_bytes = 0
         ours, theirs = socket.socketpair()
@@ -229,6 +232,11 @@ class WorkerProcess:
         )
         theirs.close()
         self._sock = ours
+        # _poll's poller, and the events it is registered for
+        self._poller = select.poll() if hasattr(select, "poll") else None
+        self._poll_events = select.POLLIN
+        if self._poller is not None:
+            self._poller.register(self._sock, self._poll_events)
         try:
             self._post((factory, args, kwargs))
             msg = self._receive(start_timeout_s, until="ready")
@@ -368,37 +376,26 @@ class WorkerProcess:
             self._lost(None if ended is True else ended)
         return not self._eof
 
-    def _quiet(self) -> bool:
-        """Whether nothing has come (a ``poll(2)`` on a poller kept for the socket; the
-        controller asks every period)."""
-        if self._poller is None:
-            import select
-
-            if not hasattr(select, "poll"):
-                return False
-            self._poller = select.poll()
-            self._poller.register(self._sock, select.POLLIN)
-        return not self._poller.poll(0)
-
-    def _wait(self, wait_s: float) -> None:
-        """Wait up to ``wait_s`` for a message to come, or for the socket to take more of the
-        outbox."""
-        import select
-
-        want_out = bool(self._out)
-        if hasattr(select, "poll"):
-            poller = select.poll()
-            poller.register(self._sock, select.POLLIN | (select.POLLOUT if want_out else 0))
-            poller.poll(max(0, math.ceil(wait_s * 1e3)))
-        else:
-            select.select([self._sock], [self._sock] if want_out else [], [], wait_s)
+    def _poll(self, wait_s: float, *, outbox: bool = False) -> bool:
+        """Wait up to ``wait_s`` (0: not at all) for a message to come or, with ``outbox``,
+        for the socket to take more of the outbox; whether either happened. One ``poll(2)``
+        on the poller kept for the socket (the controller asks every period)."""
+        poller = self._poller
+        if poller is None:  # no poll(2) here
+            r, w, _ = select.select([self._sock], [self._sock] if outbox else [], [], wait_s)
+            return bool(r or w)
+        events = _IN_OUT if outbox else select.POLLIN
+        if events != self._poll_events:
+            poller.modify(self._sock, events)
+            self._poll_events = events
+        return bool(poller.poll(math.ceil(wait_s * 1e3) if wait_s > 0 else 0))
 
     def _receive(self, wait_s: float = 0.0, *, until: str | None = None):
         """File the messages that have come (waiting up to ``wait_s`` for one, or for one of
         kind ``until``: ``"ready"``, ``"marked"``, ``"closed"`` or a call's name), sending
         the outbox meanwhile; return that message when it came (an error, or ``("eof",)``
         at the end of the connection), else None."""
-        if wait_s <= 0 and until is None and not self._out and self._quiet():
+        if wait_s <= 0 and until is None and not self._out and not self._poll(0):
             return None  # the fast path: nothing to send, nothing come (one poll(2))
         t_end = time.monotonic() + wait_s
         n0 = len(self._pending)
@@ -419,7 +416,7 @@ class WorkerProcess:
             left = t_end - time.monotonic()
             if left <= 0:
                 return None
-            self._wait(left)
+            self._poll(left, outbox=bool(self._out))
 
     def call(self, name: str, *args, **kwargs) -> None:
         """Send the call ``name(*args, **kwargs)``; its result (if not None) comes later. It
