@@ -3,6 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
+
 import can
 import pytest
 from hypothesis import given, settings
@@ -30,24 +33,31 @@ def _raw_next(bus, timeout_s: float = 2.0):
 @pytest.fixture(params=[True, False], ids=["hub-thread", "pumped"])
 def hub(request, tmp_path):
     """A hub relaying from its own thread, or one the test pumps (``thread=False``)."""
-    import threading
-
     h = IpcHub(str(tmp_path / "bus.sock"), thread=request.param)
-    stop = threading.Event()
-    pumper = None
-    if not request.param:  # stands in for the robot's loop
-
-        def pump():
-            while not stop.is_set():
-                h.pump(0.01)
-
-        pumper = threading.Thread(target=pump, daemon=True)
-        pumper.start()
-    yield h
-    stop.set()
-    if pumper is not None:
-        pumper.join(2.0)
+    if request.param:
+        yield h
+    else:
+        with _pumped(h):  # stands in for the robot's loop
+            yield h
     h.close()
+
+
+@contextlib.contextmanager
+def _pumped(h):
+    """``h`` (a hub with ``thread=False``) pumped by a thread of the test's while inside."""
+    stop = threading.Event()
+
+    def pump():
+        while not stop.is_set():
+            h.pump(0.01)
+
+    pumper = threading.Thread(target=pump, daemon=True)
+    pumper.start()
+    try:
+        yield h
+    finally:
+        stop.set()
+        pumper.join(2.0)
 
 
 def test_hub_sends_a_client_only_the_frames_its_filters_keep(hub):
@@ -153,7 +163,6 @@ def test_a_send_the_hub_does_not_take_honours_python_can_s_timeout(tmp_path):
     the client's socket buffer holds, then the socket is full: ``send(msg, timeout)`` raises
     ``CanOperationError`` after ``timeout`` instead of holding the caller (the controller
     sends with 2 ms), ``timeout=0`` at once; nothing is lost of what it took."""
-    import threading
 
     h = IpcHub(str(tmp_path / "bus.sock"), thread=False)
     a = can.Bus(interface="hasta_ipc", channel=h.path)
@@ -168,20 +177,9 @@ def test_a_send_the_hub_does_not_take_honours_python_can_s_timeout(tmp_path):
         assert 10 <= taken < 100_000
         with pytest.raises(can.CanOperationError, match="within 0 s"):
             a.send(_frame(0x7F0), timeout=0)
-        done = threading.Event()
-
-        def relay():
-            while not done.is_set():
-                h.pump(0.01)
-
-        relay_thread = threading.Thread(target=relay, daemon=True)
-        relay_thread.start()
-        try:
+        with _pumped(h):
             a.send(_frame(0x7F1), timeout=1.0)  # the hub reads again: it goes
             got = [b.recv(2.0) for _ in range(taken + 1)]
-        finally:
-            done.set()
-            relay_thread.join(2.0)
         want = [0x100 + k % 0x600 for k in range(taken)] + [0x7F1]
         assert [m.arbitration_id for m in got] == want
     finally:
