@@ -334,19 +334,18 @@ class IpcBus(BusABC):
             if timeout is None:  # python-can's None: wait as long as it takes
                 self._sock.send(packet)
                 return
-            try:  # the hub's queue for this bus (10 frames) may be full: wait up to timeout
-                self._sock.send(packet, socket.MSG_DONTWAIT)
-                return
-            except BlockingIOError:
-                pass
+            # the socket's buffer may be full (the hub not reading): wait up to timeout
             end = time.monotonic() + max(float(timeout), 0.0)
-            while (left := end - time.monotonic()) > 0:
-                select.select([], [self._sock], [], left)
+            while True:
                 try:
                     self._sock.send(packet, socket.MSG_DONTWAIT)
                     return
                 except BlockingIOError:
-                    continue
+                    pass
+                left = end - time.monotonic()
+                if left <= 0:
+                    break
+                select.select([], [self._sock], [], left)
         except OSError as exc:
             raise CanOperationError(f"hasta_ipc send failed: {exc}") from None
         raise CanOperationError(
