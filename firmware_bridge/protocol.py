@@ -165,11 +165,20 @@ class Protocol:
         return out
 
     @cached_property
-    def _ranges(self) -> dict[str, list[tuple[str, float, float, float]]]:
+    def _ranges(self) -> dict[str, list[tuple[str, float, float, float, float]]]:
+        """Per message, the ranged signals: ``(name, minimum, maximum, lowest, highest)``
+        with cantools' own tolerance, ``lowest = minimum - |scale| 1e-6`` (likewise
+        ``highest``), computed once."""
         out = {}
         for m in self.db.messages:
             out[m.name] = [
-                (s.name, s.minimum, s.maximum, abs(s.scale) * 1e-6)
+                (
+                    s.name,
+                    s.minimum,
+                    s.maximum,
+                    s.minimum - abs(s.scale) * 1e-6,
+                    s.maximum + abs(s.scale) * 1e-6,
+                )
                 for s in m.signals
                 if s.minimum is not None and s.maximum is not None
             ]
@@ -287,8 +296,8 @@ class Protocol:
             )
         except Exception as exc:
             raise MalformedFrame(name, f"cannot decode ({exc})") from exc
-        for sig, lo, hi, tol in self._ranges[name]:
+        for sig, lo, hi, lowest, highest in self._ranges[name]:
             v = values[sig]
-            if not (math.isfinite(v) and lo - tol <= v <= hi + tol):
+            if not (math.isfinite(v) and lowest <= v <= highest):
                 raise MalformedFrame(name, f"{sig} = {v:g} outside [{lo:g}, {hi:g}]")
         return Decoded(name, msg_def.frame_id, values, float(msg.timestamp), data)

@@ -255,3 +255,52 @@ def test_trajectory_with_the_robot_physics_samples_the_plant():
         if k in apex:
             assert sub["x_b"].max() - 0.0975 <= apex[k] + 1e-15
             assert sub["x_b"].max() - 0.0975 > apex[k] - 1e-3
+
+
+@pytest.mark.parametrize("physics", ["robot", "paper"])
+def test_one_time_state_equals_the_array_evaluation_to_the_bit(physics):
+    """``Plant.z`` (``_evaluate_one``, the simulated robot's per-tick state) against
+    ``_evaluate`` of an array of one time, over every phase of a run: the same bits."""
+    from hasta_ctrl.sim.plant import TouchTendon, _evaluate, _evaluate_one
+
+    options = SimOptions(physics=physics, robot_guards=physics == "paper")
+    controller = "external" if physics == "robot" else "builtin"
+    plant = Plant(_params(**HARDWARE), options, controller=controller)
+    tendon = TouchTendon() if physics == "robot" else None
+    rng = np.random.default_rng(3)
+    checked = 0
+    for k in range(1, 1500):
+        plant.advance_to(k * 1e-3)
+        if tendon is not None:
+            tendon.step(plant, k * 1e-3)
+        core = plant._core
+        if physics == "paper":
+            core._plan()
+            phase, t0 = core.phase, core.t0
+        else:
+            phase, t0 = core._ensure_plan().phase, float(core.eng.t0[0])
+        for t in (core.t, core.t + float(rng.uniform(0.0, 3e-3))):
+            a = _evaluate(phase, t0, np.array([t]))[0]
+            b = _evaluate_one(phase, t0, t)
+            assert a.tobytes() == b.tobytes(), (k, t)
+            checked += 1
+        assert plant.z.tobytes() == plant._core.state_at(plant._core.t)[:5].tobytes()
+    assert len(plant.hops) >= 4 and checked == 2998
+
+
+def test_a_step_without_samples_is_the_step_with_an_empty_sample_list():
+    """``advance_to`` without ``sample_times`` (one shared empty sample set) and with ``[]``:
+    the same events, hops and times, and empty samples of the right shapes."""
+    a = Plant(_params(**HARDWARE), SimOptions(physics="paper"))
+    b = Plant(_params(**HARDWARE), SimOptions(physics="paper"))
+    for k in range(1, 900):
+        sa = a.advance_to(k * 1e-3, until=("contact_end",))
+        sb = b.advance_to(k * 1e-3, [], until=["contact_end"])
+        assert (sa.t_start_s, sa.t_end_s, sa.hops) == (sb.t_start_s, sb.t_end_s, sb.hops)
+        assert [(e.kind, e.t_s) for e in sa.events] == [(e.kind, e.t_s) for e in sb.events]
+        assert sa.samples.z.shape == sb.samples.z.shape == (0, 5)
+        assert sa.samples.v_r.shape == sa.samples.contact.shape == (0,)
+        assert len(sa.samples) == 0 and sa.samples.l == sb.samples.l
+    assert len(a.hops) >= 3
+    with pytest.raises(ValueError, match="unknown event kind"):
+        a.advance_to(a.t_s + 1e-3, until="landing")

@@ -133,3 +133,75 @@ def test_position_loop_equals_the_substep_reference_to_the_bit(script):
 def test_spool_load_torque_in_one_call_equals_its_parts(theta, comp):
     parts = SPOOL.radius_m(theta) * SPOOL.tension_n(theta, comp)
     assert SPOOL.load_torque_nm(theta, comp) == parts
+
+
+def _reference_pico_frame(pico, t, state, k_l, running):
+    """The Pico's sample as it was written first: one ``normal(0, sd)`` draw per noise."""
+    import numpy as np
+
+    from firmware_bridge.sim.nodes import K_L_HARDWARE
+
+    rng = pico.rng
+    counter = int(round((t - pico._t_boot) * pico.rate_hz))
+    noise_rng = pico.compression_rng if running else rng
+    comp = state.leg_compression_m + noise_rng.normal(0.0, pico.compression_noise_m)
+    comp = min(0.2, max(-0.05, comp))
+    touch_v = (2.8 if state.contact else 0.2) + rng.normal(0.0, 0.02)
+    lo, hi = K_L_HARDWARE
+    p0 = 100.0 + 40.0 * (min(max(k_l, lo), hi) - lo) / (hi - lo)
+    pressures = [
+        min(400.0, max(0.0, g * (p0 + 2000.0 * state.leg_compression_m) + rng.normal(0.0, 0.05)))
+        for g in pico.GAINS
+    ]
+    assert isinstance(rng, np.random.Generator)
+    return pico.protocol.encode(
+        "PICO_SAMPLE",
+        {
+            "counter": counter,
+            "touch": int(state.contact),
+            "boot": int(pico.boot),
+            "touch_v": min(3.3, max(0.0, touch_v)),
+            "pressure_1": pressures[0],
+            "pressure_2": pressures[1],
+            "pressure_3": pressures[2],
+            "leg_compression": comp,
+        },
+        timestamp=t,
+    ).data
+
+
+@given(
+    comp=st.floats(-0.06, 0.21, allow_nan=False),
+    contact=st.booleans(),
+    k_l=st.floats(2000.0, 7000.0),
+    noise=st.sampled_from([0.0, 3e-4, 2e-3]),
+    seed=st.integers(0, 2**32 - 1),
+)
+@settings(max_examples=60, deadline=None)
+def test_pico_sample_draws_its_noise_in_one_call_with_the_same_numbers(
+    comp, contact, k_l, noise, seed
+):
+    """``SimPico.sample`` draws the noises of one generator in one ``standard_normal`` call;
+    its frames equal those of one ``normal`` draw per noise, byte for byte, with the
+    compression's own generator or the shared one, running or not."""
+    import numpy as np
+
+    from firmware_bridge.protocol import Protocol
+    from firmware_bridge.sim.nodes import SimPico
+    from firmware_bridge.sim.physics import PhysicsState
+
+    protocol = Protocol()
+    state = PhysicsState(0.0, 0.2, 0.0, 0.1, 0.0, 0.0, contact, comp)
+    for separate in (True, False):
+        picos = []
+        for _ in range(2):
+            rng = np.random.default_rng(seed)
+            own = np.random.default_rng(seed + 1) if separate else None
+            picos.append(SimPico(protocol, rng, compression_rng=own, compression_noise_m=noise))
+        new, ref = picos
+        for k, running in enumerate((False, True, True, False, True)):
+            t = (k + 1) * 1e-3
+            want = _reference_pico_frame(ref, t, state, k_l, running)
+            ref.boot = False
+            ref._schedule(t)
+            assert new.sample(t, state, k_l, running=running).data == want

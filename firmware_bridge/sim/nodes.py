@@ -99,19 +99,25 @@ class SimPico(_Node):
         noise is the next draw of ``compression_rng`` while the physics is ``running``."""
         rng = self.rng
         counter = int(round((t - self._t_boot) * self.rate_hz))
-        noise_rng = self.compression_rng if running else rng
-        comp = state.leg_compression_m + noise_rng.normal(0.0, self.compression_noise_m)
+        # the draws in this order: the compression's, then the touch voltage's and the three
+        # pressures' from rng; normal(0, sd) is sd * standard_normal() (numpy's definition),
+        # so the draws of one generator come in one call (the same numbers)
+        if running and self.compression_rng is not rng:
+            noise_c = self.compression_rng.normal(0.0, self.compression_noise_m)
+            z_touch, z_p1, z_p2, z_p3 = rng.standard_normal(4).tolist()
+        else:
+            z_c, z_touch, z_p1, z_p2, z_p3 = rng.standard_normal(5).tolist()
+            noise_c = self.compression_noise_m * z_c
+        comp = state.leg_compression_m + noise_c
         comp = min(0.2, max(-0.05, comp))
-        touch_v = (2.8 if state.contact else 0.2) + rng.normal(0.0, 0.02)
+        touch_v = (2.8 if state.contact else 0.2) + 0.02 * z_touch
         frac = (min(max(k_l, K_L_HARDWARE[0]), K_L_HARDWARE[1]) - K_L_HARDWARE[0]) / (
             K_L_HARDWARE[1] - K_L_HARDWARE[0]
         )
-        p0 = 100.0 + 40.0 * frac
+        p_leg = 100.0 + 40.0 * frac + 2000.0 * state.leg_compression_m
         pressures = [
-            min(
-                400.0, max(0.0, g * (p0 + 2000.0 * state.leg_compression_m) + rng.normal(0.0, 0.05))
-            )
-            for g in self.GAINS
+            min(400.0, max(0.0, g * p_leg + 0.05 * z))
+            for g, z in zip(self.GAINS, (z_p1, z_p2, z_p3), strict=True)
         ]
         msg = self.protocol.encode(
             "PICO_SAMPLE",

@@ -265,17 +265,19 @@ class PlantPhysics:
                     start = self._ready
                 self._hanging = (self._params, start.z, start.contact, start.leg_compression_m)
             _, z, contact, comp = self._hanging
+            x_b, v_b, x_t, v_t, r = z.tolist()
         else:
             pl = self._plant
-            z = pl.z  # one evaluation of the phase (Plant.leg_compression_m would redo it)
-            contact, comp = pl.contact, pl.params.robot.l - (z[0] - z[2])
+            # one evaluation of the phase (Plant.leg_compression_m would redo it)
+            x_b, v_b, x_t, v_t, r = pl.z.tolist()
+            contact, comp = pl.contact, pl.params.robot.l - (x_b - x_t)
         return PhysicsState(
             t=self._t,
-            x_b=float(z[0]),
-            v_b=float(z[1]),
-            x_t=float(z[2]),
-            v_t=float(z[3]),
-            r=float(z[4]),
+            x_b=x_b,
+            v_b=v_b,
+            x_t=x_t,
+            v_t=v_t,
+            r=r,
             contact=bool(contact),
             leg_compression_m=float(comp),
         )

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cache
 from types import MappingProxyType
 
 import numpy as np
@@ -64,6 +65,8 @@ __all__ = [
 #: Event kinds, in the order they are reported when they share a time.
 EVENT_KINDS = ("contact_end", "retract", "touchdown", "contact_start", "release")
 _NO_TIMES = np.zeros(0)
+_NO_Z = np.empty((0, 6))  # no samples' states, ``[x_b, v_b, x_t, v_t, r, v_r]``
+_NO_FLAGS = np.empty(0, dtype=bool)
 
 
 class PlantError(RuntimeError):
@@ -153,6 +156,39 @@ def _evaluate(phase, t0: float, times: np.ndarray) -> np.ndarray:
     for i in range(1, C.shape[1]):
         acc = acc + e[:, i, None] * C[None, :, i]
     return P[None, :, 0] + s * (P[None, :, 1] + s * P[None, :, 2]) + acc.real
+
+
+def _evaluate_one(phase, t0: float, t: float) -> np.ndarray:
+    """The state ``(n_states,)`` of a one-run phase at the one time ``t``: :func:`_evaluate`'s
+    operations on scalars and rows, in the same order (the same bits, tested), without the
+    arrays of times (half the time: a simulated robot asks once per 1 ms tick)."""
+    P, C, lam = phase.P[0], phase.C[0], phase.lam[0]
+    s = t - t0
+    e = np.exp(lam * s)
+    acc = e[0] * C[:, 0]
+    for i in range(1, C.shape[1]):
+        acc = acc + e[i] * C[:, i]
+    return P[:, 0] + s * (P[:, 1] + s * P[:, 2]) + acc.real
+
+
+@cache
+def _event_kinds(until) -> frozenset:
+    """``advance_to``'s ``until`` as a set of :data:`EVENT_KINDS` (a clear error otherwise)."""
+    kinds = frozenset((until,) if isinstance(until, str) else until)
+    unknown = kinds - set(EVENT_KINDS)
+    if unknown:
+        raise ValueError(
+            f"unknown event kind(s) {sorted(unknown)}; known: {', '.join(EVENT_KINDS)}"
+        )
+    return kinds
+
+
+@cache
+def _empty_samples(l: float) -> PlantSamples:
+    """No samples (shared: nothing can be written to an empty array)."""
+    return PlantSamples(
+        t_s=_NO_TIMES, z=_NO_Z[:, :5], v_r=_NO_Z[:, 5], contact=_NO_FLAGS, released=_NO_FLAGS, l=l
+    )
 
 
 def _check_time(name, value) -> float:
@@ -378,12 +414,7 @@ class Plant:
         if t_end < t_start:
             raise ValueError(f"t_end = {t_end!r} is before the plant's time {t_start!r}")
         if until is not None:
-            until = {until} if isinstance(until, str) else set(until)
-            unknown = until - set(EVENT_KINDS)
-            if unknown:
-                raise ValueError(
-                    f"unknown event kind(s) {sorted(unknown)}; known: {', '.join(EVENT_KINDS)}"
-                )
+            until = _event_kinds(until if isinstance(until, str) else tuple(until))
         if sample_times is None:
             times = _NO_TIMES
         else:
@@ -401,22 +432,28 @@ class Plant:
                     raise ValueError("sample_times must be increasing (and finite)")
         n_hops = len(self._hops)
         events: list[PlantEvent] = []
-        out_z = np.empty((times.size, 6))
-        out_c = np.empty(times.size, dtype=bool)
-        out_r = np.empty(times.size, dtype=bool)
-        t_stop = self._core.advance(t_end, times, out_z, out_c, out_r, events, until)
-        if t_stop < t_end:
-            keep = int(np.searchsorted(times, t_stop, side="right"))
-            times, out_z, out_c, out_r = times[:keep], out_z[:keep], out_c[:keep], out_r[:keep]
-            t_end = t_stop
-        samples = PlantSamples(
-            t_s=times,
-            z=out_z[:, :5],
-            v_r=out_z[:, 5],
-            contact=out_c,
-            released=out_r,
-            l=self._params.robot.l,
-        )
+        if times.size == 0:  # no samples (a simulated robot's tick): one empty set, kept
+            t_stop = self._core.advance(t_end, times, _NO_Z, _NO_FLAGS, _NO_FLAGS, events, until)
+            samples = _empty_samples(self._params.robot.l)
+            t_end = min(t_end, t_stop)
+        else:
+            out_z = np.empty((times.size, 6))
+            out_c = np.empty(times.size, dtype=bool)
+            out_r = np.empty(times.size, dtype=bool)
+            t_stop = self._core.advance(t_end, times, out_z, out_c, out_r, events, until)
+            if t_stop < t_end:
+                keep = int(np.searchsorted(times, t_stop, side="right"))
+                times, out_z = times[:keep], out_z[:keep]
+                out_c, out_r = out_c[:keep], out_r[:keep]
+                t_end = t_stop
+            samples = PlantSamples(
+                t_s=times,
+                z=out_z[:, :5],
+                v_r=out_z[:, 5],
+                contact=out_c,
+                released=out_r,
+                l=self._params.robot.l,
+            )
         return PlantStep(t_start, t_end, tuple(events), samples, tuple(self._hops[n_hops:]))
 
     # -- used by the cores --------------------------------------------------------------------
@@ -533,7 +570,7 @@ class _RobotCore:
 
     def state_at(self, t: float) -> np.ndarray:
         plan = self._ensure_plan()
-        return _evaluate(plan.phase, float(self.eng.t0[0]), np.array([t]))[0]
+        return _evaluate_one(plan.phase, float(self.eng.t0[0]), t)
 
     def _sample(self, times, lo, hi, out_z, out_c, out_r):
         if hi > lo:
@@ -738,9 +775,11 @@ class _PaperCore:
 
     def state_at(self, t):
         self._plan()
-        z = _evaluate(self.phase, self.t0, np.array([t]))[0]
-        r = z[2] if self.stance else 0.0
-        return np.array([*z, r, z[3] if self.stance else 0.0])
+        z = _evaluate_one(self.phase, self.t0, t)
+        out = np.empty(6)
+        out[:4] = z
+        out[4:] = z[2:4] if self.stance else 0.0
+        return out
 
     def _sample(self, times, lo, hi, out_z, out_c, out_r):
         if hi > lo:
