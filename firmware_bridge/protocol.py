@@ -184,6 +184,50 @@ class Protocol:
             ]
         return out
 
+    @cached_property
+    def _strict_plan(self) -> dict[str, tuple[frozenset, list] | None]:
+        """cantools' strict encoding checks of each message, made once from the DBC: every
+        signal present and none unknown (``assert_all_known``), each value within the
+        signal's range with cantools' tolerance (``|scale| 1e-6``). None for a message with
+        value tables or multiplexing, which ``encode(strict=True)`` checks itself."""
+        out = {}
+        for m in self.db.messages:
+            simple = not m.is_multiplexed() and not any(s.choices for s in m.signals)
+            out[m.name] = (
+                (frozenset(s.name for s in m.signals), self._ranges[m.name]) if simple else None
+            )
+        return out
+
+    def _encode_strictly(self, msg_def, values: dict) -> bytes:
+        """``msg_def.encode(values, strict=True)``: the same frames, the same refusals
+        (tests/test_can_protocol.py), with the checks of :attr:`_strict_plan` made here and
+        cantools encoding without repeating them (its strict pass costs twice the encoding)."""
+        plan = self._strict_plan[msg_def.name]
+        if plan is None:
+            return msg_def.encode(values, strict=True)
+        names, ranges = plan
+        if values.keys() != names:
+            missing, unknown = sorted(names - values.keys()), sorted(values.keys() - names)
+            raise ProtocolError(
+                f"{msg_def.name}: cannot encode ("
+                + "; ".join(
+                    w
+                    for w in (
+                        f"missing {', '.join(missing)}" if missing else "",
+                        f"unknown {', '.join(unknown)}" if unknown else "",
+                    )
+                    if w
+                )
+                + ")"
+            )
+        for sig, lo, hi, lowest, highest in ranges:
+            v = values[sig]
+            if isinstance(v, str) or not lowest <= v <= highest:
+                raise ProtocolError(
+                    f"{msg_def.name}: cannot encode ({sig} = {v!r} outside [{lo:g}, {hi:g}])"
+                )
+        return msg_def.encode(values, strict=False)
+
     def message(self, name: str):
         """The cantools ``Message`` called ``name``."""
         try:
@@ -206,8 +250,9 @@ class Protocol:
     def encode(self, name: str, signals: Mapping[str, float], *, timestamp: float = 0.0):
         """A ``can.Message`` for ``name`` with ``signals`` (every signal but ``crc``).
 
-        cantools encodes with ``strict=True`` (every signal present, every value within its DBC
-        range, else ``cantools.database.EncodeError``, re-raised as :class:`ProtocolError`);
+        cantools encodes with its strict checks (every signal present, none unknown, every
+        value within its DBC range; made once per frame, :meth:`_encode_strictly`, else a
+        :class:`ProtocolError`);
         the CRC is computed over that encoding and encoded by cantools in a second pass (only
         the ``crc`` signal changes, 0..255 by construction, so that pass skips the checks).
         """
@@ -219,7 +264,7 @@ class Protocol:
             raise ProtocolError(f"{name}: 'crc' is computed, do not pass it")
         values["crc"] = 0
         try:
-            data = msg_def.encode(values, strict=True)
+            data = self._encode_strictly(msg_def, values)
             values["crc"] = crc = e2e_crc(msg_def.frame_id, data)
             if self._crc_in_byte0[name]:  # the second pass would change byte 0 only
                 data = bytes((crc,)) + data[1:]

@@ -250,3 +250,54 @@ def test_generated_c_source_compiles_and_packs_like_python(tmp_path):
         )
     )
     assert dec["leg_compression"] == pytest.approx(-0.01234)
+
+
+def _near_range(s):
+    """Values of signal ``s`` in, at and just past its DBC range (cantools' tolerance is
+    ``|scale| 1e-6``), off the grid too, and the non-finite ones."""
+    tol = abs(s.scale) * 1e-6
+    edges = [s.minimum, s.maximum, s.minimum - 0.5 * tol, s.maximum + 0.5 * tol]
+    edges += [s.minimum - 2 * tol, s.maximum + 2 * tol, s.minimum - 1.0, s.maximum + 1.0]
+    inside = st.floats(s.minimum, s.maximum, allow_nan=False)
+    odd = st.sampled_from([float("nan"), float("inf"), float("-inf")])
+    return st.one_of(inside, st.sampled_from(edges), odd)
+
+
+@st.composite
+def _encode_inputs(draw):
+    """Every signal in range, or one of them near or past its range, or one missing, or one
+    unknown besides them."""
+    name = draw(st.sampled_from(["PICO_SAMPLE", "ARDUINO_SETPOINT", "ESP32_POWER"]))
+    signals = [s for s in PROTO.message(name).signals if s.name != "crc"]
+    values = {s.name: draw(st.floats(s.minimum, s.maximum)) for s in signals}
+    kind = draw(st.sampled_from(["in_range", "near", "missing", "unknown"]))
+    if kind == "near":
+        s = draw(st.sampled_from(signals))
+        values[s.name] = draw(_near_range(s))
+    elif kind == "missing":
+        del values[draw(st.sampled_from(sorted(values)))]
+    elif kind == "unknown":
+        values["not_a_signal"] = 1.0
+    return name, values
+
+
+@given(_encode_inputs())
+@settings(max_examples=400, deadline=None)
+def test_encoding_accepts_and_refuses_what_cantools_strict_mode_does(case):
+    """``Protocol.encode`` makes cantools' strict checks itself once and lets cantools encode
+    without them: against ``Message.encode(strict=True)`` the same frames where it encodes
+    (the bytes), and a refusal wherever it refuses (in range, at and past the tolerance,
+    NaN, infinities, a signal missing or unknown)."""
+    name, values = case
+    msg = PROTO.message(name)
+    try:
+        want = msg.encode({**values, "crc": 0}, strict=True)
+    except Exception:  # noqa: BLE001 - cantools' EncodeError, KeyError, ValueError (NaN)
+        want = None
+    if want is None:
+        with pytest.raises(ProtocolError, match=name):
+            PROTO.encode(name, values)
+        return
+    got = bytes(PROTO.encode(name, values).data)
+    assert got[1:] == want[1:]
+    assert got[0] == e2e_crc(msg.frame_id, want)
