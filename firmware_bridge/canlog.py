@@ -115,7 +115,8 @@ def _frame_record(msg) -> tuple:
 def _frame_from_record(record: tuple):
     import can
 
-    return can.Message(**dict(zip(_FRAME_FIELDS, record, strict=True)), check=False)
+    # _FRAME_FIELDS is the order of can.Message's parameters (tests/test_bridge_processes.py)
+    return can.Message(*record, check=False)
 
 
 class _FrameLogHost(FrameLog):

@@ -6,6 +6,7 @@ long anything took."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -458,3 +459,8 @@ def test_the_frame_log_written_by_its_own_process_holds_every_frame_in_order(tmp
         assert x.equals(y, timestamp_delta=0.0), (x, y)
     with pytest.raises(LogError):
         ProcessFrameLog(tmp_path / "no-such-folder" / "c.blf")
+    # the writer's process builds each message from its record's values by position
+    from firmware_bridge.canlog import _FRAME_FIELDS
+
+    params = list(inspect.signature(can.Message).parameters)
+    assert params[: len(_FRAME_FIELDS)] == list(_FRAME_FIELDS)
