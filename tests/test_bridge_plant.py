@@ -155,3 +155,49 @@ def test_bad_parameters_are_refused_up_front():
         GroundSwitch(2, -4000.0, 30.0)
     with pytest.raises(PhysicsError, match="impossible"):
         PlantPhysics(HP).set_leg(k_l=10.0)  # before the drop: p = sqrt(2 E_in / k_l) > l
+
+
+class _Checked(PlantPhysics):
+    """A PlantPhysics whose every state is checked against the plant's own ``z`` at once."""
+
+    checked = 0
+
+    def state(self):
+        st = super().state()
+        if self.plant is not None:
+            z = self.plant.z  # the direct evaluation at the plant's time
+            assert [st.x_b, st.v_b, st.x_t, st.v_t, st.r] == z.tolist(), self.plant.t_s
+            assert st.leg_compression_m == self.plant.params.robot.l - (z[0] - z[2])
+            type(self).checked += 1
+        return st
+
+
+@pytest.mark.parametrize("physics", ["robot", "paper"])
+def test_the_states_evaluated_ahead_are_the_plants_own(physics):
+    """``PlantPhysics.state`` evaluates the next ticks of a phase at once and keeps them while
+    the phase lasts: every tick's state equals the plant's own ``z`` there, to the bit,
+    through touchdowns, tendon commands, new legs (the bellows every 20 ms for a while, and a
+    tick off the grid) and a ground switch."""
+    _Checked.checked = 0
+    phys = _Checked(HP, physics=physics, switches=(GroundSwitch(3, 2401.7, 53.3),))
+    n_legs = 0
+    for n in range(1, 2400):
+        t = n / 1000
+        phys.advance_to(t)
+        st = phys.state()
+        if n == 3:
+            phys.retract()
+        elif physics == "robot" and st.contact and not getattr(phys, "_rel", None):
+            phys.release()
+            phys._rel = n
+        elif physics == "robot" and getattr(phys, "_rel", None) and n == phys._rel + 150:
+            phys.retract()
+            phys._rel = None
+        if 900 <= n < 1300 and n % 20 == 0:
+            phys.set_leg(k_l=4279.0 + 5 * (n - 900))
+            n_legs += 1
+        if n == 1500:
+            phys.advance_to(t + 0.0004)  # off the grid
+            phys.state()
+    assert phys.ground_changes and n_legs == 20 and len(phys.hops) >= 4
+    assert _Checked.checked >= 2390  # every tick after the drop

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hasta_ctrl.params import HopParams, ParameterError
-from hasta_ctrl.sim.plant import Plant, PlantError
+from hasta_ctrl.sim.plant import Plant, PlantError, TouchTendon
 from hasta_ctrl.sim.reference_robot import reference_robot_run
 from hasta_ctrl.sim.robot import ROBOT_HOP_FIELDS
 from hasta_ctrl.sim.simulate import HOP_FIELDS, SimOptions, simulate
@@ -261,7 +261,7 @@ def test_trajectory_with_the_robot_physics_samples_the_plant():
 def test_one_time_state_equals_the_array_evaluation_to_the_bit(physics):
     """``Plant.z`` (``_evaluate_one``, the simulated robot's per-tick state) against
     ``_evaluate`` of an array of one time, over every phase of a run: the same bits."""
-    from hasta_ctrl.sim.plant import TouchTendon, _evaluate, _evaluate_one
+    from hasta_ctrl.sim.plant import _evaluate, _evaluate_one
 
     options = SimOptions(physics=physics, robot_guards=physics == "paper")
     controller = "external" if physics == "robot" else "builtin"
@@ -288,19 +288,72 @@ def test_one_time_state_equals_the_array_evaluation_to_the_bit(physics):
     assert len(plant.hops) >= 4 and checked == 2998
 
 
-def test_a_step_without_samples_is_the_step_with_an_empty_sample_list():
-    """``advance_to`` without ``sample_times`` (one shared empty sample set) and with ``[]``:
-    the same events, hops and times, and empty samples of the right shapes."""
-    a = Plant(_params(**HARDWARE), SimOptions(physics="paper"))
-    b = Plant(_params(**HARDWARE), SimOptions(physics="paper"))
-    for k in range(1, 900):
+@pytest.mark.parametrize("physics", ["robot", "paper"])
+def test_a_step_without_samples_is_the_step_with_an_empty_sample_list(physics):
+    """``advance_to`` without ``sample_times`` (before ``quiet_until_s`` it only moves the
+    time) and with ``[]`` (the cores' whole advance): the same events, hops and times, and
+    empty samples of the right shapes; never an event before ``quiet_until_s``."""
+    options = SimOptions(physics=physics)
+    controller = "external" if physics == "robot" else "builtin"
+    a = Plant(_params(**HARDWARE), options, controller=controller)
+    b = Plant(_params(**HARDWARE), options, controller=controller)
+    tendons = (TouchTendon(), TouchTendon()) if physics == "robot" else None
+    quiet_steps = 0
+    for k in range(1, 1500):
+        quiet = a.quiet_until_s
         sa = a.advance_to(k * 1e-3, until=("contact_end",))
         sb = b.advance_to(k * 1e-3, [], until=["contact_end"])
-        assert (sa.t_start_s, sa.t_end_s, sa.hops) == (sb.t_start_s, sb.t_end_s, sb.hops)
+        assert (sa.t_start_s, sa.t_end_s) == (sb.t_start_s, sb.t_end_s)
+        assert [repr((h, dict(h.values))) for h in sa.hops] == [  # NaN fields alike
+            repr((h, dict(h.values))) for h in sb.hops
+        ]
         assert [(e.kind, e.t_s) for e in sa.events] == [(e.kind, e.t_s) for e in sb.events]
+        assert a.z.tobytes() == b.z.tobytes()
+        if k * 1e-3 < quiet:
+            assert not sa.events
+            quiet_steps += 1
         assert sa.samples.z.shape == sb.samples.z.shape == (0, 5)
         assert sa.samples.v_r.shape == sa.samples.contact.shape == (0,)
         assert len(sa.samples) == 0 and sa.samples.l == sb.samples.l
-    assert len(a.hops) >= 3
+        if tendons is not None:
+            tendons[0].step(a, sa.t_end_s)
+            tendons[1].step(b, sb.t_end_s)
+    assert len(a.hops) == len(b.hops) >= 3 and quiet_steps > 1000
     with pytest.raises(ValueError, match="unknown event kind"):
         a.advance_to(a.t_s + 1e-3, until="landing")
+
+
+@pytest.mark.parametrize("physics", ["robot", "paper"])
+def test_states_ahead_are_the_states_the_plant_then_has(physics):
+    """``states_at`` (the phase in progress, evaluated ahead without advancing) gives, to the
+    bit, the ``z`` the plant has at each of those times while ``phase_token`` stays; a
+    command or a new leg changes the token; times outside ``[t_s, quiet_until_s)`` are
+    refused."""
+    options = SimOptions(physics=physics, robot_guards=physics == "paper")
+    controller = "external" if physics == "robot" else "builtin"
+    plant = Plant(_params(**HARDWARE), options, controller=controller)
+    tendon = TouchTendon() if physics == "robot" else None
+    ahead: dict[float, tuple] = {}  # time -> (token, predicted state bytes)
+    checked = 0
+    for k in range(1, 2000):
+        t = k * 1e-3
+        plant.advance_to(t)
+        token = plant.phase_token
+        if t in ahead and ahead[t][0] is token:
+            assert plant.z.tobytes() == ahead[t][1], t
+            checked += 1
+        times = [j * 1e-3 for j in range(k, k + 8) if j * 1e-3 < plant.quiet_until_s]
+        if times:
+            for tt, z in zip(times, plant.states_at(times), strict=True):
+                ahead[tt] = (token, z.tobytes())
+        if tendon is not None:
+            tendon.step(plant, t)
+        if k == 700:
+            before = plant.phase_token
+            plant.set_leg(k_l=5000.0)
+            assert plant.phase_token is not before
+    assert checked > 1000
+    with pytest.raises(ValueError, match="quiet_until_s"):
+        plant.states_at([plant.t_s - 1e-3])
+    with pytest.raises(ValueError, match="quiet_until_s"):
+        plant.states_at([plant.quiet_until_s])

@@ -175,6 +175,7 @@ class PlantPhysics:
         self.l = params.robot.l
         self._t = 0.0
         self._plant = None
+        self._block = None  # (phase token, {plant time: state}) of _plant_state
         self._hanging = None
         self._ground0 = (params.ground.k_g, params.ground.d_g)
         self._n0 = 0  # the robot's tick of the drop
@@ -269,7 +270,7 @@ class PlantPhysics:
         else:
             pl = self._plant
             # one evaluation of the phase (Plant.leg_compression_m would redo it)
-            x_b, v_b, x_t, v_t, r = pl.z.tolist()
+            x_b, v_b, x_t, v_t, r = self._plant_state(pl)
             contact, comp = pl.contact, pl.params.robot.l - (x_b - x_t)
         return PhysicsState(
             t=self._t,
@@ -281,6 +282,33 @@ class PlantPhysics:
             contact=bool(contact),
             leg_compression_m=float(comp),
         )
+
+    #: Ticks of states evaluated at once (:meth:`_plant_state`).
+    LOOKAHEAD_TICKS = 16
+
+    def _plant_state(self, pl) -> list[float]:
+        """``pl.z`` as floats, the same bits: on the tick grid the states of the next
+        :attr:`LOOKAHEAD_TICKS` ticks of the phase in progress are evaluated at once
+        (``Plant.states_at``, one array evaluation for the cost of one) and kept while the
+        phase lasts (``Plant.phase_token``: an event, a command or a new leg or ground starts
+        another, and the ticks before it are evaluated anew)."""
+        tau, token = pl.t_s, pl.phase_token
+        block = self._block
+        if block is not None and block[0] is token:
+            row = block[1].get(tau)
+            if row is not None:
+                return row
+        rate = self._rate
+        k = round(tau * rate)
+        if k / rate != tau:  # off the grid: this time alone
+            return pl.z.tolist()
+        quiet = pl.quiet_until_s
+        times = [t for t in ((k + j) / rate for j in range(self.LOOKAHEAD_TICKS)) if t < quiet]
+        if not times or times[0] != tau:
+            return pl.z.tolist()
+        rows = pl.states_at(times).tolist()
+        self._block = (token, dict(zip(times, rows, strict=True)))
+        return rows[0]
 
     def advance_to(self, t_end: float) -> list[PhysicsEvent]:
         if not t_end >= self._t - 1e-12:

@@ -276,6 +276,33 @@ class Plant:
         return self._core.state_at(self._core.t)[:5].copy()
 
     @property
+    def quiet_until_s(self) -> float:
+        """Up to when nothing happens unless commanded: the end of the phase in progress as
+        planned (its event, the lift-off timer, or how far its guard has been searched).
+        :meth:`advance_to` to a time before it has no events."""
+        return self._core.quiet_until()
+
+    @property
+    def phase_token(self) -> object:
+        """An object that stays the same (``is``) while the phase in progress does: every
+        event, command or parameter change starts a phase with another."""
+        return self._core.phase_token()
+
+    def states_at(self, times) -> np.ndarray:
+        """The states ``(k, 5)`` (as :attr:`z`) at ``times`` in ``[t_s, quiet_until_s)``, in
+        the phase in progress, without advancing: what :attr:`z` will be at each of those
+        times if nothing is commanded before it (the same bits)."""
+        times = np.asarray(times, dtype=float)
+        if times.ndim != 1 or not times.size:
+            raise ValueError("times must be a non-empty 1-D sequence")
+        if not (times.min() >= self._core.t and times.max() < self.quiet_until_s):
+            raise ValueError(
+                f"times must lie in [t_s, quiet_until_s) = [{self._core.t!r}, "
+                f"{self.quiet_until_s!r})"
+            )
+        return self._core.states(times)
+
+    @property
     def v_r(self) -> float:
         """The plate's velocity [m/s] (for a massless plate, ``-k_g r / d_g`` when free)."""
         return float(self._core.state_at(self._core.t)[5])
@@ -430,6 +457,11 @@ class Plant:
                     )
                 if times.size > 1 and not (np.diff(times) >= 0).all():
                     raise ValueError("sample_times must be increasing (and finite)")
+        if sample_times is None and t_end < self._core.quiet_until():
+            # nothing happens before t_end (a simulated robot's tick, mostly): what the cores'
+            # advance does then, without its loop
+            self._core.t = t_end
+            return PlantStep(t_start, t_end, (), _empty_samples(self._params.robot.l), ())
         n_hops = len(self._hops)
         events: list[PlantEvent] = []
         if times.size == 0:  # no samples (a simulated robot's tick): one empty set, kept
@@ -571,6 +603,16 @@ class _RobotCore:
     def state_at(self, t: float) -> np.ndarray:
         plan = self._ensure_plan()
         return _evaluate_one(plan.phase, float(self.eng.t0[0]), t)
+
+    def quiet_until(self) -> float:
+        return self._event_time()[0]
+
+    def phase_token(self):
+        return self._ensure_plan().phase
+
+    def states(self, times: np.ndarray) -> np.ndarray:
+        plan = self._ensure_plan()
+        return _evaluate(plan.phase, float(self.eng.t0[0]), times)[:, :5]
 
     def _sample(self, times, lo, hi, out_z, out_c, out_r):
         if hi > lo:
@@ -772,6 +814,22 @@ class _PaperCore:
                     raise PlantError("lift-off search did not converge (tangency)")
             self.phase, self.found = st, bool(lifted[0])
             self.T_end = float(T[0]) if lifted[0] else opts.stance_limit_s
+
+    def quiet_until(self) -> float:
+        self._plan()
+        return self.t0 + self.T_end
+
+    def phase_token(self):
+        self._plan()
+        return self.phase
+
+    def states(self, times: np.ndarray) -> np.ndarray:
+        self._plan()
+        z = _evaluate(self.phase, self.t0, times)
+        out = np.empty((times.size, 5))
+        out[:, :4] = z
+        out[:, 4] = z[:, 2] if self.stance else 0.0
+        return out
 
     def state_at(self, t):
         self._plan()
