@@ -7,9 +7,13 @@ and ``transact(awaitable, timeout_s)`` (a request/reply exchange bounded by a ti
 :class:`RealtimeClock`: ``time.monotonic()``. asyncio's own timers wake up to a millisecond
 late on Linux (epoll rounds its timeout up to whole milliseconds), too coarse for a 1 kHz loop,
 so it waits otherwise. ``timer="timerfd"`` (Linux; the default there, ``"auto"``): a kernel
-timer file descriptor (``timerfd_create(CLOCK_MONOTONIC)`` through libc, armed with each
-absolute deadline) that the event loop watches like a socket: the kernel's high-resolution
-timer wakes the loop itself, with no second thread. ``timer="thread"`` (the default elsewhere):
+timer file descriptor (``timerfd_create(CLOCK_MONOTONIC)`` through libc) that the event loop
+watches like a socket: the kernel's high-resolution timer wakes the loop itself, with no second
+thread. It is armed with an absolute deadline; once three deadlines in a row are a period apart
+it repeats with that period (``it_interval``), and while the deadlines stay on that grid (a
+periodic loop, late periods skipped included) it is not armed again: a wake-up resolves the
+sleep whose deadline has come (a foreign call per period less; the kernel's grid has no
+drift). ``timer="thread"`` (the default elsewhere):
 a helper thread sleeps to each deadline with ``time.sleep`` (nanosleep) and wakes the event loop
 through ``call_soon_threadsafe`` (two thread switches and the interpreter lock handed over every
 period: an empty 1 kHz loop used about twice the CPU of the timerfd's). ``timer="asyncio"``
@@ -286,10 +290,12 @@ class _TimerFd:
         # made once, not per period: the deadline's fields (a view of the struct's memory)
         # and the pointer to the struct
         self._value = spec.it_value
+        self._interval = spec.it_interval
         self._ref = ctypes.byref(spec)
 
-    def arm(self, deadline: float) -> None:
-        """Fire at ``deadline`` (``time.monotonic()`` seconds; at once if it has passed)."""
+    def arm(self, deadline: float, interval_ns: int = 0) -> None:
+        """Fire at ``deadline`` (``time.monotonic()`` seconds; at once if it has passed), and
+        every ``interval_ns`` after it if that is > 0."""
         sec = math.floor(deadline)
         ns = min(int((deadline - sec) * 1e9), 999_999_999)
         value = self._value
@@ -297,6 +303,8 @@ class _TimerFd:
             value.tv_sec, value.tv_nsec = 0, 1
         else:
             value.tv_sec, value.tv_nsec = sec, ns
+        every = self._interval
+        every.tv_sec, every.tv_nsec = divmod(max(int(interval_ns), 0), 1_000_000_000)
         if self._settime(self.fd, self.TFD_TIMER_ABSTIME, self._ref, None) != 0:
             err = self._ctypes.get_errno()
             raise OSError(err, f"timerfd_settime: {os.strerror(err)}")
@@ -332,6 +340,10 @@ class RealtimeClock:
             timer = "timerfd" if self._tfd is not None else "thread"
         self._tfd_loop = None  # the event loop watching the timer's descriptor
         self._tfd_fut = None
+        self._tfd_deadline = math.inf  # the waiting sleep's deadline (monotonic seconds)
+        self._tfd_last_ns = None  # the previous deadline [ns]
+        self._tfd_step = 0  # the spacing of the two before [ns]
+        self._tfd_grid = None  # (first expiry, period) [ns] while it repeats
         self.timer = timer
         self._t0 = time.monotonic()
         self._epoch0 = time.time()
@@ -386,17 +398,46 @@ class RealtimeClock:
             self._unwatch()
             loop.add_reader(self._tfd.fd, self._timer_fired)
             self._tfd_loop = loop
-        self._tfd.take()  # a stale expiry (a sleep that was cancelled) is not this one's
         fut = self._tfd_fut = loop.create_future()
-        self._tfd.arm(deadline)
+        self._tfd_deadline = deadline
+        self._arm_timerfd(deadline)
         try:
             await fut
         finally:
             self._tfd_fut = None
+            self._tfd_deadline = math.inf
+
+    def _arm_timerfd(self, deadline: float) -> None:
+        """Arm for ``deadline`` unless the repeating timer comes there anyway (module
+        docstring); repeating once the last three deadlines were equally spaced."""
+        d_ns = round(deadline * 1e9)
+        grid, last, self._tfd_last_ns = self._tfd_grid, self._tfd_last_ns, d_ns
+        if grid is not None:
+            first, period = grid
+            off = (d_ns - first) % period
+            if d_ns >= first and (off <= 1 or off >= period - 1):
+                return  # an expiry of the grid is this deadline (to the nanosecond)
+        step = d_ns - last if last is not None else 0
+        same, self._tfd_step = abs(step - self._tfd_step) <= 1, step
+        if same and 0 < step <= self.MAX_REPEAT_NS:
+            self._tfd_grid = (d_ns, step)
+            self._tfd.arm(deadline, step)
+        else:
+            self._tfd_grid = None
+            self._tfd.arm(deadline)
+
+    #: The longest period the timer repeats with [ns]; a longer gap is armed each time.
+    MAX_REPEAT_NS = 100_000_000
 
     def _timer_fired(self) -> None:
-        if self._tfd.take() and self._tfd_fut is not None and not self._tfd_fut.done():
-            self._tfd_fut.set_result(None)
+        # every expiry is read (a stale one, of a sleep cancelled or of the grid while the
+        # loop was busy, included); the sleep ends once its deadline has come (to the 1 ns the
+        # timer's nanoseconds round it by, as a deadline armed alone)
+        if not self._tfd.take():
+            return
+        fut = self._tfd_fut
+        if fut is not None and not fut.done() and time.monotonic() >= self._tfd_deadline - 2e-9:
+            fut.set_result(None)
 
     def _unwatch(self) -> None:
         if self._tfd_loop is not None:

@@ -71,3 +71,43 @@ def test_timerfd_is_the_default_on_linux_and_survives_cancellation_and_new_loops
 def test_bad_timer_is_refused():
     with pytest.raises(ValueError, match="timer must be"):
         RealtimeClock(timer="spin")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timerfd is Linux's")
+def test_timerfd_repeats_on_a_periodic_loop_and_is_armed_again_off_its_grid():
+    """A 1 kHz loop arms the timer three times (two deadlines, then the repeat with the period
+    they found) and never again while its deadlines stay on the grid, skipped periods
+    included; a deadline off the grid or after a long gap is armed by itself. Never a wake
+    before the deadline."""
+    clock = RealtimeClock()
+    arms = []
+    arm = clock._tfd.arm
+    clock._tfd.arm = lambda deadline, interval_ns=0: (
+        arms.append(interval_ns),
+        arm(deadline, interval_ns),
+    )
+
+    async def run():
+        early = 0
+        t0 = clock.now() + 0.002
+        deadlines = [t0 + k * 1e-3 for k in range(200)]
+        deadlines += [t0 + k * 1e-3 for k in range(203, 240, 3)]  # late periods skipped
+        for d in deadlines:
+            await clock.sleep_until(d)
+            early += clock.now() < d
+        n_grid = len(arms)
+        off = clock.now() + 0.0013  # off the grid
+        await clock.sleep_until(off)
+        early += clock.now() < off
+        later = clock.now() + 0.3  # a long gap: armed alone
+        await clock.sleep_until(later)
+        early += clock.now() < later
+        return early, n_grid
+
+    try:
+        early, n_grid = asyncio.run(run())
+    finally:
+        clock.close()
+    assert early == 0
+    assert arms[:n_grid] == [0, 0, 1_000_000]
+    assert arms[n_grid:] == [0, 0]
