@@ -205,3 +205,31 @@ def test_pico_sample_draws_its_noise_in_one_call_with_the_same_numbers(
             ref.boot = False
             ref._schedule(t)
             assert new.sample(t, state, k_l, running=running).data == want
+
+
+def test_a_stopped_motor_unwound_by_the_tendon_equals_the_substep_reference():
+    """Stopped with the tendon loaded (as at a release), the motor turns under the load and
+    comes to rest: the stopped-mode loop and ``_step`` for every substep equal after every
+    tick, and the loop is what ran."""
+    emus, runs = [], []
+    for fast in (True, False):
+        emu = MoteusEmulator(1, load_torque=lambda th: SPOOL.load_torque_nm(th, 0.0))
+        emu._fast = fast
+        for cmd in (CTRL.make_stop(), CTRL.make_position(position=6.0, watchdog_timeout=0.5)):
+            emu.handle(moteus_arbitration_id(cmd), cmd.data)
+        emu.advance_to(0.2)  # wound up: the spool loaded
+        stop = CTRL.make_stop(query=True)
+        emu.handle(moteus_arbitration_id(stop), stop.data)
+        if fast:
+            loop = emu._run_stopped
+            emu._run_stopped = lambda t_end, loop=loop: runs.append(t_end) or loop(t_end)
+        emus.append(emu)
+    assert SPOOL.load_torque_nm(emus[0].position, 0.0) > 0.0
+    moved = False
+    for k in range(1, 400):
+        for emu in emus:
+            emu.advance_to(0.2 + k * 1e-3)
+        a, b = (_state(e) for e in emus)
+        assert all(_same(x, y) for x, y in zip(a, b, strict=True)), (k, a, b)
+        moved |= emus[0].velocity != 0.0
+    assert moved and len(runs) >= 100

@@ -362,6 +362,8 @@ class MoteusEmulator:
                 continue
             if self._fast and self.mode == POSITION and self._run_position(t_end):
                 continue
+            if self._fast and self.mode == STOPPED and self._run_stopped(t_end):
+                continue
             self._step(min(h_max, t_end - self.t))
         self.t = t_end
 
@@ -451,6 +453,44 @@ class MoteusEmulator:
             self.position, self.velocity = pos, vel
             self.control_position, self.control_velocity = cp, cv
             self.torque, self.fault = torque, fault
+        return steps > 0
+
+    def _run_stopped(self, t_end: float) -> bool:
+        """``_step`` in stopped mode (no torque; the motor turned by the tendon's load and
+        slowed by its viscous friction) up to ``t_end`` in one loop over locals, the same
+        operations in the same order, the load asked once a substep (``_idle`` and ``_step``
+        each asked it; it depends on the position alone within a tick). It stops where the
+        motor has come to rest unloaded (``advance_to`` then skips ahead); whether it took at
+        least one substep."""
+        cfg = self.config
+        h_max = cfg.substep_s
+        t_stop = t_end - 1e-12
+        j_rev = 2.0 * math.pi * cfg.inertia_kg_m2
+        visc = cfg.viscous_nm_s_per_rev
+        load = self.load_torque
+        t, timer = self.t, self._timer
+        pos, vel = self.position, self.velocity
+        steps = 0
+        while t < t_stop:
+            lp = load(pos)
+            if vel == 0.0 and lp == 0.0:
+                break  # idle: nothing moves until the next command
+            h = t_end - t
+            if not h < h_max:
+                h = h_max
+            if timer == timer and timer > 0.0:  # not NaN, not run out
+                timer -= h
+                if not timer > 0.0:
+                    timer = 0.0
+            accel = (0.0 - lp - visc * vel) / j_rev
+            vel += accel * h
+            pos += vel * h
+            t += h
+            steps += 1
+        if steps:
+            self.t, self._timer = t, timer
+            self.position, self.velocity = pos, vel
+            self.torque, self.fault = 0.0, 0
         return steps > 0
 
     def _idle(self) -> bool:
