@@ -233,3 +233,36 @@ def test_a_stopped_motor_unwound_by_the_tendon_equals_the_substep_reference():
         assert all(_same(x, y) for x, y in zip(a, b, strict=True)), (k, a, b)
         moved |= emus[0].velocity != 0.0
     assert moved and len(runs) >= 100
+
+
+def test_pico_noise_blocks_give_the_numbers_of_one_draw_each_over_many_blocks():
+    """1200 samples (several of the noise's 256-number blocks, running and not, the
+    compression's own generator and a shared one, and the drop's skipped draw): every frame
+    equals the one-draw-per-noise reference, byte for byte."""
+    import numpy as np
+
+    from firmware_bridge.protocol import Protocol
+    from firmware_bridge.sim.nodes import SimPico
+    from firmware_bridge.sim.physics import PhysicsState
+
+    protocol = Protocol()
+    for separate in (True, False):
+        new, ref = (
+            SimPico(
+                protocol,
+                np.random.default_rng(7),
+                compression_rng=np.random.default_rng(8) if separate else None,
+            )
+            for _ in range(2)
+        )
+        for k in range(1, 1201):
+            t = k * 1e-3
+            running = k > 40
+            if k == 41:  # the drop's own draw
+                new.skip_compression_draw()
+                ref.compression_rng.standard_normal()
+            state = PhysicsState(t, 0.2, 0.0, 0.1, 0.0, 0.0, k % 230 < 90, 0.01 + 1e-5 * k)
+            want = _reference_pico_frame(ref, t, state, 4279.0, running)
+            ref.boot = False
+            ref._schedule(t)
+            assert new.sample(t, state, 4279.0, running=running).data == want, (separate, k)

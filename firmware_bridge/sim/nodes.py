@@ -38,6 +38,26 @@ __all__ = ["ArduinoConfig", "SimArduino", "SimEsp32", "SimPico"]
 K_L_HARDWARE = (3351.0, 5341.0)
 
 
+class _Normals:
+    """The standard normal draws of ``rng``, handed out one at a time from blocks of
+    ``block`` (one numpy call a block): the same numbers in the same order as a call per
+    draw. Every draw from ``rng`` must come through here."""
+
+    def __init__(self, rng: np.random.Generator, block: int = 256):
+        self.rng, self.block = rng, block
+        self._buf: list[float] = []
+        self._i = 0
+
+    def take(self, k: int) -> list[float]:
+        """The next ``k`` draws."""
+        i, buf = self._i, self._buf
+        if i + k > len(buf):
+            buf = self._buf = buf[i:] + self.rng.standard_normal(max(self.block, k)).tolist()
+            i = 0
+        self._i = i + k
+        return buf[i : i + k]
+
+
 def _next_counter(c: int) -> int:
     return 0 if c >= 14 else c + 1
 
@@ -88,26 +108,34 @@ class SimPico(_Node):
         self.rng = rng
         self.compression_rng = compression_rng if compression_rng is not None else rng
         self.compression_noise_m = compression_noise_m
+        # the generators' draws in blocks (_Normals): the same numbers, a numpy call per 256
+        self._noise = _Normals(rng)
+        self._compression_noise = (
+            self._noise if self.compression_rng is rng else _Normals(self.compression_rng)
+        )
         self._t_boot = t0
 
     def reboot(self, t: float) -> None:
         super().reboot(t)
         self._t_boot = t
 
+    def skip_compression_draw(self) -> None:
+        """Draw the compression noise's next number and drop it (the drop's own tick)."""
+        self._compression_noise.take(1)
+
     def sample(self, t: float, state, k_l: float, *, running: bool = True):
         """The ``PICO_SAMPLE`` frame for time ``t`` from the physics ``state``; the compression
         noise is the next draw of ``compression_rng`` while the physics is ``running``."""
-        rng = self.rng
         counter = int(round((t - self._t_boot) * self.rate_hz))
         # the draws in this order: the compression's, then the touch voltage's and the three
         # pressures' from rng; normal(0, sd) is sd * standard_normal() (numpy's definition),
-        # so the draws of one generator come in one call (the same numbers)
-        if running and self.compression_rng is not rng:
-            noise_c = self.compression_rng.normal(0.0, self.compression_noise_m)
-            z_touch, z_p1, z_p2, z_p3 = rng.standard_normal(4).tolist()
+        # so they come from the generators' blocks of standard normals (the same numbers)
+        if running and self._compression_noise is not self._noise:
+            (z_c,) = self._compression_noise.take(1)
+            z_touch, z_p1, z_p2, z_p3 = self._noise.take(4)
         else:
-            z_c, z_touch, z_p1, z_p2, z_p3 = rng.standard_normal(5).tolist()
-            noise_c = self.compression_noise_m * z_c
+            z_c, z_touch, z_p1, z_p2, z_p3 = self._noise.take(5)
+        noise_c = self.compression_noise_m * z_c
         comp = state.leg_compression_m + noise_c
         comp = min(0.2, max(-0.05, comp))
         touch_v = (2.8 if state.contact else 0.2) + 0.02 * z_touch

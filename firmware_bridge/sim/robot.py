@@ -673,7 +673,7 @@ class SimRobot:
                         # went out before the drop: the sample at plant tick n gets draw n
                         self._drop_draw = True
                         if math.isfinite(getattr(self.physics, "t_drop", math.nan)):
-                            node.compression_rng.standard_normal()
+                            node.skip_compression_draw()
                     msg = node.sample(t, self._state, self.arduino.k_l, running=running)
                 elif name == "arduino":
                     msg = node.status(t)
