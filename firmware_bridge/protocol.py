@@ -76,7 +76,24 @@ def crc8_sae_j1850(data: bytes) -> int:
 def e2e_crc(frame_id: int, payload: bytes) -> int:
     """The ``crc`` signal of a frame: CRC-8/SAE-J1850 over ``frame_id`` (2 bytes, little
     endian) and ``payload[1:]`` (byte 0 holds the CRC itself)."""
-    return crc8_sae_j1850(frame_id.to_bytes(2, "little") + bytes(payload[1:]))
+    return _crc_on(_crc_of_id(frame_id), payload)
+
+
+def _crc_of_id(frame_id: int) -> int:
+    """The CRC register after the frame id's two bytes (the start of :func:`e2e_crc`)."""
+    crc = 0xFF
+    for byte in frame_id.to_bytes(2, "little"):
+        crc = _CRC8[crc ^ byte]
+    return crc
+
+
+def _crc_on(crc: int, payload) -> int:
+    """:func:`e2e_crc` from the register after the id (:func:`_crc_of_id`), over
+    ``payload[1:]``."""
+    table = _CRC8
+    for byte in memoryview(payload)[1:]:
+        crc = table[crc ^ byte]
+    return crc ^ 0xFF
 
 
 class ProtocolError(ValueError):
@@ -131,6 +148,23 @@ class Protocol:
     @cached_property
     def _by_id(self) -> dict[tuple[int, bool], Any]:
         return {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
+
+    @cached_property
+    def _decoders(self) -> dict[tuple[int, bool], tuple]:
+        """Per ``(frame id, extended)``: the message and what :meth:`decode` checks, read
+        from it once (``name``, FD, length, the CRC register after the id, the ranges)."""
+        return {
+            (m.frame_id, m.is_extended_frame): (
+                m,
+                m.name,
+                m.frame_id,
+                bool(m.is_fd),
+                m.length,
+                _crc_of_id(m.frame_id),
+                self._ranges[m.name],
+            )
+            for m in self.db.messages
+        }
 
     @cached_property
     def _brs(self) -> dict[str, bool]:
@@ -315,20 +349,20 @@ class Protocol:
         Frames outside the robot's band raise :class:`UnknownFrame` too; callers route moteus
         traffic elsewhere before calling this.
         """
-        msg_def = self.lookup(msg)
-        if msg_def is None:
+        plan = self._decoders.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        if plan is None:
             kind = "extended" if msg.is_extended_id else "standard"
             raise UnknownFrame(f"unknown {kind} frame id 0x{msg.arbitration_id:03X}")
-        name = msg_def.name
-        if bool(msg.is_fd) != bool(msg_def.is_fd):
-            want = "CAN-FD" if msg_def.is_fd else "classic CAN"
+        msg_def, name, frame_id, is_fd, length, crc_id, ranges = plan
+        if bool(msg.is_fd) != is_fd:
+            want = "CAN-FD" if is_fd else "classic CAN"
             raise MalformedFrame(
                 name, f"sent as {'CAN-FD' if msg.is_fd else 'classic'}, the DBC says {want}"
             )
         data = bytes(msg.data)
-        if len(data) != msg_def.length:
-            raise MalformedFrame(name, f"{len(data)} data bytes, the DBC says {msg_def.length}")
-        crc = e2e_crc(msg_def.frame_id, data)
+        if len(data) != length:
+            raise MalformedFrame(name, f"{len(data)} data bytes, the DBC says {length}")
+        crc = _crc_on(crc_id, data)
         if data[0] != crc:
             raise MalformedFrame(name, f"CRC 0x{data[0]:02X}, computed 0x{crc:02X}")
         try:
@@ -341,8 +375,8 @@ class Protocol:
             )
         except Exception as exc:
             raise MalformedFrame(name, f"cannot decode ({exc})") from exc
-        for sig, lo, hi, lowest, highest in self._ranges[name]:
+        for sig, lo, hi, lowest, highest in ranges:
             v = values[sig]
             if not (math.isfinite(v) and lowest <= v <= highest):
                 raise MalformedFrame(name, f"{sig} = {v:g} outside [{lo:g}, {hi:g}]")
-        return Decoded(name, msg_def.frame_id, values, float(msg.timestamp), data)
+        return Decoded(name, frame_id, values, float(msg.timestamp), data)
