@@ -167,6 +167,24 @@ class Protocol:
         }
 
     @cached_property
+    def _encoders(self) -> dict[str, tuple]:
+        """Per message name: the message and what :meth:`encode` puts on the frame, read from
+        it once (id, extended, FD, bit-rate switch, CRC in byte 0, the CRC register after
+        the id)."""
+        return {
+            m.name: (
+                m,
+                m.frame_id,
+                m.is_extended_frame,
+                m.is_fd,
+                self._brs[m.name],
+                self._crc_in_byte0[m.name],
+                _crc_of_id(m.frame_id),
+            )
+            for m in self.db.messages
+        }
+
+    @cached_property
     def _brs(self) -> dict[str, bool]:
         out = {}
         for m in self.db.messages:
@@ -292,15 +310,18 @@ class Protocol:
         """
         import can
 
-        msg_def = self.message(name)
+        plan = self._encoders.get(name)
+        if plan is None:
+            self.message(name)  # the error for an unknown name
+        msg_def, frame_id, extended, fd, brs, crc_in_byte0, crc_id = plan
         values = dict(signals)
         if "crc" in values:
             raise ProtocolError(f"{name}: 'crc' is computed, do not pass it")
         values["crc"] = 0
         try:
             data = self._encode_strictly(msg_def, values)
-            values["crc"] = crc = e2e_crc(msg_def.frame_id, data)
-            if self._crc_in_byte0[name]:  # the second pass would change byte 0 only
+            values["crc"] = crc = _crc_on(crc_id, data)
+            if crc_in_byte0:  # the second pass would change byte 0 only
                 data = bytes((crc,)) + data[1:]
             else:
                 data = msg_def.encode(values, strict=False)
@@ -309,10 +330,10 @@ class Protocol:
                 raise
             raise ProtocolError(f"{name}: cannot encode ({exc})") from exc
         return can.Message(
-            arbitration_id=msg_def.frame_id,
-            is_extended_id=msg_def.is_extended_frame,
-            is_fd=msg_def.is_fd,
-            bitrate_switch=self._brs[name],
+            arbitration_id=frame_id,
+            is_extended_id=extended,
+            is_fd=fd,
+            bitrate_switch=brs,
             data=data,
             timestamp=timestamp,
         )
