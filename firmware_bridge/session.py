@@ -449,7 +449,7 @@ class _RobotProcess:
         self.counts_path = self.dir / "counts.json"
         self.counts: dict = {}  # the robot's ticks and stale ticks, after finish()
         cmd = [sys.executable, "-m", "firmware_bridge.sim.serve", "--socket", self.socket]
-        cmd += ["--seconds", "1e9", "--exit-with-parent"]
+        cmd += ["--seconds", "1e9", "--exit-with-parent", str(os.getpid())]
         cmd += ["--physics", spec.physics, "--truth", str(self.truth)]
         cmd += ["--counts", str(self.counts_path)]
         cmd += ["--pipeline-ticks", str(SIM_PIPELINE_TICKS)]

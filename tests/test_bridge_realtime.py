@@ -3,6 +3,7 @@ time run stopped by real signals (these check behaviour, never how long anything
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -285,3 +286,31 @@ def test_the_robot_process_ends_when_its_controller_is_killed(tmp_path):
     while _running(int(pid)) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _running(int(pid))
+
+
+def test_a_robot_whose_starter_was_gone_before_it_looked_ends(tmp_path):
+    """``--exit-with-parent PID``: a starter that is gone before the robot could read its
+    parent (killed at once after starting it) still ends the robot, which then sees itself
+    re-parented away from PID. (Read after READY, as it was, a parent killed as soon as it
+    saw READY could leave the robot running for ever.)"""
+    sock, counts = str(tmp_path / "bus.sock"), tmp_path / "counts.json"
+    code = (
+        "import os, subprocess, sys\n"
+        "p = subprocess.Popen([sys.executable, '-m', 'firmware_bridge.sim.serve', '--socket', "
+        f"{sock!r}, '--seconds', '1e9', '--exit-with-parent', str(os.getpid()), "
+        f"'--counts', {str(counts)!r}, "
+        "'--physics', 'playback', '--n-hops', '3'], stdout=subprocess.DEVNULL, "
+        "stderr=subprocess.DEVNULL)\n"
+        "print(p.pid, flush=True)\n"
+        "os._exit(0)\n"  # gone before the robot has even started its interpreter
+    )
+    parent = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    pid = int(parent.stdout.split()[0])
+    deadline = time.monotonic() + 30.0
+    while _running(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    alive = _running(pid)
+    if alive:
+        os.kill(pid, signal.SIGKILL)
+    assert not alive
+    assert "ticks" in json.loads(counts.read_text())  # it ran and ended as on SIGTERM

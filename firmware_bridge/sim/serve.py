@@ -1,7 +1,8 @@
 """Run the simulated robot in its own process, on a ``hasta_ipc`` bus (real time).
 
-    python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 60] [--exit-with-parent]
-        [--physics robot|paper|playback] [--k-l 4279] [--d-l 35] [--E-in 0.97]
+    python -m firmware_bridge.sim.serve --socket /tmp/hasta.sock [--seconds 60]
+        [--exit-with-parent [PID]] [--physics robot|paper|playback] [--k-l 4279] [--d-l 35]
+        [--E-in 0.97]
         [--ground 4420,35.2] [--switch-to KG,DG --at-hop N] [--seed 0] [--noise 3e-4]
         [--ideal] [--truth truth.json] [--rt-priority 50] [--plant process|inline]
 
@@ -48,6 +49,9 @@ def _pair(text: str) -> tuple[float, float]:
 
 
 def main(argv=None) -> int:
+    # the process that started this one, read first: read after READY (as it was), a parent
+    # killed as soon as it saw READY could already be gone, and the robot ran on for ever
+    parent = os.getppid()
     from firmware_bridge.clock import collector_paused, realtime_scheduling
     from firmware_bridge.sim.ipcbus import IpcHub, native_relay
     from firmware_bridge.sim.physics import TrajectoryPhysics
@@ -97,8 +101,13 @@ def main(argv=None) -> int:
     )
     ap.add_argument(
         "--exit-with-parent",
-        action="store_true",
-        help="end (as on SIGTERM) when the process that started this one is gone",
+        nargs="?",
+        type=int,
+        const=0,
+        default=None,
+        metavar="PID",
+        help="end (as on SIGTERM) when the process that started this one is gone; with PID "
+        "(the starter's own), also when it was gone before this one could look",
     )
     args = ap.parse_args(argv)
     rkw = {"seed": args.seed, "k_l0": args.k_l, "compression_noise_m": args.noise}
@@ -144,7 +153,9 @@ def main(argv=None) -> int:
     with collector_paused(), realtime_scheduling(args.rt_priority):
         robot.start(pump=None if hub.native else hub.pump, inline_physics=inline)
         print("READY", flush=True)
-        _wait(done, args.seconds, parent=os.getppid() if args.exit_with_parent else None)
+        if args.exit_with_parent is not None and args.exit_with_parent > 0:
+            parent = args.exit_with_parent
+        _wait(done, args.seconds, parent=parent if args.exit_with_parent is not None else None)
         robot.close()
     hub.close()
     if inline:  # the plant's truth (None for the playback)
