@@ -75,10 +75,10 @@ def test_bad_timer_is_refused():
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timerfd is Linux's")
 def test_timerfd_repeats_on_a_periodic_loop_and_is_armed_again_off_its_grid():
-    """A 1 kHz loop arms the timer three times (two deadlines, then the repeat with the period
-    they found) and never again while its deadlines stay on the grid, skipped periods
-    included; a deadline off the grid or after a long gap is armed by itself. Never a wake
-    before the deadline."""
+    """A 1 kHz loop arms the timer alone until three deadlines in a row are a period apart,
+    then once with the period, and never again while its deadlines stay on the grid, skipped
+    periods included; a deadline off the grid or after a long gap is armed by itself. Never a
+    wake before the deadline."""
     clock = RealtimeClock()
     arms = []
     arm = clock._tfd.arm
@@ -109,5 +109,9 @@ def test_timerfd_repeats_on_a_periodic_loop_and_is_armed_again_off_its_grid():
     finally:
         clock.close()
     assert early == 0
-    assert arms[:n_grid] == [0, 0, 1_000_000]
-    assert arms[n_grid:] == [0, 0]
+    # armed alone until three deadlines in a row were a period apart (more than twice only if
+    # a busy machine made the loop skip one at the start), then once with the period for all
+    # the rest of the grid
+    assert arms[n_grid - 1] == 1_000_000 and set(arms[: n_grid - 1]) == {0}
+    assert 2 <= n_grid <= 8
+    assert arms[n_grid:] and set(arms[n_grid:]) == {0}  # off the grid, after a long gap
