@@ -139,7 +139,7 @@ def _reference_pico_frame(pico, t, state, k_l, running):
     """The Pico's sample as it was written first: one ``normal(0, sd)`` draw per noise."""
     import numpy as np
 
-    from firmware_bridge.sim.nodes import K_L_HARDWARE
+    from firmware_bridge.sim.nodes import K_L_HARDWARE, pico_signals
 
     rng = pico.rng
     counter = int(round((t - pico._t_boot) * pico.rate_hz))
@@ -154,20 +154,8 @@ def _reference_pico_frame(pico, t, state, k_l, running):
         for g in pico.GAINS
     ]
     assert isinstance(rng, np.random.Generator)
-    return pico.protocol.encode(
-        "PICO_SAMPLE",
-        {
-            "counter": counter,
-            "touch": int(state.contact),
-            "boot": int(pico.boot),
-            "touch_v": min(3.3, max(0.0, touch_v)),
-            "pressure_1": pressures[0],
-            "pressure_2": pressures[1],
-            "pressure_3": pressures[2],
-            "leg_compression": comp,
-        },
-        timestamp=t,
-    ).data
+    signals = pico_signals(counter, state.contact, pico.boot, touch_v, pressures, comp)
+    return pico.protocol.encode("PICO_SAMPLE", signals, timestamp=t).data
 
 
 @given(

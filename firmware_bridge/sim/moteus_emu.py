@@ -449,10 +449,8 @@ class MoteusEmulator:
             t += h
             steps += 1
         if steps:
-            self.t, self._timer = t, timer
-            self.position, self.velocity = pos, vel
+            self._store(t, timer, pos, vel, torque, fault)
             self.control_position, self.control_velocity = cp, cv
-            self.torque, self.fault = torque, fault
         return steps > 0
 
     def _run_stopped(self, t_end: float) -> bool:
@@ -488,10 +486,14 @@ class MoteusEmulator:
             t += h
             steps += 1
         if steps:
-            self.t, self._timer = t, timer
-            self.position, self.velocity = pos, vel
-            self.torque, self.fault = 0.0, 0
+            self._store(t, timer, pos, vel, 0.0, 0)
         return steps > 0
+
+    def _store(self, t, timer, pos, vel, torque, fault) -> None:
+        """What a loop of substeps (``_run_position``, ``_run_stopped``) leaves."""
+        self.t, self._timer = t, timer
+        self.position, self.velocity = pos, vel
+        self.torque, self.fault = torque, fault
 
     def _idle(self) -> bool:
         """No torque, at rest, no load: nothing moves until the next mode change."""

@@ -87,6 +87,20 @@ class _Node:
         self.next_due = t
 
 
+def pico_signals(counter, contact, boot, touch_v, pressures, comp) -> dict:
+    """The ``PICO_SAMPLE`` signals of one sample (the touch voltage held to 0..3.3 V)."""
+    return {
+        "counter": counter,
+        "touch": int(contact),
+        "boot": int(boot),
+        "touch_v": min(3.3, max(0.0, touch_v)),
+        "pressure_1": pressures[0],
+        "pressure_2": pressures[1],
+        "pressure_3": pressures[2],
+        "leg_compression": comp,
+    }
+
+
 class SimPico(_Node):
     """The Pico at ``rate_hz`` (1 kHz); reads the physics' state at each sample time."""
 
@@ -149,16 +163,7 @@ class SimPico(_Node):
         ]
         msg = self.protocol.encode(
             "PICO_SAMPLE",
-            {
-                "counter": counter,
-                "touch": int(state.contact),
-                "boot": int(self.boot),
-                "touch_v": min(3.3, max(0.0, touch_v)),
-                "pressure_1": pressures[0],
-                "pressure_2": pressures[1],
-                "pressure_3": pressures[2],
-                "leg_compression": comp,
-            },
+            pico_signals(counter, state.contact, self.boot, touch_v, pressures, comp),
             timestamp=t,
         )
         self.boot = False
