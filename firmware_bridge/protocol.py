@@ -66,11 +66,15 @@ _CRC8 = _crc8_table()
 def crc8_sae_j1850(data: bytes) -> int:
     """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, no reflection
     (check value: ``crc8_sae_j1850(b"123456789") == 0x4B``); table driven."""
-    crc = 0xFF
+    return _crc_register(0xFF, data) ^ 0xFF
+
+
+def _crc_register(crc: int, data) -> int:
+    """The CRC-8/SAE-J1850 register after ``data`` from ``crc`` (the final XOR not applied)."""
     table = _CRC8
     for byte in data:
         crc = table[crc ^ byte]
-    return crc ^ 0xFF
+    return crc
 
 
 def e2e_crc(frame_id: int, payload: bytes) -> int:
@@ -81,19 +85,24 @@ def e2e_crc(frame_id: int, payload: bytes) -> int:
 
 def _crc_of_id(frame_id: int) -> int:
     """The CRC register after the frame id's two bytes (the start of :func:`e2e_crc`)."""
-    crc = 0xFF
-    for byte in frame_id.to_bytes(2, "little"):
-        crc = _CRC8[crc ^ byte]
-    return crc
+    return _crc_register(0xFF, frame_id.to_bytes(2, "little"))
 
 
 def _crc_on(crc: int, payload) -> int:
     """:func:`e2e_crc` from the register after the id (:func:`_crc_of_id`), over
     ``payload[1:]``."""
-    table = _CRC8
-    for byte in memoryview(payload)[1:]:
-        crc = table[crc ^ byte]
-    return crc ^ 0xFF
+    return _crc_register(crc, memoryview(payload)[1:]) ^ 0xFF
+
+
+def _out_of_range(ranges, values) -> tuple | None:
+    """The first signal of ``ranges`` (:attr:`Protocol._ranges`) whose value in ``values`` is
+    not a finite number within its bounds (cantools' tolerance included): ``(name, value,
+    minimum, maximum)``; None when all are."""
+    for sig, lo, hi, lowest, highest in ranges:
+        v = values[sig]
+        if isinstance(v, str) or not (math.isfinite(v) and lowest <= v <= highest):
+            return sig, v, lo, hi
+    return None
 
 
 class ProtocolError(ValueError):
@@ -146,10 +155,6 @@ class Protocol:
             raise ProtocolError(f"{self.path}: not a valid DBC file ({exc})") from exc
 
     @cached_property
-    def _by_id(self) -> dict[tuple[int, bool], Any]:
-        return {(m.frame_id, m.is_extended_frame): m for m in self.db.messages}
-
-    @cached_property
     def _decoders(self) -> dict[tuple[int, bool], tuple]:
         """Per ``(frame id, extended)``: the message and what :meth:`decode` checks, read
         from it once (``name``, FD, length, the CRC register after the id, the ranges)."""
@@ -168,9 +173,9 @@ class Protocol:
 
     @cached_property
     def _encoders(self) -> dict[str, tuple]:
-        """Per message name: the message and what :meth:`encode` puts on the frame, read from
-        it once (id, extended, FD, bit-rate switch, CRC in byte 0, the CRC register after
-        the id)."""
+        """Per message name: the message, what :meth:`encode` puts on the frame (id,
+        extended, FD, bit-rate switch, CRC in byte 0, the CRC register after the id) and
+        cantools' strict checks of it (:meth:`_encode_strictly`), read from it once."""
         return {
             m.name: (
                 m,
@@ -180,6 +185,7 @@ class Protocol:
                 self._brs[m.name],
                 self._crc_in_byte0[m.name],
                 _crc_of_id(m.frame_id),
+                self._strict_checks(m),
             )
             for m in self.db.messages
         }
@@ -236,48 +242,33 @@ class Protocol:
             ]
         return out
 
-    @cached_property
-    def _strict_plan(self) -> dict[str, tuple[frozenset, list] | None]:
-        """cantools' strict encoding checks of each message, made once from the DBC: every
+    def _strict_checks(self, m) -> tuple[frozenset, list] | None:
+        """cantools' strict encoding checks of message ``m``, made once from the DBC: every
         signal present and none unknown (``assert_all_known``), each value within the
-        signal's range with cantools' tolerance (``|scale| 1e-6``). None for a message with
+        signal's range with cantools' tolerance (:attr:`_ranges`). None for a message with
         value tables or multiplexing, which ``encode(strict=True)`` checks itself."""
-        out = {}
-        for m in self.db.messages:
-            simple = not m.is_multiplexed() and not any(s.choices for s in m.signals)
-            out[m.name] = (
-                (frozenset(s.name for s in m.signals), self._ranges[m.name]) if simple else None
-            )
-        return out
+        if m.is_multiplexed() or any(s.choices for s in m.signals):
+            return None
+        return frozenset(s.name for s in m.signals), self._ranges[m.name]
 
-    def _encode_strictly(self, msg_def, values: dict) -> bytes:
+    def _encode_strictly(self, msg_def, values: dict, checks) -> bytes:
         """``msg_def.encode(values, strict=True)``: the same frames, the same refusals
-        (tests/test_can_protocol.py), with the checks of :attr:`_strict_plan` made here and
+        (tests/test_can_protocol.py), with ``checks`` (:meth:`_strict_checks`) made here and
         cantools encoding without repeating them (its strict pass costs twice the encoding)."""
-        plan = self._strict_plan[msg_def.name]
-        if plan is None:
+        if checks is None:
             return msg_def.encode(values, strict=True)
-        names, ranges = plan
+        names, ranges = checks
         if values.keys() != names:
             missing, unknown = sorted(names - values.keys()), sorted(values.keys() - names)
+            what = [f"missing {', '.join(missing)}"] if missing else []
+            what += [f"unknown {', '.join(unknown)}"] if unknown else []
+            raise ProtocolError(f"{msg_def.name}: cannot encode ({'; '.join(what)})")
+        bad = _out_of_range(ranges, values)
+        if bad is not None:
+            sig, v, lo, hi = bad
             raise ProtocolError(
-                f"{msg_def.name}: cannot encode ("
-                + "; ".join(
-                    w
-                    for w in (
-                        f"missing {', '.join(missing)}" if missing else "",
-                        f"unknown {', '.join(unknown)}" if unknown else "",
-                    )
-                    if w
-                )
-                + ")"
+                f"{msg_def.name}: cannot encode ({sig} = {v!r} outside [{lo:g}, {hi:g}])"
             )
-        for sig, lo, hi, lowest, highest in ranges:
-            v = values[sig]
-            if isinstance(v, str) or not lowest <= v <= highest:
-                raise ProtocolError(
-                    f"{msg_def.name}: cannot encode ({sig} = {v!r} outside [{lo:g}, {hi:g}])"
-                )
         return msg_def.encode(values, strict=False)
 
     def message(self, name: str):
@@ -313,13 +304,13 @@ class Protocol:
         plan = self._encoders.get(name)
         if plan is None:
             self.message(name)  # the error for an unknown name
-        msg_def, frame_id, extended, fd, brs, crc_in_byte0, crc_id = plan
+        msg_def, frame_id, extended, fd, brs, crc_in_byte0, crc_id, checks = plan
         values = dict(signals)
         if "crc" in values:
             raise ProtocolError(f"{name}: 'crc' is computed, do not pass it")
         values["crc"] = 0
         try:
-            data = self._encode_strictly(msg_def, values)
+            data = self._encode_strictly(msg_def, values, checks)
             values["crc"] = crc = _crc_on(crc_id, data)
             if crc_in_byte0:  # the second pass would change byte 0 only
                 data = bytes((crc,)) + data[1:]
@@ -360,7 +351,8 @@ class Protocol:
 
     def lookup(self, msg) -> Any | None:
         """The cantools message for a received frame's id, or None for ids outside the DBC."""
-        return self._by_id.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        plan = self._decoders.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        return None if plan is None else plan[0]
 
     def decode(self, msg) -> Decoded:
         """Decode a received ``can.Message`` strictly (see the module docstring).
@@ -396,8 +388,8 @@ class Protocol:
             )
         except Exception as exc:
             raise MalformedFrame(name, f"cannot decode ({exc})") from exc
-        for sig, lo, hi, lowest, highest in ranges:
-            v = values[sig]
-            if not (math.isfinite(v) and lowest <= v <= highest):
-                raise MalformedFrame(name, f"{sig} = {v:g} outside [{lo:g}, {hi:g}]")
+        bad = _out_of_range(ranges, values)
+        if bad is not None:
+            sig, v, lo, hi = bad
+            raise MalformedFrame(name, f"{sig} = {v:g} outside [{lo:g}, {hi:g}]")
         return Decoded(name, frame_id, values, float(msg.timestamp), data)
