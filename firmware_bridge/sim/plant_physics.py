@@ -304,7 +304,7 @@ class PlantPhysics:
             return pl.z.tolist()
         quiet = pl.quiet_until_s
         times = [t for t in ((k + j) / rate for j in range(self.LOOKAHEAD_TICKS)) if t < quiet]
-        if not times or times[0] != tau:
+        if not times:  # the phase ends at this tick (an event due now)
             return pl.z.tolist()
         rows = pl.states_at(times).tolist()
         self._block = (token, dict(zip(times, rows, strict=True)))

@@ -464,28 +464,22 @@ class Plant:
             return PlantStep(t_start, t_end, (), _empty_samples(self._params.robot.l), ())
         n_hops = len(self._hops)
         events: list[PlantEvent] = []
-        if times.size == 0:  # no samples (a simulated robot's tick): one empty set, kept
-            t_stop = self._core.advance(t_end, times, _NO_Z, _NO_FLAGS, _NO_FLAGS, events, until)
-            samples = _empty_samples(self._params.robot.l)
-            t_end = min(t_end, t_stop)
-        else:
-            out_z = np.empty((times.size, 6))
-            out_c = np.empty(times.size, dtype=bool)
-            out_r = np.empty(times.size, dtype=bool)
-            t_stop = self._core.advance(t_end, times, out_z, out_c, out_r, events, until)
-            if t_stop < t_end:
-                keep = int(np.searchsorted(times, t_stop, side="right"))
-                times, out_z = times[:keep], out_z[:keep]
-                out_c, out_r = out_c[:keep], out_r[:keep]
-                t_end = t_stop
-            samples = PlantSamples(
-                t_s=times,
-                z=out_z[:, :5],
-                v_r=out_z[:, 5],
-                contact=out_c,
-                released=out_r,
-                l=self._params.robot.l,
-            )
+        out_z = np.empty((times.size, 6))
+        out_c = np.empty(times.size, dtype=bool)
+        out_r = np.empty(times.size, dtype=bool)
+        t_stop = self._core.advance(t_end, times, out_z, out_c, out_r, events, until)
+        if t_stop < t_end:
+            keep = int(np.searchsorted(times, t_stop, side="right"))
+            times, out_z, out_c, out_r = times[:keep], out_z[:keep], out_c[:keep], out_r[:keep]
+            t_end = t_stop
+        samples = PlantSamples(
+            t_s=times,
+            z=out_z[:, :5],
+            v_r=out_z[:, 5],
+            contact=out_c,
+            released=out_r,
+            l=self._params.robot.l,
+        )
         return PlantStep(t_start, t_end, tuple(events), samples, tuple(self._hops[n_hops:]))
 
     # -- used by the cores --------------------------------------------------------------------
@@ -961,7 +955,7 @@ class _PaperCore:
         params, batch = self._constants_of(new) if prepared is None else prepared
         self._plan()
         if self.t0 + self.T_end <= self.t:  # an event due exactly now happens first
-            self.advance(self.t, _NO_TIMES, np.empty((0, 6)), np.empty(0), np.empty(0), [])
+            self.advance(self.t, _NO_TIMES, _NO_Z, _NO_FLAGS, _NO_FLAGS, [])
             self._plan()
         spring = "energy_stance" if self.stance else "energy_flight"
         self._end_phase(self.t, [], T=self.t - self.t0, cut=True)
